@@ -1,0 +1,48 @@
+# Two commands do everything on a fresh machine: `make demo` and `make test`.
+SHELL := /bin/bash
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+export MUJOCO_GL ?= egl
+export HF_HUB_OFFLINE := 1
+DEMO_ROOT ?= data/demo-random
+DEMO_EPISODES ?= 20
+
+.PHONY: demo test install system-deps bench clean
+
+# A Python 3.12 interpreter (lerobot 0.6 needs >= 3.12): pyenv's, else one on PATH.
+PYTHON312 := $(shell for p in $$HOME/.pyenv/versions/3.12*/bin/python3.12 /usr/local/bin/python3.12 /usr/bin/python3.12 python3.12; do \
+	"$$p" -c 'import sys; assert sys.version_info[:2] == (3, 12)' 2>/dev/null && { echo "$$p"; break; }; done)
+
+install: $(STAMP)
+
+# EGL (Mesa) renders MuJoCo offscreen without a display; install it where the image lacks it.
+system-deps:
+	@if ! ldconfig -p | grep -q 'libEGL.so.1'; then \
+		echo "installing Mesa EGL for offscreen rendering"; \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libgl1-mesa-dri libegl-mesa0; \
+	fi
+
+$(STAMP): requirements.lock pyproject.toml | system-deps
+	@test -n "$(PYTHON312)" || { echo "no Python 3.12 found (lerobot 0.6 needs it); install one, e.g. with pyenv"; exit 1; }
+	test -x $(BIN)/python || $(PYTHON312) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -r requirements.lock
+	$(BIN)/python -m pip install -q --no-deps -e .
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/gvf collect --source random --episodes $(DEMO_EPISODES) --root $(DEMO_ROOT) --seed 0
+	@echo
+	@echo "dataset: $(DEMO_ROOT) (card: $(DEMO_ROOT)/README.md)"
+	@echo "view episode 0:  $(BIN)/gvf view --root $(DEMO_ROOT) --episode 0 --save $(DEMO_ROOT)/episode0.rrd && $(BIN)/rerun $(DEMO_ROOT)/episode0.rrd"
+	@echo "   or in a browser: $(BIN)/gvf view --root $(DEMO_ROOT) --episode 0 --web"
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/collect.py
+
+clean:
+	rm -rf $(VENV) data .pytest_cache

@@ -1,0 +1,220 @@
+"""The tabletop environment: a Cartesian gripper with a grasp reflex, stepped at 5 Hz, seen by one camera.
+
+Action = fingertip displacement [dx, dy, dz, dyaw] (m, m, m, rad), clipped to `EnvConfig.max_delta`, added
+to the servo target, and the target is kept inside the workspace box and the task's allowed region.
+State = [x, y, z, yaw, opening]: the measured fingertip point, its yaw and the gap between the pads.
+
+The grasp reflex (as in visual foresight): the fingers close by themselves as soon as the fingertips
+come below `reflex_close_height`; they stay closed while the hand is low or holds something, and open
+again once the hand is lifted above `reflex_open_height` with nothing in it.
+
+`environment_state` is privileged (evaluation and viewing only, never a model input): two reflex flags,
+then one slot per object [present, x, y, z, qw, qx, qy, qz], tools first.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering on a machine without a display
+
+import mujoco
+import numpy as np
+
+from gvf_data.scene import MAX_HALF_OPENING, Layout, SceneConfig, body_name, build_model
+
+SLOT_FIELDS = ("present", "x", "y", "z", "qw", "qx", "qy", "qz")
+STATE_NAMES = ("x", "y", "z", "yaw", "opening")
+ACTION_NAMES = ("dx", "dy", "dz", "dyaw")
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Robot, control and observation settings shared by every episode of a dataset."""
+
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    """Physics, camera and image size."""
+    control_hz: float = 5.0
+    """Control (and recording) rate; the paper records at 5 Hz."""
+    max_delta: tuple[float, float, float, float] = (0.05, 0.05, 0.05, 0.4)
+    """Largest |dx|, |dy|, |dz| (m) and |dyaw| (rad) per control step; larger actions are clipped."""
+    workspace: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] = ((-0.28, 0.28), (-0.22, 0.22), (0.002, 0.20))
+    """Box the fingertip target stays in: x, y, z ranges (m); z = 0 is the table top."""
+    reflex_close_height: float = 0.014
+    """The reflex closes the fingers when the fingertips are below this height (m)."""
+    reflex_open_height: float = 0.05
+    """An empty closed hand reopens once its fingertips rise above this height (m)."""
+    lift_height: float = 0.02
+    """An object held by both fingers and raised this far above its resting height counts as lifted (m)."""
+    max_tools: int = 2
+    """Tool slots in environment_state."""
+    max_objects: int = 8
+    """Household and clutter slots in environment_state."""
+
+    def __post_init__(self):
+        substeps = 1.0 / (self.control_hz * self.scene.timestep)
+        if self.control_hz <= 0 or abs(substeps - round(substeps)) > 1e-6:
+            raise ValueError(f"control_hz {self.control_hz} must divide the physics rate 1/{self.scene.timestep} s into whole substeps")
+        if len(self.max_delta) != 4 or any(d <= 0 for d in self.max_delta):
+            raise ValueError(f"max_delta needs 4 positive limits (dx, dy, dz, dyaw), got {self.max_delta}")
+        if any(lo >= hi for lo, hi in self.workspace):
+            raise ValueError(f"workspace ranges must be (low, high) with low < high, got {self.workspace}")
+        if not 0 < self.reflex_close_height < self.reflex_open_height:
+            raise ValueError("need 0 < reflex_close_height < reflex_open_height")
+        if self.max_tools < 1 or self.max_objects < 0:
+            raise ValueError("max_tools must be >= 1 and max_objects >= 0")
+
+    @property
+    def substeps(self) -> int:
+        return round(1.0 / (self.control_hz * self.scene.timestep))
+
+    @property
+    def env_state_names(self) -> list[str]:
+        slots = [f"tool{i}" for i in range(self.max_tools)] + [f"object{i}" for i in range(self.max_objects)]
+        return ["reflex_closed", "holding"] + [f"{s}.{f}" for s in slots for f in SLOT_FIELDS]
+
+
+@dataclass
+class Observation:
+    """What the robot sees (image, state) and what only evaluation may see (env_state)."""
+
+    image: np.ndarray
+    """(H, W, 3) uint8 camera image."""
+    state: np.ndarray
+    """(5,) float32 [x, y, z, yaw, opening]."""
+    env_state: np.ndarray
+    """(2 + 8 * slots,) float32 privileged state, see EnvConfig.env_state_names."""
+
+
+class TabletopEnv:
+    """One scene at a time; `reset(layout)` rebuilds the model, `step(action)` advances one control step."""
+
+    def __init__(self, config: EnvConfig | None = None):
+        self.config = config or EnvConfig()
+        self.model: mujoco.MjModel | None = None
+        self.data: mujoco.MjData | None = None
+        self._renderer: mujoco.Renderer | None = None
+
+    # ---- episode life cycle -------------------------------------------------------------------------
+
+    def reset(self, layout: Layout, allowed_region: tuple[float, float, float, float] | None = None) -> Observation:
+        """Build the scene of `layout`; `allowed_region` = (xmin, xmax, ymin, ymax) further limits the hand."""
+        cfg = self.config
+        if len(layout.tools) > cfg.max_tools or len(layout.items) > cfg.max_objects:
+            raise ValueError(f"layout has {len(layout.tools)} tools and {len(layout.items)} other objects; "
+                             f"the env has slots for {cfg.max_tools} and {cfg.max_objects}")
+        self.close()
+        self.layout, self.allowed_region = layout, allowed_region
+        self.model = build_model(cfg.scene, layout)
+        self.data = mujoco.MjData(self.model)
+        self._renderer = mujoco.Renderer(self.model, cfg.scene.height, cfg.scene.width)
+        self._ids()
+        self.target = self._clip_target(np.asarray(layout.hand_start, dtype=np.float64))
+        self.data.qpos[self._hand_q] = self.target
+        self.data.qpos[self._finger_q] = MAX_HALF_OPENING
+        self.reflex_closed = False
+        self._apply_controls()
+        mujoco.mj_forward(self.model, self.data)  # without it the first render is black (NOTES)
+        self.rest_z = self.data.xpos[self._obj_bodies, 2].copy()
+        self.holding: int | None = None  # index into layout.objects of a lifted object, if any
+        self.ever_lifted: int | None = None
+        return self.observe()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def _ids(self) -> None:
+        m = self.model
+        self._hand_q = np.array([m.joint(n).qposadr[0] for n in ("hand_x", "hand_y", "hand_z", "hand_yaw")])
+        self._finger_q = np.array([m.joint(n).qposadr[0] for n in ("finger_left", "finger_right")])
+        self._hand_act = np.array([m.actuator(n).id for n in ("hand_x", "hand_y", "hand_z", "hand_yaw")])
+        self._finger_act = np.array([m.actuator(n).id for n in ("finger_left", "finger_right")])
+        self._obj_bodies = np.array([m.body(body_name(i, p.spec)).id for i, p in enumerate(self.layout.objects)], dtype=int)
+        self._finger_bodies = (m.body("finger_left").id, m.body("finger_right").id)
+
+    # ---- control ------------------------------------------------------------------------------------
+
+    def step(self, action: np.ndarray) -> Observation:
+        """Apply one clipped displacement for 1/control_hz seconds, with the grasp reflex running."""
+        cfg = self.config
+        action = np.clip(np.asarray(action, dtype=np.float64), -np.asarray(cfg.max_delta), cfg.max_delta)
+        self.target = self._clip_target(self.target + action)
+        self._apply_controls()
+        for _ in range(cfg.substeps):
+            mujoco.mj_step(self.model, self.data)
+            # The reflex watches every physics step: a fast descent must not pass the threshold unseen.
+            if not self.reflex_closed and self.data.qpos[self._hand_q[2]] < cfg.reflex_close_height:
+                self.reflex_closed = True
+                self._apply_controls()
+        self._update_grasp()
+        if self.reflex_closed and self.holding is None and self.data.qpos[self._hand_q[2]] > cfg.reflex_open_height:
+            self.reflex_closed = False
+            self._apply_controls()
+        return self.observe()
+
+    def _clip_target(self, target: np.ndarray) -> np.ndarray:
+        (x0, x1), (y0, y1), (z0, z1) = self.config.workspace
+        if self.allowed_region is not None:
+            ax0, ax1, ay0, ay1 = self.allowed_region
+            x0, x1, y0, y1 = max(x0, ax0), min(x1, ax1), max(y0, ay0), min(y1, ay1)
+        out = target.copy()
+        out[:3] = np.clip(target[:3], [x0, y0, z0], [x1, y1, z1])
+        out[3] = np.clip(target[3], -np.pi, np.pi)
+        return out
+
+    def _apply_controls(self) -> None:
+        self.data.ctrl[self._hand_act] = self.target
+        self.data.ctrl[self._finger_act] = 0.0 if self.reflex_closed else MAX_HALF_OPENING
+
+    def _update_grasp(self) -> None:
+        """Which object (if any) is pinched by both fingers and raised above its resting height."""
+        m, d = self.model, self.data
+        touching = {self._finger_bodies[0]: set(), self._finger_bodies[1]: set()}
+        for c in d.contact[: d.ncon]:
+            b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
+            for finger, other in ((b1, b2), (b2, b1)):
+                if finger in touching:
+                    touching[finger].add(other)
+        pinched = touching[self._finger_bodies[0]] & touching[self._finger_bodies[1]]
+        self.holding = None
+        if self.reflex_closed:
+            for i, body in enumerate(self._obj_bodies):
+                if body in pinched and d.xpos[body, 2] - self.rest_z[i] > self.config.lift_height:
+                    self.holding = i
+                    if self.ever_lifted is None:
+                        self.ever_lifted = i
+                    break
+
+    # ---- observation --------------------------------------------------------------------------------
+
+    def observe(self) -> Observation:
+        d = self.data
+        opening = 2.0 * float(np.mean(d.qpos[self._finger_q]))
+        state = np.array([*d.qpos[self._hand_q], opening], dtype=np.float32)
+        return Observation(self.render(), state, self.env_state())
+
+    def render(self) -> np.ndarray:
+        self._renderer.update_scene(self.data, camera="front")
+        return self._renderer.render().copy()
+
+    def env_state(self) -> np.ndarray:
+        cfg, d = self.config, self.data
+        slots = np.zeros((cfg.max_tools + cfg.max_objects, len(SLOT_FIELDS)), dtype=np.float32)
+        n_tools = 0
+        n_items = 0
+        for i, place in enumerate(self.layout.objects):
+            body = self._obj_bodies[i]
+            if place.spec.kind == "tool":
+                slot, n_tools = n_tools, n_tools + 1
+            else:
+                slot, n_items = cfg.max_tools + n_items, n_items + 1
+            slots[slot] = [1.0, *d.xpos[body], *d.xquat[body]]
+        flags = [float(self.reflex_closed), float(self.holding is not None)]
+        return np.concatenate([np.asarray(flags, dtype=np.float32), slots.reshape(-1)])
+
+    def object_positions(self) -> np.ndarray:
+        """(n_objects, 3) world positions of the layout's objects, in layout order."""
+        return self.data.xpos[self._obj_bodies].copy()

@@ -1,0 +1,90 @@
+"""`gvf view`: log one episode of a gvf dataset to Rerun, in lerobot-dataset-viz's conventions.
+
+Same entity paths and timelines as `lerobot-dataset-viz` (`frame_index`, `timestamp`; the camera under its
+feature key, `action` and `state` as scalar series), plus what a gvf dataset adds: the gripper (opening,
+reflex, holding), the privileged object positions in 3-D with their names, and grasp events as a log.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from gvf_data.dataset import IMAGE_KEY, DatasetError, episode_infos, open_dataset
+from gvf_data.env import ACTION_NAMES, SLOT_FIELDS, STATE_NAMES
+
+
+def blueprint():
+    import rerun.blueprint as rrb
+    import rerun as rr
+
+    return rrb.Blueprint(rrb.Grid(
+        rrb.Spatial2DView(origin=IMAGE_KEY, name="camera"),
+        rrb.Spatial3DView(origin="world", name="privileged object positions"),
+        rrb.TimeSeriesView(origin="action", name="action", overrides={"action": rr.SeriesLines(names=list(ACTION_NAMES))}),
+        rrb.TimeSeriesView(origin="state", name="state", overrides={"state": rr.SeriesLines(names=list(STATE_NAMES))}),
+        rrb.TimeSeriesView(origin="gripper", name="gripper"),
+        rrb.TextLogView(origin="events", name="grasp events"),
+    ))
+
+
+def log_episode(root: Path, episode: int, save: Path | None = None, web: bool = False, web_port: int = 9090) -> Path | None:
+    """Log episode `episode` of the dataset at `root`; write `save` (.rrd) or serve the web viewer."""
+    import rerun as rr
+
+    ds = open_dataset(root)
+    if not 0 <= episode < ds.num_episodes:
+        raise DatasetError(f"episode {episode} does not exist; {root} holds episodes 0..{ds.num_episodes - 1}")
+    info = episode_infos(root)[episode]
+    start = int(ds.meta.episodes["dataset_from_index"][episode])
+    stop = int(ds.meta.episodes["dataset_to_index"][episode])
+    names = ds.features["observation.environment_state"]["names"]
+    n_tool_slots = sum(1 for n in names if n.startswith("tool") and n.endswith(".present"))
+    labels = info["tools"] + [""] * (n_tool_slots - len(info["tools"])) + info["items"]
+
+    rr.init(f"{ds.repo_id}/episode_{episode}", spawn=False, default_blueprint=blueprint())
+    if save is not None:
+        save.parent.mkdir(parents=True, exist_ok=True)
+        rr.save(save, default_blueprint=blueprint())
+    elif web:
+        uri = rr.serve_grpc()
+        rr.serve_web_viewer(open_browser=False, web_port=web_port, connect_to=uri)
+
+    rr.log("world/table", rr.Boxes3D(centers=[[0, 0, -0.01]], half_sizes=[[0.28, 0.22, 0.01]], colors=[[160, 150, 135]]), static=True)
+    rr.log("events", rr.TextLog(f"episode {episode}: tools {info['tools']}, items {info['items']}, source {info['source']}, seed {info['seed']}"), static=True)
+    was_closed, was_holding = False, False
+    for index in range(start, stop):
+        item = ds[index]
+        frame = int(item["frame_index"])
+        rr.set_time("frame_index", sequence=frame)
+        rr.set_time("timestamp", timestamp=float(item["timestamp"]))
+        image = (item[IMAGE_KEY].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+        rr.log(IMAGE_KEY, rr.Image(image))
+        state, action = item["observation.state"].numpy(), item["action"].numpy()
+        rr.log("action", rr.Scalars(action))
+        rr.log("state", rr.Scalars(state))
+        env = item["observation.environment_state"].numpy()
+        closed, holding = bool(env[0] > 0.5), bool(env[1] > 0.5)
+        rr.log("gripper/opening", rr.Scalars(float(state[4])))
+        rr.log("gripper/reflex_closed", rr.Scalars(float(closed)))
+        rr.log("gripper/holding", rr.Scalars(float(holding)))
+        if closed != was_closed:
+            rr.log("events", rr.TextLog(f"frame {frame}: reflex {'closed' if closed else 'opened'} at z = {state[2] * 100:.1f} cm"))
+        if holding != was_holding:
+            rr.log("events", rr.TextLog(f"frame {frame}: {'lifted an object' if holding else 'released'}", level="WARN" if holding else "INFO"))
+        was_closed, was_holding = closed, holding
+        slots = env[2:].reshape(-1, len(SLOT_FIELDS))
+        present = slots[:, 0] > 0.5
+        rr.log("world/objects", rr.Points3D(slots[present, 1:4], radii=0.012,
+                                            labels=[labels[i] if i < len(labels) else f"slot{i}" for i in np.flatnonzero(present)]))
+        rr.log("world/fingertip", rr.Points3D([state[:3]], radii=0.01, colors=[[255, 60, 60]], labels=["fingertip"]))
+    if web and save is None:
+        print(f"serving the Rerun web viewer on http://localhost:{web_port} (Ctrl-C to stop)")
+        try:
+            while True:
+                time.sleep(1)
+        except KeyboardInterrupt:
+            pass
+    return save

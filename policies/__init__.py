@@ -1,0 +1,1 @@
+"""Learned models and planners (action proposal model, video predictor, CEM planner): later issues."""
