@@ -17,7 +17,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Guided Visual Foresight: tool use from pixels.")
-err = Console(stderr=True)
+err = Console(stderr=True, soft_wrap=True)  # errors and paths are not re-wrapped: they stay copyable
 
 
 def _fail(message: str) -> None:

@@ -28,8 +28,6 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-os.environ.setdefault("HF_HUB_OFFLINE", "1")  # nothing here may reach the Hub
-
 import numpy as np
 
 from gvf_data.env import ACTION_NAMES, STATE_NAMES, EnvConfig
@@ -150,6 +148,8 @@ class EpisodeJournal:
         """Record the manifest (once); from here on the root belongs to this dataset."""
         if not (self.dir / "manifest.json").exists():
             _write_atomic(self.dir / "manifest.json", json.dumps(self.manifest, indent=2).encode())
+        for leftover in self.episodes_dir.glob(".*.tmp") if self.episodes_dir.exists() else ():
+            leftover.unlink()  # a half-written episode of a killed run
 
     def commit(self, index: int, record: EpisodeRecord) -> None:
         buf = io.BytesIO()

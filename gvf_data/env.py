@@ -14,10 +14,7 @@ then one slot per object [present, x, y, z, qw, qx, qy, qz], tools first.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
-
-os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering on a machine without a display
 
 import mujoco
 import numpy as np

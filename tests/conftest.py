@@ -1,0 +1,42 @@
+"""Shared helpers: the real `gvf` console script in subprocesses, and small real datasets on disk."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import pytest
+
+GVF = str(Path(sys.executable).parent / "gvf")
+
+
+def run_gvf(*args, timeout=600, check=True, **kwargs) -> subprocess.CompletedProcess:
+    """Run the installed `gvf` console script; with check, fail the test with its stderr on error."""
+    proc = subprocess.run([GVF, *map(str, args)], capture_output=True, text=True, timeout=timeout, **kwargs)
+    if check and proc.returncode != 0:
+        pytest.fail(f"gvf {' '.join(map(str, args))} exited {proc.returncode}:\n{proc.stderr[-3000:]}")
+    return proc
+
+
+def collect_json(*args, **kwargs) -> dict:
+    return json.loads(run_gvf("collect", *args, "--json", **kwargs).stdout.strip().splitlines()[-1])
+
+
+def tree(root: Path) -> dict[str, tuple[int, int]]:
+    """Every file under root with (size, mtime_ns): equal trees mean nothing was written or changed."""
+    root = Path(root)
+    if not root.exists():
+        return {}
+    return {str(p.relative_to(root)): (p.stat().st_size, p.stat().st_mtime_ns) for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="session")
+def small_random_dataset(tmp_path_factory) -> Path:
+    """A real random-source dataset (4 episodes x 10 frames), collected once per test session."""
+    root = tmp_path_factory.mktemp("ds") / "random"
+    collect_json("--source", "random", "--episodes", 4, "--steps", 10, "--root", root, "--seed", 3)
+    return root

@@ -1,0 +1,99 @@
+"""The `gvf` console script end to end, in subprocesses: collect, view, objects, bad input."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import collect_json, run_gvf, tree
+from gvf_data.dataset import episode_infos, open_dataset
+
+RERUN = str(Path(sys.executable).parent / "rerun")
+
+
+def test_collect_json_summary_and_grasps(tmp_path):
+    root = tmp_path / "house"
+    s = collect_json("--source", "random", "--episodes", 5, "--steps", 30, "--objects", "household", "--root", root, "--seed", 0)
+    assert set(s) >= {"episodes", "frames", "grasp_fraction", "root", "seconds"}
+    assert s["episodes"] == 5 and s["frames"] == 150 and s["root"] == str(root)
+    infos = episode_infos(root)
+    assert s["grasp_fraction"] == pytest.approx(sum(i["grasped"] for i in infos) / 5)
+    assert all(i["tools"] == [] and i["items"] for i in infos)
+
+
+def test_collect_with_named_novel_tools_and_a_tool_spec(tmp_path):
+    spec = tmp_path / "paddle.yaml"
+    spec.write_text("name: paddle\nmass: 0.1\nhandle: 0\nparts:\n"
+                    "  - {type: capsule, size: [0.011, 0.08], pos: [0.09, 0, 0.011], euler: [0, 90, 0]}\n"
+                    "  - {type: cylinder, size: [0.045, 0.006], pos: [-0.03, 0, 0.006], rgba: [0.9, 0.2, 0.6, 1]}\n")
+    root = tmp_path / "custom"
+    collect_json("--source", "random", "--episodes", 3, "--steps", 5, "--tool-spec", spec, "--root", root)
+    assert all(i["tools"] == ["paddle"] and i["tool_splits"] == ["custom"] for i in episode_infos(root))
+    manifest = json.loads((root / ".gvf" / "manifest.json").read_text())
+    assert manifest["tool_specs"][0]["name"] == "paddle"
+    root2 = tmp_path / "named"
+    collect_json("--source", "random", "--episodes", 3, "--steps", 5, "--tools", "knife,bottle", "--root", root2)
+    assert all(set(i["tools"]) <= {"knife", "bottle"} and i["tool_splits"][0] == "novel" for i in episode_infos(root2))
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--source", "teleport"], "valid sources: random"),
+    (["--episodes", "0"], "positive number of episodes"),
+    (["--objects", "furniture"], "valid: tools, household, mixed"),
+    (["--tools", "lightsaber"], "unknown tool 'lightsaber'; valid: train, novel"),
+    (["--tools", "custom"], "needs at least one --tool-spec"),
+    (["--tool-spec", "{spec}"], "handle must index one of the 1 parts"),
+    (["--root", "{file}/sub"], "is a file, not a directory"),
+])
+def test_bad_input_is_refused_clearly_and_writes_nothing(tmp_path, args, message):
+    bad_spec = tmp_path / "bad.json"
+    bad_spec.write_text(json.dumps({"name": "x", "mass": 0.1, "handle": 3, "parts": [{"type": "box", "size": [0.05, 0.01, 0.01]}]}))
+    a_file = tmp_path / "file"
+    a_file.write_text("")
+    base = {"--source": "random", "--episodes": "2", "--root": str(tmp_path / "out")}
+    for flag, value in zip(args[::2], args[1::2]):
+        base[flag] = value.format(spec=bad_spec, file=a_file)
+    before = tree(tmp_path)
+    proc = run_gvf("collect", *[x for kv in base.items() for x in kv], check=False)
+    assert proc.returncode == 2, proc.stderr
+    assert message in " ".join(proc.stderr.split()), proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert tree(tmp_path) == before and not (tmp_path / "out").exists()
+
+
+def test_view_writes_a_verified_recording_with_the_episode(small_random_dataset, tmp_path):
+    out = tmp_path / "ep1.rrd"
+    run_gvf("view", "--root", small_random_dataset, "--episode", 1, "--save", out)
+    assert out.stat().st_size > 10_000
+    verify = subprocess.run([RERUN, "rrd", "verify", str(out)], capture_output=True, text=True)
+    assert verify.returncode == 0, verify.stderr
+    from rerun.experimental import RrdReader
+
+    store = RrdReader(str(out)).store()
+    paths = set(store.schema().entity_paths())
+    assert {"/observation.images.front", "/action", "/state", "/gripper/opening", "/world/objects", "/events"} <= paths
+    rows = {line.split()[0]: int(line.split("rows=")[1].split()[0]) for line in str(store.summary()).splitlines()
+            if "static=False" in line}
+    assert rows["/observation.images.front"] == rows["/state"] == rows["/action"] == 10  # one per frame
+    bad = run_gvf("view", "--root", small_random_dataset, "--episode", 7, "--save", tmp_path / "x.rrd", check=False)
+    assert bad.returncode == 2 and "holds episodes 0..3" in bad.stderr and not (tmp_path / "x.rrd").exists()
+
+
+def test_lerobot_dataset_viz_opens_it_without_conversion(small_random_dataset, tmp_path):
+    ds = open_dataset(small_random_dataset)
+    proc = subprocess.run([str(Path(sys.executable).parent / "lerobot-dataset-viz"), "--repo-id", ds.repo_id,
+                           "--root", str(small_random_dataset), "--episode-index", "0", "--save", "1",
+                           "--output-dir", str(tmp_path), "--num-workers", "0"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert list(tmp_path.glob("*.rrd"))
+
+
+def test_objects_lists_the_registry():
+    rows = json.loads(run_gvf("objects", "--json").stdout)
+    assert sum(r["split"] == "train" for r in rows) >= 20 and sum(r["split"] == "novel" for r in rows) >= 10
+    bad = run_gvf("objects", "--kind", "weapon", check=False)
+    assert bad.returncode == 2 and "tool, household, clutter" in bad.stderr
