@@ -39,7 +39,7 @@ def _message(e: Exception) -> str:
 
 @app.command()
 def collect(
-    source: str = typer.Option(..., help="Data source: random."),
+    source: str = typer.Option(..., help="Data source: random or demo."),
     episodes: int = typer.Option(..., help="Episodes the dataset holds at the end (a rerun resumes)."),
     root: Path = typer.Option(..., help="Dataset directory."),
     seed: int = typer.Option(0, help="Episode i depends only on (seed, i)."),
@@ -50,6 +50,7 @@ def collect(
     height: int = typer.Option(48, help="Image height."),
     width: int = typer.Option(64, help="Image width."),
     video: bool = typer.Option(False, "--video/--images", help="Store frames as MP4 (lossy) or PNG images (exact)."),
+    keep_failures: bool = typer.Option(False, help="demo: keep failed demonstrations (marked) instead of retrying."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as one JSON object."),
 ):
     """Collect episodes into a crash-safe LeRobot dataset."""
@@ -58,7 +59,8 @@ def collect(
     try:
         pool = tools if tools is not None else ("custom" if tool_spec else "train")
         cfg = CollectConfig(source=source, episodes=episodes, root=root, seed=seed, objects=objects, tools=pool,
-                            tool_specs=tuple(tool_spec), steps=steps, height=height, width=width, use_videos=video)
+                            tool_specs=tuple(tool_spec), steps=steps, height=height, width=width, use_videos=video,
+                            keep_failures=keep_failures)
         collection = Collection(cfg)
     except _user_errors() as e:
         _fail(_message(e))
@@ -113,6 +115,121 @@ def list_objects(kind: Optional[str] = typer.Option(None, help="tool, household 
     for o in rows:
         table.add_row(o.name, o.kind, o.family, o.split, f"{o.mass:.3f}", str(len(o.parts)))
     Console().print(table)
+
+
+tasks_app = typer.Typer(help="The evaluation task suite: list tasks, show one.", invoke_without_command=True)
+app.add_typer(tasks_app, name="tasks")
+
+DESIGNATED_HELP = "Designated pixel X,Y (column,row) of an object to move; repeatable, pairs with --goal."
+GOAL_HELP = "Goal pixel X,Y for the designated object of the same position; repeatable."
+
+
+def _goal_overrides(designated: list[str], goal: list[str]):
+    """A function that replaces a task's goal by clicked pixels (None when none were given)."""
+    if not designated and not goal:
+        return None
+    from gvf_data.camera import Camera
+    from gvf_data.env import EnvConfig
+    from gvf_data.tasks import parse_pixel, with_pixel_goals
+
+    scene = EnvConfig().scene
+    d = [parse_pixel(t, scene.height, scene.width, "designated") for t in designated]
+    g = [parse_pixel(t, scene.height, scene.width, "goal") for t in goal]
+    if len(d) != len(g):
+        raise ValueError(f"give as many --goal as --designated (got {len(d)} and {len(g)})")
+    return lambda task, env: with_pixel_goals(task, Camera.from_model(env.model, scene.height, scene.width), d, g)
+
+
+@tasks_app.callback()
+def tasks_list(ctx: typer.Context, suite: str = typer.Option("all", help="seen, novel, choice or all."),
+               as_json: bool = typer.Option(False, "--json")):
+    """List the tasks of a suite (name, split, family, tool)."""
+    if ctx.invoked_subcommand is not None:
+        return
+    from gvf_data.tasks import suite as get_suite
+
+    try:
+        specs = get_suite(suite)
+    except _user_errors() as e:
+        _fail(_message(e))
+    if as_json:
+        print(json.dumps([{"name": t.name, "split": t.split, "family": t.family, "tool": t.tool, "seed": t.seed,
+                           "steps": t.steps} for t in specs]))
+        return
+    table = Table("name", "split", "family", "tool", "steps")
+    for t in specs:
+        table.add_row(t.name, t.split, "push (one object)" if t.drop_last else t.family, t.tool or "-", str(t.steps))
+    Console().print(table)
+
+
+@tasks_app.command("show")
+def tasks_show(name: str = typer.Argument(..., help="Task name (gvf tasks lists them)."),
+               save: Path = typer.Option(..., help="PNG file to write."),
+               scale: int = typer.Option(8, help="Upscaling of the 48x64 camera image."),
+               designated: list[str] = typer.Option([], help=DESIGNATED_HELP),
+               goal: list[str] = typer.Option([], help=GOAL_HELP)):
+    """Render a task's first frame with its designated points and goal arrows."""
+    from gvf_data.env import TabletopEnv
+    from gvf_data.tasks import get_task
+    from pipelines.task_view import save_task_image
+
+    try:
+        task = get_task(name).instance()
+        override = _goal_overrides(designated, goal)
+        if override is not None:
+            env = TabletopEnv()
+            env.reset(task.layout, task.allowed_region)
+            task = override(task, env)
+            env.close()
+        if not 1 <= scale <= 16:
+            raise ValueError(f"--scale must be between 1 and 16, got {scale}")
+        out = save_task_image(task, save, scale)
+    except _user_errors() as e:
+        _fail(_message(e))
+    err.print(f"wrote {out}: {name} ({task.family}, tool {task.tool.name if task.tool else 'none'}), "
+              f"{len(task.designated)} designated object(s)", highlight=False)
+
+
+@app.command("eval")
+def eval_cmd(method: str = typer.Option("scripted", help="Method: scripted (more with the planner issue)."),
+             suite: str = typer.Option("all", help="seen, novel, choice or all."),
+             task: list[str] = typer.Option([], help="Run only these tasks (repeatable)."),
+             seeds: int = typer.Option(1, help="Runs per task."),
+             designated: list[str] = typer.Option([], help=DESIGNATED_HELP),
+             goal: list[str] = typer.Option([], help=GOAL_HELP),
+             out: Optional[Path] = typer.Option(None, help="Also write the report as JSON to this file."),
+             as_json: bool = typer.Option(False, "--json", help="Print the report as JSON.")):
+    """Run a method on the task suite: per-task distance to goal (cm), mean and success rate."""
+    from gvf_data.tasks import get_task, suite as get_suite
+    from pipelines.evaluate import evaluate_suite, get_method
+
+    try:
+        get_method(method)
+        specs = [get_task(t) for t in task] if task else get_suite(suite)
+        override = _goal_overrides(designated, goal)
+        if override is not None and len(specs) != 1:
+            raise ValueError("--designated/--goal apply to one task: add --task NAME")
+        if seeds <= 0:
+            raise ValueError(f"--seeds must be a positive number of runs per task, got {seeds}")
+        with Progress(TextColumn(f"eval [bold]{method}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                      console=err, transient=as_json) as bar:
+            job = bar.add_task("eval", total=len(specs))
+            report = evaluate_suite(specs, method, seeds, progress=lambda d, n: bar.update(job, completed=d), overrides=override)
+    except _user_errors() as e:
+        _fail(_message(e))
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(report, indent=2))
+    if as_json:
+        print(json.dumps({k: v for k, v in report.items()}))
+        return
+    table = Table("task", "split", "family", "tool", "distance (cm)", "success", "tool grasped")
+    for r in report["tasks"]:
+        table.add_row(r["task"], r["split"], r["family"], r["tool"] or "-", f"{r['mean_distance_cm']:.1f}",
+                      f"{r['success_rate']:.0%}", f"{r['tool_grasped']:.0%}")
+    Console().print(table)
+    for split, agg in report["splits"].items():
+        err.print(f"{split}: {agg['mean_distance_cm']:.2f} cm, {agg['success_rate']:.0%} success over {agg['tasks']} tasks", highlight=False)
 
 
 def main() -> None:  # pragma: no cover - console entry point

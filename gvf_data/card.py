@@ -30,6 +30,10 @@ def render_card(repo_id: str, source: str, source_description: str, manifest: di
     grasped = sum(bool(i.get("grasped")) for i in infos)
     tool_grasped = sum(i.get("grasped_kind") == "tool" for i in infos)
     n = max(len(infos), 1)
+    tasks = [i["task"] for i in infos if "task" in i]
+    task_stats = {"task_episodes": len(tasks), "family_counts": sorted(Counter(t["family"] for t in tasks).items()),
+                  "successes": sum(t["success"] for t in tasks), "attempts": sum(i.get("attempts", 1) for i in infos),
+                  "mean_distance_cm": sum(t["mean_distance_cm"] for t in tasks) / max(len(tasks), 1)}
     card_data = DatasetCardData(
         license="apache-2.0", task_categories=["robotics"],
         tags=["LeRobot", "gvf", "simulation", "mujoco", "tool-use", f"source-{source}"],
@@ -38,6 +42,6 @@ def render_card(repo_id: str, source: str, source_description: str, manifest: di
     card = DatasetCard.from_template(
         card_data, template_path=str(TEMPLATE), source_description=source_description,
         episodes=len(infos), frames=frames, grasped=grasped, grasp_fraction=grasped / n, tool_grasped=tool_grasped,
-        tool_grasp_fraction=tool_grasped / n, tool_counts=sorted(tools.items()), **{**manifest, "repo_id": repo_id, "source": source},
+        tool_grasp_fraction=tool_grasped / n, tool_counts=sorted(tools.items()), **task_stats, **{**manifest, "repo_id": repo_id, "source": source},
     )
     return str(card)

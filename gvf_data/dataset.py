@@ -185,7 +185,7 @@ class EpisodeJournal:
         datasets.disable_progress_bars()  # one rich bar per collection is enough
         build = self.dir / "build"
         shutil.rmtree(build, ignore_errors=True)
-        ds = LeRobotDataset.create(repo_id, fps, feature_spec, root=build, use_videos=use_videos,
+        ds = LeRobotDataset.create(repo_id, fps, feature_spec, root=build, use_videos=use_videos, video_backend="pyav",
                                    robot_type="gvf_cartesian_gripper")
         infos = []
         for i in range(n):

@@ -153,7 +153,7 @@ def _gripper(spec: mujoco.MjSpec, config: SceneConfig) -> None:
     hand.add_site(name="tip", pos=[0, 0, 0], size=[0.004, 0, 0], rgba=[1, 0, 0, 0])
     hand.add_geom(name="palm", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.015, 0.062, 0.01], pos=[0, 0, FINGER_LENGTH + 0.01],
                   rgba=[0.25, 0.25, 0.3, 1])
-    hand.add_geom(name="wrist", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.018, 0.03], pos=[0, 0, FINGER_LENGTH + 0.05],
+    hand.add_geom(name="wrist", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.012, 0.015], pos=[0, 0, FINGER_LENGTH + 0.035],
                   rgba=[0.35, 0.35, 0.4, 1], contype=0, conaffinity=0)
     for name, sign in (("left", 1), ("right", -1)):
         finger = hand.add_body(name=f"finger_{name}", gravcomp=1)

@@ -404,3 +404,57 @@ def tool_to_dict(tool: ObjectSpec) -> dict:
     """The inverse of tool_from_dict (for recording custom tools with the dataset)."""
     return {"name": tool.name, "family": tool.family, "mass": tool.mass, "handle": tool.handle, "friction": tool.friction,
             "parts": [{"type": p.type, "size": list(p.size), "pos": list(p.pos), "euler": list(p.euler), "rgba": list(p.rgba)} for p in tool.parts]}
+
+
+# ----------------------------------------------------------------------------------------------------
+# Working faces: how a tool can push (used to size task piles and by the scripted demonstrator).
+
+FACE_DIRECTIONS = {"head": (-1.0, 0.0), "left": (0.0, 1.0), "right": (0.0, -1.0), "inner": (1.0, 0.0)}
+
+
+@dataclass(frozen=True)
+class Face:
+    """A flat-enough side of a tool that can push objects, in the tool frame."""
+
+    name: str
+    """head (the -x end leads), left / right (a long side leads), inner (the head's side facing the handle)."""
+    direction: tuple[float, float]
+    """Unit push direction in the tool frame."""
+    offset: float
+    """Position of the face along `direction` (m)."""
+    lateral: tuple[float, float]
+    """Extent of the face across `direction` (m, along the direction rotated +90 degrees)."""
+
+    @property
+    def width(self) -> float:
+        return self.lateral[1] - self.lateral[0]
+
+    @property
+    def centre(self) -> float:
+        return 0.5 * (self.lateral[0] + self.lateral[1])
+
+
+def faces(tool: ObjectSpec, depth: float = 0.012) -> dict[str, Face]:
+    """The tool's pushing faces: parts within `depth` of the tool's extreme along each direction.
+
+    The `inner` face uses only the parts other than the handle (a rake pulls with the back of its head).
+    """
+    out = {}
+    for name, (ux, uy) in FACE_DIRECTIONS.items():
+        u, n = np.array([ux, uy]), np.array([-uy, ux])
+        parts = [p for i, p in enumerate(tool.parts) if name != "inner" or i != tool.handle]
+        if not parts:
+            continue
+        boxes = []
+        for p in parts:
+            c, h = np.asarray(p.pos[:2]), p.half_extent()[:2]
+            corners = c + np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * h
+            boxes.append(corners)
+        if name == "inner":  # the back of the head: the face nearest the handle among the far-end parts
+            far = min(float((b @ -u).max()) for b in boxes)
+            boxes = [b for b in boxes if float((b @ -u).max()) >= far - depth * 3]
+        support = max(float((b @ u).max()) for b in boxes)
+        front = [b for b in boxes if float((b @ u).max()) >= support - depth]
+        across = np.concatenate([b @ n for b in front])
+        out[name] = Face(name, (ux, uy), support, (float(across.min()), float(across.max())))
+    return out

@@ -1,8 +1,8 @@
 """`gvf collect`: run a data source in the tabletop and write a crash-safe LeRobot dataset.
 
-A source (registered in SOURCES by name) turns an episode generator into an action per step. Everything
-is validated before the root is touched; then episodes missing from the journal are simulated and
-committed one by one, and the journal is written out as a LeRobot dataset with its card.
+A source (pipelines/sources.py, registered by name) draws each episode's setting and acts in it.
+Everything is validated before the root is touched; then episodes missing from the journal are simulated
+and committed one by one, and the journal is written out as a LeRobot dataset with its card.
 """
 
 from __future__ import annotations
@@ -17,46 +17,16 @@ from typing import Callable
 import numpy as np
 
 from gvf_data import card as cards
+from gvf_data.camera import Camera
 from gvf_data.dataset import DatasetError, EpisodeJournal, EpisodeRecord, features
 from gvf_data.env import EnvConfig, TabletopEnv
-from gvf_data.layouts import OBJECT_SETS, LayoutSampler, episode_rng
+from gvf_data.layouts import OBJECT_SETS, episode_rng
 from gvf_data.scene import SceneConfig
+from gvf_data.tasks import evaluate, task_points
 from gvf_data.tools import ObjectSpec, load_tool_spec, resolve_tools, tool_to_dict
-from pipelines.random_source import RandomPolicy, RandomPolicyConfig
+from pipelines.sources import Setting, get_source
 
-
-@dataclass(frozen=True)
-class Source:
-    """A registered data source: how its episodes act, and how its dataset card describes it."""
-
-    name: str
-    """Registry name (the value of --source)."""
-    description: str
-    """One paragraph for the dataset card."""
-    make_policy: Callable[[np.random.Generator], object]
-    """Builds the episode's policy (with `reset()` and `act(obs)`) from the episode's generator."""
-    task: Callable[[str], str]
-    """Task string of an episode, given the object set."""
-
-
-SOURCES: dict[str, Source] = {
-    "random": Source(
-        "random",
-        "Autonomous interaction: Gaussian random fingertip displacements with the grasp reflex (paper, "
-        "'Autonomous data collection'). The vertical component is biased by the gripper's own state: while "
-        "the fingers are open the hand drifts down toward the table so the reflex gets chances to close, and "
-        "while they are closed and low it drifts up, lifting what it caught; horizontal moves and yaw are "
-        "zero-mean Gaussian, smoothed over time. No object positions are used and no grasp is scripted.",
-        lambda rng: RandomPolicy(RandomPolicyConfig(), rng),
-        lambda objects: f"random interaction with {objects} on the table",
-    ),
-}
-
-
-def get_source(name: str) -> Source:
-    if name not in SOURCES:
-        raise KeyError(f"unknown source {name!r}; valid sources: {', '.join(SOURCES)}")
-    return SOURCES[name]
+MAX_ATTEMPTS = 10  # fresh draws per episode for sources that keep only successes
 
 
 @dataclass(frozen=True)
@@ -87,6 +57,8 @@ class CollectConfig:
     """Store frames as MP4 video (smaller, lossy) instead of PNG images (exact)."""
     repo_id: str | None = None
     """LeRobot repo id recorded in the dataset; default local/<root name>."""
+    keep_failures: bool = False
+    """Keep failed attempts of task sources (marked success = false) instead of retrying them."""
     command: str = field(default_factory=lambda: shlex.join(["gvf", *sys.argv[1:]]))
     """The command line recorded with the dataset."""
 
@@ -100,6 +72,8 @@ class CollectConfig:
             raise ValueError(f"--steps must be between 1 and 1000 frames per episode, got {self.steps}")
         if self.seed < 0:
             raise ValueError(f"--seed must be a non-negative integer, got {self.seed}")
+        if self.source == "demo" and self.objects != "tools":
+            raise ValueError("--objects does not apply to --source demo: demonstrations use task scenes (a tool and pieces)")
 
 
 @dataclass
@@ -113,10 +87,14 @@ class Summary:
     new_episodes: int
     root: str
     seconds: float
+    success_rate: float | None = None
+    mean_distance_cm: float | None = None
 
     def line(self) -> str:
+        task = "" if self.success_rate is None else (f"; {self.success_rate:.1%} of attempts succeeded, final distance "
+                                                     f"{self.mean_distance_cm:.1f} cm on average")
         return (f"{self.episodes} episodes ({self.new_episodes} new), {self.frames} frames; grasped and lifted "
-                f"something in {self.grasp_fraction:.1%} (a tool in {self.tool_grasp_fraction:.1%}); "
+                f"something in {self.grasp_fraction:.1%} (a tool in {self.tool_grasp_fraction:.1%}){task}; "
                 f"{self.seconds:.1f} s -> {self.root}")
 
 
@@ -128,7 +106,6 @@ class Collection:
         self.source = get_source(cfg.source)
         custom: list[ObjectSpec] = [load_tool_spec(p) for p in cfg.tool_specs]
         self.tool_pool = resolve_tools(cfg.tools, custom)
-        self.sampler = LayoutSampler(cfg.objects, tuple(self.tool_pool))
         self.env_config = EnvConfig(scene=SceneConfig(height=cfg.height, width=cfg.width))
         self.features = features(self.env_config, cfg.use_videos)
         self.fps = round(self.env_config.control_hz)
@@ -136,6 +113,7 @@ class Collection:
         # Everything that shapes the episodes: a root made with other values is refused.
         self.identity = {
             "format": 1, "source": cfg.source, "seed": cfg.seed, "objects": cfg.objects, "steps": cfg.steps,
+            "keep_failures": cfg.keep_failures,
             "tools": [t.name for t in self.tool_pool], "tool_specs": [tool_to_dict(t) for t in custom],
             "height": cfg.height, "width": cfg.width, "fps": self.fps, "use_videos": cfg.use_videos,
             "features": {k: {**v, "shape": list(v["shape"])} for k, v in self.features.items()}, "repo_id": self.repo_id,
@@ -161,37 +139,70 @@ class Collection:
         finally:
             env.close()
         infos = self.journal.infos(cfg.episodes)
+        frames = sum(i["frames"] for i in infos)
         if todo or not self.journal.is_complete(cfg.episodes):
             provenance = {**self.identity, "command": cfg.command, "versions": cards.package_versions()}
-            card = cards.render_card(self.repo_id, cfg.source, self.source.description, provenance, infos,
-                                     frames=cfg.episodes * cfg.steps)
+            card = cards.render_card(self.repo_id, cfg.source, self.source.description, provenance, infos, frames=frames)
             self.journal.materialize(cfg.episodes, self.repo_id, self.fps, self.features, cfg.use_videos, card)
         n = cfg.episodes
-        return Summary(episodes=n, frames=n * cfg.steps, grasp_fraction=sum(i["grasped"] for i in infos) / n,
-                       tool_grasp_fraction=sum(i["grasped_kind"] == "tool" for i in infos) / n,
-                       new_episodes=len(todo), root=str(cfg.root), seconds=round(time.time() - t0, 2))
+        summary = Summary(episodes=n, frames=frames, grasp_fraction=sum(i["grasped"] for i in infos) / n,
+                          tool_grasp_fraction=sum(i["grasped_kind"] == "tool" for i in infos) / n,
+                          new_episodes=len(todo), root=str(cfg.root), seconds=round(time.time() - t0, 2))
+        if all("task" in i for i in infos):
+            summary.success_rate = round(sum(i["task"]["success"] for i in infos) / sum(i["attempts"] for i in infos), 4)
+            summary.mean_distance_cm = round(float(np.mean([i["task"]["mean_distance_cm"] for i in infos])), 2)
+        return summary
 
     def episode(self, env: TabletopEnv, index: int) -> EpisodeRecord:
-        """Simulate episode `index`; it depends only on (seed, index) and the collection's settings."""
-        cfg = self.cfg
-        rng = episode_rng(cfg.seed, index)
-        layout = self.sampler.sample(rng)
-        policy = self.source.make_policy(rng)
-        policy.reset()
-        obs = env.reset(layout)
+        """Simulate episode `index`; it depends only on (seed, index) and the collection's settings.
+
+        Sources that keep only successes draw again (a new, fixed stream per attempt) until one succeeds.
+        """
+        retry = self.source.keep_only_successes and not self.cfg.keep_failures
+        for attempt in range(MAX_ATTEMPTS if retry else 1):
+            stream = "episode" if attempt == 0 else f"episode/attempt{attempt}"
+            record = self.play(env, episode_rng(self.cfg.seed, index, stream))
+            record.info["attempts"] = attempt + 1
+            if not retry or record.info["task"]["success"]:
+                break
+        return record
+
+    def play(self, env: TabletopEnv, rng: np.random.Generator) -> EpisodeRecord:
+        """One episode in a fresh setting drawn from `rng`, recorded in memory."""
+        cfg, source = self.cfg, self.source
+        setting: Setting = source.setup(rng, tuple(self.tool_pool), cfg.objects)
+        obs = env.reset(setting.layout, setting.allowed_region)
+        policy = source.policy(rng, env, setting)
         frames = {"images": [], "state": [], "action": [], "env_state": []}
-        for _ in range(cfg.steps):
+        for t in range(cfg.steps):
             action = np.asarray(policy.act(obs), dtype=np.float32)
             for key, value in (("images", obs.image), ("state", obs.state), ("action", action), ("env_state", obs.env_state)):
                 frames[key].append(value)
             obs = env.step(action)
+            if source.min_steps and getattr(policy, "done", False) and t + 1 >= source.min_steps:
+                break
+        layout = setting.layout
         lifted = layout.objects[env.ever_lifted].spec if env.ever_lifted is not None else None
         info = {
-            "seed": cfg.seed, "source": cfg.source, "objects": cfg.objects,
+            "seed": cfg.seed, "source": cfg.source, "objects": cfg.objects, "frames": len(frames["action"]),
             "tools": [p.spec.name for p in layout.tools], "tool_families": [p.spec.family for p in layout.tools],
             "tool_splits": [p.spec.split for p in layout.tools], "items": [p.spec.name for p in layout.items],
             "grasped": lifted is not None, "grasped_object": lifted.name if lifted else None,
             "grasped_kind": lifted.kind if lifted else None,
         }
+        if setting.task is not None:
+            info["task"] = task_info(env, setting.task)
+            info["choices"] = {k: v for k, v in getattr(policy, "choices", {}).items() if isinstance(v, (int, float, str))}
         return EpisodeRecord(np.stack(frames["images"]), np.stack(frames["state"]), np.stack(frames["action"]),
-                             np.stack(frames["env_state"]), self.source.task(cfg.objects), info)
+                             np.stack(frames["env_state"]), source.task_string(setting, cfg.objects), info)
+
+
+def task_info(env: TabletopEnv, task) -> dict:
+    """The goal of a task in world and pixel coordinates, and how the episode ended (the one metric)."""
+    cam = Camera.from_model(env.model, env.config.scene.height, env.config.scene.width)
+    start, goal = task_points(task)
+    return {"family": task.family, "designated": list(task.designated), "use_tool": task.use_tool,
+            "designated_world": start.round(4).tolist(), "goals_world": goal.round(4).tolist(),
+            "designated_pixels": cam.project(start).round(2).tolist(), "goal_pixels": cam.project(goal).round(2).tolist(),
+            "allowed_region": list(task.allowed_region) if task.allowed_region else None,
+            **evaluate(env.object_positions(), task)}

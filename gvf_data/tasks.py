@@ -1,0 +1,355 @@
+"""Tool-use tasks: scenes with designated objects and goal points, the suite, and the one metric.
+
+A task instance is drawn from (family, tool, rng):
+- sweep:  push a pile of 2-3 clutter pieces into a dustpan-like goal area;
+- scrape: push pieces off a cutting board (a flat region) to a goal beside it;
+- wipe:   push crumbs off a plate to a goal beside it;
+- hook:   the robot may not leave its allowed region (y <= y_max); one piece lies beyond it and must be
+          pulled back into reach (rakes and hooks pull with the back of their head);
+- push:   one piece, a short push: no tool needed (the hand does it).
+Each designated object has its own goal point (the paper's goal interface: click an object, click where
+it should go); a pile's goals keep each piece's offset across the push direction, so one straight sweep
+can reach all of them. The metric is computed from privileged state: distance in cm from each designated
+object to its goal, averaged; success when every one is within 5 cm.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from gvf_data.layouts import PLACE_REGION, footprint, place_objects, rects_overlap
+from gvf_data.scene import Layout, Placement
+from gvf_data.tools import ObjectSpec, Part, faces, get_object, names
+
+FAMILIES = ("sweep", "scrape", "wipe", "hook", "push")
+SUCCESS_CM = 5.0
+PIECE_HALF = 0.016  # m: half-size of a clutter piece
+
+
+@dataclass(frozen=True)
+class TaskInstance:
+    """One concrete task: the scene, which objects go where, and the rules."""
+
+    family: str
+    """sweep, scrape, wipe, hook or push."""
+    layout: Layout
+    """The scene (tool first, then the pieces)."""
+    designated: tuple[int, ...]
+    """Indices into layout.objects of the objects to move."""
+    goals: tuple[tuple[float, float], ...]
+    """World (x, y) goal of each designated object (m)."""
+    direction: tuple[float, float]
+    """Unit direction from the pile to its goal (the push direction)."""
+    allowed_region: tuple[float, float, float, float] | None = None
+    """(xmin, xmax, ymin, ymax) the hand may not leave, or None."""
+    steps: int = 30
+    """Step budget (control steps at 5 Hz)."""
+    use_tool: bool = True
+    """Whether a tool pays off (False for push: one object, moved by hand)."""
+
+    @property
+    def tool(self) -> ObjectSpec | None:
+        tools = self.layout.tools
+        return tools[0].spec if tools else None
+
+
+def can_hook(tool: ObjectSpec) -> bool:
+    """Whether a tool has a head to pull with and the reach to do it (see _try_hook)."""
+    inner = faces(tool).get("inner")
+    return inner is not None and inner.width >= 0.04 and tool.bounds()[1][0] - inner.offset - 0.05 > 0.08
+
+
+def goal_distances(positions: np.ndarray, task: TaskInstance) -> np.ndarray:
+    """Distance (cm) of each designated object to its goal; `positions` = (n_objects, 3) world positions."""
+    pos = np.asarray(positions)[list(task.designated), :2]
+    return 100.0 * np.linalg.norm(pos - np.asarray(task.goals), axis=1)
+
+
+def evaluate(positions: np.ndarray, task: TaskInstance) -> dict:
+    """The metric every method is judged by: mean distance (cm) and success (all within 5 cm)."""
+    d = goal_distances(positions, task)
+    return {"distances_cm": [round(float(x), 2) for x in d], "mean_distance_cm": round(float(d.mean()), 2),
+            "success": bool(np.all(d < SUCCESS_CM))}
+
+
+# ---- drawing instances ---------------------------------------------------------------------------
+
+def _unit(angle: float) -> np.ndarray:
+    return np.array([math.cos(angle), math.sin(angle)])
+
+
+def _inside(points: np.ndarray, margin: float = 0.0, region=PLACE_REGION) -> bool:
+    (x0, x1), (y0, y1) = region
+    p = np.asarray(points).reshape(-1, 2)
+    return bool(np.all((p[:, 0] >= x0 + margin) & (p[:, 0] <= x1 - margin) & (p[:, 1] >= y0 + margin) & (p[:, 1] <= y1 - margin)))
+
+
+def _pieces(rng, n: int) -> list[ObjectSpec]:
+    clutter = names("clutter")
+    return [get_object(clutter[i]) for i in rng.choice(len(clutter), n, replace=False)]
+
+
+def _marker(family: str, centre: np.ndarray, direction: np.ndarray, size: float) -> tuple[Part, ...]:
+    """Visual-only decor: a dustpan at the goal, a board or a plate under the pile."""
+    yaw = math.degrees(math.atan2(direction[1], direction[0]))
+    x, y = float(centre[0]), float(centre[1])
+    if family == "sweep":
+        return (Part("box", (0.035, size, 0.0008), (x, y, 0.0008), (0, 0, yaw), (0.15, 0.15, 0.18, 1.0)),)
+    if family == "scrape":
+        return (Part("box", (size, size, 0.0008), (x, y, 0.0008), (0, 0, yaw), (0.55, 0.35, 0.2, 1.0)),)
+    if family == "wipe":
+        return (Part("cylinder", (size, 0.0008), (x, y, 0.0008), (0, 0, 0), (0.93, 0.93, 0.95, 1.0)),)
+    return ()
+
+
+def draw_task(family: str, tool: ObjectSpec | None, rng: np.random.Generator, n_objects: int | None = None,
+              tries: int = 200) -> TaskInstance:
+    """A random instance of `family` with `tool` (None: no tool in the scene); deterministic given rng."""
+    if family not in FAMILIES:
+        raise KeyError(f"unknown task family {family!r}; valid: {', '.join(FAMILIES)}")
+    for _ in range(tries):
+        inst = _try_draw(family, tool, rng, n_objects)
+        if inst is not None:
+            return inst
+    raise RuntimeError(f"could not draw a feasible {family} task with {tool.name if tool else 'no tool'}")
+
+
+def _try_draw(family, tool, rng, n_objects) -> TaskInstance | None:
+    if family == "hook":
+        return _try_hook(tool, rng)
+    n = n_objects if n_objects is not None else (1 if family == "push" else int(rng.integers(2, 4)))
+    d = _unit(rng.uniform(-math.pi, math.pi))
+    normal = np.array([-d[1], d[0]])
+    width = 0.07 if tool is None or family == "push" else max(f.width for k, f in faces(tool).items() if k != "inner")
+    half_spread = max(0.0, min(0.05, width / 2 - 0.03)) if n > 1 else 0.0
+    centre = np.array([rng.uniform(-0.12, 0.12), rng.uniform(-0.09, 0.09)])
+    lateral = np.sort(rng.uniform(-half_spread, half_spread, n)) if n > 1 else np.zeros(1)
+    if n > 1:  # keep pieces apart across the push so they do not start stacked
+        lateral = np.linspace(-half_spread, half_spread, n) + rng.uniform(-0.004, 0.004, n)
+    depth = rng.uniform(-0.02, 0.02, n)
+    pos = centre + lateral[:, None] * normal + depth[:, None] * d
+    distance = rng.uniform(0.07, 0.12) if family == "push" else rng.uniform(0.08, 0.14)
+    goal_centre = centre + d * distance
+    goals = goal_centre + lateral[:, None] * normal
+    if not (_inside(pos, 0.02) and _inside(goals, 0.02)):
+        return None
+    # The tool needs room behind the pile to be put down: keep that strip on the table too.
+    if tool is not None and family != "push" and not _inside(centre - d * 0.06, 0.0, ((-0.26, 0.26), (-0.2, 0.2))):
+        return None
+    pieces = _pieces(rng, n)
+    placed = [Placement(p, (float(x), float(y)), float(rng.uniform(-math.pi, math.pi))) for p, (x, y) in zip(pieces, pos)]
+    rects = [footprint(p.spec, p.xy, p.yaw, margin=0.005) for p in placed]
+    # The swept corridor (pile to goal, plus the strip behind) stays free of the tool.
+    corridor = _strip(centre - d * 0.05, goal_centre + d * 0.02, half_spread + 0.03)
+    objects = []
+    if tool is not None:
+        spot = _place_tool(rng, tool, rects + [corridor], ((-0.24, 0.24), (-0.19, 0.19)))
+        if spot is None:
+            return None
+        objects.append(spot)
+    objects += placed
+    marker_centre = goal_centre if family == "sweep" else centre
+    markers = _marker(family, marker_centre, d, half_spread + 0.035)
+    layout = Layout(tuple(objects), hand_start=_hand_start(rng), markers=markers)
+    first = 1 if tool is not None else 0
+    return TaskInstance(family, layout, tuple(range(first, first + n)), tuple(map(tuple, goals.round(4))),
+                        tuple(d.round(6)), None, 30, family != "push" and tool is not None)
+
+
+def _try_hook(tool, rng) -> TaskInstance | None:
+    if tool is None or not can_hook(tool):
+        return None
+    y_max = float(rng.uniform(0.03, 0.07))  # the hand may not go beyond y_max
+    inner = faces(tool)["inner"]
+    reach = tool.bounds()[1][0] - inner.offset - 0.05  # grasp near the handle's end: head-to-hand distance
+    beyond = float(rng.uniform(0.04, min(0.10, reach - 0.04))) if reach > 0.08 else -1.0
+    y_obj = y_max + beyond
+    if beyond < 0.04 or y_obj > 0.19:
+        return None
+    x_obj = float(rng.uniform(-0.15, 0.15))
+    goal = np.array([x_obj + rng.uniform(-0.02, 0.02), y_max - rng.uniform(0.03, 0.07)])
+    piece = _pieces(rng, 1)[0]
+    placed = Placement(piece, (x_obj, y_obj), float(rng.uniform(-math.pi, math.pi)))
+    corridor = _strip(np.array([x_obj, y_obj + 0.05]), goal - [0, 0.03], 0.09)
+    region = ((-0.24, 0.24), (-0.2, y_max - 0.02))
+    spot = _place_tool(rng, tool, [footprint(piece, placed.xy, placed.yaw, 0.005), corridor], region)
+    if spot is None:
+        return None
+    allowed = (-0.28, 0.28, -0.22, y_max)
+    hand = _hand_start(rng)
+    layout = Layout((spot, placed), hand_start=hand)
+    return TaskInstance("hook", layout, (1,), (tuple(goal.round(4)),), (0.0, -1.0), allowed, 30, True)
+
+
+def _strip(a: np.ndarray, b: np.ndarray, half_width: float) -> np.ndarray:
+    """(4, 2) corners of the rectangle of half-width `half_width` around the segment a-b."""
+    d = (b - a) / max(np.linalg.norm(b - a), 1e-9)
+    n = np.array([-d[1], d[0]]) * half_width
+    return np.array([a - n, b - n, b + n, a + n])
+
+
+def _place_tool(rng, tool: ObjectSpec, keep_out: list[np.ndarray], region=PLACE_REGION, tries: int = 150) -> Placement | None:
+    (x0, x1), (y0, y1) = region
+    for _ in range(tries):
+        yaw = float(rng.uniform(-math.pi, math.pi))
+        xy = (float(rng.uniform(x0, x1)), float(rng.uniform(y0, y1)))
+        rect = footprint(tool, xy, yaw, margin=0.01)
+        if _inside(rect, 0.0, region) and not any(rects_overlap(rect, k) for k in keep_out):
+            return Placement(tool, xy, yaw)
+    return None
+
+
+def _hand_start(rng) -> tuple[float, float, float, float]:
+    # Low at the near edge of the table: the first frame shows the scene, not the hand in front of it.
+    return (float(rng.uniform(-0.12, 0.12)), -0.21, float(rng.uniform(0.06, 0.08)), 0.0)
+
+
+# ---- the evaluation suite --------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """A named evaluation task: everything needed to rebuild the same instance."""
+
+    name: str
+    """Registry name."""
+    split: str
+    """seen (a train tool) or novel (a novel tool)."""
+    family: str
+    """Task family."""
+    tool: str | None
+    """Tool in the scene (None: none)."""
+    seed: int
+    """Scene seed."""
+    n_objects: int | None = None
+    """Designated pieces (None: the family's default range)."""
+    drop_last: bool = False
+    """Remove the last piece (the tool-or-no-tool pair: same scene, one object fewer)."""
+    steps: int = 30
+    """Step budget."""
+
+    def instance(self) -> TaskInstance:
+        rng = np.random.default_rng([self.seed, 7])
+        inst = draw_task(self.family, get_object(self.tool) if self.tool else None, rng, self.n_objects)
+        if self.drop_last:  # same scene with one object fewer: a short push by hand is enough
+            inst = replace(inst, family="push", layout=replace(inst.layout, objects=inst.layout.objects[:-1]),
+                           designated=inst.designated[:-1], goals=inst.goals[:-1], use_tool=False)
+        return replace(inst, steps=self.steps)
+
+
+SUITE: dict[str, TaskSpec] = {}
+# Scene seeds were chosen so that the scripted demonstrator solves each task in 3 of 3 runs (`gvf eval
+# --method scripted --suite all --seeds 3`); the tests check that this still holds.
+
+
+def _register(*specs: TaskSpec) -> None:
+    for s in specs:
+        SUITE[s.name] = s
+
+
+_register(
+    TaskSpec("seen_sweep_t_rake", "seen", "sweep", "t_rake_14", 101),
+    TaskSpec("seen_sweep_brush", "seen", "sweep", "brush_12_2row", 102),
+    TaskSpec("seen_sweep_garden_rake", "seen", "sweep", "garden_rake_20", 103),
+    TaskSpec("seen_sweep_stick", "seen", "sweep", "stick_28_11", 105, n_objects=2),
+    TaskSpec("seen_scrape_spatula", "seen", "scrape", "spatula_10", 105),
+    TaskSpec("seen_scrape_scraper", "seen", "scrape", "scraper_14", 106),
+    TaskSpec("seen_wipe_brush", "seen", "wipe", "brush_16_3row", 107),
+    TaskSpec("seen_wipe_t_rake", "seen", "wipe", "t_rake_22", 108),
+    TaskSpec("seen_hook_l_hook", "seen", "hook", "l_hook_24_left", 109),
+    TaskSpec("seen_hook_t_rake", "seen", "hook", "t_rake_18", 110),
+    TaskSpec("novel_sweep_bottle", "novel", "sweep", "bottle", 202, n_objects=2),
+    TaskSpec("novel_scrape_knife", "novel", "scrape", "knife", 202, n_objects=2),
+    TaskSpec("novel_wipe_sponge", "novel", "wipe", "sponge", 204, n_objects=2),
+    TaskSpec("novel_sweep_frying_pan", "novel", "sweep", "frying_pan", 204, n_objects=2),
+    TaskSpec("novel_sweep_y_stick", "novel", "sweep", "y_stick", 230, n_objects=2),
+    TaskSpec("novel_sweep_cross", "novel", "sweep", "plus_cross", 216),
+    TaskSpec("novel_scrape_zigzag", "novel", "scrape", "zigzag", 209, n_objects=2),
+    TaskSpec("novel_wipe_square_frame", "novel", "wipe", "square_frame", 208),
+    TaskSpec("novel_hook_hammer", "novel", "hook", "hammer", 209),
+    TaskSpec("novel_hook_ladle", "novel", "hook", "ladle", 266),
+    # The tool-or-no-tool pair: the same scene with two pieces (a tool pays off) and with one (it does not).
+    TaskSpec("choice_two_objects", "choice", "sweep", "t_rake_18", 302, n_objects=2),
+    TaskSpec("choice_one_object", "choice", "sweep", "t_rake_18", 302, n_objects=2, drop_last=True),
+)
+
+SUITES = {"seen": ["seen"], "novel": ["novel"], "choice": ["choice"], "all": ["seen", "novel", "choice"]}
+
+
+def get_task(name: str) -> TaskSpec:
+    if name not in SUITE:
+        raise KeyError(f"unknown task {name!r}; valid tasks: {', '.join(SUITE)}")
+    return SUITE[name]
+
+
+def suite(name: str) -> list[TaskSpec]:
+    """The tasks of a suite: seen, novel, choice (the tool-or-no-tool pair) or all."""
+    if name not in SUITES:
+        raise KeyError(f"unknown suite {name!r}; valid suites: {', '.join(SUITES)}")
+    out = [t for t in SUITE.values() if t.split in SUITES[name]]
+    if not out:
+        raise KeyError(f"suite {name!r} has no tasks")
+    return out
+
+
+# ---- goals in pixels -------------------------------------------------------------------------------
+
+def object_centres(task: TaskInstance) -> np.ndarray:
+    """(n_objects, 3) world centres of the layout's objects where they start."""
+    objs = task.layout.objects
+    return np.array([[*o.xy, 0.5 * (o.spec.bounds()[0][2] + o.spec.bounds()[1][2])] for o in objs]).reshape(-1, 3)
+
+
+def task_points(task: TaskInstance) -> tuple[np.ndarray, np.ndarray]:
+    """(K, 3) start and (K, 3) goal points of the designated objects (goals at the object's centre height)."""
+    start = object_centres(task)[list(task.designated)]
+    goal = np.column_stack([np.asarray(task.goals).reshape(-1, 2), start[:, 2]])
+    return start, goal
+
+
+def task_pixels(task: TaskInstance, camera) -> tuple[np.ndarray, np.ndarray]:
+    """(K, 2) designated pixels and (K, 2) goal pixels of a task, seen by `camera`."""
+    start, goal = task_points(task)
+    return camera.project(start), camera.project(goal)
+
+
+def parse_pixel(text: str, height: int, width: int, what: str) -> tuple[float, float]:
+    """'X,Y' (column, row) -> a pixel inside the image, or ValueError saying what is valid."""
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"--{what} {text!r} must be X,Y (column,row in pixels), e.g. 32,20") from None
+    if not (0 <= x < width and 0 <= y < height):
+        raise ValueError(f"--{what} {x:g},{y:g} is outside the {width}x{height} image: X must be in [0, {width}), Y in [0, {height})")
+    return x, y
+
+
+def with_pixel_goals(task: TaskInstance, camera, designated: list[tuple[float, float]], goals: list[tuple[float, float]],
+                     max_pixel_distance: float = 4.0) -> TaskInstance:
+    """The task with its goal replaced by clicked pixels: each designated pixel picks the nearest object."""
+    if len(designated) != len(goals) or not designated:
+        raise ValueError(f"give as many --goal as --designated (got {len(designated)} and {len(goals)}), at least one of each")
+    objects = task.layout.objects
+    centres = object_centres(task)
+    seen = camera.project(centres)
+    movable = [i for i, o in enumerate(objects) if o.spec.kind != "tool"]
+    chosen, points = [], []
+    for pix, goal in zip(designated, goals):
+        dist = np.linalg.norm(seen[movable] - np.asarray(pix), axis=1)
+        k = int(np.argmin(dist))
+        if dist[k] > max_pixel_distance:
+            raise ValueError(f"no object within {max_pixel_distance:g} px of --designated {pix[0]:g},{pix[1]:g}; "
+                             f"objects are at {', '.join(f'{u:.0f},{v:.0f}' for u, v in seen[movable])}")
+        index = movable[k]
+        if index in chosen:
+            raise ValueError(f"--designated {pix[0]:g},{pix[1]:g} picks the same object as an earlier one")
+        chosen.append(index)
+        points.append(camera.unproject(np.asarray(goal), plane_z=centres[index, 2])[0, :2])
+    points = np.array(points)
+    shift = points.mean(axis=0) - centres[chosen, :2].mean(axis=0)
+    direction = shift / max(np.linalg.norm(shift), 1e-9)
+    use_tool = task.use_tool and len(chosen) > 1 or task.family == "hook"
+    return replace(task, designated=tuple(chosen), goals=tuple(map(tuple, points.round(4))), direction=tuple(direction),
+                   use_tool=bool(use_tool and task.tool is not None))

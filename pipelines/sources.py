@@ -1,0 +1,129 @@
+"""The registry of data sources for `gvf collect`: how each draws a scene and acts in it.
+
+A source draws an episode's setting from the episode's generator (`setup`), builds the policy that acts
+in it (`policy`), names the task string, and says whether an attempt is kept. Sources that solve tasks
+(demo) retry an episode with fresh draws until an attempt succeeds, so episode i still depends only on
+(seed, i).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from gvf_data.env import TabletopEnv
+from gvf_data.layouts import LayoutSampler
+from gvf_data.scene import Layout
+from gvf_data.tasks import FAMILIES, TaskInstance, can_hook, draw_task
+from gvf_data.tools import ObjectSpec
+from pipelines.demonstrator import ScriptedDemonstrator
+from pipelines.random_source import RandomPolicy, RandomPolicyConfig
+
+
+@dataclass(frozen=True)
+class Setting:
+    """What an episode is played in."""
+
+    layout: Layout
+    allowed_region: tuple[float, float, float, float] | None = None
+    task: TaskInstance | None = None
+
+
+@dataclass(frozen=True)
+class Source:
+    """A registered data source."""
+
+    name: str
+    """Registry name (the value of --source)."""
+    description: str
+    """Paragraph for the dataset card: what the data are and how they vary."""
+    setup: Callable[[np.random.Generator, tuple[ObjectSpec, ...], str], Setting]
+    """(rng, tool pool, object set) -> the episode's setting."""
+    policy: Callable[[np.random.Generator, TabletopEnv, Setting], object]
+    """Builds the acting policy (`act(obs)`, optional `done` and `choices`)."""
+    task_string: Callable[[Setting, str], str]
+    """LeRobot task string of an episode."""
+    min_steps: int = 0
+    """A policy that is `done` may end the episode once it has this many frames (0: never early)."""
+    keep_only_successes: bool = False
+    """Attempts that fail are retried with a new draw (unless --keep-failures)."""
+
+
+def _random_setup(rng, pool, objects) -> Setting:
+    return Setting(LayoutSampler(objects, tuple(pool)).sample(rng))
+
+
+# Task families of the demonstrations and how often each is drawn.
+DEMO_FAMILIES = {"sweep": 0.3, "scrape": 0.15, "wipe": 0.15, "hook": 0.25, "push": 0.15}
+
+
+def _demo_setup(rng, pool, objects) -> Setting:
+    families = list(DEMO_FAMILIES)
+    p = np.array([DEMO_FAMILIES[f] for f in families])
+    hookers = [t for t in pool if can_hook(t)]
+    if not hookers:  # a pool without any hook-capable tool simply has no hook demos
+        p[families.index("hook")] = 0.0
+    for _ in range(20):  # a tool too big for the drawn family's scene: draw family and tool again
+        family = families[rng.choice(len(families), p=p / p.sum())]
+        candidates = hookers if family == "hook" else list(pool)
+        try:
+            task = draw_task(family, candidates[rng.integers(len(candidates))], rng)
+        except RuntimeError:
+            continue
+        return Setting(task.layout, task.allowed_region, task)
+    raise RuntimeError(f"no feasible demonstration scene for the tools {[t.name for t in pool]}")
+
+
+def _demo_task_string(setting: Setting, objects: str) -> str:
+    task = setting.task
+    if not task.use_tool:
+        return "push the piece to the goal by hand"
+    n = len(task.designated)
+    what = "the piece" if n == 1 else f"the {n} pieces"
+    verb = {"sweep": "sweep", "scrape": "scrape", "wipe": "wipe", "hook": "hook"}[task.family]
+    where = {"sweep": "into the dustpan", "scrape": "off the board", "wipe": "off the plate", "hook": "back into reach"}[task.family]
+    return f"{verb} {what} {where} with the {task.tool.name.replace('_', ' ')}"
+
+
+SOURCES: dict[str, Source] = {
+    "random": Source(
+        "random",
+        "Autonomous interaction: Gaussian random fingertip displacements with the grasp reflex (paper, "
+        "'Autonomous data collection'). The vertical component is biased by the gripper's own state: while "
+        "the fingers are open the hand drifts down toward the table so the reflex gets chances to close, and "
+        "while they are closed and low it drifts up, lifting what it caught; horizontal moves and yaw are "
+        "zero-mean Gaussian, smoothed over time. No object positions are used and no grasp is scripted.",
+        _random_setup,
+        lambda rng, env, setting: RandomPolicy(RandomPolicyConfig(), rng),
+        lambda setting, objects: f"random interaction with {objects} on the table",
+    ),
+    "demo": Source(
+        "demo",
+        "Teleop-style demonstrations of tool use (a scripted stand-in for the paper's kinesthetic teaching, "
+        "with privileged state): approach the tool's handle, descend so the grasp reflex closes, lift, carry "
+        "the tool behind the pieces, lower it and sweep, scrape, wipe or hook them to per-episode goals; a "
+        "one-piece push is done by hand. 24 to 30 steps at 5 Hz. Only successful demos are kept (all "
+        "designated pieces within 5 cm of their goals) unless --keep-failures. **Multi-modal on purpose:** "
+        "for the same tool and scene, demos differ in which face does the work (a rake's head or a stick's "
+        "left or right side), which way round the handle is grasped (the hand turns either way), whether "
+        "the tool is carried around the left or the right of the pile or straight over it, the grasp point "
+        "along the handle, speed and noise. These modes are far apart in action space (e.g. a detour of +-5 "
+        "to 9 cm, yaw targets pi apart), so a unimodal policy averaging them would carry the tool through "
+        "the pile or turn it halfway; `meta/gvf_episodes.jsonl` records each demo's choices.",
+        _demo_setup,
+        lambda rng, env, setting: ScriptedDemonstrator(setting.task, env, rng),
+        _demo_task_string,
+        min_steps=24,
+        keep_only_successes=True,
+    ),
+}
+
+
+def get_source(name: str) -> Source:
+    """The registered source `name`; an unknown name lists the valid ones."""
+    if name not in SOURCES:
+        raise KeyError(f"unknown source {name!r}; valid sources: {', '.join(SOURCES)}")
+    return SOURCES[name]

@@ -1,0 +1,162 @@
+"""Tasks, the metric, pixel goals, the scripted demonstrator, and demo datasets (real physics, real disk)."""
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from gvf_data import tools
+from gvf_data.camera import Camera
+from gvf_data.dataset import episode_infos, open_dataset
+from gvf_data.env import TabletopEnv
+from gvf_data.env import EnvConfig
+from gvf_data.scene import Layout, Placement, SceneConfig, build_model
+from gvf_data.tasks import (FAMILIES, SUITE, TaskInstance, can_hook, draw_task, evaluate, get_task, goal_distances,
+                            parse_pixel, suite, task_pixels, with_pixel_goals)
+from pipelines.demonstrator import ScriptedDemonstrator
+from pipelines.evaluate import evaluate_suite, get_method, run_task
+from conftest import collect_json, run_gvf, tree
+
+
+def test_metric_on_hand_placed_states():
+    cube = tools.get_object("cube_red")
+    layout = Layout((Placement(cube, (0.0, 0.0), 0.0), Placement(cube, (0.1, 0.0), 0.0)))
+    task = TaskInstance("sweep", layout, (0, 1), ((0.03, 0.04), (0.1, -0.02)), (1.0, 0.0))
+    positions = np.array([[0.0, 0.0, 0.016], [0.1, 0.0, 0.016]])
+    np.testing.assert_allclose(goal_distances(positions, task), [5.0, 2.0])  # a 3-4-5 triangle, then 2 cm
+    r = evaluate(positions, task)
+    assert r["mean_distance_cm"] == 3.5 and r["success"] is False  # 5.0 is not within 5 cm
+    r = evaluate(np.array([[0.03, 0.0401, 0.0], [0.1, -0.02, 0.0]]), task)
+    assert r["distances_cm"] == [0.01, 0.0] and r["success"] is True
+
+
+def test_camera_projection_matches_the_render():
+    env = TabletopEnv()
+    cube = tools.get_object("cube_red")
+    for xy in [(0.1, 0.05), (-0.2, 0.15), (0.2, -0.15)]:
+        obs = env.reset(Layout((Placement(cube, xy, 0.0),), hand_start=(-0.25, -0.21, 0.06, 0.0)))
+        cam = Camera.from_model(env.model, 48, 64)
+        uv = cam.project(np.array([[*xy, 0.016]]))[0]
+        img = obs.image.astype(int)
+        red = (img[..., 0] > 150) & (img[..., 1] < 80) & (img[..., 2] < 80)
+        rows, cols = np.nonzero(red)
+        assert abs(cols.mean() + 0.5 - uv[0]) < 0.8 and abs(rows.mean() + 0.5 - uv[1]) < 0.8
+        np.testing.assert_allclose(cam.unproject(uv[None], 0.016)[0], [*xy, 0.016], atol=1e-9)
+    env.close()
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_draws_are_deterministic_and_goals_in_view(family):
+    tool = tools.get_object("t_rake_14")
+    a = draw_task(family, tool, np.random.default_rng(3))
+    b = draw_task(family, tool, np.random.default_rng(3))
+    assert a == b
+    cam = Camera.from_model(build_model(SceneConfig(), a.layout), 48, 64)
+    start, goal = task_pixels(a, cam)
+    assert cam.inside(start).all() and cam.inside(goal).all()
+    if family == "hook":
+        assert a.allowed_region is not None and all(a.layout.objects[i].xy[1] > a.allowed_region[3] for i in a.designated)
+        assert all(g[1] < a.allowed_region[3] for g in a.goals), "hook goals lie back in reach"
+
+
+@pytest.mark.parametrize("tool", ["t_rake_14", "brush_12_2row", "l_hook_18_right", "stick_22_11", "spatula_10", "garden_rake_14"])
+def test_demonstrator_succeeds_on_train_tools(tool):
+    """A sample of train tools, sweep and hook, real physics: most demos succeed (>= 80% is the target)."""
+    env = TabletopEnv()
+    results = []
+    for family in ("sweep", "hook"):
+        spec = tools.get_object(tool)
+        if family == "hook" and not can_hook(spec):
+            continue
+        for k in range(2):
+            task = draw_task(family, spec, np.random.default_rng([11, k]))
+            results.append(run_task(task, get_method("scripted"), seed=k, env=env))
+    env.close()
+    assert np.mean([r["success"] for r in results]) >= 0.5
+    assert all(r["tool_grasped"] for r in results), "every tool demo grasps its tool"
+
+
+def test_every_suite_task_resets_deterministically_and_is_solved():
+    specs = suite("all")
+    assert len([t for t in specs if t.split == "seen"]) == 10 and len([t for t in specs if t.split == "novel"]) == 10
+    assert {t.family for t in specs} >= {"sweep", "scrape", "wipe", "hook"}
+    a, b = specs[0].instance(), specs[0].instance()
+    assert a == b
+    env1, env2 = TabletopEnv(), TabletopEnv()
+    o1, o2 = env1.reset(a.layout, a.allowed_region), env2.reset(b.layout, b.allowed_region)
+    assert np.array_equal(o1.image, o2.image) and np.array_equal(o1.env_state, o2.env_state)
+    env1.close(), env2.close()
+    report = evaluate_suite(specs, "scripted", seeds=1)
+    assert report["success_rate"] == 1.0, [(r["task"], r["mean_distance_cm"]) for r in report["tasks"] if r["success_rate"] < 1]
+    by_name = {r["task"]: r for r in report["tasks"]}
+    assert by_name["choice_two_objects"]["tool_grasped"] == 1.0 and by_name["choice_one_object"]["tool_grasped"] == 0.0
+
+
+def test_pixel_goals_pick_the_clicked_object():
+    task = get_task("seen_sweep_t_rake").instance()
+    env = TabletopEnv()
+    env.reset(task.layout)
+    cam = Camera.from_model(env.model, 48, 64)
+    start, goal = task_pixels(task, cam)
+    clicked = with_pixel_goals(task, cam, [tuple(start[1])], [tuple(goal[1])])
+    assert clicked.designated == (task.designated[1],)
+    np.testing.assert_allclose(clicked.goals[0], task.goals[1], atol=2e-4)
+    with pytest.raises(ValueError, match="no object within"):
+        with_pixel_goals(task, cam, [(1.0, 1.0)], [(10.0, 10.0)])
+    with pytest.raises(ValueError, match="outside the 64x48 image"):
+        parse_pixel("70,3", 48, 64, "goal")
+    with pytest.raises(ValueError, match="must be X,Y"):
+        parse_pixel("7;3", 48, 64, "goal")
+    env.close()
+
+
+def test_demo_dataset_round_trip_with_goal_metadata(tmp_path):
+    root = tmp_path / "demo"
+    s = collect_json("--source", "demo", "--episodes", 4, "--root", root, "--seed", 1)
+    assert s["episodes"] == 4 and 0.0 < s["success_rate"] <= 1.0 and s["mean_distance_cm"] < 5.0
+    ds = open_dataset(root)
+    infos = episode_infos(root)
+    assert ds.num_episodes == 4 and len(ds) == s["frames"] == sum(i["frames"] for i in infos)
+    for e, info in enumerate(infos):
+        t = info["task"]
+        assert 24 <= info["frames"] <= 30 and t["success"] and max(t["distances_cm"]) < 5.0
+        assert len(t["designated_pixels"]) == len(t["goal_pixels"]) == len(t["designated"]) == len(t["goals_world"])
+        lo, hi = int(ds.meta.episodes["dataset_from_index"][e]), int(ds.meta.episodes["dataset_to_index"][e])
+        first, last = ds[lo], ds[hi - 1]
+        slots = first["observation.environment_state"].numpy()[2:].reshape(-1, 8)
+        k = t["designated"][0]  # layout index; tools have their own slots, pieces fill the object slots in order
+        slot = EnvConfig().max_tools + k - len(info["tools"])
+        np.testing.assert_allclose(slots[slot, 1:3], t["designated_world"][0][:2], atol=2e-3)
+        assert first["task"] == last["task"] and first["task"].split()[0] in ("sweep", "scrape", "wipe", "hook", "push")
+    card = (root / "README.md").read_text()
+    assert "Multi-modal on purpose" in card and "successful episodes | 4 of 4" in card
+
+
+def test_keep_failures_marks_them(tmp_path):
+    root = tmp_path / "all"
+    collect_json("--source", "demo", "--episodes", 3, "--root", root, "--keep-failures", "--seed", 2)
+    infos = episode_infos(root)
+    assert all(i["attempts"] == 1 and isinstance(i["task"]["success"], bool) for i in infos)
+
+
+def test_tasks_and_eval_cli(tmp_path):
+    listed = json.loads(run_gvf("tasks", "--json").stdout)
+    assert len(listed) == len(SUITE) and {"name", "split", "family", "tool"} <= set(listed[0])
+    png = tmp_path / "task.png"
+    run_gvf("tasks", "show", "seen_hook_l_hook", "--save", png)
+    import cv2
+    img = cv2.imread(str(png))
+    assert img.shape == (384, 512, 3) and img.std() > 20
+    report = json.loads(run_gvf("eval", "--method", "scripted", "--task", "seen_sweep_t_rake", "--task", "novel_hook_hammer",
+                                "--json").stdout)
+    assert [r["task"] for r in report["tasks"]] == ["seen_sweep_t_rake", "novel_hook_hammer"]
+    assert report["success_rate"] == 1.0 and set(report["splits"]) == {"seen", "novel"}
+    for args, message in [(["eval", "--method", "telepathy"], "valid methods: scripted"),
+                          (["eval", "--suite", "easy"], "valid suites: seen, novel, choice, all"),
+                          (["eval", "--task", "nope"], "unknown task 'nope'"),
+                          (["eval", "--task", "seen_sweep_t_rake", "--designated", "99,3", "--goal", "1,1"], "outside the 64x48 image"),
+                          (["tasks", "show", "seen_sweep_t_rake", "--save", str(tmp_path / "x.png"), "--designated", "1,1", "--goal", "2,2"], "no object within")]:
+        proc = run_gvf(*args, check=False)
+        assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+    assert not (tmp_path / "x.png").exists()
