@@ -29,12 +29,12 @@ class SceneConfig:
     """Camera image height in pixels."""
     width: int = 64
     """Camera image width in pixels."""
-    camera_pos: tuple[float, float, float] = (0.0, -0.50, 0.56)
+    camera_pos: tuple[float, float, float] = (0.0, -0.48, 0.56)
     """Camera position (m); it looks down at the table at an angle."""
-    camera_target: tuple[float, float, float] = (0.0, 0.015, 0.0)
+    camera_target: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """Point the camera looks at (m)."""
-    fovy: float = 45.0
-    """Vertical field of view (degrees)."""
+    fovy: float = 38.0
+    """Vertical field of view (degrees); 38 frames the placement region with the workspace edges at the borders."""
     timestep: float = 0.002
     """Physics step (s)."""
     hand_kp: float = 2000.0

@@ -153,7 +153,7 @@ def _try_draw(family, tool, rng, n_objects) -> TaskInstance | None:
     objects += placed
     marker_centre = goal_centre if family == "sweep" else centre
     markers = _marker(family, marker_centre, d, half_spread + 0.035)
-    layout = Layout(tuple(objects), hand_start=_hand_start(rng), markers=markers)
+    layout = Layout(tuple(objects), hand_start=_hand_start(rng, objects[0] if tool is not None else None), markers=markers)
     first = 1 if tool is not None else 0
     return TaskInstance(family, layout, tuple(range(first, first + n)), tuple(map(tuple, goals.round(4))),
                         tuple(d.round(6)), None, 30, family != "push" and tool is not None)
@@ -179,8 +179,7 @@ def _try_hook(tool, rng) -> TaskInstance | None:
     if spot is None:
         return None
     allowed = (-0.28, 0.28, -0.22, y_max)
-    hand = _hand_start(rng)
-    layout = Layout((spot, placed), hand_start=hand)
+    layout = Layout((spot, placed), hand_start=_hand_start(rng, spot))
     return TaskInstance("hook", layout, (1,), (tuple(goal.round(4)),), (0.0, -1.0), allowed, 30, True)
 
 
@@ -202,9 +201,11 @@ def _place_tool(rng, tool: ObjectSpec, keep_out: list[np.ndarray], region=PLACE_
     return None
 
 
-def _hand_start(rng) -> tuple[float, float, float, float]:
-    # Low at the near edge of the table: the first frame shows the scene, not the hand in front of it.
-    return (float(rng.uniform(-0.12, 0.12)), -0.21, float(rng.uniform(0.06, 0.08)), 0.0)
+def _hand_start(rng, tool: Placement | None = None) -> tuple[float, float, float, float]:
+    # Low at the near edge of the table, on the side away from the tool: the first frame shows the scene
+    # (the camera looks over the hand's shoulder), not the hand in front of the tool.
+    side = -math.copysign(1.0, tool.xy[0]) if tool is not None else float(rng.choice([-1.0, 1.0]))
+    return (side * float(rng.uniform(0.12, 0.22)), -0.21, float(rng.uniform(0.06, 0.08)), 0.0)
 
 
 # ---- the evaluation suite --------------------------------------------------------------------------
@@ -251,25 +252,25 @@ def _register(*specs: TaskSpec) -> None:
 
 _register(
     TaskSpec("seen_sweep_t_rake", "seen", "sweep", "t_rake_14", 101),
-    TaskSpec("seen_sweep_brush", "seen", "sweep", "brush_12_2row", 102),
+    TaskSpec("seen_sweep_brush", "seen", "sweep", "brush_12_2row", 103),
     TaskSpec("seen_sweep_garden_rake", "seen", "sweep", "garden_rake_20", 103),
     TaskSpec("seen_sweep_stick", "seen", "sweep", "stick_28_11", 105, n_objects=2),
     TaskSpec("seen_scrape_spatula", "seen", "scrape", "spatula_10", 105),
     TaskSpec("seen_scrape_scraper", "seen", "scrape", "scraper_14", 106),
-    TaskSpec("seen_wipe_brush", "seen", "wipe", "brush_16_3row", 107),
+    TaskSpec("seen_wipe_brush", "seen", "wipe", "brush_16_3row", 108),
     TaskSpec("seen_wipe_t_rake", "seen", "wipe", "t_rake_22", 108),
     TaskSpec("seen_hook_l_hook", "seen", "hook", "l_hook_24_left", 109),
-    TaskSpec("seen_hook_t_rake", "seen", "hook", "t_rake_18", 110),
+    TaskSpec("seen_hook_t_rake", "seen", "hook", "t_rake_18", 111),
     TaskSpec("novel_sweep_bottle", "novel", "sweep", "bottle", 202, n_objects=2),
     TaskSpec("novel_scrape_knife", "novel", "scrape", "knife", 202, n_objects=2),
     TaskSpec("novel_wipe_sponge", "novel", "wipe", "sponge", 204, n_objects=2),
     TaskSpec("novel_sweep_frying_pan", "novel", "sweep", "frying_pan", 204, n_objects=2),
-    TaskSpec("novel_sweep_y_stick", "novel", "sweep", "y_stick", 230, n_objects=2),
-    TaskSpec("novel_sweep_cross", "novel", "sweep", "plus_cross", 216),
-    TaskSpec("novel_scrape_zigzag", "novel", "scrape", "zigzag", 209, n_objects=2),
+    TaskSpec("novel_hook_y_stick", "novel", "hook", "y_stick", 222),
+    TaskSpec("novel_sweep_cross", "novel", "sweep", "plus_cross", 234),
+    TaskSpec("novel_scrape_zigzag", "novel", "scrape", "zigzag", 212, n_objects=2),
     TaskSpec("novel_wipe_square_frame", "novel", "wipe", "square_frame", 208),
     TaskSpec("novel_hook_hammer", "novel", "hook", "hammer", 209),
-    TaskSpec("novel_hook_ladle", "novel", "hook", "ladle", 266),
+    TaskSpec("novel_hook_ladle", "novel", "hook", "ladle", 272),
     # The tool-or-no-tool pair: the same scene with two pieces (a tool pays off) and with one (it does not).
     TaskSpec("choice_two_objects", "choice", "sweep", "t_rake_18", 302, n_objects=2),
     TaskSpec("choice_one_object", "choice", "sweep", "t_rake_18", 302, n_objects=2, drop_last=True),

@@ -1,0 +1,285 @@
+"""The action proposal model g_theta(a_1..a_T | I_1, s_1) (paper, 'Action proposal model training').
+
+    a_0 = 0
+    h_0, _ = LSTM(g_e(I_1, s_1), 0)                          t = 0
+    h_t, (mu, Sigma, w)_t = LSTM(g_a(a_{t-1}), h_{t-1})      t > 0
+    p(a_t) = sum_i w_t^i N(a_t; mu_t^i, Sigma_t^i)           10 diagonal Gaussians
+
+g_e: three 3x3 convs with 32 filters, each with batch norm and ReLU, spatial soft-argmax feature points,
+concatenated with s_1, a 50-unit fully connected layer. g_a: a 50-unit fully connected layer on the
+previous action. The imitation baseline is the same network that also sees the goal image: the feature
+points of both images and s_1 go through the 50-unit layer.
+
+Everything runs in normalised units (state and action standardised with the dataset's statistics, kept
+as buffers so a checkpoint is self-contained). The head returns a torch.distributions object.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from torch import Tensor
+from torch.distributions import Categorical, Independent, MixtureSameFamily, Normal
+
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
+from lerobot.optim.optimizers import AdamConfig
+from lerobot.policies.pretrained import PreTrainedPolicy
+
+IMAGE_KEY = "observation.images.front"
+
+
+@PreTrainedConfig.register_subclass("gvf_proposal")
+@dataclass
+class ProposalConfig(PreTrainedConfig):
+    """Action proposal model (registered as `gvf_proposal`).
+
+    Fields:
+        image_shape: (channels, height, width) of the camera image.
+        state_dim: size of observation.state.
+        action_dim: size of the action.
+        horizon: length T of the modelled action sequence (training subsequences; the paper uses 10).
+        conv_channels: filters of each of the three 3x3 convs.
+        embed_dim: units of the fully connected layers g_e and g_a (50 in the paper).
+        hidden_dim: LSTM hidden size.
+        num_components: Gaussians in the mixture (10 in the paper; 1 gives the unimodal ablation).
+        min_std: floor on each component's standard deviation (normalised units).
+        goal_conditioned: also encode the goal image (the imitation baseline).
+        lr: Adam learning rate.
+    """
+
+    image_shape: tuple[int, int, int] = (3, 48, 64)
+    state_dim: int = 5
+    action_dim: int = 4
+    horizon: int = 10
+    conv_channels: int = 32
+    embed_dim: int = 50
+    hidden_dim: int = 128
+    num_components: int = 10
+    min_std: float = 0.01
+    goal_conditioned: bool = False
+    lr: float = 1e-3
+    normalization_mapping: dict[str, NormalizationMode] = field(default_factory=lambda: {
+        "VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.MEAN_STD, "ACTION": NormalizationMode.MEAN_STD})
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.num_components < 1:
+            raise ValueError(f"num_components must be >= 1, got {self.num_components}")
+        if self.horizon < 1:
+            raise ValueError(f"horizon must be >= 1 step, got {self.horizon}")
+        if len(self.image_shape) != 3 or self.image_shape[0] != 3:
+            raise ValueError(f"image_shape must be (3, H, W), got {self.image_shape}")
+        if min(self.conv_channels, self.embed_dim, self.hidden_dim) < 1 or self.min_std <= 0:
+            raise ValueError("conv_channels, embed_dim, hidden_dim and min_std must be positive")
+        if not self.input_features:
+            self.input_features = {IMAGE_KEY: PolicyFeature(FeatureType.VISUAL, tuple(self.image_shape)),
+                                   "observation.state": PolicyFeature(FeatureType.STATE, (self.state_dim,))}
+        if not self.output_features:
+            self.output_features = {"action": PolicyFeature(FeatureType.ACTION, (self.action_dim,))}
+
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        return [0]  # conditioned on the first frame of the subsequence only
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(self.horizon))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+    def get_optimizer_preset(self) -> AdamConfig:
+        return AdamConfig(lr=self.lr)
+
+    def get_scheduler_preset(self) -> None:
+        return None
+
+    def validate_features(self) -> None:
+        if IMAGE_KEY not in self.input_features or "observation.state" not in self.input_features:
+            raise ValueError(f"the proposal model needs {IMAGE_KEY} and observation.state inputs")
+
+
+@PreTrainedConfig.register_subclass("gvf_imitation")
+@dataclass
+class ImitationConfig(ProposalConfig):
+    """The imitation baseline (registered as `gvf_imitation`): ProposalConfig with the goal image as input."""
+
+    goal_conditioned: bool = True
+
+
+class SpatialSoftArgmax(nn.Module):
+    """(B, C, H, W) feature maps -> (B, 2C) expected (x, y) of each channel's softmax, in [-1, 1]."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        b, c, h, w = x.shape
+        attention = F.softmax(x.flatten(2), dim=-1)  # (B, C, H*W)
+        ys = torch.linspace(-1, 1, h, device=x.device, dtype=x.dtype)
+        xs = torch.linspace(-1, 1, w, device=x.device, dtype=x.dtype)
+        grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")  # (H, W) each
+        ex = (attention * grid_x.reshape(1, 1, -1)).sum(-1)  # (B, C)
+        ey = (attention * grid_y.reshape(1, 1, -1)).sum(-1)
+        return torch.cat([ex, ey], dim=-1)
+
+
+class ImageEncoder(nn.Module):
+    """Three 3x3 convs (32 filters, batch norm, ReLU), then spatial soft-argmax feature points."""
+
+    def __init__(self, channels: int):
+        super().__init__()
+        layers, c_in = [], 3
+        for _ in range(3):
+            layers += [nn.Conv2d(c_in, channels, 3, padding=1), nn.BatchNorm2d(channels), nn.ReLU()]
+            c_in = channels
+        self.convs = nn.Sequential(*layers)
+        self.points = SpatialSoftArgmax()
+
+    def forward(self, image: Tensor) -> Tensor:
+        return self.points(self.convs(image))  # (B, 2 * channels)
+
+
+class ProposalPolicy(PreTrainedPolicy):
+    """g_theta as a LeRobot policy: `forward` = training loss, `sample` = M sequences in one batch."""
+
+    config_class = ProposalConfig
+    name = "gvf_proposal"
+
+    def __init__(self, config: ProposalConfig, **kwargs):
+        super().__init__(config)
+        cfg = config
+        self.encoder = ImageEncoder(cfg.conv_channels)
+        n_points = 2 * cfg.conv_channels * (2 if cfg.goal_conditioned else 1)
+        self.g_e = nn.Linear(n_points + cfg.state_dim, cfg.embed_dim)
+        self.g_a = nn.Linear(cfg.action_dim, cfg.embed_dim)
+        self.lstm = nn.LSTMCell(cfg.embed_dim, cfg.hidden_dim)
+        k, a = cfg.num_components, cfg.action_dim
+        self.head = nn.Linear(cfg.hidden_dim, k + 2 * k * a)  # logits, means, log-stds
+        # Normalisation statistics (set from the dataset by the trainer; saved with the weights).
+        self.register_buffer("state_mean", torch.zeros(cfg.state_dim))
+        self.register_buffer("state_std", torch.ones(cfg.state_dim))
+        self.register_buffer("action_mean", torch.zeros(cfg.action_dim))
+        self.register_buffer("action_std", torch.ones(cfg.action_dim))
+        self.reset()
+
+    # ---- LeRobot's policy interface ----------------------------------------------------------------
+
+    def get_optim_params(self) -> dict:
+        return self.parameters()
+
+    def reset(self) -> None:
+        """Forget the queued actions of select_action (call at the start of an episode)."""
+        self._queue: list[Tensor] = []
+
+    def set_normalization(self, stats: dict) -> None:
+        """Copy mean/std of observation.state and action from LeRobot dataset stats."""
+        for key, prefix in (("observation.state", "state"), ("action", "action")):
+            getattr(self, f"{prefix}_mean").copy_(torch.as_tensor(stats[key]["mean"], dtype=torch.float32).reshape(-1))
+            std = torch.as_tensor(stats[key]["std"], dtype=torch.float32).reshape(-1)
+            getattr(self, f"{prefix}_std").copy_(std.clamp_min(1e-4))
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        """Mean negative log-likelihood per action step of batch["action"] (B, T, A) given the first frame."""
+        dists = self.distributions(batch)
+        actions = (batch["action"] - self.action_mean) / self.action_std  # (B, T, A)
+        nll = -torch.stack([d.log_prob(actions[:, t]) for t, d in enumerate(dists)], dim=1)  # (B, T)
+        # log|det| of the standardisation: NLL in the units of the data, comparable across models.
+        nll = nll + torch.log(self.action_std).sum()
+        loss = nll.mean()
+        return loss, {"nll": loss.item()}
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """One sampled sequence (B, T, A) per batch element."""
+        return self.sample(batch, num_samples=1, **kwargs)[:, 0]
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """Next action: samples a sequence of `horizon` actions and plays it out, then samples again."""
+        if not self._queue:
+            self._queue = list(self.predict_action_chunk(batch, **kwargs).unbind(1))
+        return self._queue.pop(0)
+
+    # ---- the model ---------------------------------------------------------------------------------
+
+    def initial_state(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """h_0, c_0 = LSTM(g_e(I_1, s_1), 0); images (B, 3, H, W) in [0, 1], state (B, S)."""
+        image = batch[IMAGE_KEY]
+        points = [self.encoder(image)]
+        if self.config.goal_conditioned:
+            points.append(self.encoder(batch["observation.images.goal"]))
+        state = (batch["observation.state"] - self.state_mean) / self.state_std
+        embed = F.relu(self.g_e(torch.cat([*points, state], dim=-1)))  # (B, embed)
+        return self.lstm(embed)
+
+    def step(self, prev_action: Tensor, hc: tuple[Tensor, Tensor], temperature: float = 1.0):
+        """One LSTM step on g_a(a_{t-1}) (normalised units) -> (mixture over a_t, new state)."""
+        h, c = self.lstm(F.relu(self.g_a(prev_action)), hc)
+        return self.mixture(self.head(h), temperature), (h, c)
+
+    def mixture(self, out: Tensor, temperature: float = 1.0) -> MixtureSameFamily:
+        """Head output (B, K + 2KA) -> a mixture of K diagonal Gaussians over the normalised action."""
+        k, a = self.config.num_components, self.config.action_dim
+        logits, mean, log_std = out.split([k, k * a, k * a], dim=-1)
+        std = F.softplus(log_std.reshape(-1, k, a)) + self.config.min_std
+        # Temperature: sharper (<1) or flatter (>1) component weights and widths; 1 is the model itself.
+        weights = Categorical(logits=logits / temperature)
+        components = Independent(Normal(mean.reshape(-1, k, a), std * temperature**0.5), 1)
+        return MixtureSameFamily(weights, components)
+
+    def distributions(self, batch: dict[str, Tensor]) -> list[MixtureSameFamily]:
+        """Teacher-forced p(a_t | a_<t, I_1, s_1) for t = 1..T of batch["action"] (B, T, A)."""
+        actions = (batch["action"] - self.action_mean) / self.action_std
+        hc = self.initial_state(batch)
+        prev = torch.zeros_like(actions[:, 0])  # a_0 = 0 marks the start
+        dists = []
+        for t in range(actions.shape[1]):
+            dist, hc = self.step(prev, hc)
+            dists.append(dist)
+            prev = actions[:, t]
+        return dists
+
+    @torch.no_grad()
+    def sample(self, batch: dict[str, Tensor], num_samples: int, horizon: int | None = None, temperature: float = 1.0,
+               generator: torch.Generator | None = None, noise: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        """(B, M, T, A) action sequences (data units): M samples per observation in one batched rollout.
+
+        All randomness is drawn up front, `noise` = (uniform (B*M, T) for the component, normal (B*M, T, A)),
+        so sample m of a batch equals a single rollout given the m-th slice of the same noise. Call in
+        eval mode (batch norm uses its running statistics).
+        """
+        horizon = horizon or self.config.horizon
+        h, c = self.initial_state(batch)
+        b, n = h.shape[0], h.shape[0] * num_samples
+        if noise is None:
+            noise = (torch.rand(n, horizon, generator=generator, device=h.device),
+                     torch.randn(n, horizon, self.config.action_dim, generator=generator, device=h.device))
+        uniform, normal = noise
+        hc = (h.repeat_interleave(num_samples, 0), c.repeat_interleave(num_samples, 0))  # (B*M, H)
+        prev = torch.zeros(n, self.config.action_dim, device=h.device)
+        out = []
+        for t in range(horizon):
+            dist, hc = self.step(prev, hc, temperature)
+            prev = self._draw(dist, uniform[:, t], normal[:, t])  # (B*M, A)
+            out.append(prev)
+        actions = torch.stack(out, dim=1) * self.action_std + self.action_mean  # (B*M, T, A)
+        return actions.reshape(b, num_samples, horizon, -1)
+
+    @staticmethod
+    def _draw(dist: MixtureSameFamily, uniform: Tensor, normal: Tensor) -> Tensor:
+        """A sample of the mixture from given noise: component by inverse CDF, then mean + std * normal."""
+        cdf = dist.mixture_distribution.probs.cumsum(-1)  # (N, K)
+        k = torch.searchsorted(cdf, uniform[:, None].contiguous()).clamp_max(cdf.shape[-1] - 1).squeeze(-1)  # (N,)
+        comp = dist.component_distribution.base_dist
+        rows = torch.arange(len(k), device=k.device)
+        return comp.loc[rows, k] + comp.scale[rows, k] * normal
+
+
+class ImitationPolicy(ProposalPolicy):
+    """The imitation baseline: the proposal network conditioned on the goal image too."""
+
+    config_class = ImitationConfig
+    name = "gvf_imitation"
