@@ -39,7 +39,7 @@ def _message(e: Exception) -> str:
 
 @app.command()
 def collect(
-    source: str = typer.Option(..., help="Data source: random or demo."),
+    source: str = typer.Option(..., help="Data source: random, demo or proposal."),
     episodes: int = typer.Option(..., help="Episodes the dataset holds at the end (a rerun resumes)."),
     root: Path = typer.Option(..., help="Dataset directory."),
     seed: int = typer.Option(0, help="Episode i depends only on (seed, i)."),
@@ -51,6 +51,7 @@ def collect(
     width: int = typer.Option(64, help="Image width."),
     video: bool = typer.Option(False, "--video/--images", help="Store frames as MP4 (lossy) or PNG images (exact)."),
     keep_failures: bool = typer.Option(False, help="demo: keep failed demonstrations (marked) instead of retrying."),
+    policy: Optional[Path] = typer.Option(None, help="proposal: the trained model (gvf train proposal --out DIR)."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as one JSON object."),
 ):
     """Collect episodes into a crash-safe LeRobot dataset."""
@@ -60,7 +61,7 @@ def collect(
         pool = tools if tools is not None else ("custom" if tool_spec else "train")
         cfg = CollectConfig(source=source, episodes=episodes, root=root, seed=seed, objects=objects, tools=pool,
                             tool_specs=tuple(tool_spec), steps=steps, height=height, width=width, use_videos=video,
-                            keep_failures=keep_failures)
+                            keep_failures=keep_failures, policy=policy)
         collection = Collection(cfg)
     except _user_errors() as e:
         _fail(_message(e))
@@ -230,6 +231,61 @@ def eval_cmd(method: str = typer.Option("scripted", help="Method: scripted (more
     Console().print(table)
     for split, agg in report["splits"].items():
         err.print(f"{split}: {agg['mean_distance_cm']:.2f} cm, {agg['success_rate']:.0%} success over {agg['tasks']} tasks", highlight=False)
+
+
+train_app = typer.Typer(help="Train the learned models.", no_args_is_help=True)
+app.add_typer(train_app, name="train")
+
+
+def _train(kind: str, dataset: list[Path], out: Path, steps: int, batch_size: int, seed: int, device: str,
+           components: int, resume: bool, init_from: Optional[Path], save_every: int, as_json: bool) -> None:
+    from pipelines.train_proposal import TrainConfig, train
+
+    try:
+        cfg = TrainConfig(datasets=tuple(dataset), out=out, kind=kind, steps=steps, batch_size=batch_size, seed=seed,
+                          device=device, num_components=components, resume=resume, init_from=init_from, save_every=save_every)
+        if init_from is not None and not init_from.exists():
+            raise ValueError(f"--init-from {init_from} does not exist")
+        with Progress(TextColumn(f"train [bold]{kind}"), BarColumn(), MofNCompleteColumn(), TextColumn("nll {task.fields[loss]:.3f}"),
+                      TimeElapsedColumn(), TimeRemainingColumn(), console=err, transient=as_json) as bar:
+            job = bar.add_task("train", total=steps, loss=float("nan"))
+            info = train(cfg, progress=lambda s, n, loss: bar.update(job, completed=s, loss=loss))
+    except _user_errors() as e:
+        _fail(_message(e))
+    if as_json:
+        print(json.dumps(info))
+    else:
+        err.print(f"held-out NLL {info['val_nll']:.3f} nats per action (train {info['train_nll']:.3f}) on "
+                  f"{info['val_episodes']} validation episodes -> {out}/pretrained_model", highlight=False)
+
+
+_DATASET = typer.Option(..., help="Demonstration dataset (gvf collect --source demo); repeatable.")
+
+
+@train_app.command("proposal")
+def train_proposal(dataset: list[Path] = _DATASET, out: Path = typer.Option(..., help="Output directory."),
+                   steps: int = typer.Option(1500), batch_size: int = typer.Option(32), seed: int = typer.Option(0),
+                   device: str = typer.Option("auto", help="auto (cuda if available), cpu or cuda."),
+                   components: int = typer.Option(10, help="Mixture components (1: unimodal ablation)."),
+                   resume: bool = typer.Option(False, help="Continue from the last checkpoint in --out."),
+                   init_from: Optional[Path] = typer.Option(None, help="Local VGG-16 state dict for the first conv layer."),
+                   save_every: int = typer.Option(500, help="Checkpoint period (steps)."),
+                   as_json: bool = typer.Option(False, "--json")):
+    """Train the action proposal model g_theta on demonstrations (maximum likelihood, 10-step windows)."""
+    _train("proposal", dataset, out, steps, batch_size, seed, device, components, resume, init_from, save_every, as_json)
+
+
+@train_app.command("imitation")
+def train_imitation(dataset: list[Path] = _DATASET, out: Path = typer.Option(..., help="Output directory."),
+                    steps: int = typer.Option(1500), batch_size: int = typer.Option(32), seed: int = typer.Option(0),
+                    device: str = typer.Option("auto", help="auto (cuda if available), cpu or cuda."),
+                    components: int = typer.Option(10, help="Mixture components."),
+                    resume: bool = typer.Option(False, help="Continue from the last checkpoint in --out."),
+                    init_from: Optional[Path] = typer.Option(None, help="Local VGG-16 state dict for the first conv layer."),
+                    save_every: int = typer.Option(500, help="Checkpoint period (steps)."),
+                    as_json: bool = typer.Option(False, "--json")):
+    """Train the imitation baseline: the proposal network conditioned on the goal image too."""
+    _train("imitation", dataset, out, steps, batch_size, seed, device, components, resume, init_from, save_every, as_json)
 
 
 def main() -> None:  # pragma: no cover - console entry point

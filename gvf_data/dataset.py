@@ -81,7 +81,7 @@ def _jsonable(obj):
     return json.loads(json.dumps(obj, default=lambda o: list(o) if isinstance(o, tuple) else str(o)))
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
+def write_atomic(path: Path, data: bytes) -> None:
     """Write a file so that it is either complete or absent, even if the process is killed."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -147,7 +147,7 @@ class EpisodeJournal:
     def start(self) -> None:
         """Record the manifest (once); from here on the root belongs to this dataset."""
         if not (self.dir / "manifest.json").exists():
-            _write_atomic(self.dir / "manifest.json", json.dumps(self.manifest, indent=2).encode())
+            write_atomic(self.dir / "manifest.json", json.dumps(self.manifest, indent=2).encode())
         for leftover in self.episodes_dir.glob(".*.tmp") if self.episodes_dir.exists() else ():
             leftover.unlink()  # a half-written episode of a killed run
 
@@ -156,7 +156,7 @@ class EpisodeJournal:
         np.savez_compressed(buf, images=record.images, state=record.state, action=record.action,
                             env_state=record.env_state, task=np.array(record.task),
                             info=np.array(json.dumps(_jsonable(record.info))))
-        _write_atomic(self.episodes_dir / f"episode_{index:06d}.npz", buf.getvalue())
+        write_atomic(self.episodes_dir / f"episode_{index:06d}.npz", buf.getvalue())
         (self.dir / "complete.json").unlink(missing_ok=True)  # the LeRobot files no longer cover the journal
 
     def load(self, index: int) -> EpisodeRecord:
@@ -206,8 +206,8 @@ class EpisodeJournal:
                 os.replace(build / name, self.root / name)
         shutil.rmtree(build, ignore_errors=True)
         if card is not None:
-            _write_atomic(self.root / "README.md", card.encode())
-        _write_atomic(self.dir / "complete.json", json.dumps({"episodes": n}).encode())
+            write_atomic(self.root / "README.md", card.encode())
+        write_atomic(self.dir / "complete.json", json.dumps({"episodes": n}).encode())
 
 
 # ---- reading -----------------------------------------------------------------------------------------

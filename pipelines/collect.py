@@ -7,6 +7,7 @@ and committed one by one, and the journal is written out as a LeRobot dataset wi
 
 from __future__ import annotations
 
+import hashlib
 import shlex
 import sys
 import time
@@ -59,6 +60,8 @@ class CollectConfig:
     """LeRobot repo id recorded in the dataset; default local/<root name>."""
     keep_failures: bool = False
     """Keep failed attempts of task sources (marked success = false) instead of retrying them."""
+    policy: Path | None = None
+    """Trained proposal model (gvf train proposal --out DIR) for --source proposal."""
     command: str = field(default_factory=lambda: shlex.join(["gvf", *sys.argv[1:]]))
     """The command line recorded with the dataset."""
 
@@ -72,8 +75,11 @@ class CollectConfig:
             raise ValueError(f"--steps must be between 1 and 1000 frames per episode, got {self.steps}")
         if self.seed < 0:
             raise ValueError(f"--seed must be a non-negative integer, got {self.seed}")
-        if self.source == "demo" and self.objects != "tools":
-            raise ValueError("--objects does not apply to --source demo: demonstrations use task scenes (a tool and pieces)")
+        if get_source(self.source).needs_model != (self.policy is not None):
+            raise ValueError(f"--policy CKPT is {'required' if get_source(self.source).needs_model else 'only for --source proposal'}"
+                             f" (got --source {self.source}{' --policy ' + str(self.policy) if self.policy else ''})")
+        if self.source in ("demo", "proposal") and self.objects != "tools":
+            raise ValueError(f"--objects does not apply to --source {self.source}: it uses task scenes (a tool and pieces)")
 
 
 @dataclass
@@ -118,6 +124,14 @@ class Collection:
             "height": cfg.height, "width": cfg.width, "fps": self.fps, "use_videos": cfg.use_videos,
             "features": {k: {**v, "shape": list(v["shape"])} for k, v in self.features.items()}, "repo_id": self.repo_id,
         }
+        self.model = None
+        if self.source.needs_model:
+            from pipelines.train_proposal import load_policy
+
+            self.model = load_policy(cfg.policy)
+            weights = Path(cfg.policy) / "pretrained_model" / "model.safetensors"
+            weights = weights if weights.exists() else Path(cfg.policy) / "model.safetensors"
+            self.identity["policy_sha256"] = hashlib.sha256(weights.read_bytes()).hexdigest()[:16]
         self.journal = EpisodeJournal(Path(cfg.root), self.identity)
         self.journal.check_compatible()
         done = self.journal.committed()
@@ -172,7 +186,7 @@ class Collection:
         cfg, source = self.cfg, self.source
         setting: Setting = source.setup(rng, tuple(self.tool_pool), cfg.objects)
         obs = env.reset(setting.layout, setting.allowed_region)
-        policy = source.policy(rng, env, setting)
+        policy = source.policy(rng, env, setting, self.model)
         frames = {"images": [], "state": [], "action": [], "env_state": []}
         for t in range(cfg.steps):
             action = np.asarray(policy.act(obs), dtype=np.float32)

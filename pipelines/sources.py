@@ -42,14 +42,16 @@ class Source:
     """Paragraph for the dataset card: what the data are and how they vary."""
     setup: Callable[[np.random.Generator, tuple[ObjectSpec, ...], str], Setting]
     """(rng, tool pool, object set) -> the episode's setting."""
-    policy: Callable[[np.random.Generator, TabletopEnv, Setting], object]
-    """Builds the acting policy (`act(obs)`, optional `done` and `choices`)."""
+    policy: Callable[[np.random.Generator, TabletopEnv, Setting, object], object]
+    """(rng, env, setting, model) -> the acting policy (`act(obs)`, optional `done` and `choices`)."""
     task_string: Callable[[Setting, str], str]
     """LeRobot task string of an episode."""
     min_steps: int = 0
     """A policy that is `done` may end the episode once it has this many frames (0: never early)."""
     keep_only_successes: bool = False
     """Attempts that fail are retried with a new draw (unless --keep-failures)."""
+    needs_model: bool = False
+    """Acts with a trained model given by --policy CKPT."""
 
 
 def _random_setup(rng, pool, objects) -> Setting:
@@ -97,7 +99,7 @@ SOURCES: dict[str, Source] = {
         "while they are closed and low it drifts up, lifting what it caught; horizontal moves and yaw are "
         "zero-mean Gaussian, smoothed over time. No object positions are used and no grasp is scripted.",
         _random_setup,
-        lambda rng, env, setting: RandomPolicy(RandomPolicyConfig(), rng),
+        lambda rng, env, setting, model: RandomPolicy(RandomPolicyConfig(), rng),
         lambda setting, objects: f"random interaction with {objects} on the table",
     ),
     "demo": Source(
@@ -114,12 +116,43 @@ SOURCES: dict[str, Source] = {
         "to 9 cm, yaw targets pi apart), so a unimodal policy averaging them would carry the tool through "
         "the pile or turn it halfway; `meta/gvf_episodes.jsonl` records each demo's choices.",
         _demo_setup,
-        lambda rng, env, setting: ScriptedDemonstrator(setting.task, env, rng),
+        lambda rng, env, setting, model: ScriptedDemonstrator(setting.task, env, rng),
         _demo_task_string,
         min_steps=24,
         keep_only_successes=True,
     ),
+    "proposal": Source(
+        "proposal",
+        "On-policy data (paper, 'Autonomous data collection'): samples of the learned action proposal model "
+        "rolled out in demonstration-like scenes with tools present. Every `horizon` steps the model is "
+        "conditioned on the current image and state and one action sequence is sampled; all episodes are "
+        "kept, successful or not, so the video predictor sees what really happens when the proposed grasps "
+        "miss (the paper's fix for over-optimistic predictions).",
+        _demo_setup,
+        lambda rng, env, setting, model: ProposalRollout(model, rng),
+        lambda setting, objects: "on-policy rollout of the action proposal model",
+        needs_model=True,
+    ),
 }
+
+
+class ProposalRollout:
+    """Acts with a proposal model: sample `horizon` actions from the current frame, play them, repeat."""
+
+    def __init__(self, model, rng: np.random.Generator):
+        import torch
+
+        self.model, self.queue = model, []
+        self.generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
+
+    def act(self, obs) -> np.ndarray:
+        import torch
+
+        if not self.queue:
+            batch = {"observation.images.front": torch.as_tensor(obs.image).permute(2, 0, 1)[None].float() / 255.0,
+                     "observation.state": torch.as_tensor(obs.state)[None]}
+            self.queue = list(self.model.sample(batch, 1, generator=self.generator)[0, 0].numpy())
+        return self.queue.pop(0)
 
 
 def get_source(name: str) -> Source:

@@ -40,3 +40,11 @@ def small_random_dataset(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("ds") / "random"
     collect_json("--source", "random", "--episodes", 4, "--steps", 10, "--root", root, "--seed", 3)
     return root
+
+
+@pytest.fixture(scope="session")
+def tiny_demo_dataset(tmp_path_factory) -> Path:
+    """A real demonstration dataset of 3 episodes, collected once per test session."""
+    root = tmp_path_factory.mktemp("demo") / "demo"
+    collect_json("--source", "demo", "--episodes", 3, "--root", root, "--seed", 5)
+    return root

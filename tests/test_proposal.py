@@ -1,0 +1,152 @@
+"""The action proposal model: mixture likelihood, batched sampling, overfitting, checkpoints, CLI, on-policy data."""
+
+import json
+import os
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import GVF, collect_json, run_gvf
+from gvf_data.dataset import episode_infos, open_dataset
+from pipelines.train_proposal import Episodes, load_episodes, load_policy, sample_windows, validation_nll
+from policies.proposal import IMAGE_KEY, ProposalConfig, ProposalPolicy
+
+
+def make_policy(k=3, seed=0, **kw):
+    torch.manual_seed(seed)
+    return ProposalPolicy(ProposalConfig(device="cpu", num_components=k, push_to_hub=False, **kw)).eval()
+
+
+def batch(b=2, t=10, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return {IMAGE_KEY: torch.rand(b, 3, 48, 64, generator=g), "observation.state": torch.randn(b, 5, generator=g),
+            "action": 0.02 * torch.randn(b, t, 4, generator=g)}
+
+
+def test_mixture_log_likelihood_equals_a_direct_reference():
+    policy = make_policy(k=4)
+    out = torch.randn(6, 4 + 2 * 4 * 4, dtype=torch.float32)
+    x = torch.randn(6, 4)
+    got = policy.mixture(out).log_prob(x).numpy()
+    logits, mean, log_std = (t.numpy() for t in out.split([4, 16, 16], dim=-1))
+    mean, std = mean.reshape(6, 4, 4), np.log1p(np.exp(log_std.reshape(6, 4, 4))) + policy.config.min_std
+    log_w = logits - np.log(np.exp(logits).sum(-1, keepdims=True))
+    comp = (-0.5 * ((x.numpy()[:, None] - mean) / std) ** 2 - np.log(std) - 0.5 * np.log(2 * np.pi)).sum(-1)  # (6, K)
+    ref = np.log(np.exp(log_w + comp).sum(-1))
+    np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-5)
+
+
+def test_forward_nll_is_the_teacher_forced_sum():
+    policy = make_policy()
+    b = batch()
+    loss, out = policy(b)
+    dists = policy.distributions(b)
+    a = (b["action"] - policy.action_mean) / policy.action_std
+    manual = -torch.stack([d.log_prob(a[:, t]) for t, d in enumerate(dists)], 1).mean() + torch.log(policy.action_std).sum()
+    assert loss.item() == pytest.approx(manual.item(), rel=1e-6) and out["nll"] == pytest.approx(loss.item())
+
+
+def test_batched_sampling_matches_single_rollouts():
+    policy = make_policy(k=5)
+    b = batch(b=1)
+    m, t = 7, 10
+    g = torch.Generator().manual_seed(3)
+    noise = (torch.rand(m, t, generator=g), torch.randn(m, t, 4, generator=g))
+    many = policy.sample(b, m, noise=noise)[0]  # (M, T, A)
+    for k in range(m):
+        one = policy.sample(b, 1, noise=(noise[0][k:k + 1], noise[1][k:k + 1]))[0, 0]
+        torch.testing.assert_close(many[k], one, rtol=1e-5, atol=1e-6)
+    a = policy.sample(b, m, generator=torch.Generator().manual_seed(9))
+    c = policy.sample(b, m, generator=torch.Generator().manual_seed(9))
+    assert torch.equal(a, c) and not torch.allclose(a[0, 0], a[0, 1])
+    cold = policy.sample(b, 200, temperature=0.01, generator=torch.Generator().manual_seed(1))
+    hot = policy.sample(b, 200, temperature=1.0, generator=torch.Generator().manual_seed(1))
+    assert cold[0, :, 0].std() < hot[0, :, 0].std(), "a low temperature concentrates the samples"
+
+
+def test_overfits_a_tiny_demo_set(tiny_demo_dataset):
+    ep = load_episodes((tiny_demo_dataset,), 10)
+    policy = make_policy(k=5)
+    policy.set_normalization(ep.stats)
+    policy.train()
+    before = validation_nll(policy, ep, 10, False, "cpu")
+    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    rng = np.random.default_rng(0)
+    for _ in range(250):
+        loss, _ = policy(sample_windows(ep, rng, 16, 10, False, "cpu"))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after = validation_nll(policy, ep, 10, False, "cpu")
+    assert after < before - 4.0 and after < -8.0, (before, after)
+
+
+def test_checkpoint_round_trip_gives_identical_outputs(tmp_path):
+    policy = make_policy(k=3, seed=4)
+    policy.set_normalization({"observation.state": {"mean": [0.1] * 5, "std": [0.2] * 5},
+                              "action": {"mean": [0.0, 0.01, -0.01, 0.0], "std": [0.02] * 4}})
+    policy.save_pretrained(tmp_path / "pm")
+    assert {p.name for p in (tmp_path / "pm").iterdir()} == {"config.json", "model.safetensors"}
+    assert json.loads((tmp_path / "pm" / "config.json").read_text())["type"] == "gvf_proposal"
+    loaded = load_policy(tmp_path / "pm")
+    b = batch()
+    torch.testing.assert_close(loaded(b)[0], policy(b)[0])
+    g1, g2 = torch.Generator().manual_seed(2), torch.Generator().manual_seed(2)
+    assert torch.equal(loaded.sample(b, 4, generator=g1), policy.sample(b, 4, generator=g2))
+    torch.testing.assert_close(loaded.action_std, policy.action_std)
+
+
+def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
+    out = tmp_path / "prop"
+    info = json.loads(run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", out, "--steps", 6,
+                              "--save-every", 3, "--batch-size", 4, "--json").stdout)
+    assert info["saves"] == 2 and info["resumed_from"] is None and np.isfinite(info["val_nll"])
+    assert info["datasets"][0]["episodes"] == 3 and info["command"].startswith("gvf train proposal")
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["000003", "000006"]
+    assert (out / "pretrained_model" / "model.safetensors").exists()
+    again = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", out, "--steps", 6, check=False)
+    assert again.returncode == 2 and "--resume" in again.stderr
+    info = json.loads(run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", out, "--steps", 9,
+                              "--save-every", 3, "--batch-size", 4, "--resume", "--json").stdout)
+    assert info["resumed_from"] == 6 and info["saves"] == 3
+    bad = run_gvf("train", "proposal", "--dataset", tmp_path / "nope", "--out", tmp_path / "x", check=False)
+    assert bad.returncode == 2 and "holds no LeRobot dataset" in bad.stderr and not (tmp_path / "x").exists()
+
+
+def test_killed_training_resumes_from_its_last_checkpoint(tiny_demo_dataset, tmp_path):
+    out = tmp_path / "killed"
+    args = ["train", "proposal", "--dataset", str(tiny_demo_dataset), "--out", str(out), "--steps", "400",
+            "--save-every", "10", "--batch-size", "4"]
+    proc = subprocess.Popen([GVF, *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    t0 = time.time()
+    while not (out / "checkpoints" / "000020").exists():
+        assert proc.poll() is None and time.time() - t0 < 300
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    ckpts = sorted(p.name for p in (out / "checkpoints").iterdir() if not p.name.startswith("."))
+    info = json.loads(run_gvf(*args[:-4], "--steps", "40", "--save-every", "10", "--batch-size", "4", "--resume", "--json").stdout)
+    assert info["resumed_from"] == int(ckpts[-1]) >= 20 and info["steps"] == 40
+    assert (out / "checkpoints" / "000040" / "pretrained_model" / "model.safetensors").exists()
+
+
+def test_imitation_and_on_policy_collection(tiny_demo_dataset, tmp_path):
+    imit = json.loads(run_gvf("train", "imitation", "--dataset", tiny_demo_dataset, "--out", tmp_path / "imit",
+                              "--steps", 3, "--batch-size", 4, "--json").stdout)
+    assert imit["kind"] == "imitation"
+    assert json.loads((tmp_path / "imit" / "pretrained_model" / "config.json").read_text())["type"] == "gvf_imitation"
+    prop = tmp_path / "prop"
+    run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", prop, "--steps", 3, "--batch-size", 4)
+    s = collect_json("--source", "proposal", "--policy", prop, "--episodes", 2, "--steps", 12, "--root", tmp_path / "onp")
+    ds = open_dataset(tmp_path / "onp")
+    assert ds.num_episodes == 2 and len(ds) == 24 and s["success_rate"] is not None
+    assert all(i["source"] == "proposal" and i["tools"] for i in episode_infos(tmp_path / "onp"))
+    again = collect_json("--source", "proposal", "--policy", prop, "--episodes", 2, "--steps", 12, "--root", tmp_path / "onp2")
+    a, b = open_dataset(tmp_path / "onp"), open_dataset(tmp_path / "onp2")
+    assert torch.equal(a[5]["action"], b[5]["action"]), "on-policy data are reproducible from the seed"
+    missing = run_gvf("collect", "--source", "proposal", "--episodes", 1, "--root", tmp_path / "z", check=False)
+    assert missing.returncode == 2 and "--policy CKPT is required" in missing.stderr and not (tmp_path / "z").exists()
