@@ -233,20 +233,32 @@ def eval_cmd(method: str = typer.Option("scripted", help="Method: scripted (more
         err.print(f"{split}: {agg['mean_distance_cm']:.2f} cm, {agg['success_rate']:.0%} success over {agg['tasks']} tasks", highlight=False)
 
 
-train_app = typer.Typer(help="Train the learned models.", no_args_is_help=True)
-app.add_typer(train_app, name="train")
+TRAINABLE = {"proposal": "the action proposal model g_theta (MDN over action sequences)",
+             "imitation": "the imitation baseline: g_theta also conditioned on the goal image"}
 
 
-def _train(kind: str, dataset: list[Path], out: Path, steps: int, batch_size: int, seed: int, device: str,
-           components: int, resume: bool, init_from: Optional[Path], save_every: int, as_json: bool) -> None:
+@app.command("train")
+def train_cmd(model: str = typer.Argument(..., help="What to train: proposal or imitation."),
+              dataset: list[Path] = typer.Option(..., help="Demonstration dataset (gvf collect --source demo); repeatable."),
+              out: Path = typer.Option(..., help="Output directory."),
+              steps: int = typer.Option(1500), batch_size: int = typer.Option(32), seed: int = typer.Option(0),
+              device: str = typer.Option("auto", help="auto (cuda if available), cpu or cuda."),
+              components: int = typer.Option(10, help="Mixture components (1: the unimodal ablation)."),
+              resume: bool = typer.Option(False, help="Continue from the last checkpoint in --out."),
+              init_from: Optional[Path] = typer.Option(None, help="Local VGG-16 state dict for the first conv layer."),
+              save_every: int = typer.Option(500, help="Checkpoint period (steps)."),
+              as_json: bool = typer.Option(False, "--json")):
+    """Train a model on demonstrations (maximum likelihood on 10-step windows): proposal or imitation."""
     from pipelines.train_proposal import TrainConfig, train
 
     try:
-        cfg = TrainConfig(datasets=tuple(dataset), out=out, kind=kind, steps=steps, batch_size=batch_size, seed=seed,
-                          device=device, num_components=components, resume=resume, init_from=init_from, save_every=save_every)
+        if model not in TRAINABLE:
+            raise KeyError(f"unknown model {model!r}; valid: {', '.join(TRAINABLE)}")
         if init_from is not None and not init_from.exists():
             raise ValueError(f"--init-from {init_from} does not exist")
-        with Progress(TextColumn(f"train [bold]{kind}"), BarColumn(), MofNCompleteColumn(), TextColumn("nll {task.fields[loss]:.3f}"),
+        cfg = TrainConfig(datasets=tuple(dataset), out=out, kind=model, steps=steps, batch_size=batch_size, seed=seed,
+                          device=device, num_components=components, resume=resume, init_from=init_from, save_every=save_every)
+        with Progress(TextColumn(f"train [bold]{model}"), BarColumn(), MofNCompleteColumn(), TextColumn("nll {task.fields[loss]:.3f}"),
                       TimeElapsedColumn(), TimeRemainingColumn(), console=err, transient=as_json) as bar:
             job = bar.add_task("train", total=steps, loss=float("nan"))
             info = train(cfg, progress=lambda s, n, loss: bar.update(job, completed=s, loss=loss))
@@ -257,35 +269,6 @@ def _train(kind: str, dataset: list[Path], out: Path, steps: int, batch_size: in
     else:
         err.print(f"held-out NLL {info['val_nll']:.3f} nats per action (train {info['train_nll']:.3f}) on "
                   f"{info['val_episodes']} validation episodes -> {out}/pretrained_model", highlight=False)
-
-
-_DATASET = typer.Option(..., help="Demonstration dataset (gvf collect --source demo); repeatable.")
-
-
-@train_app.command("proposal")
-def train_proposal(dataset: list[Path] = _DATASET, out: Path = typer.Option(..., help="Output directory."),
-                   steps: int = typer.Option(1500), batch_size: int = typer.Option(32), seed: int = typer.Option(0),
-                   device: str = typer.Option("auto", help="auto (cuda if available), cpu or cuda."),
-                   components: int = typer.Option(10, help="Mixture components (1: unimodal ablation)."),
-                   resume: bool = typer.Option(False, help="Continue from the last checkpoint in --out."),
-                   init_from: Optional[Path] = typer.Option(None, help="Local VGG-16 state dict for the first conv layer."),
-                   save_every: int = typer.Option(500, help="Checkpoint period (steps)."),
-                   as_json: bool = typer.Option(False, "--json")):
-    """Train the action proposal model g_theta on demonstrations (maximum likelihood, 10-step windows)."""
-    _train("proposal", dataset, out, steps, batch_size, seed, device, components, resume, init_from, save_every, as_json)
-
-
-@train_app.command("imitation")
-def train_imitation(dataset: list[Path] = _DATASET, out: Path = typer.Option(..., help="Output directory."),
-                    steps: int = typer.Option(1500), batch_size: int = typer.Option(32), seed: int = typer.Option(0),
-                    device: str = typer.Option("auto", help="auto (cuda if available), cpu or cuda."),
-                    components: int = typer.Option(10, help="Mixture components."),
-                    resume: bool = typer.Option(False, help="Continue from the last checkpoint in --out."),
-                    init_from: Optional[Path] = typer.Option(None, help="Local VGG-16 state dict for the first conv layer."),
-                    save_every: int = typer.Option(500, help="Checkpoint period (steps)."),
-                    as_json: bool = typer.Option(False, "--json")):
-    """Train the imitation baseline: the proposal network conditioned on the goal image too."""
-    _train("imitation", dataset, out, steps, batch_size, seed, device, components, resume, init_from, save_every, as_json)
 
 
 def main() -> None:  # pragma: no cover - console entry point

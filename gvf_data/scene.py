@@ -9,7 +9,7 @@ pads, so a grasped thin tool is held by friction (no weld) and keeps its pose in
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np

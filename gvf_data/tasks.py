@@ -16,11 +16,11 @@ object to its goal, averaged; success when every one is within 5 cm.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from gvf_data.layouts import PLACE_REGION, footprint, place_objects, rects_overlap
+from gvf_data.layouts import PLACE_REGION, footprint, rects_overlap
 from gvf_data.scene import Layout, Placement
 from gvf_data.tools import ObjectSpec, Part, faces, get_object, names
 

@@ -239,7 +239,6 @@ class ScriptedDemonstrator:
 
     def _hand_script(self) -> Iterator[Waypoint]:
         """One piece, no tool: close the fingers on a free patch of table, then push the piece with them."""
-        cfg = self.cfg
         hand = self._hand()
         d = np.asarray(self.task.direction)
         piece = self._pieces()[0]

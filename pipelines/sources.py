@@ -8,7 +8,6 @@ in it (`policy`), names the task string, and says whether an attempt is kept. So
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Callable
 
@@ -17,7 +16,7 @@ import numpy as np
 from gvf_data.env import TabletopEnv
 from gvf_data.layouts import LayoutSampler
 from gvf_data.scene import Layout
-from gvf_data.tasks import FAMILIES, TaskInstance, can_hook, draw_task
+from gvf_data.tasks import TaskInstance, can_hook, draw_task
 from gvf_data.tools import ObjectSpec
 from pipelines.demonstrator import ScriptedDemonstrator
 from pipelines.random_source import RandomPolicy, RandomPolicyConfig

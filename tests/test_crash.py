@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import GVF, collect_json, run_gvf
+from conftest import GVF, collect_json
 from test_dataset import frames
 
 ARGS = ["--source", "random", "--episodes", "6", "--steps", "10", "--seed", "21"]

@@ -1,6 +1,5 @@
 """Datasets on disk: LeRobot round trip, reproducibility, resume/extend, refusals that write nothing."""
 
-import json
 
 import numpy as np
 import pytest

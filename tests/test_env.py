@@ -6,7 +6,7 @@ import pytest
 from gvf_data import tools
 from gvf_data.env import EnvConfig, TabletopEnv
 from gvf_data.layouts import LayoutSampler, episode_rng, footprint, place_objects, rects_overlap
-from gvf_data.scene import Layout, Placement, SceneConfig
+from gvf_data.scene import Layout, Placement
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ import torch
 
 from conftest import GVF, collect_json, run_gvf
 from gvf_data.dataset import episode_infos, open_dataset
-from pipelines.train_proposal import Episodes, load_episodes, load_policy, sample_windows, validation_nll
+from pipelines.train_proposal import load_episodes, load_policy, sample_windows, validation_nll
 from policies.proposal import IMAGE_KEY, ProposalConfig, ProposalPolicy
 
 
@@ -76,8 +76,8 @@ def test_overfits_a_tiny_demo_set(tiny_demo_dataset):
     before = validation_nll(policy, ep, 10, False, "cpu")
     opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
     rng = np.random.default_rng(0)
-    for _ in range(250):
-        loss, _ = policy(sample_windows(ep, rng, 16, 10, False, "cpu"))
+    for _ in range(150):
+        loss, _ = policy(sample_windows(ep, rng, 8, 10, False, "cpu"))
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -115,6 +115,8 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     assert info["resumed_from"] == 6 and info["saves"] == 3
     bad = run_gvf("train", "proposal", "--dataset", tmp_path / "nope", "--out", tmp_path / "x", check=False)
     assert bad.returncode == 2 and "holds no LeRobot dataset" in bad.stderr and not (tmp_path / "x").exists()
+    bad = run_gvf("train", "predictor", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", check=False)
+    assert bad.returncode == 2 and "valid: proposal, imitation" in bad.stderr and not (tmp_path / "x").exists()
 
 
 def test_killed_training_resumes_from_its_last_checkpoint(tiny_demo_dataset, tmp_path):
@@ -145,7 +147,7 @@ def test_imitation_and_on_policy_collection(tiny_demo_dataset, tmp_path):
     ds = open_dataset(tmp_path / "onp")
     assert ds.num_episodes == 2 and len(ds) == 24 and s["success_rate"] is not None
     assert all(i["source"] == "proposal" and i["tools"] for i in episode_infos(tmp_path / "onp"))
-    again = collect_json("--source", "proposal", "--policy", prop, "--episodes", 2, "--steps", 12, "--root", tmp_path / "onp2")
+    collect_json("--source", "proposal", "--policy", prop, "--episodes", 2, "--steps", 12, "--root", tmp_path / "onp2")
     a, b = open_dataset(tmp_path / "onp"), open_dataset(tmp_path / "onp2")
     assert torch.equal(a[5]["action"], b[5]["action"]), "on-policy data are reproducible from the seed"
     missing = run_gvf("collect", "--source", "proposal", "--episodes", 1, "--root", tmp_path / "z", check=False)

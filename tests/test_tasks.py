@@ -1,7 +1,6 @@
 """Tasks, the metric, pixel goals, the scripted demonstrator, and demo datasets (real physics, real disk)."""
 
 import json
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -14,9 +13,8 @@ from gvf_data.env import EnvConfig
 from gvf_data.scene import Layout, Placement, SceneConfig, build_model
 from gvf_data.tasks import (FAMILIES, SUITE, TaskInstance, can_hook, draw_task, evaluate, get_task, goal_distances,
                             parse_pixel, suite, task_pixels, with_pixel_goals)
-from pipelines.demonstrator import ScriptedDemonstrator
 from pipelines.evaluate import evaluate_suite, get_method, run_task
-from conftest import collect_json, run_gvf, tree
+from conftest import collect_json, run_gvf
 
 
 def test_metric_on_hand_placed_states():
