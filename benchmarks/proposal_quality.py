@@ -24,13 +24,12 @@ import torch
 from gvf_data.env import TabletopEnv
 from gvf_data.tasks import evaluate, suite
 from pipelines.train_proposal import load_policy
+from policies.proposal import observation_batch
 
 
 def oracle_best_of_m(policy, task, samples: int, seed: int, env: TabletopEnv) -> dict:
     obs = env.reset(task.layout, task.allowed_region)
-    batch = {"observation.images.front": torch.as_tensor(obs.image).permute(2, 0, 1)[None].float() / 255.0,
-             "observation.state": torch.as_tensor(obs.state)[None]}
-    seqs = policy.sample(batch, samples, horizon=task.steps, generator=torch.Generator().manual_seed(seed))[0].numpy()
+    seqs = policy.sample(observation_batch(obs.image, obs.state), samples, horizon=task.steps, generator=torch.Generator().manual_seed(seed))[0].numpy()
     results = []
     for seq in seqs:  # (T, A) each, played open loop
         env.reset(task.layout, task.allowed_region)

@@ -145,11 +145,10 @@ class ProposalRollout:
         self.generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
 
     def act(self, obs) -> np.ndarray:
-        import torch
+        from policies.proposal import observation_batch
 
         if not self.queue:
-            batch = {"observation.images.front": torch.as_tensor(obs.image).permute(2, 0, 1)[None].float() / 255.0,
-                     "observation.state": torch.as_tensor(obs.state)[None]}
+            batch = observation_batch(obs.image, obs.state)
             self.queue = list(self.model.sample(batch, 1, generator=self.generator)[0, 0].numpy())
         return self.queue.pop(0)
 

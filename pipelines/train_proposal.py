@@ -148,16 +148,21 @@ def load_episodes(roots: tuple[Path, ...], min_length: int) -> Episodes:
                     [fingerprint(r) for r in roots])
 
 
-def sample_windows(ep: Episodes, rng: np.random.Generator, batch: int, horizon: int, goal: bool, device: str) -> dict:
-    """A batch of random windows: first frame and state, `horizon` actions, and the episode's last frame."""
-    e = rng.integers(len(ep.starts), size=batch)
-    t0 = ep.starts[e] + (rng.random(batch) * (ep.ends[e] - ep.starts[e] - horizon + 1)).astype(int)
+def window_batch(ep: Episodes, t0: np.ndarray, last: np.ndarray, horizon: int, goal: bool, device: str) -> dict:
+    """Windows starting at frames t0 (B,): first frame and state, `horizon` actions, and frame `last` as the goal."""
     idx = t0[:, None] + np.arange(horizon)[None]  # (B, T)
     out = {IMAGE_KEY: _images(ep.images[t0], device), "observation.state": torch.as_tensor(ep.state[t0], device=device),
            "action": torch.as_tensor(ep.action[idx], device=device)}
     if goal:
-        out["observation.images.goal"] = _images(ep.images[ep.ends[e] - 1], device)
+        out["observation.images.goal"] = _images(ep.images[last], device)
     return out
+
+
+def sample_windows(ep: Episodes, rng: np.random.Generator, batch: int, horizon: int, goal: bool, device: str) -> dict:
+    """A batch of random windows; the goal image is the last frame of the window's episode."""
+    e = rng.integers(len(ep.starts), size=batch)
+    t0 = ep.starts[e] + (rng.random(batch) * (ep.ends[e] - ep.starts[e] - horizon + 1)).astype(int)
+    return window_batch(ep, t0, ep.ends[e] - 1, horizon, goal, device)
 
 
 def _images(frames: np.ndarray, device: str) -> torch.Tensor:
@@ -172,12 +177,8 @@ def validation_nll(policy, ep: Episodes, horizon: int, goal: bool, device: str, 
     ends = np.concatenate([np.full(e - horizon + 1 - s, e) for s, e in zip(ep.starts, ep.ends)])
     total, count = 0.0, 0
     for k in range(0, len(starts), batch):
-        t0, last = starts[k:k + batch], ends[k:k + batch]
-        b = {IMAGE_KEY: _images(ep.images[t0], device), "observation.state": torch.as_tensor(ep.state[t0], device=device),
-             "action": torch.as_tensor(ep.action[t0[:, None] + np.arange(horizon)], device=device)}
-        if goal:
-            b["observation.images.goal"] = _images(ep.images[last - 1], device)
-        loss, _ = policy(b)
+        t0 = starts[k:k + batch]
+        loss, _ = policy(window_batch(ep, t0, ends[k:k + batch] - 1, horizon, goal, device))
         total += loss.item() * len(t0)
         count += len(t0)
     policy.train()

@@ -112,6 +112,12 @@ class ImitationConfig(ProposalConfig):
     goal_conditioned: bool = True
 
 
+def observation_batch(image, state) -> dict[str, Tensor]:
+    """One env observation, (H, W, 3) uint8 image and (S,) state, as a batch of one for the model."""
+    return {IMAGE_KEY: torch.as_tensor(image).permute(2, 0, 1)[None].float() / 255.0,
+            "observation.state": torch.as_tensor(state, dtype=torch.float32)[None]}
+
+
 class SpatialSoftArgmax(nn.Module):
     """(B, C, H, W) feature maps -> (B, 2C) expected (x, y) of each channel's softmax, in [-1, 1]."""
 
