@@ -215,3 +215,21 @@ class TabletopEnv:
     def object_positions(self) -> np.ndarray:
         """(n_objects, 3) world positions of the layout's objects, in layout order."""
         return self.data.xpos[self._obj_bodies].copy()
+
+    # ---- exact save / restore (a planner's oracle branches from the current state) -------------------
+
+    def snapshot(self) -> dict:
+        """Everything that determines the future: MuJoCo's integration state and the controller's own."""
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        physics = np.empty(mujoco.mj_stateSize(self.model, spec))
+        mujoco.mj_getState(self.model, self.data, physics, spec)  # copying only qpos/qvel drifts (NOTES)
+        return {"physics": physics, "target": self.target.copy(), "reflex_closed": self.reflex_closed,
+                "holding": self.holding, "ever_lifted": self.ever_lifted, "rest_z": self.rest_z.copy()}
+
+    def restore(self, snap: dict) -> None:
+        """Return to a snapshot taken in this env or in another env reset with the same layout."""
+        mujoco.mj_setState(self.model, self.data, snap["physics"], mujoco.mjtState.mjSTATE_INTEGRATION)
+        self.target, self.reflex_closed = snap["target"].copy(), snap["reflex_closed"]
+        self.holding, self.ever_lifted, self.rest_z = snap["holding"], snap["ever_lifted"], snap["rest_z"].copy()
+        self._apply_controls()
+        mujoco.mj_forward(self.model, self.data)
