@@ -1,0 +1,72 @@
+"""The CEM planner: a known quadratic, the pixel cost's closed form and batching, and an easy push with the oracle."""
+
+import numpy as np
+import pytest
+
+from gvf_data import tools
+from gvf_data.camera import Camera
+from gvf_data.env import TabletopEnv
+from gvf_data.scene import Layout, Placement
+from gvf_data.tasks import TaskInstance, evaluate, task_pixels
+from policies.cem import CEMConfig, pixel_cost, plan
+from policies.oracle_predictor import SimOraclePredictor
+
+
+def test_cem_finds_the_minimum_of_a_quadratic():
+    target = np.random.default_rng(0).uniform(-0.03, 0.03, (5, 4))
+    cost = lambda s: ((s - target) ** 2).sum(axis=(1, 2))
+    cfg = CEMConfig(samples=200, horizon=5, iterations=12, elites=20, init_std=(0.03,) * 4)
+    result = plan(cost, cfg, np.random.default_rng(1))
+    # The covariance floor keeps exploring at ~3 mm per dimension, which bounds the precision.
+    np.testing.assert_allclose(result.best, target, atol=6e-3)
+    assert result.best_cost < 0.03 * cost(np.zeros((1, 5, 4)))[0]
+    assert result.costs[-1].min() <= result.costs[0].min() and len(result.samples) == 12
+    again = plan(cost, cfg, np.random.default_rng(1))
+    assert np.array_equal(again.best, result.best), "deterministic given a seed"
+
+
+def test_proposal_samples_fill_iteration_zero():
+    cfg = CEMConfig(samples=10, horizon=3, iterations=1, elites=2, proposal_share=0.5)
+    marker = np.full((3, 4), 0.01)
+    result = plan(lambda s: np.zeros(len(s)), cfg, np.random.default_rng(0), proposal=lambda n: np.stack([marker] * n))
+    first = result.samples[0]
+    assert np.array_equal(first[:5], np.stack([marker] * 5)) and not np.any(np.all(first[5:] == marker, axis=(1, 2)))
+
+
+def test_pixel_cost_closed_form_and_batching():
+    maps = np.zeros((3, 2, 1, 10, 10), np.float32)
+    maps[0, :, 0, 2, 3] = 1.0  # pixel (row 2, col 3): centre at (3.5, 2.5)
+    maps[1, 0, 0, 0, 0], maps[1, 0, 0, 0, 4] = 0.5, 0.5
+    maps[1, 1, 0, 6, 6] = 1.0
+    maps[2] = 1.0 / 100  # uniform
+    goal = np.array([[6.5, 6.5]])
+    cost = pixel_cost(maps, goal)
+    assert cost[0] == pytest.approx(2 * 5.0, rel=1e-6)  # a 3-4-5 triangle at both steps
+    assert cost[1] == pytest.approx(0.5 * np.hypot(6, 6) + 0.5 * np.hypot(2, 6) + 0.0, rel=1e-6)
+    loop = np.array([pixel_cost(maps[i:i + 1], goal)[0] for i in range(3)])
+    np.testing.assert_allclose(cost, loop, rtol=1e-6)
+
+
+def test_oracle_guided_cem_solves_an_easy_push():
+    cube = tools.get_object("cube_red")
+    layout = Layout((Placement(cube, (0.0, 0.0), 0.0),), hand_start=(0.0, -0.045, 0.012, 0.0))
+    task = TaskInstance("push", layout, (0,), ((0.0, 0.07),), (0.0, 1.0), use_tool=False)
+    env = TabletopEnv()
+    env.reset(task.layout)
+    cam = Camera.from_model(env.model, 48, 64)
+    start_px, goal_px = task_pixels(task, cam)
+    oracle = SimOraclePredictor(env)
+    cfg = CEMConfig(samples=24, horizon=4, iterations=3, elites=5, init_std=(0.02, 0.02, 0.005, 0.05))
+    rng = np.random.default_rng(0)
+    mean = np.zeros((4, 4))
+    for _ in range(4):  # MPC: plan, execute 2 steps, replan from the new state
+        designated = cam.project((env.object_positions()[0] + [0, 0, 0.016])[None])
+        oracle.set_context(designated)
+        result = plan(lambda s: pixel_cost(oracle.predict(s).pixel_maps, goal_px), cfg, rng, mean=mean)
+        for action in result.best[:2]:
+            env.step(action)
+        mean = np.concatenate([result.best[2:], np.zeros((2, 4))])  # warm start: the plan shifted
+    r = evaluate(env.object_positions(), task)
+    assert r["success"], r
+    oracle.close()
+    env.close()
