@@ -152,3 +152,18 @@ def test_imitation_and_on_policy_collection(tiny_demo_dataset, tmp_path):
     assert torch.equal(a[5]["action"], b[5]["action"]), "on-policy data are reproducible from the seed"
     missing = run_gvf("collect", "--source", "proposal", "--episodes", 1, "--root", tmp_path / "z", check=False)
     assert missing.returncode == 2 and "--policy CKPT is required" in missing.stderr and not (tmp_path / "z").exists()
+
+
+def test_init_from_a_vgg16_state_dict_loads_the_first_conv(tmp_path):
+    from pipelines.train_proposal import _init_first_conv
+
+    vgg = {"features.0.weight": torch.randn(64, 3, 3, 3), "features.0.bias": torch.randn(64),
+           "features.2.weight": torch.randn(64, 64, 3, 3)}
+    torch.save(vgg, tmp_path / "vgg16.pth")
+    policy = make_policy()
+    _init_first_conv(policy, tmp_path / "vgg16.pth")
+    conv = policy.encoder.convs[0]
+    assert torch.equal(conv.weight, vgg["features.0.weight"][:32]) and torch.equal(conv.bias, vgg["features.0.bias"][:32])
+    torch.save({"other": torch.zeros(1)}, tmp_path / "bad.pth")
+    with pytest.raises(ValueError, match="features.0.weight"):
+        _init_first_conv(policy, tmp_path / "bad.pth")
