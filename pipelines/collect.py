@@ -143,7 +143,8 @@ class Collection:
         """Collect the missing episodes, then materialise the LeRobot dataset. `progress(done, total)`."""
         cfg, t0 = self.cfg, time.time()
         self.journal.start()
-        todo = [i for i in range(cfg.episodes) if i not in set(self.journal.committed())]
+        done = set(self.journal.committed())  # one directory listing, not one per episode
+        todo = [i for i in range(cfg.episodes) if i not in done]
         env = TabletopEnv(self.env_config)
         try:
             for k, index in enumerate(todo):
