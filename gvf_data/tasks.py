@@ -56,10 +56,16 @@ class TaskInstance:
         return tools[0].spec if tools else None
 
 
+def hook_reach(tool: ObjectSpec) -> float:
+    """How far beyond the hand a tool's head reaches when grasped near the handle's end (m), 0 if it has no head."""
+    inner = faces(tool).get("inner")
+    return 0.0 if inner is None else float(tool.bounds()[1][0] - inner.offset - 0.05)
+
+
 def can_hook(tool: ObjectSpec) -> bool:
     """Whether a tool has a head to pull with and the reach to do it (see _try_hook)."""
     inner = faces(tool).get("inner")
-    return inner is not None and inner.width >= 0.04 and tool.bounds()[1][0] - inner.offset - 0.05 > 0.08
+    return inner is not None and inner.width >= 0.04 and hook_reach(tool) > 0.08
 
 
 def goal_distances(positions: np.ndarray, task: TaskInstance) -> np.ndarray:
@@ -163,8 +169,7 @@ def _try_hook(tool, rng) -> TaskInstance | None:
     if tool is None or not can_hook(tool):
         return None
     y_max = float(rng.uniform(0.03, 0.07))  # the hand may not go beyond y_max
-    inner = faces(tool)["inner"]
-    reach = tool.bounds()[1][0] - inner.offset - 0.05  # grasp near the handle's end: head-to-hand distance
+    reach = hook_reach(tool)
     beyond = float(rng.uniform(0.04, min(0.10, reach - 0.04))) if reach > 0.08 else -1.0
     y_obj = y_max + beyond
     if beyond < 0.04 or y_obj > 0.19:
@@ -300,7 +305,7 @@ def suite(name: str) -> list[TaskSpec]:
 def object_centres(task: TaskInstance) -> np.ndarray:
     """(n_objects, 3) world centres of the layout's objects where they start."""
     objs = task.layout.objects
-    return np.array([[*o.xy, 0.5 * (o.spec.bounds()[0][2] + o.spec.bounds()[1][2])] for o in objs]).reshape(-1, 3)
+    return np.array([[*o.xy, o.spec.centre()[2]] for o in objs]).reshape(-1, 3)
 
 
 def task_points(task: TaskInstance) -> tuple[np.ndarray, np.ndarray]:

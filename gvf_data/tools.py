@@ -141,6 +141,11 @@ class ObjectSpec:
         hi = np.max([np.asarray(p.pos) + p.half_extent() for p in self.parts], axis=0)
         return lo, hi
 
+    def centre(self) -> np.ndarray:
+        """Centre of the object's bounding box in its own frame, (3,)."""
+        lo, hi = self.bounds()
+        return 0.5 * (lo + hi)
+
     def rest_height(self) -> float:
         """Height of the object frame above the table when the object lies on it."""
         return float(-self.bounds()[0][2])

@@ -18,7 +18,7 @@ from gvf_data.layouts import LayoutSampler
 from gvf_data.scene import Layout
 from gvf_data.tasks import TaskInstance, can_hook, draw_task
 from gvf_data.tools import ObjectSpec
-from pipelines.demonstrator import ScriptedDemonstrator
+from pipelines.demonstrator import DemoConfig, ScriptedDemonstrator
 from pipelines.random_source import RandomPolicy, RandomPolicyConfig
 
 
@@ -117,7 +117,7 @@ SOURCES: dict[str, Source] = {
         _demo_setup,
         lambda rng, env, setting, model: ScriptedDemonstrator(setting.task, env, rng),
         _demo_task_string,
-        min_steps=24,
+        min_steps=DemoConfig().min_steps,
         keep_only_successes=True,
     ),
     "proposal": Source(

@@ -44,7 +44,7 @@ class SimOraclePredictor:
         self.sim.restore(self.snap)
         objects = self.sim.layout.objects
         bodies = self.sim._obj_bodies
-        centres = np.array([self.sim.data.xpos[b] + self.sim.data.xmat[b].reshape(3, 3) @ (0.5 * (o.spec.bounds()[0] + o.spec.bounds()[1]))
+        centres = np.array([self.sim.data.xpos[b] + self.sim.data.xmat[b].reshape(3, 3) @ o.spec.centre()
                             for b, o in zip(bodies, objects)])  # (n, 3) object centres in the world
         seen = self.camera.project(centres)
         self.tracked = []
