@@ -83,14 +83,18 @@ def view(
     save: Optional[Path] = typer.Option(None, help="Write a Rerun recording (.rrd) instead of viewing."),
     web: bool = typer.Option(False, help="Serve Rerun's web viewer locally."),
     web_port: int = typer.Option(9090, help="Port of the web viewer."),
+    predictor: Optional[Path] = typer.Option(None, help="Show this video predictor's prediction of the episode instead."),
 ):
-    """Log one episode to Rerun: camera, state, action, gripper, object positions, grasp events."""
-    from pipelines.view import log_episode
+    """Log one episode to Rerun: camera, state, action, gripper, object positions, grasp events (or a prediction of it)."""
+    from pipelines.view import log_episode, log_prediction
 
     if save is None and not web:
         _fail("give --save FILE.rrd to write a recording, or --web to serve the viewer")
     try:
-        out = log_episode(root, episode, save=save, web=web, web_port=web_port)
+        if predictor is not None:
+            out = log_prediction(predictor, root, episode, save=save, web=web, web_port=web_port)
+        else:
+            out = log_episode(root, episode, save=save, web=web, web_port=web_port)
     except _user_errors() as e:
         _fail(_message(e))
     if out is not None:
@@ -191,84 +195,234 @@ def tasks_show(name: str = typer.Argument(..., help="Task name (gvf tasks lists 
               f"{len(task.designated)} designated object(s)", highlight=False)
 
 
-@app.command("eval")
-def eval_cmd(method: str = typer.Option("scripted", help="Method: scripted (more with the planner issue)."),
+eval_app = typer.Typer(help="Evaluate methods on the task suite (or a predictor: gvf eval predictor).", invoke_without_command=True)
+app.add_typer(eval_app, name="eval")
+
+
+def _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
+           proposal_share, oracle_samples, oracle_iterations):
+    from pipelines.evaluate import EvalSetup
+    from policies.cem import CEMConfig
+    from policies.mpc import MPCConfig
+
+    cem = CEMConfig(samples=samples, horizon=horizon, iterations=iterations, elites=min(elites, samples), proposal_share=proposal_share,
+                    action_repeat=3 if horizon % 3 == 0 else 1)
+    return EvalSetup(proposal, imitation, predictor, predictor_nodemo, MPCConfig(cem, replan_every=replan_every),
+                     oracle_samples, oracle_iterations)
+
+
+MODEL_HELP = "the --out of gvf train {}"
+
+
+@eval_app.callback()
+def eval_cmd(ctx: typer.Context,
+             method: list[str] = typer.Option([], help="Method (repeatable): gvf, vmpc, imitation, gvf-nodemo, oracle, scripted."),
              suite: str = typer.Option("all", help="seen, novel, choice or all."),
              task: list[str] = typer.Option([], help="Run only these tasks (repeatable)."),
              seeds: int = typer.Option(1, help="Runs per task."),
              designated: list[str] = typer.Option([], help=DESIGNATED_HELP),
              goal: list[str] = typer.Option([], help=GOAL_HELP),
-             out: Optional[Path] = typer.Option(None, help="Also write the report as JSON to this file."),
+             proposal: Optional[Path] = typer.Option(None, help=MODEL_HELP.format("proposal")),
+             imitation: Optional[Path] = typer.Option(None, help=MODEL_HELP.format("imitation")),
+             predictor: Optional[Path] = typer.Option(None, help=MODEL_HELP.format("predictor") + " (demo + on-policy data)"),
+             predictor_nodemo: Optional[Path] = typer.Option(None, help=MODEL_HELP.format("predictor") + " on random data only"),
+             samples: int = typer.Option(100, help="CEM: sequences per iteration (M)."),
+             iterations: int = typer.Option(3, help="CEM iterations."),
+             horizon: int = typer.Option(21, help="CEM: actions per sequence (H)."),
+             elites: int = typer.Option(10, help="CEM: sequences the Gaussian is refit to."),
+             replan_every: int = typer.Option(3, help="Control steps executed between replans."),
+             proposal_share: float = typer.Option(1.0, help="Share of iteration-0 samples from the proposal (0.5: the paper's mix)."),
+             oracle_samples: Optional[int] = typer.Option(None, help="oracle: CEM samples (physics is slow; default --samples)."),
+             oracle_iterations: Optional[int] = typer.Option(None, help="oracle: CEM iterations (default --iterations)."),
+             out: Optional[Path] = typer.Option(None, help="Directory for report.json, table.md, chart.png and the per-task cache runs/."),
              as_json: bool = typer.Option(False, "--json", help="Print the report as JSON.")):
-    """Run a method on the task suite: per-task distance to goal (cm), mean and success rate."""
-    from gvf_data.tasks import get_task, suite as get_suite
-    from pipelines.evaluate import evaluate_suite, get_method
+    """Run methods on the task suite: per-task distance to goal (cm), mean and success rate, the paper's table."""
+    if ctx.invoked_subcommand is not None:
+        return
+    import shlex
 
+    from gvf_data.tasks import get_task, suite as get_suite
+    from pipelines.evaluate import check_setup, evaluate_suite, get_method, write_reports
+
+    methods = method or ["scripted"]
     try:
-        get_method(method)
+        for m in methods:
+            get_method(m)
         specs = [get_task(t) for t in task] if task else get_suite(suite)
         override = _goal_overrides(designated, goal)
         if override is not None and len(specs) != 1:
             raise ValueError("--designated/--goal apply to one task: add --task NAME")
         if seeds <= 0:
             raise ValueError(f"--seeds must be a positive number of runs per task, got {seeds}")
-        with Progress(TextColumn(f"eval [bold]{method}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                      console=err, transient=as_json) as bar:
-            job = bar.add_task("eval", total=len(specs))
-            report = evaluate_suite(specs, method, seeds, progress=lambda d, n: bar.update(job, completed=d), overrides=override)
+        setup = _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
+                       proposal_share, oracle_samples, oracle_iterations)
+        check_setup(methods, setup)
+        reports = []
+        for m in methods:
+            cache = out / "runs" / f"{m}.jsonl" if out is not None else None
+            with Progress(TextColumn(f"eval [bold]{m}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn(),
+                          console=err, transient=as_json) as bar:
+                job = bar.add_task("eval", total=len(specs))
+                reports.append(evaluate_suite(specs, m, seeds, progress=lambda d, n: bar.update(job, completed=d),
+                                              overrides=override, setup=setup, cache=cache))
+            if cache is not None and override is None and not task:
+                (out / "runs" / f"{m}.complete").write_text(json.dumps(reports[-1]["splits"]))
     except _user_errors() as e:
         _fail(_message(e))
     if out is not None:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(report, indent=2))
+        write_reports(reports, out, setup, shlex.join(["gvf", *sys.argv[1:]]))
+        err.print(f"wrote {out}/report.json, {out}/table.md and {out}/chart.png", highlight=False)
     if as_json:
-        print(json.dumps({k: v for k, v in report.items()}))
+        print(json.dumps(reports[0] if len(reports) == 1 else {"methods": reports}))
         return
-    table = Table("task", "split", "family", "tool", "distance (cm)", "success", "tool grasped")
-    for r in report["tasks"]:
-        table.add_row(r["task"], r["split"], r["family"], r["tool"] or "-", f"{r['mean_distance_cm']:.1f}",
-                      f"{r['success_rate']:.0%}", f"{r['tool_grasped']:.0%}")
+    for report in reports:
+        table = Table("task", "split", "family", "tool", "distance (cm)", "success", "tool grasped", title=report["method"])
+        for r in report["tasks"]:
+            table.add_row(r["task"], r["split"], r["family"], r["tool"] or "-", f"{r['mean_distance_cm']:.1f}",
+                          f"{r['success_rate']:.0%}", f"{r['tool_grasped']:.0%}")
+        Console().print(table)
+        for split, agg in report["splits"].items():
+            err.print(f"{report['method']} {split}: {agg['mean_distance_cm']:.2f} cm, {agg['success_rate']:.0%} success over "
+                      f"{agg['tasks']} tasks", highlight=False)
+
+
+@app.command("plan")
+def plan_cmd(task: str = typer.Option(..., help="Task name (gvf tasks lists them)."),
+             method: str = typer.Option("gvf", help="gvf, vmpc, imitation, gvf-nodemo, oracle or scripted."),
+             seed: int = typer.Option(0, help="Run index (as gvf eval's seeds)."),
+             save: Optional[Path] = typer.Option(None, help="Write the Rerun recording (.rrd) here."),
+             web: bool = typer.Option(False, help="Serve Rerun's web viewer locally instead."),
+             web_port: int = typer.Option(9090),
+             proposal: Optional[Path] = typer.Option(None, help=MODEL_HELP.format("proposal")),
+             imitation: Optional[Path] = typer.Option(None, help=MODEL_HELP.format("imitation")),
+             predictor: Optional[Path] = typer.Option(None, help=MODEL_HELP.format("predictor")),
+             predictor_nodemo: Optional[Path] = typer.Option(None, help=MODEL_HELP.format("predictor") + " on random data only"),
+             samples: int = typer.Option(100), iterations: int = typer.Option(3), horizon: int = typer.Option(21),
+             elites: int = typer.Option(10), replan_every: int = typer.Option(3), proposal_share: float = typer.Option(1.0),
+             oracle_samples: Optional[int] = typer.Option(None), oracle_iterations: Optional[int] = typer.Option(None),
+             as_json: bool = typer.Option(False, "--json")):
+    """Run one task and log frames, goal, every CEM iteration's samples and costs, and the best predicted video to Rerun."""
+    from pipelines.plan import plan_task
+
+    if save is None and not web:
+        _fail("give --save FILE.rrd to write a recording, or --web to serve the viewer")
+    try:
+        setup = _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
+                       proposal_share, oracle_samples, oracle_iterations)
+        result = plan_task(task, method, setup, seed, save, web, web_port)
+    except _user_errors() as e:
+        _fail(_message(e))
+    if as_json:
+        print(json.dumps(result))
+    err.print(f"{task} with {method}: {result['mean_distance_cm']:.1f} cm, success {result['success']}, tool grasped "
+              f"{result['tool_grasped']}" + (f"; wrote {save} (rerun {save})" if save else ""), highlight=False)
+
+
+@eval_app.command("predictor")
+def eval_predictor(checkpoint: Path = typer.Option(..., help="The --out of gvf train predictor (or its pretrained_model)."),
+                   dataset: Path = typer.Option(..., help="Dataset to evaluate on (its held-out episodes if it was trained on)."),
+                   episodes: int = typer.Option(20, help="At most this many episodes."),
+                   as_json: bool = typer.Option(False, "--json")):
+    """PSNR and SSIM per predicted step against copying the last frame, and designated-pixel tracking error."""
+    from pipelines.eval_predictor import evaluate_predictor
+
+    try:
+        report = evaluate_predictor(checkpoint, dataset, episodes)
+    except _user_errors() as e:
+        _fail(_message(e))
+    if as_json:
+        print(json.dumps(report))
+        return
+    table = Table("step", "PSNR model", "PSNR copy-last", "SSIM model", "SSIM copy-last", "tracking error (px)")
+    for i, row in enumerate(report["per_step"]):
+        table.add_row(str(i + 1), f"{row['psnr']:.2f}", f"{row['psnr_copy']:.2f}", f"{row['ssim']:.3f}", f"{row['ssim_copy']:.3f}",
+                      f"{row['tracking_px']:.2f} (copy {row['tracking_px_copy']:.2f})")
     Console().print(table)
-    for split, agg in report["splits"].items():
-        err.print(f"{split}: {agg['mean_distance_cm']:.2f} cm, {agg['success_rate']:.0%} success over {agg['tasks']} tasks", highlight=False)
+    err.print(f"{report['sequences']} sequences from {report['episodes']} episodes ({report['which']})", highlight=False)
 
 
 TRAINABLE = {"proposal": "the action proposal model g_theta (MDN over action sequences)",
-             "imitation": "the imitation baseline: g_theta also conditioned on the goal image"}
+             "imitation": "the imitation baseline: g_theta also conditioned on the goal image",
+             "predictor": "the action-conditioned video prediction model (flows, masks, designated-pixel maps)"}
 
 
 @app.command("train")
-def train_cmd(model: str = typer.Argument(..., help="What to train: proposal or imitation."),
-              dataset: list[Path] = typer.Option(..., help="Demonstration dataset (gvf collect --source demo); repeatable."),
+def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, imitation or predictor."),
+              dataset: list[str] = typer.Option(..., help="Dataset DIR, or DIR:WEIGHT for the predictor's mix; repeatable."),
               out: Path = typer.Option(..., help="Output directory."),
-              steps: int = typer.Option(1500), batch_size: int = typer.Option(32), seed: int = typer.Option(0),
+              steps: Optional[int] = typer.Option(None, help="Optimiser steps (default 1500; predictor 2000)."),
+              batch_size: Optional[int] = typer.Option(None, help="Batch size (default 32; predictor 16)."),
+              seed: int = typer.Option(0),
               device: str = typer.Option("auto", help="auto (cuda if available), cpu or cuda."),
-              components: int = typer.Option(10, help="Mixture components (1: the unimodal ablation)."),
+              components: int = typer.Option(10, help="proposal/imitation: mixture components (1: the unimodal ablation)."),
+              preset: str = typer.Option("lean", help="predictor: size preset, paper, lean or tiny."),
+              loss: str = typer.Option("l1", help="predictor: image loss, l1 or l2."),
               resume: bool = typer.Option(False, help="Continue from the last checkpoint in --out."),
-              init_from: Optional[Path] = typer.Option(None, help="Local VGG-16 state dict for the first conv layer."),
+              init_from: Optional[Path] = typer.Option(None, help="proposal/imitation: local VGG-16 state dict for the first conv layer."),
               save_every: int = typer.Option(500, help="Checkpoint period (steps)."),
               as_json: bool = typer.Option(False, "--json")):
-    """Train a model on demonstrations (maximum likelihood on 10-step windows): proposal or imitation."""
-    from pipelines.train_proposal import TrainConfig, train
+    """Train a model: proposal or imitation (on demonstrations), or the video predictor (on any mix of data)."""
+    from pipelines.training import parse_dataset_arg
 
     try:
         if model not in TRAINABLE:
             raise KeyError(f"unknown model {model!r}; valid: {', '.join(TRAINABLE)}")
-        if init_from is not None and not init_from.exists():
-            raise ValueError(f"--init-from {init_from} does not exist")
-        cfg = TrainConfig(datasets=tuple(dataset), out=out, kind=model, steps=steps, batch_size=batch_size, seed=seed,
-                          device=device, num_components=components, resume=resume, init_from=init_from, save_every=save_every)
-        with Progress(TextColumn(f"train [bold]{model}"), BarColumn(), MofNCompleteColumn(), TextColumn("nll {task.fields[loss]:.3f}"),
+        pairs = tuple(parse_dataset_arg(d) for d in dataset)
+        if model == "predictor":
+            from pipelines.train_predictor import PredictorTrainConfig, train
+
+            cfg = PredictorTrainConfig(datasets=pairs, out=out, preset=preset, steps=steps or 2000, batch_size=batch_size or 16,
+                                       seed=seed, device=device, loss=loss, resume=resume, save_every=save_every)
+            label = "loss"
+        else:
+            from pipelines.train_proposal import TrainConfig, train
+
+            if any(w != 1.0 for _, w in pairs):
+                raise ValueError("dataset weights (DIR:WEIGHT) are for the predictor; proposal and imitation sample episodes uniformly")
+            if init_from is not None and not init_from.exists():
+                raise ValueError(f"--init-from {init_from} does not exist")
+            cfg = TrainConfig(datasets=tuple(p for p, _ in pairs), out=out, kind=model, steps=steps or 1500,
+                              batch_size=batch_size or 32, seed=seed, device=device, num_components=components, resume=resume,
+                              init_from=init_from, save_every=save_every)
+            label = "nll"
+        kwargs = {}
+        if model == "predictor":
+            kwargs["announce"] = lambda sp: err.print(
+                f"preset {preset}: {sp['mflop_per_frame']} MFLOP per predicted frame, {sp['ms_per_frame']} ms per frame at "
+                f"batch {sp['samples']} ({sp['seconds_per_cem_iteration']} s per CEM iteration of {sp['samples']} x "
+                f"{sp['horizon']} steps, {sp['gflops_per_s']} GFLOP/s)", highlight=False)
+        with Progress(TextColumn(f"train [bold]{model}"), BarColumn(), MofNCompleteColumn(), TextColumn(label + " {task.fields[loss]:.4f}"),
                       TimeElapsedColumn(), TimeRemainingColumn(), console=err, transient=as_json) as bar:
-            job = bar.add_task("train", total=steps, loss=float("nan"))
-            info = train(cfg, progress=lambda s, n, loss: bar.update(job, completed=s, loss=loss))
+            job = bar.add_task("train", total=cfg.steps, loss=float("nan"))
+            info = train(cfg, progress=lambda s, n, v: bar.update(job, completed=s, loss=v), **kwargs)
     except _user_errors() as e:
         _fail(_message(e))
     if as_json:
         print(json.dumps(info))
+    elif model == "predictor":
+        err.print(f"held-out loss {info['val_loss']:.4f} (train {info['train_loss']:.4f}) on {info['val_episodes']} validation "
+                  f"episodes -> {out}/pretrained_model", highlight=False)
     else:
         err.print(f"held-out NLL {info['val_nll']:.3f} nats per action (train {info['train_nll']:.3f}) on "
                   f"{info['val_episodes']} validation episodes -> {out}/pretrained_model", highlight=False)
+
+
+pipeline_app = typer.Typer(help="The whole chain, from data collection to the results table.", no_args_is_help=True)
+app.add_typer(pipeline_app, name="pipeline")
+
+
+@pipeline_app.command("run")
+def pipeline_run(preset: str = typer.Option("small", help="small (about 2 h on 2 CPU cores), paper or tiny."),
+                 run: Path = typer.Option(Path("runs/small"), help="Directory of the run (data, models, eval)."),
+                 until: Optional[str] = typer.Option(None, help="Stop after this stage.")):
+    """Run every stage that is not complete yet (an interrupted run picks up where it stopped)."""
+    from pipelines.pipeline import get_preset, gvf_executable, run_pipeline
+
+    try:
+        status = run_pipeline(get_preset(preset), run, gvf_executable(), lambda m: err.print(m, highlight=False, markup=False), until)
+    except (*_user_errors(), RuntimeError) as e:
+        _fail(_message(e))
+    err.print(f"pipeline {preset}: " + ", ".join(f"{k} {v}" for k, v in status.items()), highlight=False)
 
 
 def main() -> None:  # pragma: no cover - console entry point

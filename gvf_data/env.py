@@ -216,6 +216,26 @@ class TabletopEnv:
         """(n_objects, 3) world positions of the layout's objects, in layout order."""
         return self.data.xpos[self._obj_bodies].copy()
 
+    def object_centres(self) -> np.ndarray:
+        """(n_objects, 3) world positions of each object's centre (ObjectSpec.centre in its body frame), layout order."""
+        d = self.data
+        return np.array([d.xpos[b] + d.xmat[b].reshape(3, 3) @ o.spec.centre()
+                         for b, o in zip(self._obj_bodies, self.layout.objects)]).reshape(-1, 3)
+
+    def render_arrangement(self, positions: dict[int, tuple[float, float]]) -> np.ndarray:
+        """The camera image with objects (layout index -> world x, y) moved there; the state is left as it was.
+
+        Used for goal images (the imitation baseline is conditioned on one)."""
+        snap = self.snapshot()
+        try:
+            for index, xy in positions.items():
+                adr = self.model.jnt_qposadr[self.model.body_jntadr[self._obj_bodies[index]]]  # the object's free joint
+                self.data.qpos[adr:adr + 2] = xy
+            mujoco.mj_forward(self.model, self.data)
+            return self.render()
+        finally:
+            self.restore(snap)
+
     # ---- exact save / restore (a planner's oracle branches from the current state) -------------------
 
     def snapshot(self) -> dict:

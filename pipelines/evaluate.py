@@ -1,21 +1,122 @@
-"""`gvf eval`: run a method on the task suite and score it with the one metric (gvf_data.tasks.evaluate).
+"""`gvf eval`: run methods on the task suite and score them with the one metric (gvf_data.tasks.evaluate).
 
-Methods are a registry. `scripted` is the privileged demonstrator: it proves every task is solvable and
-is the upper reference for the learned methods (which later issues register here).
+Methods are a registry; each names the trained models it needs:
+    gvf         CEM guided by the proposal model (iteration 0), ranked with the learned video predictor
+    vmpc        plain visual MPC: Gaussian CEM with the same predictor
+    imitation   the goal-image-conditioned proposal network, sampled and executed (no predictor)
+    gvf-nodemo  guided CEM with a predictor trained on random data only
+    oracle      guided CEM with the sim-oracle predictor (separates planning from prediction failures)
+    scripted    the privileged scripted demonstrator (the upper reference)
+
+Results are cached per method and task in OUT/runs/<method>.jsonl, so an interrupted evaluation resumes
+at the next task; OUT/report.json, OUT/table.md and OUT/chart.png hold the paper-style table.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import time
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
+from gvf_data.dataset import DatasetError, write_atomic
 from gvf_data.env import EnvConfig, TabletopEnv
 from gvf_data.tasks import TaskInstance, TaskSpec, evaluate
 from pipelines.demonstrator import ScriptedDemonstrator
+from policies.cem import CEMConfig
+from policies.mpc import LearnedPredictor, MPCConfig, VisualMPC
+
+
+@dataclass(frozen=True)
+class EvalSetup:
+    """The trained models and planner settings the learned methods use."""
+
+    proposal: Path | None = None
+    """Action proposal model (gvf train proposal --out)."""
+    imitation: Path | None = None
+    """Imitation baseline (gvf train imitation --out)."""
+    predictor: Path | None = None
+    """Video predictor trained with demo and on-policy data (gvf train predictor --out)."""
+    predictor_nodemo: Path | None = None
+    """Video predictor trained on random data only (for gvf-nodemo)."""
+    mpc: MPCConfig = field(default_factory=lambda: MPCConfig(CEMConfig(action_repeat=3)))
+    """CEM and replanning settings (the paper's M = 100, H = 21, 3 iterations by default)."""
+    oracle_samples: int | None = None
+    """CEM samples for the oracle (physics is ~10 ms per predicted step; None: as mpc)."""
+    oracle_iterations: int | None = None
+    """CEM iterations for the oracle (None: as mpc)."""
+
+
+class Models:
+    """Loads each model once per evaluation."""
+
+    def __init__(self, setup: EvalSetup):
+        self.setup, self.cache = setup, {}
+
+    def get(self, name: str):
+        if name not in self.cache:
+            path = getattr(self.setup, name)
+            if path is None:
+                raise ValueError(f"this method needs --{name.replace('_', '-')} DIR (the --out of gvf train)")
+            if name in ("predictor", "predictor_nodemo"):
+                from pipelines.train_predictor import load_predictor
+
+                self.cache[name] = load_predictor(path)
+            else:
+                from pipelines.train_proposal import load_policy
+
+                model = load_policy(path).eval()
+                want = "gvf_imitation" if name == "imitation" else "gvf_proposal"
+                if model.config.type != want:
+                    raise DatasetError(f"--{name} {path} holds a {model.config.type} model, not {want}")
+                self.cache[name] = model
+        return self.cache[name]
+
+
+class ImitationAgent:
+    """The imitation baseline: condition on the current and the goal image, sample a sequence, play it, repeat."""
+
+    def __init__(self, task: TaskInstance, env: TabletopEnv, rng: np.random.Generator, model):
+        import torch
+
+        self.model, self.queue = model, []
+        self.goal = env.render_arrangement({i: g for i, g in zip(task.designated, task.goals)})
+        self.generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
+
+    def act(self, obs) -> np.ndarray:
+        from pipelines.training import images_tensor
+        from policies.proposal import observation_batch
+
+        if not self.queue:
+            batch = {**observation_batch(obs.image, obs.state), "observation.images.goal": images_tensor(self.goal[None], "cpu")}
+            self.queue = list(self.model.sample(batch, 1, generator=self.generator)[0, 0].numpy())
+        return self.queue.pop(0)
+
+
+def _mpc(predictor: str | None, guided: bool) -> Callable:
+    """A VisualMPC builder: the learned `predictor` (None: the sim oracle), proposal-guided or Gaussian."""
+
+    def build(task, env, rng, models: Models, record: bool = False):
+        setup, cfg = models.setup, models.setup.mpc
+        if predictor is None:
+            from policies.oracle_predictor import SimOraclePredictor
+
+            pred = SimOraclePredictor(env)
+            cem = replace(cfg.cem, samples=setup.oracle_samples or cfg.cem.samples, iterations=setup.oracle_iterations or cfg.cem.iterations)
+            cem = replace(cem, elites=min(cem.elites, cem.samples))
+            cfg = replace(cfg, cem=cem)
+        else:
+            pred = LearnedPredictor(models.get(predictor))
+        if not guided:
+            cfg = replace(cfg, cem=replace(cfg.cem, proposal_share=0.0))
+        return VisualMPC(task, env, rng, pred, cfg, models.get("proposal") if guided else None, record=record)
+
+    return build
 
 
 @dataclass(frozen=True)
@@ -26,14 +127,24 @@ class Method:
     """Registry name (the value of --method)."""
     description: str
     """One line for listings."""
-    policy: Callable[[TaskInstance, TabletopEnv, np.random.Generator], object]
-    """Builds the acting policy for one run (`act(obs)`; `done` ends the run early)."""
+    build: Callable
+    """(task, env, rng, models, record=False) -> the acting policy (`act(obs)`; optional `done`, `close`)."""
+    needs: tuple[str, ...] = ()
+    """EvalSetup fields it needs (trained models)."""
 
 
-METHODS: dict[str, Method] = {
-    "scripted": Method("scripted", "the privileged scripted demonstrator (upper reference)",
-                       lambda task, env, rng: ScriptedDemonstrator(task, env, rng)),
-}
+METHODS: dict[str, Method] = {m.name: m for m in [
+    Method("gvf", "guided visual foresight: proposal-guided CEM with the learned video predictor", _mpc("predictor", True),
+           ("proposal", "predictor")),
+    Method("vmpc", "visual MPC: Gaussian CEM with the learned video predictor", _mpc("predictor", False), ("predictor",)),
+    Method("imitation", "goal-conditioned imitation: the proposal network given the goal image, sampled and executed",
+           lambda task, env, rng, models, record=False: ImitationAgent(task, env, rng, models.get("imitation")), ("imitation",)),
+    Method("gvf-nodemo", "proposal-guided CEM with a predictor trained on random data only", _mpc("predictor_nodemo", True),
+           ("proposal", "predictor_nodemo")),
+    Method("oracle", "proposal-guided CEM with the sim-oracle predictor (perfect predictions)", _mpc(None, True), ("proposal",)),
+    Method("scripted", "the privileged scripted demonstrator (upper reference)",
+           lambda task, env, rng, models, record=False: ScriptedDemonstrator(task, env, rng)),
+]}
 
 
 def get_method(name: str) -> Method:
@@ -42,54 +153,192 @@ def get_method(name: str) -> Method:
     return METHODS[name]
 
 
-def run_task(task: TaskInstance, method: Method, seed: int, env: TabletopEnv | None = None) -> dict:
+def check_setup(methods: list[str], setup: EvalSetup) -> None:
+    """Every model the methods need is given and exists (before anything runs)."""
+    for name in methods:
+        for need in get_method(name).needs:
+            path = getattr(setup, need)
+            flag = "--" + need.replace("_", "-")
+            if path is None:
+                raise ValueError(f"method {name} needs {flag} DIR (the --out of gvf train)")
+            if not (Path(path) / "pretrained_model" / "config.json").exists() and not (Path(path) / "config.json").exists():
+                raise DatasetError(f"{flag} {path} holds no trained model (no pretrained_model/config.json)")
+
+
+def run_seed(spec: TaskSpec, s: int) -> int:
+    """The seed of run s of a task: fixed by the task's name, so runs do not depend on the suite's order."""
+    return zlib.crc32(spec.name.encode()) + s
+
+
+@dataclass
+class Played:
+    """One run: its score, the policy that acted (with whatever it recorded) and every observation."""
+
+    result: dict
+    policy: object
+    observations: list
+
+
+def play(task: TaskInstance, method: Method, seed: int, env: TabletopEnv, models: Models, record: bool = False) -> Played:
+    """Run `method` on `task` in `env` until the step budget is spent or the policy is done."""
+    obs = env.reset(task.layout, task.allowed_region)
+    policy = method.build(task, env, np.random.default_rng([seed, 1234]), models, record=record)
+    observations, steps = [obs], 0
+    try:
+        for steps in range(1, task.steps + 1):
+            obs = env.step(policy.act(obs))
+            observations.append(obs)
+            if getattr(policy, "done", False):
+                break
+    finally:
+        if hasattr(getattr(policy, "predictor", None), "close"):  # the oracle owns a second simulator
+            policy.predictor.close()
+    tool_grasped = env.ever_lifted is not None and task.layout.objects[env.ever_lifted].spec.kind == "tool"
+    result = {**evaluate(env.object_positions(), task), "steps": steps, "tool_grasped": bool(tool_grasped)}
+    return Played(result, policy, observations)
+
+
+def run_task(task: TaskInstance, method: Method, seed: int, env: TabletopEnv | None = None, models: Models | None = None) -> dict:
     """One run of `method` on `task`: the final metric, steps used and whether the tool was grasped."""
     own = env is None
     env = env or TabletopEnv(EnvConfig())
     try:
-        obs = env.reset(task.layout, task.allowed_region)
-        policy = method.policy(task, env, np.random.default_rng([seed, 1234]))
-        steps = 0
-        for steps in range(1, task.steps + 1):
-            obs = env.step(policy.act(obs))
-            if getattr(policy, "done", False):
-                break
-        tool_grasped = env.ever_lifted is not None and task.layout.objects[env.ever_lifted].spec.kind == "tool"
-        return {**evaluate(env.object_positions(), task), "steps": steps, "tool_grasped": bool(tool_grasped)}
+        return play(task, method, seed, env, models or Models(EvalSetup())).result
     finally:
         if own:
             env.close()
 
 
 def evaluate_suite(specs: list[TaskSpec], method: str, seeds: int = 1, progress: Callable[[int, int], None] | None = None,
-                   overrides: Callable[[TaskInstance, TabletopEnv], TaskInstance] | None = None) -> dict:
-    """Every task x seed; per task the mean distance (cm) and success rate, then overall numbers per split."""
+                   overrides: Callable[[TaskInstance, TabletopEnv], TaskInstance] | None = None, setup: EvalSetup | None = None,
+                   cache: Path | None = None) -> dict:
+    """Every task x seed; per task the mean distance (cm) and success rate, then overall numbers per split.
+
+    With `cache` (a .jsonl file) each finished task is appended there and skipped when found again.
+    """
     if seeds <= 0:
         raise ValueError(f"--seeds must be a positive number of runs per task, got {seeds}")
     m = get_method(method)
+    setup = setup or EvalSetup()
+    check_setup([method], setup)
+    models = Models(setup)
+    key = setup_key(method, setup)
+    done_rows = {}
+    if cache is not None and cache.exists():
+        for line in cache.read_text().splitlines():
+            if line.strip():
+                row = json.loads(line)
+                if row.get("setup") == key:  # results of other models or planner settings are not reused
+                    done_rows[(row["task"], row["seeds"])] = row
     env = TabletopEnv(EnvConfig())
-    t0, rows, done = time.time(), [], 0
+    t0, rows = time.time(), []
     try:
-        for spec in specs:
-            task = spec.instance()
-            if overrides is not None:
-                env.reset(task.layout, task.allowed_region)
-                task = overrides(task, env)
-            runs = [run_task(task, m, zlib.crc32(spec.name.encode()) + s, env) for s in range(seeds)]
-            done += 1
+        for i, spec in enumerate(specs):
+            row = done_rows.get((spec.name, seeds)) if overrides is None else None
+            if row is None:
+                task = spec.instance()
+                if overrides is not None:
+                    env.reset(task.layout, task.allowed_region)
+                    task = overrides(task, env)
+                started = time.time()
+                runs = [run_task(task, m, run_seed(spec, s), env, models) for s in range(seeds)]
+                row = {"task": spec.name, "split": spec.split, "family": task.family, "tool": spec.tool, "seeds": seeds,
+                       "mean_distance_cm": round(float(np.mean([r["mean_distance_cm"] for r in runs])), 2),
+                       "success_rate": round(float(np.mean([r["success"] for r in runs])), 3),
+                       "tool_grasped": round(float(np.mean([r["tool_grasped"] for r in runs])), 3), "runs": runs,
+                       "seconds": round(time.time() - started, 1), "setup": key}
+                if cache is not None and overrides is None:
+                    cache.parent.mkdir(parents=True, exist_ok=True)
+                    with open(cache, "a") as f:  # one line per task: a kill loses at most the task in progress
+                        f.write(json.dumps(row) + "\n")
+            rows.append(row)
             if progress:
-                progress(done, len(specs))
-            rows.append({"task": spec.name, "split": spec.split, "family": task.family, "tool": spec.tool,
-                         "mean_distance_cm": round(float(np.mean([r["mean_distance_cm"] for r in runs])), 2),
-                         "success_rate": round(float(np.mean([r["success"] for r in runs])), 3),
-                         "tool_grasped": round(float(np.mean([r["tool_grasped"] for r in runs])), 3), "runs": runs})
+                progress(i + 1, len(specs))
     finally:
         env.close()
+    return summarize(method, seeds, rows, time.time() - t0)
+
+
+def setup_key(method: str, setup: EvalSetup) -> str:
+    """A short hash of what a method's results depend on: its models and the planner settings."""
+    relevant = {"method": method, "mpc": repr(setup.mpc), "oracle": [setup.oracle_samples, setup.oracle_iterations],
+                **{n: str(getattr(setup, n)) for n in get_method(method).needs}}
+    return hashlib.sha256(json.dumps(relevant, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def summarize(method: str, seeds: int, rows: list[dict], seconds: float) -> dict:
     splits = {}
     for split in sorted({r["split"] for r in rows}):
         sel = [r for r in rows if r["split"] == split]
         splits[split] = {"tasks": len(sel), "mean_distance_cm": round(float(np.mean([r["mean_distance_cm"] for r in sel])), 2),
-                         "success_rate": round(float(np.mean([r["success_rate"] for r in sel])), 3)}
+                         "success_rate": round(float(np.mean([r["success_rate"] for r in sel])), 3),
+                         "tool_grasped": round(float(np.mean([r["tool_grasped"] for r in sel])), 3)}
     return {"method": method, "seeds": seeds, "tasks": rows, "splits": splits,
             "mean_distance_cm": round(float(np.mean([r["mean_distance_cm"] for r in rows])), 2),
-            "success_rate": round(float(np.mean([r["success_rate"] for r in rows])), 3), "seconds": round(time.time() - t0, 1)}
+            "success_rate": round(float(np.mean([r["success_rate"] for r in rows])), 3), "seconds": round(seconds, 1)}
+
+
+# ---- the paper's table -----------------------------------------------------------------------------
+
+def table_markdown(reports: list[dict]) -> str:
+    """Average distance to goal (cm) per task and method, seen and novel apart, then mean and success rate."""
+    methods = [r["method"] for r in reports]
+    by = {r["method"]: {row["task"]: row for row in r["tasks"]} for r in reports}
+    tasks = [row for row in reports[0]["tasks"]]
+    lines = []
+    for split in [s for s in ("seen", "novel", "choice") if any(t["split"] == s for t in tasks)]:
+        title = {"seen": "Seen tools", "novel": "Novel tools", "choice": "Tool or no tool (same scene, 2 pieces / 1 piece)"}[split]
+        lines += [f"### {title}: distance to goal (cm), lower is better", "",
+                  "| task | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+        for t in (t for t in tasks if t["split"] == split):
+            cells = [f"{by[m][t['task']]['mean_distance_cm']:.1f}" for m in methods]
+            if split == "choice":
+                cells = [c + (" (tool)" if by[m][t["task"]]["tool_grasped"] >= 0.5 else " (hand)") for c, m in zip(cells, methods)]
+            lines.append(f"| {t['task']} | " + " | ".join(cells) + " |")
+        agg = [r["splits"][split] for r in reports]
+        lines.append("| **mean** | " + " | ".join(f"**{a['mean_distance_cm']:.1f}**" for a in agg) + " |")
+        lines.append("| success (< 5 cm) | " + " | ".join(f"{a['success_rate']:.0%}" for a in agg) + " |")
+        lines.append("| tool grasped | " + " | ".join(f"{a['tool_grasped']:.0%}" for a in agg) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def bar_chart(reports: list[dict], path: Path) -> None:
+    """A bar chart like the paper's quantitative figure: mean distance per method, seen and novel side by side."""
+    import cv2
+
+    splits = [s for s in ("seen", "novel") if all(s in r["splits"] for r in reports)] or list(reports[0]["splits"])
+    colours = [(180, 119, 31), (14, 127, 255), (44, 160, 44)]
+    values = [[r["splits"][s]["mean_distance_cm"] for s in splits] for r in reports]
+    top = max(1.0, max(max(v) for v in values)) * 1.15
+    w, h, left, bottom, group = 120 * len(reports) + 120, 420, 70, 60, 120
+    img = np.full((h, w, 3), 255, np.uint8)
+    plot_h = h - bottom - 40
+    for tick in np.linspace(0, top, 6):
+        y = int(h - bottom - tick / top * plot_h)
+        cv2.line(img, (left, y), (w - 20, y), (225, 225, 225), 1)
+        cv2.putText(img, f"{tick:.0f}", (left - 40, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (60, 60, 60), 1, cv2.LINE_AA)
+    bar = (group - 30) // max(len(splits), 1)
+    for i, (r, vals) in enumerate(zip(reports, values)):
+        x0 = left + 15 + i * group
+        for j, v in enumerate(vals):
+            y = int(h - bottom - v / top * plot_h)
+            cv2.rectangle(img, (x0 + j * bar, y), (x0 + (j + 1) * bar - 4, h - bottom), colours[j % 3], -1)
+            cv2.putText(img, f"{v:.1f}", (x0 + j * bar, y - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, r["method"], (x0, h - bottom + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    for j, s in enumerate(splits):
+        cv2.rectangle(img, (left + 10 + j * 110, 12), (left + 24 + j * 110, 26), colours[j % 3], -1)
+        cv2.putText(img, f"{s} tools", (left + 30 + j * 110, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "mean distance to goal (cm)", (left, h - 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    ok, png = cv2.imencode(".png", img)
+    write_atomic(Path(path), png.tobytes())
+
+
+def write_reports(reports: list[dict], out: Path, setup: EvalSetup, command: str) -> None:
+    """OUT/report.json, OUT/table.md and OUT/chart.png (each written atomically)."""
+    out = Path(out)
+    meta = {"command": command, "setup": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(setup).items() if k != "mpc"},
+            "mpc": {"replan_every": setup.mpc.replan_every, **vars(setup.mpc.cem)}}
+    write_atomic(out / "report.json", json.dumps({"meta": meta, "methods": reports}, indent=2, default=str).encode())
+    write_atomic(out / "table.md", (f"Made by `{command}`\n\n" + table_markdown(reports)).encode())
+    bar_chart(reports, out / "chart.png")

@@ -44,13 +44,7 @@ def log_episode(root: Path, episode: int, save: Path | None = None, web: bool = 
     n_tool_slots = sum(1 for n in names if n.startswith("tool") and n.endswith(".present"))
     labels = info["tools"] + [""] * (n_tool_slots - len(info["tools"])) + info["items"]
 
-    rr.init(f"{ds.repo_id}/episode_{episode}", spawn=False, default_blueprint=blueprint())
-    if save is not None:
-        save.parent.mkdir(parents=True, exist_ok=True)
-        rr.save(save, default_blueprint=blueprint())
-    elif web:
-        uri = rr.serve_grpc()
-        rr.serve_web_viewer(open_browser=False, web_port=web_port, connect_to=uri)
+    start_recording(f"{ds.repo_id}/episode_{episode}", blueprint(), save, web, web_port)
 
     rr.log("world/table", rr.Boxes3D(centers=[[0, 0, -0.01]], half_sizes=[[0.28, 0.22, 0.01]], colors=[[160, 150, 135]]), static=True)
     rr.log("events", rr.TextLog(f"episode {episode}: tools {info['tools']}, items {info['items']}, source {info['source']}, seed {info['seed']}"), static=True)
@@ -80,11 +74,91 @@ def log_episode(root: Path, episode: int, save: Path | None = None, web: bool = 
         rr.log("world/objects", rr.Points3D(slots[present, 1:4], radii=0.012,
                                             labels=[labels[i] if i < len(labels) else f"slot{i}" for i in np.flatnonzero(present)]))
         rr.log("world/fingertip", rr.Points3D([state[:3]], radii=0.01, colors=[[255, 60, 60]], labels=["fingertip"]))
-    if web and save is None:
-        print(f"serving the Rerun web viewer on http://localhost:{web_port} (Ctrl-C to stop)")
-        try:
-            while True:
-                time.sleep(1)
-        except KeyboardInterrupt:
-            pass
+    serve_until_interrupted(web and save is None, web_port)
+    return save
+
+
+def start_recording(name: str, blueprint, save: Path | None, web: bool, web_port: int) -> None:
+    """A Rerun recording that goes to the `save` file (.rrd) or to a locally served web viewer."""
+    import rerun as rr
+
+    rr.init(name, spawn=False, default_blueprint=blueprint)
+    if save is not None:
+        Path(save).parent.mkdir(parents=True, exist_ok=True)
+        rr.save(save, default_blueprint=blueprint)
+    elif web:
+        uri = rr.serve_grpc()
+        rr.serve_web_viewer(open_browser=False, web_port=web_port, connect_to=uri)
+
+
+def serve_until_interrupted(serving: bool, web_port: int) -> None:
+    if not serving:
+        return
+    print(f"serving the Rerun web viewer on http://localhost:{web_port} (Ctrl-C to stop)")
+    try:
+        while True:
+            time.sleep(1)
+    except KeyboardInterrupt:
+        pass
+
+
+def heatmap(prob: np.ndarray) -> np.ndarray:
+    """(H, W) probability map -> (H, W, 3) uint8 image, scaled to its maximum (visible however spread it is)."""
+    import cv2
+
+    scaled = (255 * prob / max(float(prob.max()), 1e-12)).astype(np.uint8)
+    return cv2.applyColorMap(scaled, cv2.COLORMAP_INFERNO)[..., ::-1].copy()
+
+
+def log_prediction(checkpoint: Path, root: Path, episode: int, save: Path | None = None, web: bool = False,
+                   web_port: int = 9090) -> Path | None:
+    """Predict an episode's first sequence from its context frames and all its actions; log truth, prediction and maps."""
+    import rerun as rr
+    import rerun.blueprint as rrb
+    import torch
+
+    from gvf_data.camera import Camera
+    from gvf_data.scene import Layout, SceneConfig, build_model
+    from pipelines.eval_predictor import object_pixels
+    from pipelines.train_predictor import load_predictor, sequence_batch, span
+    from pipelines.training import load_episodes
+    from policies.warp import one_hot_maps
+
+    model = load_predictor(checkpoint)
+    cfg = model.config
+    ep = load_episodes((Path(root),), 1)
+    if not 0 <= episode < len(ep.starts):
+        raise DatasetError(f"episode {episode} does not exist; {root} holds episodes 0..{len(ep.starts) - 1}")
+    start, length = int(ep.starts[episode]), int(ep.ends[episode] - ep.starts[episode])
+    if length < span(cfg):
+        raise DatasetError(f"episode {episode} has {length} frames; the predictor's sequences need {span(cfg)}")
+    h, w = cfg.image_shape[1:]
+    camera = Camera.from_model(build_model(SceneConfig(height=h, width=w), Layout((), hand_start=(0.0, 0.0, 0.1, 0.0))), h, w)
+    c = cfg.context_frames
+    frames = start + cfg.action_repeat * np.arange(cfg.sequence_length)
+    pix, present = object_pixels(ep.env_state[frames], camera)  # (T, K, 2)
+    moved = np.where(present[c - 1], np.linalg.norm(pix[c:] - pix[c - 1], axis=-1).max(0), -1)
+    k = int(np.argmax(moved))  # track the object point that moves most
+    maps = one_hot_maps(torch.as_tensor(np.clip(np.floor(pix[c - 1, k]), 0, [w - 1, h - 1]))[None, None], h, w)
+    b = sequence_batch(ep, np.array([start]), cfg, "cpu")
+    with torch.no_grad():
+        out = model.rollout(b[IMAGE_KEY], b["observation.state"][:, 0], b["action"], pixel_maps=maps)
+    views = rrb.Blueprint(rrb.Horizontal(rrb.Spatial2DView(origin="truth", name="ground truth"),
+                                         rrb.Spatial2DView(origin="prediction", name="prediction"),
+                                         rrb.Spatial2DView(origin="pixel_map", name="designated-pixel map")))
+    start_recording(f"prediction/{Path(root).name}/episode_{episode}", views, save, web, web_port)
+    truth = ep.images[frames]
+    for t in range(cfg.sequence_length):
+        rr.set_time("model_step", sequence=t)
+        rr.log("truth/image", rr.Image(truth[t]))
+        rr.log("truth/point", rr.Points2D([pix[t, k]], radii=1.0, colors=[[0, 255, 0]]))
+        if t >= c:
+            img = (out.images[0, t - 1].clamp(0, 1) * 255).round().byte().permute(1, 2, 0).numpy()
+            rr.log("prediction/image", rr.Image(img))
+            rr.log("pixel_map/image", rr.Image(heatmap(out.pixel_maps[0, t - c, 0].numpy())))
+            rr.log("pixel_map/true_point", rr.Points2D([pix[t, k]], radii=1.0, colors=[[0, 255, 0]]))
+        else:
+            rr.log("prediction/image", rr.Image(truth[t]))  # context frames are given, not predicted
+            rr.log("pixel_map/image", rr.Image(heatmap(maps[0, 0].numpy())))
+    serve_until_interrupted(web and save is None, web_port)
     return save

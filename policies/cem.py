@@ -37,12 +37,16 @@ class CEMConfig:
     """Share of iteration-0 samples drawn from the proposal model (0: plain visual MPC; 0.5: the paper's mix)."""
     action_limit: tuple[float, float, float, float] = (0.05, 0.05, 0.05, 0.4)
     """Samples are clipped to the env's action limits."""
+    action_repeat: int = 1
+    """Gaussian samples hold each action for this many steps (visual_foresight uses 3); proposal samples are free."""
 
     def __post_init__(self):
         if self.samples < 2 or self.horizon < 1 or self.iterations < 1:
             raise ValueError("need samples >= 2, horizon >= 1 and iterations >= 1")
         if not 1 <= self.elites <= self.samples:
             raise ValueError(f"elites must be in [1, samples={self.samples}], got {self.elites}")
+        if self.action_repeat < 1 or self.horizon % self.action_repeat:
+            raise ValueError(f"action_repeat ({self.action_repeat}) must divide the horizon ({self.horizon})")
         if not 0.0 <= self.proposal_share <= 1.0:
             raise ValueError(f"proposal_share must be in [0, 1], got {self.proposal_share}")
 
@@ -68,16 +72,18 @@ def plan(cost: Callable[[np.ndarray], np.ndarray], cfg: CEMConfig, rng: np.rando
     `proposal(n)` returns n (H, A) sequences from the proposal model; `mean` (H, A) warm-starts the
     Gaussian (e.g. the previous plan shifted by one step).
     """
-    h, a = cfg.horizon, len(cfg.init_std)
+    h, a, r = cfg.horizon, len(cfg.init_std), cfg.action_repeat
+    hb = h // r  # the Gaussian lives on blocks of r repeated actions
     limit = np.asarray(cfg.action_limit)
-    mu = np.zeros((h, a)) if mean is None else np.asarray(mean, dtype=np.float64)
-    cov = np.diag(np.tile(np.square(cfg.init_std), h))  # (H*A, H*A)
-    floor = np.diag(np.tile(np.square(cfg.init_std), h)) * 1e-2  # keeps the refit Gaussian from collapsing
+    blocks = lambda seqs: np.asarray(seqs, dtype=np.float64).reshape(-1, hb, r, a).mean(2)  # (N, H, A) -> (N, H/r, A)
+    mu = np.zeros((hb, a)) if mean is None else blocks(mean)[0]
+    cov = np.diag(np.tile(np.square(cfg.init_std), hb))  # (H/r*A, H/r*A)
+    floor = cov * 1e-2  # keeps the refit Gaussian from collapsing
     best, best_cost, all_samples, all_costs = None, np.inf, [], []
     for it in range(cfg.iterations):
         # -- sample: iteration 0 from the proposal (and/or the initial Gaussian), then the refit Gaussian
         n_prop = int(round(cfg.proposal_share * cfg.samples)) if (it == 0 and proposal is not None) else 0
-        gauss = rng.multivariate_normal(mu.reshape(-1), cov, size=cfg.samples - n_prop).reshape(-1, h, a)
+        gauss = rng.multivariate_normal(mu.reshape(-1), cov, size=cfg.samples - n_prop).reshape(-1, hb, a).repeat(r, axis=1)
         samples = np.concatenate([np.asarray(proposal(n_prop)).reshape(n_prop, h, a), gauss]) if n_prop else gauss
         samples = np.clip(samples, -limit, limit)  # (M, H, A)
         # -- rank by predicted cost
@@ -88,8 +94,8 @@ def plan(cost: Callable[[np.ndarray], np.ndarray], cfg: CEMConfig, rng: np.rando
         all_samples.append(samples)
         all_costs.append(c)
         # -- refit the Gaussian to the elites
-        elite = samples[order[: cfg.elites]].reshape(cfg.elites, -1)  # (k, H*A)
-        mu = elite.mean(0).reshape(h, a)
+        elite = blocks(samples[order[: cfg.elites]]).reshape(cfg.elites, -1)  # (k, H/r*A)
+        mu = elite.mean(0).reshape(hb, a)
         cov = (np.cov(elite, rowvar=False) if cfg.elites > 1 else np.zeros_like(cov)) + floor
     return PlanResult(best, best_cost, all_samples, all_costs)
 

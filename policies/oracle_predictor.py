@@ -42,10 +42,8 @@ class SimOraclePredictor:
         """Snapshot the real env; attach each designated pixel (D, 2) to the object point under it."""
         self.snap = self.real.snapshot()
         self.sim.restore(self.snap)
-        objects = self.sim.layout.objects
         bodies = self.sim._obj_bodies
-        centres = np.array([self.sim.data.xpos[b] + self.sim.data.xmat[b].reshape(3, 3) @ o.spec.centre()
-                            for b, o in zip(bodies, objects)])  # (n, 3) object centres in the world
+        centres = self.sim.object_centres()  # (n, 3) object centres in the world
         seen = self.camera.project(centres)
         self.tracked = []
         for pix in np.asarray(designated_pixels, dtype=float).reshape(-1, 2):

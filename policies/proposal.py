@@ -29,6 +29,8 @@ from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
 from lerobot.optim.optimizers import AdamConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
 
+from policies.normalize import Standardizer
+
 IMAGE_KEY = "observation.images.front"
 
 
@@ -164,11 +166,7 @@ class ProposalPolicy(PreTrainedPolicy):
         self.lstm = nn.LSTMCell(cfg.embed_dim, cfg.hidden_dim)
         k, a = cfg.num_components, cfg.action_dim
         self.head = nn.Linear(cfg.hidden_dim, k + 2 * k * a)  # logits, means, log-stds
-        # Normalisation statistics (set from the dataset by the trainer; saved with the weights).
-        self.register_buffer("state_mean", torch.zeros(cfg.state_dim))
-        self.register_buffer("state_std", torch.ones(cfg.state_dim))
-        self.register_buffer("action_mean", torch.zeros(cfg.action_dim))
-        self.register_buffer("action_std", torch.ones(cfg.action_dim))
+        self.norm = Standardizer(cfg.state_dim, cfg.action_dim)  # set from the dataset by the trainer
         self.reset()
 
     # ---- LeRobot's policy interface ----------------------------------------------------------------
@@ -182,18 +180,15 @@ class ProposalPolicy(PreTrainedPolicy):
 
     def set_normalization(self, stats: dict) -> None:
         """Copy mean/std of observation.state and action from LeRobot dataset stats."""
-        for key, prefix in (("observation.state", "state"), ("action", "action")):
-            getattr(self, f"{prefix}_mean").copy_(torch.as_tensor(stats[key]["mean"], dtype=torch.float32).reshape(-1))
-            std = torch.as_tensor(stats[key]["std"], dtype=torch.float32).reshape(-1)
-            getattr(self, f"{prefix}_std").copy_(std.clamp_min(1e-4))
+        self.norm.set(stats)
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         """Mean negative log-likelihood per action step of batch["action"] (B, T, A) given the first frame."""
         dists = self.distributions(batch)
-        actions = (batch["action"] - self.action_mean) / self.action_std  # (B, T, A)
+        actions = self.norm.action(batch["action"])  # (B, T, A)
         nll = -torch.stack([d.log_prob(actions[:, t]) for t, d in enumerate(dists)], dim=1)  # (B, T)
         # log|det| of the standardisation: NLL in the units of the data, comparable across models.
-        nll = nll + torch.log(self.action_std).sum()
+        nll = nll + torch.log(self.norm.action_std).sum()
         loss = nll.mean()
         return loss, {"nll": loss.item()}
 
@@ -217,7 +212,7 @@ class ProposalPolicy(PreTrainedPolicy):
         points = [self.encoder(image)]
         if self.config.goal_conditioned:
             points.append(self.encoder(batch["observation.images.goal"]))
-        state = (batch["observation.state"] - self.state_mean) / self.state_std
+        state = self.norm.state(batch["observation.state"])
         embed = F.relu(self.g_e(torch.cat([*points, state], dim=-1)))  # (B, embed)
         return self.lstm(embed)
 
@@ -238,7 +233,7 @@ class ProposalPolicy(PreTrainedPolicy):
 
     def distributions(self, batch: dict[str, Tensor]) -> list[MixtureSameFamily]:
         """Teacher-forced p(a_t | a_<t, I_1, s_1) for t = 1..T of batch["action"] (B, T, A)."""
-        actions = (batch["action"] - self.action_mean) / self.action_std
+        actions = self.norm.action(batch["action"])
         hc = self.initial_state(batch)
         prev = torch.zeros_like(actions[:, 0])  # a_0 = 0 marks the start
         dists = []
@@ -271,7 +266,7 @@ class ProposalPolicy(PreTrainedPolicy):
             dist, hc = self.step(prev, hc, temperature)
             prev = self._draw(dist, uniform[:, t], normal[:, t])  # (B*M, A)
             out.append(prev)
-        actions = torch.stack(out, dim=1) * self.action_std + self.action_mean  # (B*M, T, A)
+        actions = self.norm.unaction(torch.stack(out, dim=1))  # (B*M, T, A)
         return actions.reshape(b, num_samples, horizon, -1)
 
     @staticmethod

@@ -45,8 +45,8 @@ def test_forward_nll_is_the_teacher_forced_sum():
     b = batch()
     loss, out = policy(b)
     dists = policy.distributions(b)
-    a = (b["action"] - policy.action_mean) / policy.action_std
-    manual = -torch.stack([d.log_prob(a[:, t]) for t, d in enumerate(dists)], 1).mean() + torch.log(policy.action_std).sum()
+    a = (b["action"] - policy.norm.action_mean) / policy.norm.action_std
+    manual = -torch.stack([d.log_prob(a[:, t]) for t, d in enumerate(dists)], 1).mean() + torch.log(policy.norm.action_std).sum()
     assert loss.item() == pytest.approx(manual.item(), rel=1e-6) and out["nll"] == pytest.approx(loss.item())
 
 
@@ -97,7 +97,7 @@ def test_checkpoint_round_trip_gives_identical_outputs(tmp_path):
     torch.testing.assert_close(loaded(b)[0], policy(b)[0])
     g1, g2 = torch.Generator().manual_seed(2), torch.Generator().manual_seed(2)
     assert torch.equal(loaded.sample(b, 4, generator=g1), policy.sample(b, 4, generator=g2))
-    torch.testing.assert_close(loaded.action_std, policy.action_std)
+    torch.testing.assert_close(loaded.norm.action_std, policy.norm.action_std)
 
 
 def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
@@ -115,8 +115,8 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     assert info["resumed_from"] == 6 and info["saves"] == 3
     bad = run_gvf("train", "proposal", "--dataset", tmp_path / "nope", "--out", tmp_path / "x", check=False)
     assert bad.returncode == 2 and "holds no LeRobot dataset" in bad.stderr and not (tmp_path / "x").exists()
-    bad = run_gvf("train", "predictor", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", check=False)
-    assert bad.returncode == 2 and "valid: proposal, imitation" in bad.stderr and not (tmp_path / "x").exists()
+    bad = run_gvf("train", "world_model", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", check=False)
+    assert bad.returncode == 2 and "valid: proposal, imitation, predictor" in bad.stderr and not (tmp_path / "x").exists()
 
 
 def test_killed_training_resumes_from_its_last_checkpoint(tiny_demo_dataset, tmp_path):

@@ -1,0 +1,100 @@
+"""`gvf plan --task NAME --method M`: run one task and log everything the planner did to Rerun.
+
+Timeline `step` (control steps). Entities:
+    camera/image, camera/goal, camera/designated   the real frames, goal pixels and tracked designated pixels
+    prediction/image, prediction/pixel_map         the best sequence's predicted video and designated-pixel map
+                                                   from the latest replan, at the step each frame predicts
+    plan/iteration_<i>/costs                       every CEM iteration's sample costs (sorted), per replan
+    plan/iteration_<i>/paths                       the samples' planned fingertip paths (cm, top view), best first
+    metrics/...                                    distance to goal per designated object, best predicted cost
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from gvf_data.camera import Camera
+from gvf_data.env import EnvConfig, TabletopEnv
+from gvf_data.tasks import get_task, goal_distances, task_pixels
+from pipelines.evaluate import EvalSetup, Models, check_setup, get_method, play, run_seed
+from pipelines.view import heatmap, serve_until_interrupted, start_recording
+
+
+def blueprint(iterations: int):
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(rrb.Vertical(
+        rrb.Horizontal(rrb.Spatial2DView(origin="camera", name="what happened"),
+                       rrb.Spatial2DView(origin="prediction/image", name="best predicted video"),
+                       rrb.Spatial2DView(origin="prediction/pixel_map", name="designated-pixel map")),
+        rrb.Horizontal(*[rrb.Spatial2DView(origin=f"plan/iteration_{i}/paths", name=f"CEM iteration {i}: planned paths")
+                         for i in range(iterations)]),
+        rrb.Horizontal(*[rrb.BarChartView(origin=f"plan/iteration_{i}/costs", name=f"iteration {i} costs (sorted)")
+                         for i in range(iterations)], rrb.TimeSeriesView(origin="metrics", name="metrics")),
+    ))
+
+
+def plan_task(task_name: str, method: str, setup: EvalSetup, seed: int = 0, save: Path | None = None, web: bool = False,
+              web_port: int = 9090) -> dict:
+    """Run `method` on the task with recording on, log it, and return the run's result."""
+    import rerun as rr
+
+    m = get_method(method)
+    check_setup([method], setup)
+    spec = get_task(task_name)
+    task = spec.instance()
+    env = TabletopEnv(EnvConfig())
+    try:
+        played = play(task, m, run_seed(spec, seed), env, Models(setup), record=True)
+        camera = Camera.from_model(env.model, env.config.scene.height, env.config.scene.width)
+    finally:
+        env.close()
+    _, goals = task_pixels(task, camera)
+    iterations = setup.mpc.cem.iterations
+    start_recording(f"plan/{task_name}/{method}", blueprint(iterations), save, web, web_port)
+    rr.log("camera/goal", rr.Points2D(goals, radii=1.2, colors=[[255, 220, 0]], labels=["goal"] * len(goals)), static=True)
+    rr.log("events", rr.TextLog(f"{task_name}: {task.family} with {task.tool.name if task.tool else 'no tool'}; method {method}"),
+           static=True)
+    for t, obs in enumerate(played.observations):
+        rr.set_time("step", sequence=t)
+        rr.log("camera/image", rr.Image(obs.image))
+        positions = _object_positions(obs.env_state[2:].reshape(-1, 8), task, env.config)  # privileged, for the metric only
+        for d, dist in enumerate(goal_distances(positions, task)):
+            rr.log(f"metrics/distance_cm/object_{d}", rr.Scalars(100 * float(dist)))
+    for step, designated, result, prediction in getattr(played.policy, "plans", []):
+        rr.set_time("step", sequence=step)
+        rr.log("camera/designated", rr.Points2D(designated, radii=1.2, colors=[[0, 255, 0]]))
+        rr.log("metrics/best_predicted_cost", rr.Scalars(float(result.best_cost)))
+        for i, (samples, costs) in enumerate(zip(result.samples, result.costs)):
+            order = np.argsort(costs)
+            rr.log(f"plan/iteration_{i}/costs", rr.BarChart(costs[order]))
+            paths = 100 * np.cumsum(samples[order, :, :2], axis=1)  # (M, H, 2) planned fingertip displacement, cm
+            paths = np.concatenate([np.zeros_like(paths[:, :1]), paths], axis=1) * [1, -1]  # image-like: +y up
+            shade = np.linspace(0, 1, len(order))[:, None]
+            colours = (np.array([[40, 220, 60]]) * (1 - shade) + np.array([[200, 60, 60]]) * shade).astype(np.uint8)
+            rr.log(f"plan/iteration_{i}/paths", rr.LineStrips2D(list(paths), colors=colours, radii=0.05))
+        frames_per_step = max(1, prediction.pixel_maps.shape[1])
+        stride = max(1, len(result.best) // frames_per_step)  # control steps per predicted frame
+        for j in range(prediction.images.shape[1]):
+            rr.set_time("step", sequence=step + (j + 1) * stride)
+            rr.log("prediction/image", rr.Image(prediction.images[0, j]))
+            rr.log("prediction/pixel_map", rr.Image(heatmap(prediction.pixel_maps[0, j].sum(0))))
+    rr.set_time("step", sequence=len(played.observations) - 1)
+    rr.log("events", rr.TextLog(f"final: {played.result['mean_distance_cm']:.1f} cm mean distance, success {played.result['success']}, "
+                                f"tool grasped {played.result['tool_grasped']}"))
+    serve_until_interrupted(web and save is None, web_port)
+    return played.result
+
+
+def _object_positions(slots: np.ndarray, task, config: EnvConfig) -> np.ndarray:
+    """Layout-ordered (n, 3) object positions from environment_state slots (tools first, then items)."""
+    tools = [i for i, o in enumerate(task.layout.objects) if o.spec.kind == "tool"]
+    items = [i for i, o in enumerate(task.layout.objects) if o.spec.kind != "tool"]
+    out = np.zeros((len(task.layout.objects), 3))
+    for k, i in enumerate(tools):
+        out[i] = slots[k, 1:4]
+    for k, i in enumerate(items):
+        out[i] = slots[config.max_tools + k, 1:4]
+    return out

@@ -1,0 +1,263 @@
+"""What the trainers share: the device, datasets decoded into memory, atomic checkpoints, resume, the loop.
+
+Each trainer (`train_proposal.py`, `train_predictor.py`) builds its model and says how to draw a batch;
+`fit` runs Adam with gradient clipping, checkpoints every `save_every` steps and at the end, resumes
+from the last checkpoint, and writes the final model and train_info.json.
+
+Output directory of a run:
+    checkpoints/NNNNNN/{pretrained_model/, training_state.pt}   every save_every steps (temp dir + rename)
+    pretrained_model/                                          the final model (config.json, model.safetensors)
+    train_info.json                                            command, seed, versions, dataset fingerprints, results
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from gvf_data.dataset import DatasetError, IMAGE_KEY, open_dataset, write_atomic
+
+ENV_KEY = "observation.environment_state"
+
+
+def resolve_device(name: str) -> str:
+    """The one place the device is decided: cuda if asked for or available (auto), else cpu."""
+    if name not in ("auto", "cpu", "cuda"):
+        raise ValueError(f"--device must be auto, cpu or cuda, got {name!r}")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda asked for, but no CUDA device is available")
+    return "cuda" if name == "cuda" or (name == "auto" and torch.cuda.is_available()) else "cpu"
+
+
+def parse_dataset_arg(text: str) -> tuple[Path, float]:
+    """DIR or DIR:WEIGHT (a positive number) -> (path, weight)."""
+    path, sep, weight = str(text).rpartition(":")
+    try:
+        value = float(weight) if sep else None
+    except ValueError:
+        value = None
+    if value is None:
+        return Path(text), 1.0
+    if not value > 0:
+        raise ValueError(f"dataset weight must be a positive number in {text!r} (DIR[:WEIGHT])")
+    return Path(path), value
+
+
+# ---- data ------------------------------------------------------------------------------------------
+
+@dataclass
+class Episodes:
+    """Episodes in memory: frames (N, H, W, 3) uint8, state (N, S), action (N, A), per-episode bounds."""
+
+    images: np.ndarray
+    state: np.ndarray
+    action: np.ndarray
+    env_state: np.ndarray
+    """(N, E) privileged object poses (observation.environment_state): for evaluation only, never a model input."""
+    starts: np.ndarray
+    """(E,) first frame index of each episode."""
+    ends: np.ndarray
+    """(E,) one past its last frame."""
+    source: np.ndarray
+    """(E,) which dataset (index into the roots) each episode came from."""
+    index: np.ndarray
+    """(E,) the episode's index in that dataset."""
+    stats: dict
+    fingerprints: list[dict]
+
+    def held_out(self) -> list[list]:
+        """[[dataset root, episode index], ...]: recorded so evaluation can find the held-out episodes again."""
+        return [[self.fingerprints[s]["root"], int(i)] for s, i in zip(self.source, self.index)]
+
+    def subset(self, episodes: np.ndarray) -> "Episodes":
+        return Episodes(self.images, self.state, self.action, self.env_state, self.starts[episodes], self.ends[episodes], self.source[episodes],
+                        self.index[episodes], self.stats, self.fingerprints)
+
+    def draw(self, rng: np.random.Generator, n: int, weights: tuple[float, ...] | None = None) -> np.ndarray:
+        """n episode indices: a dataset by `weights` (per root; None = by episode count), then an episode in it."""
+        if weights is None:
+            return rng.integers(len(self.starts), size=n)
+        counts = np.bincount(self.source, minlength=len(weights))
+        p = np.array([weights[s] / counts[s] for s in self.source], dtype=float)  # dataset share = its weight
+        return rng.choice(len(self.starts), size=n, p=p / p.sum())
+
+
+def fingerprint(root: Path) -> dict:
+    """What identifies a dataset: its path, counts and a hash of its metadata and episode facts."""
+    h = hashlib.sha256()
+    for name in ("meta/info.json", "meta/gvf_episodes.jsonl"):
+        path = Path(root) / name
+        if path.exists():
+            h.update(path.read_bytes())
+    info = json.loads((Path(root) / "meta/info.json").read_text())
+    return {"root": str(Path(root).resolve()), "episodes": info["total_episodes"], "frames": info["total_frames"],
+            "sha256": h.hexdigest()[:16]}
+
+
+def load_episodes(roots: tuple[Path, ...], min_length: int) -> Episodes:
+    """Decode every frame of the datasets once; episodes shorter than `min_length` are skipped.
+
+    Measured faster than LeRobot's per-sample delta_timestamps reader for these small images (NOTES.md:
+    ~6 ms per 15-frame sample there, against a numpy slice here).
+    """
+    images, state, action, env_state, starts, ends, source, index, offset = [], [], [], [], [], [], [], [], 0
+    for k, root in enumerate(roots):
+        ds = open_dataset(root)
+        if ds.meta.video_keys:  # videos decode through LeRobot's reader, frame by frame
+            items = [ds[i] for i in range(len(ds))]
+            cols = {IMAGE_KEY: np.stack([(it[IMAGE_KEY].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8) for it in items]),
+                    "observation.state": np.stack([it["observation.state"].numpy() for it in items]),
+                    "action": np.stack([it["action"].numpy() for it in items]),
+                    ENV_KEY: np.stack([it[ENV_KEY].numpy() for it in items])}
+        else:
+            cols = ds.hf_dataset.with_format("numpy")[:]
+        images.append(cols[IMAGE_KEY])
+        state.append(cols["observation.state"])
+        action.append(cols["action"])
+        env_state.append(cols[ENV_KEY])
+        for e in range(ds.num_episodes):
+            lo, hi = int(ds.meta.episodes["dataset_from_index"][e]), int(ds.meta.episodes["dataset_to_index"][e])
+            if hi - lo >= min_length:
+                starts.append(offset + lo)
+                ends.append(offset + hi)
+                source.append(k)
+                index.append(e)
+        offset += len(cols["action"])
+    if not starts:
+        raise DatasetError(f"no episode of {[str(r) for r in roots]} has the {min_length} frames a training sample needs")
+    state_all, action_all = np.concatenate(state), np.concatenate(action)
+    # Normalisation from the data itself (all datasets together), in LeRobot's stats layout.
+    stats = {k: {"mean": v.mean(0).tolist(), "std": v.std(0).tolist()} for k, v in
+             (("observation.state", state_all), ("action", action_all))}
+    return Episodes(np.concatenate(images), state_all, action_all, np.concatenate(env_state), np.array(starts), np.array(ends), np.array(source),
+                    np.array(index), stats,
+                    [fingerprint(r) for r in roots])
+
+
+def split_episodes(episodes: Episodes, val_fraction: float, seed: int) -> tuple[Episodes, Episodes]:
+    """(train, validation): a seeded share of the episodes is held out (at least one, if there are two)."""
+    order = np.random.default_rng([seed, 1]).permutation(len(episodes.starts))
+    n_val = max(1, int(round(val_fraction * len(order)))) if len(order) > 1 else 0
+    if not n_val:  # a single episode: validate on what was trained on, rather than on nothing
+        return episodes, episodes
+    return episodes.subset(order[n_val:]), episodes.subset(order[:n_val])
+
+
+def images_tensor(frames: np.ndarray, device: str) -> torch.Tensor:
+    """(..., H, W, 3) uint8 -> (..., 3, H, W) float in [0, 1]."""
+    t = torch.as_tensor(frames, device=device)
+    return t.movedim(-1, -3).float().div(255.0)
+
+
+# ---- checkpoints -----------------------------------------------------------------------------------
+
+def _replace_dir(tmp: Path, final: Path) -> None:
+    shutil.rmtree(final, ignore_errors=True)
+    os.replace(tmp, final)
+
+
+def save_checkpoint(out: Path, step: int, policy, optimizer, rng: np.random.Generator, info: dict) -> Path:
+    """checkpoints/NNNNNN written in a temp dir, then renamed: a kill never leaves half a checkpoint."""
+    final = out / "checkpoints" / f"{step:06d}"
+    tmp = out / "checkpoints" / f".tmp-{step:06d}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    policy.save_pretrained(tmp / "pretrained_model")
+    torch.save({"step": step, "optimizer": optimizer.state_dict(), "numpy_rng": rng.bit_generator.state,
+                "torch_rng": torch.get_rng_state(), "info": info}, tmp / "training_state.pt")
+    _replace_dir(tmp, final)
+    return final
+
+
+def last_checkpoint(out: Path) -> Path | None:
+    ckpts = sorted(p for p in (Path(out) / "checkpoints").glob("[0-9]*") if (p / "training_state.pt").exists())
+    return ckpts[-1] if ckpts else None
+
+
+def check_output(out: Path, resume: bool) -> None:
+    """Refuse to overwrite a run without --resume, and to resume one that has no checkpoint."""
+    if resume and last_checkpoint(out) is None:
+        raise DatasetError(f"--resume: {out} has no checkpoint to resume from")
+    if not resume and (Path(out) / "checkpoints").exists():
+        raise DatasetError(f"{out} already holds a training run; pass --resume to continue it or choose another --out")
+
+
+def save_final(out: Path, policy, info: dict) -> None:
+    """pretrained_model/ (with its train_info.json) and train_info.json, each replaced atomically."""
+    final, tmp = Path(out) / "pretrained_model", Path(out) / ".tmp-pretrained_model"
+    shutil.rmtree(tmp, ignore_errors=True)
+    policy.save_pretrained(tmp)
+    (tmp / "train_info.json").write_text(json.dumps(info, indent=2))
+    _replace_dir(tmp, final)
+    write_atomic(Path(out) / "train_info.json", json.dumps(info, indent=2).encode())
+
+
+# ---- the loop --------------------------------------------------------------------------------------
+
+def fit(policy, out: Path, steps: int, save_every: int, rng: np.random.Generator, info: dict,
+        loss_fn: Callable[[int], tuple[torch.Tensor, dict]], resume: bool = False,
+        progress: Callable[[int, int, float], None] | None = None) -> float:
+    """Optimise `loss_fn(step)` with the config's Adam preset; returns the last loss.
+
+    `info` is saved with every checkpoint (its "saves" counts them); on resume the model, optimizer and
+    both RNGs come back from the last checkpoint, and its info must name the same datasets.
+    """
+    from safetensors.torch import load_model
+
+    preset = policy.config.get_optimizer_preset()
+    optimizer = preset.build(policy.parameters())
+    start = 0
+    info.setdefault("saves", 0)
+    info.setdefault("resumed_from", None)
+    if resume:
+        ckpt = last_checkpoint(out)
+        state = torch.load(ckpt / "training_state.pt", map_location=policy.config.device, weights_only=False)
+        if state["info"]["datasets"] != info["datasets"]:
+            raise DatasetError(f"--resume: {out} was trained on other data ({state['info']['datasets']})")
+        load_model(policy, str(ckpt / "pretrained_model" / "model.safetensors"), device=str(policy.config.device))
+        optimizer.load_state_dict(state["optimizer"])
+        rng.bit_generator.state = state["numpy_rng"]
+        torch.set_rng_state(state["torch_rng"])
+        start, info["saves"], info["resumed_from"] = state["step"], state["info"]["saves"], state["step"]
+    policy.train()
+    loss_value = float("nan")
+    for step in range(start + 1, steps + 1):
+        loss, _ = loss_fn(step)
+        optimizer.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), preset.grad_clip_norm)
+        optimizer.step()
+        loss_value = loss.item()
+        if progress:
+            progress(step, steps, loss_value)
+        if step % save_every == 0 or step == steps:
+            info["saves"] += 1
+            save_checkpoint(Path(out), step, policy, optimizer, rng, info)
+    return loss_value
+
+
+def load_pretrained(path: Path, classes: dict):
+    """A model from a pretrained_model folder (or a training output dir holding one); `classes` maps config type -> class."""
+    import contextlib
+    import sys
+
+    from lerobot.configs.policies import PreTrainedConfig
+
+    path = Path(path)
+    if (path / "pretrained_model").is_dir():
+        path = path / "pretrained_model"
+    if not (path / "config.json").exists():
+        raise DatasetError(f"{path} is not a pretrained_model folder (no config.json); give the --out of gvf train")
+    config = PreTrainedConfig.from_pretrained(path)
+    if config.type not in classes:
+        raise DatasetError(f"{path} holds a {config.type!r} model; expected one of: {', '.join(classes)}")
+    config.device = "cuda" if torch.cuda.is_available() else "cpu"
+    with contextlib.redirect_stdout(sys.stderr):  # LeRobot prints a progress line; stdout is for --json
+        return classes[config.type].from_pretrained(path, config=config)

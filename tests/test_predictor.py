@@ -1,0 +1,191 @@
+"""The video predictor: the model's own compositing and propagation, scheduled sampling, overfitting, checkpoints, CLI."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import collect_json, run_gvf
+from pipelines.eval_predictor import psnr, ssim
+from pipelines.train_predictor import load_predictor
+from pipelines.training import load_episodes, parse_dataset_arg
+from policies.mpc import LearnedPredictor
+from policies.predictor import IMAGE_KEY, PredictorConfig, VideoPredictor, ground_truth_probability
+from policies.warp import one_hot_maps
+
+
+def make(preset="tiny", seed=0, **kw):
+    torch.manual_seed(seed)
+    return VideoPredictor(PredictorConfig.preset(preset, device="cpu", push_to_hub=False, **kw)).eval()
+
+
+def force(model, flow=(0.0, 0.0), candidate=0):
+    """Make every step output a constant flow and put all mask weight on one candidate."""
+    with torch.no_grad():
+        model.flow_head.weight.zero_()
+        model.flow_head.bias.copy_(torch.tensor(flow).repeat(model.config.num_flows))
+        model.mask_head.weight.zero_()
+        model.mask_head.bias.fill_(-30.0)
+        model.mask_head.bias[candidate] = 30.0
+    return model
+
+
+def inputs(b=2, t=5, seed=0, k=3):
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(b, t, 3, 48, 64, generator=g), torch.randn(b, 5, generator=g), 0.02 * torch.randn(b, (t - 1) * k, 4, generator=g)
+
+
+@torch.no_grad()
+def test_masks_on_the_previous_frame_reproduce_it_exactly_and_masks_sum_to_one():
+    model = make()
+    images, state, actions = inputs()
+    out = model.rollout(images, state, actions)
+    torch.testing.assert_close(out.masks.sum(2), torch.ones_like(out.masks[:, :, 0]))  # softmax over N + 2 candidates
+    assert out.images.shape == (2, 4, 3, 48, 64) and out.flows.abs().max() == 0, "flows start at zero"
+    previous = model.config.num_flows  # candidates: N warped, previous, first
+    force(model, candidate=previous)
+    step, _ = model.step(images[:, 0], images[:, 1], model.group_actions(actions)[:, 0], state, None)
+    torch.testing.assert_close(step.image, images[:, 0], rtol=0, atol=1e-6)
+    force(model, candidate=previous + 1)
+    step, _ = model.step(images[:, 0], images[:, 1], model.group_actions(actions)[:, 0], state, None)
+    torch.testing.assert_close(step.image, images[:, 1], rtol=0, atol=1e-6)  # the first frame comes back
+
+
+@torch.no_grad()
+@pytest.mark.parametrize("flow", [(2.0, -1.0), (-3.0, 0.0)])
+def test_a_uniform_flow_moves_the_designated_pixel_map_and_keeps_its_mass(flow):
+    model = force(make(), flow=flow, candidate=0)
+    images, state, actions = inputs(b=1)
+    start = torch.tensor([[[30, 20]]])
+    out = model.rollout(images, state, actions, pixel_maps=one_hot_maps(start, 48, 64))
+    c = model.config.context_frames
+    assert out.pixel_maps.shape == (1, 5 - c, 1, 48, 64)
+    for t in range(out.pixel_maps.shape[1]):
+        m = out.pixel_maps[0, t, 0]
+        assert m.sum().item() == pytest.approx(1.0, abs=1e-5)
+        # backward warping: out(x) = in(x + flow), so the mass moves by -flow at every step
+        y, x = divmod(int(m.argmax()), 64)
+        assert (x, y) == (30 - (t + 1) * flow[0], 20 - (t + 1) * flow[1]) and m.max().item() == pytest.approx(1.0, abs=1e-5)
+
+
+def test_scheduled_sampling_follows_the_inverse_sigmoid_and_feeds_true_frames():
+    k = 900.0
+    assert ground_truth_probability(0, k) == pytest.approx(900 / 901)
+    assert ground_truth_probability(k * np.log(k), k) == pytest.approx(0.5, abs=1e-6)
+    p = [ground_truth_probability(s, k) for s in range(0, 20000, 500)]
+    assert all(a > b for a, b in zip(p, p[1:])) and p[-1] < 1e-6
+    model = make()
+    images, state, actions = inputs(t=5)
+    changed = images.clone()
+    changed[:, 3] = 1.0 - changed[:, 3]  # a frame past the 2 context frames
+    with torch.no_grad():
+        free = [model.rollout(x, state, actions).images for x in (images, changed)]
+        forced = [model.rollout(x, state, actions, true_mask=torch.ones(2, 4, dtype=torch.bool)).images for x in (images, changed)]
+    assert torch.equal(free[0], free[1]), "without ground truth, frames past the context are never read"
+    assert torch.equal(forced[0][:, :3], forced[1][:, :3]) and not torch.allclose(forced[0][:, 3], forced[1][:, 3])
+
+
+def moving_square_batch(n=2, t=5, k=3):
+    """Sequences of a bright square moving by its action (pixels per model step), and the matching actions."""
+    images = torch.zeros(n, t, 3, 48, 64)
+    actions = torch.zeros(n, (t - 1) * k, 4)
+    for i, (vx, vy) in enumerate([(3, 0), (-2, 2)][:n]):
+        for s in range(t):
+            x, y = 20 + vx * s, 16 + vy * s
+            images[i, s, :, y:y + 8, x:x + 8] = torch.tensor([0.9, 0.6, 0.2])[:, None, None]
+        actions[i, :, 0], actions[i, :, 1] = vx / 30, vy / 30
+    return {IMAGE_KEY: images, "observation.state": torch.zeros(n, t, 5), "action": actions}
+
+
+def test_a_tiny_model_overfits_two_sequences():
+    model = make(ngf=8)
+    model.train()
+    batch = moving_square_batch()
+    copy_loss = (batch[IMAGE_KEY][:, 1:] - batch[IMAGE_KEY][:, 1:2].expand(-1, 4, -1, -1, -1)).abs().mean().item()
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    first = None
+    for _ in range(300):
+        loss, parts = model(batch, p_true=0.0)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        first = first or parts["image_loss"]
+    assert parts["image_loss"] < 0.004 and parts["image_loss"] < 0.25 * copy_loss < first, (parts, copy_loss, first)
+
+
+@torch.no_grad()
+def test_batched_prediction_equals_one_sequence_at_a_time():
+    model = make("lean")
+    frames = (np.random.default_rng(0).random((2, 48, 64, 3)) * 255).astype(np.uint8)
+    pred = LearnedPredictor(model)
+    pred.set_context(frames, np.zeros(5, np.float32), 0.01 * np.ones((3, 4), np.float32), np.array([[30.4, 20.7], [5.0, 40.0]]))
+    assert pred.maps[0, 0, 20, 30] == 1 and pred.maps[0, 1, 40, 5] == 1
+    actions = np.random.default_rng(1).normal(0, 0.02, (5, 21, 4)).astype(np.float32)
+    many = pred.predict(actions)
+    assert many.images.shape == (5, 7, 48, 64, 3) and many.pixel_maps.shape == (5, 7, 2, 48, 64)
+    for i in range(5):
+        one = pred.predict(actions[i:i + 1])
+        np.testing.assert_allclose(one.pixel_maps[0], many.pixel_maps[i], atol=1e-5)
+        assert np.abs(one.images[0].astype(int) - many.images[i]).max() <= 1
+
+
+def test_metrics_and_dataset_weights():
+    a = torch.rand(3, 3, 48, 64, generator=torch.Generator().manual_seed(0))
+    assert torch.isinf(psnr(a, a)).logical_not().all() and psnr(a, a).min() > 90
+    assert psnr(a, (a + 0.1).clamp(0, 1)).mean() < psnr(a, (a + 0.01).clamp(0, 1)).mean()
+    torch.testing.assert_close(ssim(a, a), torch.ones(3))
+    assert (ssim(a, torch.rand_like(a)) < 0.1).all()
+    assert parse_dataset_arg("data/random:2.5") == (parse_dataset_arg("data/random")[0], 2.5)
+    assert parse_dataset_arg("data/random")[1] == 1.0
+    with pytest.raises(ValueError, match="positive"):
+        parse_dataset_arg("data/random:0")
+
+
+@pytest.fixture(scope="module")
+def random15(tmp_path_factory):
+    """Random episodes long enough (15 frames) for the tiny preset's sequences (5 frames, 3 actions apart)."""
+    root = tmp_path_factory.mktemp("pred") / "random15"
+    collect_json("--source", "random", "--episodes", 6, "--steps", 15, "--root", root, "--seed", 11)
+    return root
+
+
+def test_weighted_sampling_gives_each_dataset_its_weight(random15, tiny_demo_dataset):
+    from pipelines.train_predictor import span
+
+    ep = load_episodes((random15, tiny_demo_dataset), span(PredictorConfig.preset("tiny")))
+    assert sorted(set(ep.source.tolist())) == [0, 1] and (ep.source == 0).sum() == 6
+    draws = ep.source[ep.draw(np.random.default_rng(0), 4000, (1.0, 3.0))]
+    assert np.mean(draws == 1) == pytest.approx(0.75, abs=0.03), "a share is the weight, not the episode count"
+
+
+def test_cli_trains_resumes_round_trips_and_evaluates(random15, tmp_path):
+    out = tmp_path / "pred"
+    args = ["train", "predictor", "--dataset", random15, "--preset", "tiny", "--out", out, "--batch-size", 4, "--save-every", 3]
+    proc = run_gvf(*args, "--steps", 6, "--json")
+    info = json.loads(proc.stdout)
+    assert "MFLOP per predicted frame" in proc.stderr and info["speed"]["mflop_per_frame"] > 0
+    assert info["saves"] == 2 and info["command"].startswith("gvf train predictor") and np.isfinite(info["val_loss"])
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["000003", "000006"]
+    info = json.loads(run_gvf(*args, "--steps", 9, "--resume", "--json").stdout)
+    assert info["resumed_from"] == 6 and info["saves"] == 3
+    # the checkpoint round trip: the loaded model predicts exactly what the saved one did
+    model = load_predictor(out)
+    images, state, actions = inputs()
+    again = load_predictor(out / "checkpoints" / "000009" / "pretrained_model")
+    with torch.no_grad():
+        torch.testing.assert_close(model.rollout(images, state, actions).images, again.rollout(images, state, actions).images)
+    torch.testing.assert_close(model.norm.action_std, torch.as_tensor(np.std(load_episodes((random15,), 1).action, 0)).float().clamp_min(1e-4))
+    report = json.loads(run_gvf("eval", "predictor", "--checkpoint", out, "--dataset", random15, "--json").stdout)
+    assert report["which"].startswith("held-out") and report["episodes"] == len(info["held_out"]) >= 1
+    assert len(report["per_step"]) == 3 and all(np.isfinite(r["psnr"]) and 0 < r["ssim_copy"] <= 1 for r in report["per_step"])
+    # the copy-last baseline, recomputed by hand from the dataset for the first held-out sequence's first step
+    ep = load_episodes((random15,), 13)
+    e = [i for i, idx in enumerate(ep.index) if idx == info["held_out"][0][1]][0]
+    s = ep.starts[e]
+    truth, last = (torch.as_tensor(ep.images[[s + 6, s + 3]]).permute(0, 3, 1, 2).float() / 255).unbind(0)
+    assert report["sequences"] == 1 and report["per_step"][0]["psnr_copy"] == pytest.approx(psnr(last, truth).item(), abs=1e-3)
+    bad = run_gvf("train", "predictor", "--dataset", random15, "--preset", "huge", "--out", tmp_path / "x", check=False)
+    assert bad.returncode == 2 and "valid presets: paper, lean, tiny" in bad.stderr and not (tmp_path / "x").exists()
+    bad = run_gvf("train", "predictor", "--dataset", f"{random15}:-1", "--out", tmp_path / "x", check=False)
+    assert bad.returncode == 2 and not (tmp_path / "x").exists()
