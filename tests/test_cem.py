@@ -1,5 +1,7 @@
 """The CEM planner: a known quadratic, the pixel cost's closed form and batching, and an easy push with the oracle."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -70,3 +72,17 @@ def test_oracle_guided_cem_solves_an_easy_push():
     assert r["success"], r
     oracle.close()
     env.close()
+
+
+def test_action_repeat_holds_gaussian_actions_and_still_finds_a_blocky_optimum():
+    target = np.repeat(np.random.default_rng(2).uniform(-0.03, 0.03, (3, 4)), 3, axis=0)  # (9, 4), constant in blocks of 3
+    cost = lambda s: ((s - target) ** 2).sum(axis=(1, 2))
+    cfg = CEMConfig(samples=150, horizon=9, iterations=10, elites=15, init_std=(0.03,) * 4, action_repeat=3)
+    free = np.random.default_rng(3).normal(0, 0.01, (9, 4))  # inside the action limits
+    result = plan(cost, replace(cfg, proposal_share=0.1), np.random.default_rng(1), proposal=lambda n: np.stack([free] * n))
+    gauss = result.samples[0][15:]  # after the proposal's 15 samples
+    assert np.array_equal(gauss[:, 0::3], gauss[:, 1::3]) and np.array_equal(gauss[:, 0::3], gauss[:, 2::3])
+    assert np.array_equal(result.samples[0][0], free), "proposal samples are not forced into blocks"
+    np.testing.assert_allclose(result.best, target, atol=6e-3)
+    with pytest.raises(ValueError, match="must divide the horizon"):
+        CEMConfig(horizon=10, action_repeat=3)

@@ -1,0 +1,110 @@
+"""Time of one CEM replan with each predictor preset, next to this machine's convolution throughput, in one run.
+
+    .venv/bin/python benchmarks/plan.py [--samples 100] [--horizon 21] [--iterations 3] [--presets paper,lean,tiny]
+
+For each preset: one full replan through the real code path (policies.cem.plan over LearnedPredictor with
+the equation-9 pixel cost; untrained weights cost the same as trained ones), the FLOPs it spends (counted
+from the layers), and the GFLOP/s it achieves. The reference is a plain 3x3 convolution (batch 100,
+64 -> 64 channels at 24x32) timed in the same process, so the ratio says how close the predictor gets
+to what the CPU can do on convolutions. The sim oracle's cost per predicted step is measured too.
+Writes benchmarks/results/plan.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+import torch
+
+from gvf_data.env import TabletopEnv
+from gvf_data.tasks import get_task, task_pixels
+from policies.cem import CEMConfig, pixel_cost, plan
+from policies.mpc import LearnedPredictor
+from policies.oracle_predictor import SimOraclePredictor
+from policies.predictor import PredictorConfig, VideoPredictor, step_flops
+
+
+def conv_throughput(repeats: int = 10) -> float:
+    """GFLOP/s of a 3x3, 64 -> 64 channel convolution on a batch of 100 24x32 maps."""
+    x, conv = torch.rand(100, 64, 24, 32), torch.nn.Conv2d(64, 64, 3, padding=1)
+    flops = 2 * conv.weight.numel() * 24 * 32 * 100
+    with torch.no_grad():
+        conv(x)
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            conv(x)
+    return flops * repeats / (time.perf_counter() - t0) / 1e9
+
+
+def replan_seconds(preset: str, cem: CEMConfig) -> dict:
+    cfg = PredictorConfig.preset(preset, device="cpu", push_to_hub=False)
+    pred = LearnedPredictor(VideoPredictor(cfg))
+    rng = np.random.default_rng(0)
+    frames = (rng.random((cfg.context_frames, 48, 64, 3)) * 255).astype(np.uint8)
+    pred.set_context(frames, np.zeros(5, np.float32), np.zeros(((cfg.context_frames - 1) * cfg.action_repeat, 4), np.float32),
+                     np.array([[30.0, 20.0]]))
+    goal = np.array([[40.0, 10.0]])
+    cost = lambda seqs: pixel_cost(pred.predict(seqs).pixel_maps, goal)
+    plan(cost, CEMConfig(samples=4, horizon=cem.horizon, iterations=1, elites=2, action_repeat=cem.action_repeat), rng)  # warm-up
+    t0 = time.perf_counter()
+    plan(cost, cem, rng)
+    seconds = time.perf_counter() - t0
+    steps = cfg.context_frames - 1 + -(-cem.horizon // cfg.action_repeat)  # model steps per sequence, context included
+    flops = step_flops(cfg) * steps * cem.samples * cem.iterations
+    return {"preset": preset, "seconds_per_replan": round(seconds, 2), "mflop_per_frame": round(step_flops(cfg) / 1e6, 1),
+            "frames_per_replan": steps * cem.samples * cem.iterations, "gflop_per_replan": round(flops / 1e9, 1),
+            "gflops_per_s": round(flops / seconds / 1e9, 1), "parameters": sum(p.numel() for p in pred.model.parameters())}
+
+
+def oracle_ms_per_step(samples: int = 10, horizon: int = 21) -> float:
+    task = get_task("seen_sweep_t_rake").instance()
+    env = TabletopEnv()
+    env.reset(task.layout, task.allowed_region)
+    oracle = SimOraclePredictor(env)
+    oracle.set_context(task_pixels(task, oracle.camera)[0])
+    actions = np.random.default_rng(0).normal(0, 0.02, (samples, horizon, 4))
+    t0 = time.perf_counter()
+    oracle.predict(actions)
+    ms = 1e3 * (time.perf_counter() - t0) / (samples * horizon)
+    oracle.close()
+    env.close()
+    return ms
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--samples", type=int, default=100)
+    parser.add_argument("--horizon", type=int, default=21)
+    parser.add_argument("--iterations", type=int, default=3)
+    parser.add_argument("--presets", default="paper,lean,tiny")
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/results/plan.json"))
+    args = parser.parse_args()
+    cem = CEMConfig(samples=args.samples, horizon=args.horizon, iterations=args.iterations, action_repeat=3)
+    reference = conv_throughput()
+    rows = []
+    for preset in args.presets.split(","):
+        row = replan_seconds(preset, cem)
+        row["share_of_conv_throughput"] = round(row["gflops_per_s"] / reference, 3)
+        rows.append(row)
+        print(f"{preset:6s} {row['seconds_per_replan']:7.2f} s per replan  {row['mflop_per_frame']:7.1f} MFLOP/frame  "
+              f"{row['gflops_per_s']:6.1f} GFLOP/s ({row['share_of_conv_throughput']:.0%} of the conv reference)")
+    oracle = oracle_ms_per_step()
+    print(f"reference conv {reference:.1f} GFLOP/s; sim oracle {oracle:.1f} ms per predicted step "
+          f"(= {oracle * args.samples * args.horizon * args.iterations / 1e3:.0f} s per replan)")
+    result = {"cem": {"samples": args.samples, "horizon": args.horizon, "iterations": args.iterations},
+              "torch_threads": torch.get_num_threads(), "conv_reference_gflops_per_s": round(reference, 1), "presets": rows,
+              "oracle_ms_per_step": round(oracle, 2), "oracle_seconds_per_replan": round(oracle * args.samples * args.horizon * args.iterations / 1e3, 1)}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

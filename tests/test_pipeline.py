@@ -1,0 +1,94 @@
+"""The whole chain on the tiny preset (real collection, training and planning in subprocesses), gvf plan, gvf eval's table."""
+
+import json
+import subprocess
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from conftest import GVF, run_gvf
+from pipelines.pipeline import get_preset, stages
+
+TINY_METHODS = ["gvf", "vmpc", "imitation", "gvf-nodemo"]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    run = tmp_path_factory.mktemp("pipeline") / "tiny"
+    t0 = time.time()
+    proc = run_gvf("pipeline", "run", "--preset", "tiny", "--run", run, timeout=1200)
+    return run, proc, time.time() - t0
+
+
+def test_tiny_pipeline_runs_every_stage_and_writes_the_table(tiny_run):
+    run, proc, _ = tiny_run
+    names = [s.name for s in stages(get_preset("tiny"), run)]
+    assert all(f"{n} done" in proc.stderr for n in names), proc.stderr[-2000:]
+    report = json.loads((run / "eval" / "report.json").read_text())
+    assert [m["method"] for m in report["methods"]] == TINY_METHODS
+    for m in report["methods"]:
+        assert [t["task"] for t in m["tasks"]] == ["choice_two_objects", "choice_one_object"]
+        assert all(0 <= t["mean_distance_cm"] < 60 and t["runs"][0]["steps"] == 30 for t in m["tasks"])
+        # the split mean is the mean of the task rows
+        assert m["splits"]["choice"]["mean_distance_cm"] == pytest.approx(np.mean([t["mean_distance_cm"] for t in m["tasks"]]), abs=0.01)
+    table = (run / "eval" / "table.md").read_text()
+    assert "| task | gvf | vmpc | imitation | gvf-nodemo |" in table and "Tool or no tool" in table and "(hand)" in table
+    gvf_row = [line for line in table.splitlines() if line.startswith("| choice_two_objects")][0]
+    assert f"{report['methods'][0]['tasks'][0]['mean_distance_cm']:.1f}" in gvf_row.split("|")[2]
+    chart = cv2.imread(str(run / "eval" / "chart.png"))
+    assert chart is not None and chart.shape[1] == 120 * 4 + 120 and chart.std() > 10
+    # every stage recorded its command; datasets and checkpoints recorded theirs
+    record = json.loads((run / "stages" / "predictor.json").read_text())
+    assert record["command"][:3] == ["gvf", "train", "predictor"]
+    info = json.loads((run / "models" / "predictor" / "train_info.json").read_text())
+    assert info["preset"] == "tiny" and len(info["datasets"]) == 4 and info["weights"] == [1.0, 0.5, 1.0, 0.5]
+    nodemo = json.loads((run / "models" / "predictor_nodemo" / "train_info.json").read_text())
+    assert [d["root"].rsplit("/", 1)[1] for d in nodemo["datasets"]] == ["random", "random_household"]
+
+
+def test_a_second_run_skips_every_complete_stage_and_a_changed_preset_is_refused(tiny_run):
+    run, _, first_seconds = tiny_run
+    before = (run / "eval" / "runs" / "gvf.jsonl").read_text()
+    t0 = time.time()
+    again = run_gvf("pipeline", "run", "--preset", "tiny", "--run", run)
+    assert "done" not in again.stderr.split("pipeline tiny:")[1] and again.stderr.count("complete, skipped") >= 12
+    assert (run / "eval" / "runs" / "gvf.jsonl").read_text() == before, "cached task results are reused, not rerun"
+    assert time.time() - t0 < first_seconds
+    bad = run_gvf("pipeline", "run", "--preset", "small", "--run", run, check=False)
+    assert bad.returncode == 2 and "holds a 'tiny' pipeline run" in bad.stderr
+    bad = run_gvf("pipeline", "run", "--preset", "huge", "--run", run, check=False)
+    assert bad.returncode == 2 and "valid presets: small, paper, tiny" in bad.stderr
+
+
+def test_gvf_plan_logs_the_cem_iterations_and_the_best_prediction(tiny_run, tmp_path):
+    run, _, _ = tiny_run
+    rrd = tmp_path / "plan.rrd"
+    proc = run_gvf("plan", "--task", "choice_one_object", "--method", "gvf", "--proposal", run / "models" / "proposal",
+                   "--predictor", run / "models" / "predictor", "--samples", 8, "--iterations", 2, "--replan-every", 15,
+                   "--save", rrd, "--json")
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert result["steps"] == 30 and result["mean_distance_cm"] >= 0
+    verify = subprocess.run([str(GVF).replace("gvf", "rerun"), "rrd", "verify", str(rrd)], capture_output=True, text=True)
+    assert verify.returncode == 0, verify.stderr
+    printed = subprocess.run([str(GVF).replace("gvf", "rerun"), "rrd", "print", "--verbose", str(rrd)], capture_output=True, text=True).stdout
+    for entity in ("/camera/image", "/camera/goal", "/plan/iteration_0/costs", "/plan/iteration_1/paths", "/prediction/image",
+                   "/prediction/pixel_map", "/metrics/distance_cm/object_0"):
+        assert entity in printed, entity
+    bad = run_gvf("plan", "--task", "choice_one_object", "--method", "gvf", "--save", tmp_path / "x.rrd", check=False)
+    assert bad.returncode == 2 and "needs --proposal" in bad.stderr and not (tmp_path / "x.rrd").exists()
+
+
+def test_eval_cache_is_not_reused_for_other_settings(tiny_run, tmp_path):
+    run, _, _ = tiny_run
+    out = tmp_path / "ev"
+    args = ["eval", "--method", "vmpc", "--task", "choice_one_object", "--predictor", run / "models" / "predictor",
+            "--samples", 6, "--iterations", 1, "--replan-every", 15, "--out", out, "--json"]
+    first = json.loads(run_gvf(*args).stdout)
+    again = json.loads(run_gvf(*args).stdout)
+    assert again["tasks"][0]["runs"] == first["tasks"][0]["runs"] and len((out / "runs" / "vmpc.jsonl").read_text().splitlines()) == 1
+    fresh = json.loads(run_gvf(*args[:-3], "--out", tmp_path / "fresh", "--json").stdout)
+    assert fresh["tasks"][0]["runs"] == first["tasks"][0]["runs"], "the planner is deterministic given the seed"
+    other = json.loads(run_gvf(*args[:-3], "--elites", 3, "--out", out, "--json").stdout)
+    assert len((out / "runs" / "vmpc.jsonl").read_text().splitlines()) == 2 and other["tasks"][0]["task"] == "choice_one_object"
