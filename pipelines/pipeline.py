@@ -74,8 +74,8 @@ ALL_METHODS = ("gvf", "vmpc", "imitation", "gvf-nodemo", "scripted", "oracle")  
 PRESETS: dict[str, PipelinePreset] = {
     # about 2 hours on 2 CPU cores (measured: README)
     "small": PipelinePreset("small", random_episodes=300, household_episodes=100, demo_episodes=300, onpolicy_episodes=100,
-                            proposal_steps=1500, predictor_preset="lean", predictor_steps=1500, eval_seeds=1, suite="all",
-                            methods=ALL_METHODS, planner=("--oracle-samples", "20", "--oracle-iterations", "2")),
+                            proposal_steps=1500, predictor_preset="lean", predictor_steps=1000, eval_seeds=1, suite="all",
+                            methods=ALL_METHODS, planner=("--replan-every", "6", "--oracle-samples", "20", "--oracle-iterations", "2")),
     # the paper's scale (days on a CPU; a GPU is detected and used)
     "paper": PipelinePreset("paper", random_episodes=5000, household_episodes=2000, demo_episodes=1000, onpolicy_episodes=1000,
                             proposal_steps=20000, predictor_preset="paper", predictor_steps=100000, eval_seeds=3, suite="all",
@@ -183,7 +183,9 @@ def run_pipeline(preset: PipelinePreset, run: Path, gvf: str, log: Callable[[str
                 if stage.name == until:
                     break
                 continue
-        args = list(stage.args) + (list(stage.resume_args) if stage.partial() and not stage.done() else [])
+        # Partial output (or complete output whose record was never written: killed in between) resumes;
+        # a finished training run resumed at its last step only writes its final model again.
+        args = list(stage.args) + (list(stage.resume_args) if stage.partial() else [])
         log(f"[{stage.name}] gvf {' '.join(args)}")
         t0 = time.time()
         proc = subprocess.run([gvf, *args])
