@@ -322,14 +322,18 @@ def plan_cmd(task: str = typer.Option(..., help="Task name (gvf tasks lists them
 def eval_predictor(checkpoint: Path = typer.Option(..., help="The --out of gvf train predictor (or its pretrained_model)."),
                    dataset: Path = typer.Option(..., help="Dataset to evaluate on (its held-out episodes if it was trained on)."),
                    episodes: int = typer.Option(20, help="At most this many episodes."),
+                   out: Optional[Path] = typer.Option(None, help="Also write the report as JSON to this file."),
                    as_json: bool = typer.Option(False, "--json")):
     """PSNR and SSIM per predicted step against copying the last frame, and designated-pixel tracking error."""
+    from gvf_data.dataset import write_atomic
     from pipelines.eval_predictor import evaluate_predictor
 
     try:
         report = evaluate_predictor(checkpoint, dataset, episodes)
     except _user_errors() as e:
         _fail(_message(e))
+    if out is not None:
+        write_atomic(out, json.dumps(report, indent=2).encode())
     if as_json:
         print(json.dumps(report))
         return

@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 
 from gvf_data.camera import Camera
-from gvf_data.dataset import DatasetError, open_dataset
+from gvf_data.dataset import open_dataset
 from gvf_data.env import SLOT_FIELDS
 from gvf_data.scene import Layout, SceneConfig, build_model
 from pipelines.train_predictor import all_sequences, load_predictor, sequence_batch, span
@@ -72,9 +72,10 @@ def evaluate_predictor(checkpoint: Path, dataset: Path, max_episodes: int = 20, 
     if trained_on:
         held = {i for r, i in info.get("held_out", []) if r == root}
         keep = np.array([i for i, e in enumerate(ep.index) if e in held], dtype=int)
-        if not len(keep):
-            raise DatasetError(f"{dataset} was trained on and none of its held-out episodes has {span(cfg)} frames; "
-                               "evaluate on a dataset the model did not see (e.g. collected with another --seed)")
+        if not len(keep):  # nothing unseen to score: say so rather than score training data
+            return {"checkpoint": str(checkpoint), "dataset": str(dataset), "which": "no held-out episode of this training dataset "
+                    "(evaluate on one collected with another --seed)", "episodes": 0, "sequences": 0, "per_step": [],
+                    "beats_copy_every_step": None}
         ep, which = ep.subset(keep[:max_episodes]), "held-out episodes of a training dataset"
     else:
         ep, which = ep.subset(np.arange(min(max_episodes, len(ep.starts)))), "a dataset the model did not train on"

@@ -8,6 +8,7 @@ records the command that made it, exactly as a user would type it):
     onpolicy                         gvf collect --source proposal (rollouts of the proposal model)
     predictor                        gvf train predictor on random + demo + on-policy data
     predictor_nodemo                 gvf train predictor on random data only (the gvf-nodemo baseline)
+    quality_<predictor>_<data>       gvf eval predictor: PSNR/SSIM/tracking on held-out random and demo episodes
     eval_<method>                    gvf eval --method <method> (per-task results cached, so it resumes)
     table                            gvf eval over every method: Markdown, JSON and the bar chart
 
@@ -137,6 +138,10 @@ def stages(preset: PipelinePreset, run: Path) -> list[Stage]:
     evals = [Stage(f"eval_{meth}", ("eval", "--method", meth, "--suite", p.suite, "--seeds", str(p.eval_seeds), *models,
                                     *p.planner, "--out", str(ev)), lambda meth=meth: (ev / "runs" / f"{meth}.complete").exists())
              for meth in p.methods]
+    quality = [Stage(f"quality_{model}_{data}", ("eval", "predictor", "--checkpoint", str(m / model), "--dataset", str(d / data),
+                                                   "--out", str(ev / f"predictor_quality_{model}_{data}.json")),
+                     lambda model=model, data=data: (ev / f"predictor_quality_{model}_{data}.json").exists())
+               for model in ("predictor", "predictor_nodemo") for data in ("random", "demo")]
     table = Stage("table", ("eval", *[a for meth in p.methods for a in ("--method", meth)], "--suite", p.suite, "--seeds",
                             str(p.eval_seeds), *models, *p.planner, "--out", str(ev)), lambda: (ev / "table.md").exists())
     return [
@@ -150,6 +155,7 @@ def stages(preset: PipelinePreset, run: Path) -> list[Stage]:
               p.predictor_steps, "--preset", p.predictor_preset),
         train("predictor_nodemo", "predictor", [f"{d / 'random'}:1", f"{d / 'random_household'}:0.5"], p.predictor_steps,
               "--preset", p.predictor_preset),
+        *quality,
         *evals,
         table,
     ]
