@@ -280,8 +280,19 @@ def summarize(method: str, seeds: int, rows: list[dict], seconds: float) -> dict
 
 # ---- the paper's table -----------------------------------------------------------------------------
 
+def start_distance(task_name: str) -> float:
+    """Mean distance (cm) of the designated objects to their goals before anything moves (doing nothing scores this)."""
+    from gvf_data.tasks import get_task
+
+    task = get_task(task_name).instance()
+    positions = np.array([[*o.xy, 0.0] for o in task.layout.objects])
+    return evaluate(positions, task)["mean_distance_cm"]
+
+
 def table_markdown(reports: list[dict]) -> str:
-    """Average distance to goal (cm) per task and method, seen and novel apart, then mean and success rate."""
+    """Average distance to goal (cm) per task and method, seen and novel apart, then mean and success rate.
+
+    The `start` column is the distance before anything moves: what doing nothing scores."""
     methods = [r["method"] for r in reports]
     by = {r["method"]: {row["task"]: row for row in r["tasks"]} for r in reports}
     tasks = [row for row in reports[0]["tasks"]]
@@ -289,16 +300,18 @@ def table_markdown(reports: list[dict]) -> str:
     for split in [s for s in ("seen", "novel", "choice") if any(t["split"] == s for t in tasks)]:
         title = {"seen": "Seen tools", "novel": "Novel tools", "choice": "Tool or no tool (same scene, 2 pieces / 1 piece)"}[split]
         lines += [f"### {title}: distance to goal (cm), lower is better", "",
-                  "| task | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+                  "| task | start | " + " | ".join(methods) + " |", "|---|---|" + "---|" * len(methods)]
+        starts = []
         for t in (t for t in tasks if t["split"] == split):
+            starts.append(start_distance(t["task"]))
             cells = [f"{by[m][t['task']]['mean_distance_cm']:.1f}" for m in methods]
             if split == "choice":
                 cells = [c + (" (tool)" if by[m][t["task"]]["tool_grasped"] >= 0.5 else " (hand)") for c, m in zip(cells, methods)]
-            lines.append(f"| {t['task']} | " + " | ".join(cells) + " |")
+            lines.append(f"| {t['task']} | {starts[-1]:.1f} | " + " | ".join(cells) + " |")
         agg = [r["splits"][split] for r in reports]
-        lines.append("| **mean** | " + " | ".join(f"**{a['mean_distance_cm']:.1f}**" for a in agg) + " |")
-        lines.append("| success (< 5 cm) | " + " | ".join(f"{a['success_rate']:.0%}" for a in agg) + " |")
-        lines.append("| tool grasped | " + " | ".join(f"{a['tool_grasped']:.0%}" for a in agg) + " |")
+        lines.append(f"| **mean** | {np.mean(starts):.1f} | " + " | ".join(f"**{a['mean_distance_cm']:.1f}**" for a in agg) + " |")
+        lines.append("| success (< 5 cm) | | " + " | ".join(f"{a['success_rate']:.0%}" for a in agg) + " |")
+        lines.append("| tool grasped | | " + " | ".join(f"{a['tool_grasped']:.0%}" for a in agg) + " |")
         lines.append("")
     return "\n".join(lines)
 

@@ -34,9 +34,13 @@ def test_tiny_pipeline_runs_every_stage_and_writes_the_table(tiny_run):
         # the split mean is the mean of the task rows
         assert m["splits"]["choice"]["mean_distance_cm"] == pytest.approx(np.mean([t["mean_distance_cm"] for t in m["tasks"]]), abs=0.01)
     table = (run / "eval" / "table.md").read_text()
-    assert "| task | gvf | vmpc | imitation | gvf-nodemo |" in table and "Tool or no tool" in table and "(hand)" in table
+    assert "| task | start | gvf | vmpc | imitation | gvf-nodemo |" in table and "Tool or no tool" in table and "(hand)" in table
     gvf_row = [line for line in table.splitlines() if line.startswith("| choice_two_objects")][0]
-    assert f"{report['methods'][0]['tasks'][0]['mean_distance_cm']:.1f}" in gvf_row.split("|")[2]
+    assert f"{report['methods'][0]['tasks'][0]['mean_distance_cm']:.1f}" in gvf_row.split("|")[3]
+    from gvf_data.tasks import evaluate, get_task
+    task = get_task("choice_two_objects").instance()
+    start = evaluate(np.array([[*o.xy, 0.0] for o in task.layout.objects]), task)["mean_distance_cm"]
+    assert gvf_row.split("|")[2].strip() == f"{start:.1f}" and start > 5, "doing nothing leaves the pieces where they were"
     chart = cv2.imread(str(run / "eval" / "chart.png"))
     assert chart is not None and chart.shape[1] == 120 * 4 + 120 and chart.std() > 10
     # every stage recorded its command; datasets and checkpoints recorded theirs
