@@ -59,7 +59,7 @@ def object_pixels(env_state: np.ndarray, camera: Camera) -> tuple[np.ndarray, np
 
 @torch.no_grad()
 def evaluate_predictor(checkpoint: Path, dataset: Path, max_episodes: int = 20, batch: int = 32) -> dict:
-    model = load_predictor(checkpoint)
+    model = load_predictor(checkpoint).cpu()  # small batches of small images: the CPU is fine, and inputs live there
     cfg = model.config
     open_dataset(dataset)
     info_path = Path(checkpoint) / "train_info.json"

@@ -85,8 +85,9 @@ class ImitationAgent:
         import torch
 
         self.model, self.queue = model, []
+        self.device = next(model.parameters()).device
         self.goal = env.render_arrangement({i: g for i, g in zip(task.designated, task.goals)})
-        self.generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
+        self.generator = torch.Generator(self.device).manual_seed(int(rng.integers(2**62)))
 
     def act(self, obs) -> np.ndarray:
         from pipelines.training import images_tensor
@@ -94,7 +95,8 @@ class ImitationAgent:
 
         if not self.queue:
             batch = {**observation_batch(obs.image, obs.state), "observation.images.goal": images_tensor(self.goal[None], "cpu")}
-            self.queue = list(self.model.sample(batch, 1, generator=self.generator)[0, 0].numpy())
+            batch = {k: v.to(self.device) for k, v in batch.items()}
+            self.queue = list(self.model.sample(batch, 1, generator=self.generator)[0, 0].cpu().numpy())
         return self.queue.pop(0)
 
 
@@ -112,6 +114,9 @@ def _mpc(predictor: str | None, guided: bool) -> Callable:
             cfg = replace(cfg, cem=cem)
         else:
             pred = LearnedPredictor(models.get(predictor))
+            if cfg.cem.horizon % pred.config.action_repeat:
+                raise ValueError(f"--horizon {cfg.cem.horizon} must be a multiple of the predictor's action_repeat "
+                                 f"({pred.config.action_repeat}): it predicts one frame per {pred.config.action_repeat} actions")
         if not guided:
             cfg = replace(cfg, cem=replace(cfg.cem, proposal_share=0.0))
         return VisualMPC(task, env, rng, pred, cfg, models.get("proposal") if guided else None, record=record)
@@ -259,10 +264,16 @@ def evaluate_suite(specs: list[TaskSpec], method: str, seeds: int = 1, progress:
     return summarize(method, seeds, rows, time.time() - t0)
 
 
+def weights_hash(path: Path) -> str:
+    """The model's identity: a hash of its weights (a model retrained into the same directory is another model)."""
+    folder = Path(path) / "pretrained_model" if (Path(path) / "pretrained_model").is_dir() else Path(path)
+    return hashlib.sha256((folder / "model.safetensors").read_bytes()).hexdigest()[:16]
+
+
 def setup_key(method: str, setup: EvalSetup) -> str:
     """A short hash of what a method's results depend on: its models and the planner settings."""
     relevant = {"method": method, "mpc": repr(setup.mpc), "oracle": [setup.oracle_samples, setup.oracle_iterations],
-                **{n: str(getattr(setup, n)) for n in get_method(method).needs}}
+                **{n: weights_hash(getattr(setup, n)) for n in get_method(method).needs}}
     return hashlib.sha256(json.dumps(relevant, sort_keys=True).encode()).hexdigest()[:12]
 
 

@@ -120,7 +120,9 @@ def stages(preset: PipelinePreset, run: Path) -> list[Stage]:
         return lambda: (out / "train_info.json").exists() and (out / "pretrained_model" / "config.json").exists()
 
     def has_ckpt(out: Path) -> Callable[[], bool]:
-        return lambda: any((out / "checkpoints").glob("[0-9]*/training_state.pt"))
+        from pipelines.training import last_checkpoint
+
+        return lambda: last_checkpoint(out) is not None
 
     def collect(name, source, episodes, seed, *extra):
         root = d / name

@@ -52,7 +52,8 @@ def plan_task(task_name: str, method: str, setup: EvalSetup, seed: int = 0, save
     finally:
         env.close()
     _, goals = task_pixels(task, camera)
-    iterations = setup.mpc.cem.iterations
+    plans = getattr(played.policy, "plans", [])
+    iterations = max((len(result.samples) for _, _, result, _ in plans), default=0)  # the oracle may run fewer
     start_recording(f"plan/{task_name}/{method}", blueprint(iterations), save, web, web_port)
     rr.log("camera/goal", rr.Points2D(goals, radii=1.2, colors=[[255, 220, 0]], labels=["goal"] * len(goals)), static=True)
     rr.log("events", rr.TextLog(f"{task_name}: {task.family} with {task.tool.name if task.tool else 'no tool'}; method {method}"),
@@ -63,7 +64,7 @@ def plan_task(task_name: str, method: str, setup: EvalSetup, seed: int = 0, save
         positions = _object_positions(obs.env_state[2:].reshape(-1, 8), task, env.config)  # privileged, for the metric only
         for d, dist in enumerate(goal_distances(positions, task)):
             rr.log(f"metrics/distance_cm/object_{d}", rr.Scalars(100 * float(dist)))
-    for step, designated, result, prediction in getattr(played.policy, "plans", []):
+    for step, designated, result, prediction in plans:
         rr.set_time("step", sequence=step)
         rr.log("camera/designated", rr.Points2D(designated, radii=1.2, colors=[[0, 255, 0]]))
         rr.log("metrics/best_predicted_cost", rr.Scalars(float(result.best_cost)))

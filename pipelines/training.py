@@ -164,14 +164,14 @@ def _replace_dir(tmp: Path, final: Path) -> None:
     os.replace(tmp, final)
 
 
-def save_checkpoint(out: Path, step: int, policy, optimizer, rng: np.random.Generator, info: dict) -> Path:
+def save_checkpoint(out: Path, step: int, policy, optimizer, rng: np.random.Generator, info: dict, loss: float) -> Path:
     """checkpoints/NNNNNN written in a temp dir, then renamed: a kill never leaves half a checkpoint."""
     final = out / "checkpoints" / f"{step:06d}"
     tmp = out / "checkpoints" / f".tmp-{step:06d}"
     shutil.rmtree(tmp, ignore_errors=True)
     policy.save_pretrained(tmp / "pretrained_model")
     torch.save({"step": step, "optimizer": optimizer.state_dict(), "numpy_rng": rng.bit_generator.state,
-                "torch_rng": torch.get_rng_state(), "info": info}, tmp / "training_state.pt")
+                "torch_rng": torch.get_rng_state(), "info": info, "loss": loss}, tmp / "training_state.pt")
     _replace_dir(tmp, final)
     return final
 
@@ -185,7 +185,7 @@ def check_output(out: Path, resume: bool) -> None:
     """Refuse to overwrite a run without --resume, and to resume one that has no checkpoint."""
     if resume and last_checkpoint(out) is None:
         raise DatasetError(f"--resume: {out} has no checkpoint to resume from")
-    if not resume and (Path(out) / "checkpoints").exists():
+    if not resume and last_checkpoint(out) is not None:
         raise DatasetError(f"{out} already holds a training run; pass --resume to continue it or choose another --out")
 
 
@@ -226,8 +226,10 @@ def fit(policy, out: Path, steps: int, save_every: int, rng: np.random.Generator
         rng.bit_generator.state = state["numpy_rng"]
         torch.set_rng_state(state["torch_rng"])
         start, info["saves"], info["resumed_from"] = state["step"], state["info"]["saves"], state["step"]
+        loss_value = state.get("loss", float("nan"))  # what to report if no step is left to run
+    else:
+        loss_value = float("nan")
     policy.train()
-    loss_value = float("nan")
     for step in range(start + 1, steps + 1):
         loss, _ = loss_fn(step)
         optimizer.zero_grad()
@@ -239,7 +241,7 @@ def fit(policy, out: Path, steps: int, save_every: int, rng: np.random.Generator
             progress(step, steps, loss_value)
         if step % save_every == 0 or step == steps:
             info["saves"] += 1
-            save_checkpoint(Path(out), step, policy, optimizer, rng, info)
+            save_checkpoint(Path(out), step, policy, optimizer, rng, info, loss_value)
     return loss_value
 
 

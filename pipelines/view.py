@@ -124,7 +124,7 @@ def log_prediction(checkpoint: Path, root: Path, episode: int, save: Path | None
     from pipelines.training import load_episodes
     from policies.warp import one_hot_maps
 
-    model = load_predictor(checkpoint)
+    model = load_predictor(checkpoint).cpu()
     cfg = model.config
     ep = load_episodes((Path(root),), 1)
     if not 0 <= episode < len(ep.starts):

@@ -47,8 +47,8 @@ class MPCConfig:
 class LearnedPredictor:
     """The video predictor with the oracle's interface: `set_context(...)`, then `predict(actions)`."""
 
-    def __init__(self, model, device: str = "cpu"):
-        self.model, self.device = model.eval(), device
+    def __init__(self, model):
+        self.model, self.device = model.eval(), next(model.parameters()).device  # inputs go where the model is
         self.config = model.config
 
     def set_context(self, frames: np.ndarray, state: np.ndarray, actions: np.ndarray, designated: np.ndarray) -> None:
@@ -82,7 +82,8 @@ class VisualMPC:
         self.task, self.env, self.rng, self.predictor, self.cfg, self.proposal = task, env, rng, predictor, cfg, proposal
         self.camera = Camera.from_model(env.model, env.config.scene.height, env.config.scene.width)
         _, self.goal_pixels = task_pixels(task, self.camera)  # (D, 2)
-        self.generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
+        device = next(proposal.parameters()).device if proposal is not None else "cpu"
+        self.generator = torch.Generator(device).manual_seed(int(rng.integers(2**62)))
         self.frames, self.states, self.actions, self.queue, self.mean = [], [], [], [], None
         self.record, self.plans = record, []  # per replan: (step, designated, PlanResult, best prediction)
 
@@ -110,9 +111,10 @@ class VisualMPC:
         if self.proposal is not None:
             from policies.proposal import observation_batch
 
-            batch = observation_batch(obs.image, obs.state)
+            device = next(self.proposal.parameters()).device
+            batch = {k: v.to(device) for k, v in observation_batch(obs.image, obs.state).items()}
             proposal = lambda n: self.proposal.sample(batch, n, horizon=self.cfg.cem.horizon, temperature=self.cfg.temperature,
-                                                      generator=self.generator)[0].numpy()
+                                                      generator=self.generator)[0].cpu().numpy()
         cost = lambda seqs: pixel_cost(self.predictor.predict(seqs).pixel_maps, self.goal_pixels)
         result = plan(cost, self.cfg.cem, self.rng, proposal, self.mean if self.cfg.warm_start else None)
         n = self.cfg.replan_every
