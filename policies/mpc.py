@@ -51,15 +51,21 @@ class LearnedPredictor:
         self.model, self.device = model.eval(), next(model.parameters()).device  # inputs go where the model is
         self.config = model.config
 
-    def set_context(self, frames: np.ndarray, state: np.ndarray, actions: np.ndarray, designated: np.ndarray) -> None:
+    def set_context(self, frames: np.ndarray, state: np.ndarray, actions: np.ndarray, designated: np.ndarray,
+                    first_designated: np.ndarray | None = None) -> None:
         """frames (C, H, W, 3) uint8 spaced action_repeat steps apart, state (S,) at the first of them,
-        actions ((C-1) k, A) between them, designated (D, 2) pixels (camera coordinates) at the last frame."""
+        actions ((C-1) k, A) between them, designated (D, 2) pixels (camera coordinates) at the last frame
+        and, if known, the same points in the first frame (`first_designated`)."""
         h, w = frames.shape[1:3]
         self.frames = torch.as_tensor(frames, device=self.device).permute(0, 3, 1, 2).float().div(255.0)  # (C, 3, H, W)
         self.state = torch.as_tensor(state, dtype=torch.float32, device=self.device)
         self.past = torch.as_tensor(actions, dtype=torch.float32, device=self.device).reshape(-1, self.config.action_dim)
-        pix = np.clip(np.floor(np.asarray(designated, dtype=float)), 0, [w - 1, h - 1])  # the pixel each point falls in
-        self.maps = one_hot_maps(torch.as_tensor(pix, device=self.device)[None], h, w)  # (1, D, H, W)
+        def maps(points):  # (D, 2) camera coordinates -> (1, D, H, W) one-hot in the pixel each point falls in
+            pix = np.clip(np.floor(np.asarray(points, dtype=float)), 0, [w - 1, h - 1])
+            return one_hot_maps(torch.as_tensor(pix, device=self.device)[None], h, w)
+
+        self.maps = maps(designated)
+        self.first_maps = maps(first_designated) if first_designated is not None else self.maps
 
     @torch.no_grad()
     def predict(self, actions: np.ndarray) -> Prediction:
@@ -68,7 +74,7 @@ class LearnedPredictor:
         future = torch.as_tensor(np.asarray(actions), dtype=torch.float32, device=self.device)
         acts = torch.cat([self.past.expand(m, -1, -1), future], dim=1)  # (M, (C-1)k + T, A)
         out = self.model.rollout(self.frames.expand(m, -1, -1, -1, -1), self.state.expand(m, -1), acts,
-                                 pixel_maps=self.maps.expand(m, -1, -1, -1))
+                                 pixel_maps=self.maps.expand(m, -1, -1, -1), first_maps=self.first_maps.expand(m, -1, -1, -1))
         c = self.config.context_frames
         images = (out.images[:, c - 1:].clamp(0, 1) * 255).round().byte().permute(0, 1, 3, 4, 2).cpu().numpy()
         return Prediction(images, out.pixel_maps.cpu().numpy(), out.states[:, c - 1:].cpu().numpy())
@@ -85,6 +91,7 @@ class VisualMPC:
         device = next(proposal.parameters()).device if proposal is not None else "cpu"
         self.generator = torch.Generator(device).manual_seed(int(rng.integers(2**62)))
         self.frames, self.states, self.actions, self.queue, self.mean = [], [], [], [], None
+        self.pixels = []  # designated pixels at every step (the first context frame's are the first-frame maps')
         self.record, self.plans = record, []  # per replan: (step, designated, PlanResult, best prediction)
 
     def designated_pixels(self) -> np.ndarray:
@@ -93,7 +100,7 @@ class VisualMPC:
     def context(self, obs) -> np.ndarray:
         """Give the predictor its context at the current step (the oracle only needs the simulator's state);
         returns the designated pixels (D, 2)."""
-        designated = self.designated_pixels()
+        designated = self.pixels[-1]
         if not isinstance(self.predictor, LearnedPredictor):
             self.predictor.set_context(designated)
             return designated
@@ -102,7 +109,7 @@ class VisualMPC:
         index = [now - k * (c - 1 - i) for i in range(c)]  # frames k steps apart, ending now
         frames = np.stack([self.frames[max(i, 0)] for i in index])
         acts = np.stack([self.actions[j] if j >= 0 else np.zeros(4, np.float32) for j in range(index[0], now)]) if c > 1 else np.zeros((0, 4))
-        self.predictor.set_context(frames, self.states[max(index[0], 0)], acts, designated)
+        self.predictor.set_context(frames, self.states[max(index[0], 0)], acts, designated, self.pixels[max(index[0], 0)])
         return designated
 
     def replan(self, obs) -> PlanResult:
@@ -127,6 +134,7 @@ class VisualMPC:
     def act(self, obs) -> np.ndarray:
         self.frames.append(obs.image)
         self.states.append(obs.state)
+        self.pixels.append(self.designated_pixels())
         if not self.queue:
             self.replan(obs)
         action = np.asarray(self.queue.pop(0), dtype=np.float32)

@@ -276,7 +276,7 @@ class VideoPredictor(PreTrainedPolicy):
         return self.norm.action(actions).reshape(b, tk // k, k * a)
 
     def rollout(self, images: Tensor, states: Tensor, actions: Tensor, pixel_maps: Tensor | None = None,
-                true_mask: Tensor | None = None) -> Rollout:
+                true_mask: Tensor | None = None, first_maps: Tensor | None = None) -> Rollout:
         """Predict T-1 frames from T input frames.
 
         images (B, T_in, 3, H, W) in [0, 1]: the true frames; frame t+1 is predicted from the true frame t
@@ -284,14 +284,15 @@ class VideoPredictor(PreTrainedPolicy):
         the true frame: scheduled sampling). T_in may be just the context: T = context + the number of
         model steps the actions cover. states (B, S): the state at frame 1 (data units); actions
         (B, (T-1)*k, A) data units. pixel_maps (B, D, H, W): designated-pixel maps at the last context
-        frame, propagated from there on.
+        frame, propagated from there on; first_maps (B, D, H, W): the same points in the first frame (what
+        the first-frame candidate carries; default pixel_maps, right when nothing moved in the context).
         """
         cfg = self.config
         acts = self.group_actions(actions)  # (B, T-1, kA)
         steps, context = acts.shape[1], cfg.context_frames
         state = self.norm.state(states)
         first, image, hidden = images[:, 0], images[:, 0], None
-        first_map, maps = pixel_maps, pixel_maps
+        first_map, maps = (first_maps if first_maps is not None else pixel_maps), pixel_maps
         out_images, out_states, out_flows, out_masks, out_maps = [], [], [], [], []
         for t in range(steps):
             if t > 0:

@@ -189,3 +189,14 @@ def test_cli_trains_resumes_round_trips_and_evaluates(random15, tmp_path):
     assert bad.returncode == 2 and "valid presets: paper, lean, tiny" in bad.stderr and not (tmp_path / "x").exists()
     bad = run_gvf("train", "predictor", "--dataset", f"{random15}:-1", "--out", tmp_path / "x", check=False)
     assert bad.returncode == 2 and not (tmp_path / "x").exists()
+
+
+@torch.no_grad()
+def test_the_first_frame_candidate_carries_the_first_frames_map():
+    model = force(make(), candidate=make().config.num_flows + 1)  # all weight on the first frame
+    images, state, actions = inputs(b=1)
+    now, first = one_hot_maps(torch.tensor([[[30, 20]]]), 48, 64), one_hot_maps(torch.tensor([[[10, 5]]]), 48, 64)
+    out = model.rollout(images, state, actions, pixel_maps=now, first_maps=first)
+    for t in range(out.pixel_maps.shape[1]):  # the point is where it was in the first frame, as the image is
+        assert divmod(int(out.pixel_maps[0, t, 0].argmax()), 64) == (5, 10)
+    torch.testing.assert_close(out.images[:, -1], images[:, 0], rtol=0, atol=1e-6)
