@@ -338,10 +338,11 @@ def bar_chart(reports: list[dict], path: Path) -> None:
     w, h, left, bottom, group = 120 * len(reports) + 120, 420, 70, 60, 120
     img = np.full((h, w, 3), 255, np.uint8)
     plot_h = h - bottom - 40
-    for tick in np.linspace(0, top, 6):
+    step = next(s * 10**e for e in range(-1, 4) for s in (1, 2, 2.5, 5) if s * 10**e >= top / 6)  # a round tick step
+    for tick in np.arange(0, top, step):
         y = int(h - bottom - tick / top * plot_h)
         cv2.line(img, (left, y), (w - 20, y), (225, 225, 225), 1)
-        cv2.putText(img, f"{tick:.0f}", (left - 40, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (60, 60, 60), 1, cv2.LINE_AA)
+        cv2.putText(img, f"{tick:g}", (left - 40, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (60, 60, 60), 1, cv2.LINE_AA)
     bar = (group - 30) // max(len(splits), 1)
     for i, (r, vals) in enumerate(zip(reports, values)):
         x0 = left + 15 + i * group
