@@ -1,1 +1,1 @@
-"""Learned models and planners (action proposal model, video predictor, CEM planner): later issues."""
+"""Learned models and planners: the action proposal model, the video predictor, the CEM planner and the replanning agent."""

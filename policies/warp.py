@@ -1,6 +1,6 @@
 """Transformations of a flow-based video predictor (SNA/SAVP style) and designated-pixel propagation.
 
-These are the parts of the predictor (issue 5) that the planner's cost depends on, kept apart from any
+These are the parts of the predictor that the planner's cost depends on, kept apart from any
 network so they can be tested exactly:
 - `flow_warp`: backward bilinear warping by a flow field in pixel units: out(x) = image(x + flow(x)).
 - `composite`: blend candidate images with compositing masks (softmax over candidates, so they sum to 1).
