@@ -24,6 +24,14 @@ class Camera:
     width: int
 
     @classmethod
+    def for_scene(cls, height: int, width: int) -> "Camera":
+        """The scene's fixed camera at this image size, from an empty scene (its pose does not depend on objects)."""
+        from gvf_data.scene import Layout, SceneConfig, build_model
+
+        model = build_model(SceneConfig(height=height, width=width), Layout((), hand_start=(0.0, 0.0, 0.1, 0.0)))
+        return cls.from_model(model, height, width)
+
+    @classmethod
     def from_model(cls, model: mujoco.MjModel, height: int, width: int, name: str = "front") -> "Camera":
         cam = model.camera(name)
         data = mujoco.MjData(model)

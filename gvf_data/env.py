@@ -24,6 +24,13 @@ from gvf_data.scene import MAX_HALF_OPENING, Layout, SceneConfig, body_name, bui
 SLOT_FIELDS = ("present", "x", "y", "z", "qw", "qx", "qy", "qz")
 STATE_NAMES = ("x", "y", "z", "yaw", "opening")
 ACTION_NAMES = ("dx", "dy", "dz", "dyaw")
+N_FLAGS = 2  # environment_state starts with reflex_closed and holding, then the object slots
+
+
+def env_slots(env_state: np.ndarray) -> np.ndarray:
+    """(..., E) environment states -> (..., n_slots, len(SLOT_FIELDS)) object slots (tools first, then items)."""
+    env_state = np.asarray(env_state)
+    return env_state[..., N_FLAGS:].reshape(*env_state.shape[:-1], -1, len(SLOT_FIELDS))
 
 
 @dataclass(frozen=True)

@@ -23,11 +23,10 @@ import torch.nn.functional as F
 
 from gvf_data.camera import Camera
 from gvf_data.dataset import open_dataset
-from gvf_data.env import SLOT_FIELDS
-from gvf_data.scene import Layout, SceneConfig, build_model
+from gvf_data.env import env_slots
 from pipelines.train_predictor import all_sequences, load_predictor, sequence_batch, span
 from pipelines.training import fingerprint, load_episodes
-from policies.warp import one_hot_maps, pixel_grid
+from policies.warp import pixel_grid, point_maps
 
 
 def psnr(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -52,9 +51,18 @@ def ssim(a: torch.Tensor, b: torch.Tensor, window: int = 7, sigma: float = 1.5) 
 
 def object_pixels(env_state: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
     """(..., E) environment states -> (..., K, 2) projected object positions and (..., K) presence."""
-    slots = env_state[..., 2:].reshape(*env_state.shape[:-1], -1, len(SLOT_FIELDS))  # after the 2 gripper flags
+    slots = env_slots(env_state)
     pix = camera.project(slots[..., 1:4].reshape(-1, 3)).reshape(*slots.shape[:-1], 2)
     return pix, slots[..., 0] > 0.5
+
+
+def tracked_point(pix: np.ndarray, present: np.ndarray, context: int) -> tuple[np.ndarray, np.ndarray]:
+    """The object point to track in each sequence: the present one that moves most after the context.
+
+    pix (B, T, K, 2), present (B, T, K) -> (index (B,), its largest image displacement (B,) in px)."""
+    moved = np.linalg.norm(pix[:, context:] - pix[:, context - 1:context], axis=-1).max(1)  # (B, K)
+    pick = np.argmax(np.where(present[:, context - 1], moved, -1), axis=1)
+    return pick, moved[np.arange(len(pick)), pick]
 
 
 @torch.no_grad()
@@ -80,7 +88,7 @@ def evaluate_predictor(checkpoint: Path, dataset: Path, max_episodes: int = 20, 
     else:
         ep, which = ep.subset(np.arange(min(max_episodes, len(ep.starts)))), "a dataset the model did not train on"
     h, w = cfg.image_shape[1:]
-    camera = Camera.from_model(build_model(SceneConfig(height=h, width=w), Layout((), hand_start=(0.0, 0.0, 0.1, 0.0))), h, w)
+    camera = Camera.for_scene(h, w)
     starts = all_sequences(ep, cfg)
     c = cfg.context_frames
     steps = cfg.sequence_length - c
@@ -91,12 +99,11 @@ def evaluate_predictor(checkpoint: Path, dataset: Path, max_episodes: int = 20, 
         b = sequence_batch(ep, starts[k:k + batch], cfg, "cpu")
         frames = starts[k:k + batch, None] + cfg.action_repeat * np.arange(cfg.sequence_length)[None]  # (B, T)
         pix, present = object_pixels(ep.env_state[frames], camera)  # (B, T, K, 2), (B, T, K)
-        moved = np.linalg.norm(pix[:, c:] - pix[:, c - 1:c], axis=-1).max(1)  # (B, K)
-        pick = np.argmax(np.where(present[:, c - 1], moved, -1), axis=1)  # the point that moves most
+        pick, moved = tracked_point(pix, present, c)
         rows = np.arange(len(pick))
-        start_pix = np.clip(np.floor(pix[rows, c - 1, pick]), 0, [w - 1, h - 1])
-        maps = one_hot_maps(torch.as_tensor(start_pix)[:, None], h, w)  # (B, 1, H, W)
-        first = one_hot_maps(torch.as_tensor(np.clip(np.floor(pix[rows, 0, pick]), 0, [w - 1, h - 1]))[:, None], h, w)
+        start_pix = np.clip(np.floor(pix[rows, c - 1, pick]), 0, [w - 1, h - 1])  # the pixel the point starts in
+        maps = point_maps(pix[rows, c - 1, pick][:, None], h, w)  # (B, 1, H, W)
+        first = point_maps(pix[rows, 0, pick][:, None], h, w)
         out = model.rollout(b["observation.images.front"], b["observation.state"][:, 0], b["action"], pixel_maps=maps, first_maps=first)
         pred, true = out.images[:, c - 1:].clamp(0, 1), b["observation.images.front"][:, c:]  # (B, steps, 3, H, W)
         copy = b["observation.images.front"][:, c - 1:c].expand_as(true)
@@ -107,7 +114,7 @@ def evaluate_predictor(checkpoint: Path, dataset: Path, max_episodes: int = 20, 
         sums["ssim_copy"] += ssim(copy.flatten(0, 1), true.flatten(0, 1)).reshape(n, steps).sum(0).numpy()
         expected = (out.pixel_maps[:, :, 0, :, :, None] * grid).sum(dim=(2, 3)).numpy() + 0.5  # (B, steps, 2) camera coords
         truth = pix[:, c:][rows, :, pick]  # (B, steps, 2) the point's true positions
-        valid = moved[rows, pick] > 1.0
+        valid = moved > 1.0
         sums["track"] += (np.linalg.norm(expected - truth, axis=-1) * valid[:, None]).sum(0)
         sums["track_copy"] += (np.linalg.norm(start_pix[:, None] + 0.5 - truth, axis=-1) * valid[:, None]).sum(0)
         tracked += valid.sum()

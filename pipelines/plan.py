@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from gvf_data.camera import Camera
-from gvf_data.env import EnvConfig, TabletopEnv
+from gvf_data.env import EnvConfig, TabletopEnv, env_slots
 from gvf_data.tasks import get_task, goal_distances, task_pixels
 from pipelines.evaluate import EvalSetup, Models, check_setup, get_method, play, run_seed
 from pipelines.view import heatmap, serve_until_interrupted, start_recording
@@ -61,7 +61,7 @@ def plan_task(task_name: str, method: str, setup: EvalSetup, seed: int = 0, save
     for t, obs in enumerate(played.observations):
         rr.set_time("step", sequence=t)
         rr.log("camera/image", rr.Image(obs.image))
-        positions = _object_positions(obs.env_state[2:].reshape(-1, 8), task, env.config)  # privileged, for the metric only
+        positions = _object_positions(env_slots(obs.env_state), task, env.config)  # privileged, for the metric only
         for d, dist in enumerate(goal_distances(positions, task)):
             rr.log(f"metrics/distance_cm/object_{d}", rr.Scalars(100 * float(dist)))
     for step, designated, result, prediction in plans:

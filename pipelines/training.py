@@ -12,10 +12,12 @@ Output directory of a run:
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import shutil
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -247,9 +249,6 @@ def fit(policy, out: Path, steps: int, save_every: int, rng: np.random.Generator
 
 def load_pretrained(path: Path, classes: dict):
     """A model from a pretrained_model folder (or a training output dir holding one); `classes` maps config type -> class."""
-    import contextlib
-    import sys
-
     from lerobot.configs.policies import PreTrainedConfig
 
     path = Path(path)

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from gvf_data.dataset import IMAGE_KEY, DatasetError, episode_infos, open_dataset
-from gvf_data.env import ACTION_NAMES, SLOT_FIELDS, STATE_NAMES
+from gvf_data.env import ACTION_NAMES, STATE_NAMES, env_slots
 
 
 def blueprint():
@@ -69,7 +69,7 @@ def log_episode(root: Path, episode: int, save: Path | None = None, web: bool = 
         if holding != was_holding:
             rr.log("events", rr.TextLog(f"frame {frame}: {'lifted an object' if holding else 'released'}", level="WARN" if holding else "INFO"))
         was_closed, was_holding = closed, holding
-        slots = env[2:].reshape(-1, len(SLOT_FIELDS))
+        slots = env_slots(env)
         present = slots[:, 0] > 0.5
         rr.log("world/objects", rr.Points3D(slots[present, 1:4], radii=0.012,
                                             labels=[labels[i] if i < len(labels) else f"slot{i}" for i in np.flatnonzero(present)]))
@@ -118,11 +118,10 @@ def log_prediction(checkpoint: Path, root: Path, episode: int, save: Path | None
     import torch
 
     from gvf_data.camera import Camera
-    from gvf_data.scene import Layout, SceneConfig, build_model
-    from pipelines.eval_predictor import object_pixels
+    from pipelines.eval_predictor import object_pixels, tracked_point
     from pipelines.train_predictor import load_predictor, sequence_batch, span
     from pipelines.training import load_episodes
-    from policies.warp import one_hot_maps
+    from policies.warp import point_maps
 
     model = load_predictor(checkpoint).cpu()
     cfg = model.config
@@ -133,13 +132,12 @@ def log_prediction(checkpoint: Path, root: Path, episode: int, save: Path | None
     if length < span(cfg):
         raise DatasetError(f"episode {episode} has {length} frames; the predictor's sequences need {span(cfg)}")
     h, w = cfg.image_shape[1:]
-    camera = Camera.from_model(build_model(SceneConfig(height=h, width=w), Layout((), hand_start=(0.0, 0.0, 0.1, 0.0))), h, w)
+    camera = Camera.for_scene(h, w)
     c = cfg.context_frames
     frames = start + cfg.action_repeat * np.arange(cfg.sequence_length)
     pix, present = object_pixels(ep.env_state[frames], camera)  # (T, K, 2)
-    moved = np.where(present[c - 1], np.linalg.norm(pix[c:] - pix[c - 1], axis=-1).max(0), -1)
-    k = int(np.argmax(moved))  # track the object point that moves most
-    maps = one_hot_maps(torch.as_tensor(np.clip(np.floor(pix[c - 1, k]), 0, [w - 1, h - 1]))[None, None], h, w)
+    k = int(tracked_point(pix[None], present[None], c)[0][0])  # track the object point that moves most
+    maps = point_maps(pix[None, c - 1, k][:, None], h, w)  # (1, 1, H, W)
     b = sequence_batch(ep, np.array([start]), cfg, "cpu")
     with torch.no_grad():
         out = model.rollout(b[IMAGE_KEY], b["observation.state"][:, 0], b["action"], pixel_maps=maps)

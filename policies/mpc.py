@@ -23,7 +23,7 @@ from gvf_data.env import TabletopEnv
 from gvf_data.tasks import TaskInstance, task_pixels
 from policies.cem import CEMConfig, PlanResult, pixel_cost, plan
 from policies.oracle_predictor import Prediction
-from policies.warp import one_hot_maps
+from policies.warp import point_maps
 
 
 @dataclass(frozen=True)
@@ -60,12 +60,8 @@ class LearnedPredictor:
         self.frames = torch.as_tensor(frames, device=self.device).permute(0, 3, 1, 2).float().div(255.0)  # (C, 3, H, W)
         self.state = torch.as_tensor(state, dtype=torch.float32, device=self.device)
         self.past = torch.as_tensor(actions, dtype=torch.float32, device=self.device).reshape(-1, self.config.action_dim)
-        def maps(points):  # (D, 2) camera coordinates -> (1, D, H, W) one-hot in the pixel each point falls in
-            pix = np.clip(np.floor(np.asarray(points, dtype=float)), 0, [w - 1, h - 1])
-            return one_hot_maps(torch.as_tensor(pix, device=self.device)[None], h, w)
-
-        self.maps = maps(designated)
-        self.first_maps = maps(first_designated) if first_designated is not None else self.maps
+        self.maps = point_maps(np.asarray(designated)[None], h, w).to(self.device)  # (1, D, H, W)
+        self.first_maps = point_maps(np.asarray(first_designated)[None], h, w).to(self.device) if first_designated is not None else self.maps
 
     @torch.no_grad()
     def predict(self, actions: np.ndarray) -> Prediction:

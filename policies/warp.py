@@ -10,6 +10,7 @@ network so they can be tested exactly:
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -61,6 +62,13 @@ def one_hot_maps(pixels: Tensor, height: int, width: int) -> Tensor:
     maps = torch.zeros(b, d, height * width, dtype=torch.float32, device=pixels.device)
     index = (pixels[..., 1].long() * width + pixels[..., 0].long()).unsqueeze(-1)
     return maps.scatter_(-1, index, 1.0).reshape(b, d, height, width)
+
+
+def point_maps(points, height: int, width: int) -> Tensor:
+    """(B, D, 2) points in camera coordinates (pixel centres at +0.5) -> (B, D, H, W) one-hot maps on the pixel
+    each point falls in (clipped to the image)."""
+    pix = np.clip(np.floor(np.asarray(points, dtype=np.float64)), 0, [width - 1, height - 1])
+    return one_hot_maps(torch.as_tensor(pix), height, width)
 
 
 def expected_distance(prob: Tensor, goal: Tensor) -> Tensor:
