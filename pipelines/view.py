@@ -138,9 +138,10 @@ def log_prediction(checkpoint: Path, root: Path, episode: int, save: Path | None
     pix, present = object_pixels(ep.env_state[frames], camera)  # (T, K, 2)
     k = int(tracked_point(pix[None], present[None], c)[0][0])  # track the object point that moves most
     maps = point_maps(pix[None, c - 1, k][:, None], h, w)  # (1, 1, H, W)
+    first = point_maps(pix[None, 0, k][:, None], h, w)  # where the point is in the first frame
     b = sequence_batch(ep, np.array([start]), cfg, "cpu")
     with torch.no_grad():
-        out = model.rollout(b[IMAGE_KEY], b["observation.state"][:, 0], b["action"], pixel_maps=maps)
+        out = model.rollout(b[IMAGE_KEY], b["observation.state"][:, 0], b["action"], pixel_maps=maps, first_maps=first)
     views = rrb.Blueprint(rrb.Horizontal(rrb.Spatial2DView(origin="truth", name="ground truth"),
                                          rrb.Spatial2DView(origin="prediction", name="prediction"),
                                          rrb.Spatial2DView(origin="pixel_map", name="designated-pixel map")))
