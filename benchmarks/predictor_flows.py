@@ -1,0 +1,117 @@
+"""Does a trained video predictor move pixels? The numbers behind the README's diagnosis of the small run.
+
+    .venv/bin/python benchmarks/predictor_flows.py --checkpoint CKPT --dataset DIR
+        flow magnitude and mask shares on the dataset's first 16 sequences, the flow head's and the mask
+        head's weight-gradient norms on that batch, and the share of pixels that change per model step
+    .venv/bin/python benchmarks/predictor_flows.py --checkpoint CKPT --proposal PROP --task NAME
+        the spread of predicted costs over the first replan's proposal samples in that task
+    .venv/bin/python benchmarks/predictor_flows.py --train STEPS --dataset DIR [--dataset DIR] [--action-repeat K] [--flow-scale S]
+        a lean model trained from scratch (batch 16, scheduled sampling, seed 0), flow magnitude every 150 steps
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import numpy as np
+import torch
+
+from pipelines.train_predictor import load_predictor, sample_sequences, sequence_batch, span
+from pipelines.training import load_episodes
+from policies.predictor import IMAGE_KEY, PredictorConfig, VideoPredictor, ground_truth_probability
+
+
+def flow_stats(model: VideoPredictor, batch: dict) -> str:
+    with torch.no_grad():
+        out = model.rollout(batch[IMAGE_KEY], batch["observation.state"][:, 0], batch["action"])
+    f = out.flows.norm(dim=3)  # (B, T, N, H, W) px
+    shares = out.masks.mean(dim=(0, 1, 3, 4)).numpy().round(3)
+    return f"flow mean {f.mean():.4f} px, p99 {f.flatten().quantile(0.99):.4f} px; mask shares (warped..., previous, first) {shares}"
+
+
+def diagnose(checkpoint: Path, datasets: list[Path]) -> None:
+    model = load_predictor(checkpoint).cpu()
+    ep = load_episodes(tuple(datasets), span(model.config))
+    batch = sequence_batch(ep, ep.starts[:16], model.config, "cpu")
+    print(flow_stats(model, batch))
+    model.train()
+    out = model.rollout(batch[IMAGE_KEY], batch["observation.state"][:, 0], batch["action"])
+    (out.images - batch[IMAGE_KEY][:, 1:]).abs().mean().backward()
+    print(f"weight-gradient norm of the l1 loss: flow head {model.flow_head.weight.grad.norm():.3e}, "
+          f"mask head {model.mask_head.weight.grad.norm():.3e}")
+    change = (batch[IMAGE_KEY][:, 1:] - batch[IMAGE_KEY][:, :-1]).abs().amax(2)
+    print(f"pixels changing by more than 0.1 per model step: {100 * (change > 0.1).float().mean():.2f} %")
+
+
+def cost_spread(checkpoint: Path, proposal: Path, task_name: str) -> None:
+    from gvf_data.env import TabletopEnv
+    from gvf_data.tasks import get_task
+    from pipelines.evaluate import EvalSetup, Models, get_method
+
+    task = get_task(task_name).instance()
+    env = TabletopEnv()
+    obs = env.reset(task.layout, task.allowed_region)
+    agent = get_method("gvf").build(task, env, np.random.default_rng(0), Models(EvalSetup(proposal=proposal, predictor=checkpoint)))
+    agent.frames.append(obs.image)
+    agent.states.append(obs.state)
+    agent.pixels.append(agent.designated_pixels())
+    for i, c in enumerate(agent.replan(obs).costs):
+        print(f"{task_name} first replan, iteration {i}: costs {c.min():.3f} .. {c.max():.3f} px (std {c.std():.4f})")
+    env.close()
+
+
+def train_from_scratch(datasets: list[Path], steps: int, action_repeat: int, flow_scale: float) -> None:
+    cfg = PredictorConfig.preset("lean", action_repeat=action_repeat, device="cpu", push_to_hub=False)
+    ep = load_episodes(tuple(datasets), span(cfg))
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    model = VideoPredictor(cfg)
+    model.set_normalization(ep.stats)
+    if flow_scale != 1.0:  # a larger effective learning rate for the flows only
+        head = model.flow_head.forward
+        model.flow_head.forward = lambda x: flow_scale * head(x)
+    opt = torch.optim.Adam(model.parameters(), cfg.lr)
+    probe = sample_sequences(ep, np.random.default_rng(1), 32, cfg, "cpu")
+    t0 = time.time()
+    for step in range(1, steps + 1):
+        model.train()
+        loss, parts = model(sample_sequences(ep, rng, 16, cfg, "cpu"), p_true=ground_truth_probability(step, cfg.schedule_k))
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+        opt.step()
+        if step % 150 == 0 or step == steps:
+            model.eval()
+            print(f"step {step}: image loss {parts['image_loss']:.4f}; {flow_stats(model, probe)} ({time.time() - t0:.0f} s)", flush=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checkpoint", type=Path)
+    parser.add_argument("--dataset", type=Path, action="append", default=[])
+    parser.add_argument("--proposal", type=Path)
+    parser.add_argument("--task")
+    parser.add_argument("--train", type=int, default=0, help="train a lean model from scratch for this many steps")
+    parser.add_argument("--action-repeat", type=int, default=3)
+    parser.add_argument("--flow-scale", type=float, default=1.0)
+    args = parser.parse_args()
+    if args.train:
+        if not args.dataset:
+            parser.error("--train needs --dataset")
+        train_from_scratch(args.dataset, args.train, args.action_repeat, args.flow_scale)
+    elif args.checkpoint and args.task and args.proposal:
+        cost_spread(args.checkpoint, args.proposal, args.task)
+    elif args.checkpoint and args.dataset:
+        diagnose(args.checkpoint, args.dataset)
+    else:
+        parser.error("give --checkpoint with --dataset or with --proposal and --task, or --train STEPS with --dataset")
+
+
+if __name__ == "__main__":
+    main()
