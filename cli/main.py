@@ -212,6 +212,19 @@ def _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations
 
 
 MODEL_HELP = "the --out of gvf train {}"
+# The models and planner settings of gvf eval and gvf plan: declared once, used by both commands.
+PROPOSAL = typer.Option(None, help=MODEL_HELP.format("proposal"))
+IMITATION = typer.Option(None, help=MODEL_HELP.format("imitation"))
+PREDICTOR = typer.Option(None, help=MODEL_HELP.format("predictor") + " (demo + on-policy data)")
+PREDICTOR_NODEMO = typer.Option(None, help=MODEL_HELP.format("predictor") + " on random data only")
+SAMPLES = typer.Option(100, help="CEM: sequences per iteration (M).")
+ITERATIONS = typer.Option(3, help="CEM iterations.")
+HORIZON = typer.Option(21, help="CEM: actions per sequence (H).")
+ELITES = typer.Option(10, help="CEM: sequences the Gaussian is refit to.")
+REPLAN_EVERY = typer.Option(3, help="Control steps executed between replans.")
+PROPOSAL_SHARE = typer.Option(1.0, help="Share of iteration-0 samples from the proposal (0.5: the paper's mix).")
+ORACLE_SAMPLES = typer.Option(None, help="oracle: CEM samples (physics is slow; default --samples).")
+ORACLE_ITERATIONS = typer.Option(None, help="oracle: CEM iterations (default --iterations).")
 
 
 @eval_app.callback()
@@ -222,18 +235,10 @@ def eval_cmd(ctx: typer.Context,
              seeds: int = typer.Option(1, help="Runs per task."),
              designated: list[str] = typer.Option([], help=DESIGNATED_HELP),
              goal: list[str] = typer.Option([], help=GOAL_HELP),
-             proposal: Optional[Path] = typer.Option(None, help=MODEL_HELP.format("proposal")),
-             imitation: Optional[Path] = typer.Option(None, help=MODEL_HELP.format("imitation")),
-             predictor: Optional[Path] = typer.Option(None, help=MODEL_HELP.format("predictor") + " (demo + on-policy data)"),
-             predictor_nodemo: Optional[Path] = typer.Option(None, help=MODEL_HELP.format("predictor") + " on random data only"),
-             samples: int = typer.Option(100, help="CEM: sequences per iteration (M)."),
-             iterations: int = typer.Option(3, help="CEM iterations."),
-             horizon: int = typer.Option(21, help="CEM: actions per sequence (H)."),
-             elites: int = typer.Option(10, help="CEM: sequences the Gaussian is refit to."),
-             replan_every: int = typer.Option(3, help="Control steps executed between replans."),
-             proposal_share: float = typer.Option(1.0, help="Share of iteration-0 samples from the proposal (0.5: the paper's mix)."),
-             oracle_samples: Optional[int] = typer.Option(None, help="oracle: CEM samples (physics is slow; default --samples)."),
-             oracle_iterations: Optional[int] = typer.Option(None, help="oracle: CEM iterations (default --iterations)."),
+             proposal: Optional[Path] = PROPOSAL, imitation: Optional[Path] = IMITATION, predictor: Optional[Path] = PREDICTOR,
+             predictor_nodemo: Optional[Path] = PREDICTOR_NODEMO, samples: int = SAMPLES, iterations: int = ITERATIONS,
+             horizon: int = HORIZON, elites: int = ELITES, replan_every: int = REPLAN_EVERY, proposal_share: float = PROPOSAL_SHARE,
+             oracle_samples: Optional[int] = ORACLE_SAMPLES, oracle_iterations: Optional[int] = ORACLE_ITERATIONS,
              out: Optional[Path] = typer.Option(None, help="Directory for report.json, table.md, chart.png and the per-task cache runs/."),
              as_json: bool = typer.Option(False, "--json", help="Print the report as JSON.")):
     """Run methods on the task suite: per-task distance to goal (cm), mean and success rate, the paper's table."""
@@ -293,13 +298,10 @@ def plan_cmd(task: str = typer.Option(..., help="Task name (gvf tasks lists them
              save: Optional[Path] = typer.Option(None, help="Write the Rerun recording (.rrd) here."),
              web: bool = typer.Option(False, help="Serve Rerun's web viewer locally instead."),
              web_port: int = typer.Option(9090),
-             proposal: Optional[Path] = typer.Option(None, help=MODEL_HELP.format("proposal")),
-             imitation: Optional[Path] = typer.Option(None, help=MODEL_HELP.format("imitation")),
-             predictor: Optional[Path] = typer.Option(None, help=MODEL_HELP.format("predictor")),
-             predictor_nodemo: Optional[Path] = typer.Option(None, help=MODEL_HELP.format("predictor") + " on random data only"),
-             samples: int = typer.Option(100), iterations: int = typer.Option(3), horizon: int = typer.Option(21),
-             elites: int = typer.Option(10), replan_every: int = typer.Option(3), proposal_share: float = typer.Option(1.0),
-             oracle_samples: Optional[int] = typer.Option(None), oracle_iterations: Optional[int] = typer.Option(None),
+             proposal: Optional[Path] = PROPOSAL, imitation: Optional[Path] = IMITATION, predictor: Optional[Path] = PREDICTOR,
+             predictor_nodemo: Optional[Path] = PREDICTOR_NODEMO, samples: int = SAMPLES, iterations: int = ITERATIONS,
+             horizon: int = HORIZON, elites: int = ELITES, replan_every: int = REPLAN_EVERY, proposal_share: float = PROPOSAL_SHARE,
+             oracle_samples: Optional[int] = ORACLE_SAMPLES, oracle_iterations: Optional[int] = ORACLE_ITERATIONS,
              as_json: bool = typer.Option(False, "--json")):
     """Run one task and log frames, goal, every CEM iteration's samples and costs, and the best predicted video to Rerun."""
     from pipelines.plan import plan_task
