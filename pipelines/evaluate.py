@@ -231,10 +231,12 @@ def evaluate_suite(specs: list[TaskSpec], method: str, seeds: int = 1, progress:
     done_rows = {}
     if cache is not None and cache.exists():
         for line in cache.read_text().splitlines():
-            if line.strip():
+            try:
                 row = json.loads(line)
-                if row.get("setup") == key:  # results of other models or planner settings are not reused
-                    done_rows[(row["task"], row["seeds"])] = row
+            except json.JSONDecodeError:  # a line cut short by a kill: that task simply runs again
+                continue
+            if row.get("setup") == key:  # results of other models or planner settings are not reused
+                done_rows[(row["task"], row["seeds"])] = row
     env = TabletopEnv(EnvConfig())
     t0, rows = time.time(), []
     try:
@@ -254,8 +256,9 @@ def evaluate_suite(specs: list[TaskSpec], method: str, seeds: int = 1, progress:
                        "seconds": round(time.time() - started, 1), "setup": key}
                 if cache is not None and overrides is None:
                     cache.parent.mkdir(parents=True, exist_ok=True)
+                    cut = cache.exists() and cache.stat().st_size and not cache.read_bytes().endswith(b"\n")
                     with open(cache, "a") as f:  # one line per task: a kill loses at most the task in progress
-                        f.write(json.dumps(row) + "\n")
+                        f.write(("\n" if cut else "") + json.dumps(row) + "\n")  # end a line a kill cut short first
             rows.append(row)
             if progress:
                 progress(i + 1, len(specs))

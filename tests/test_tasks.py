@@ -160,3 +160,15 @@ def test_tasks_and_eval_cli(tmp_path):
         proc = run_gvf(*args, check=False)
         assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
     assert not (tmp_path / "x.png").exists()
+
+
+def test_eval_cache_survives_a_line_cut_short_by_a_kill(tmp_path):
+    cache = tmp_path / "runs" / "scripted.jsonl"
+    specs = [get_task("seen_sweep_t_rake")]
+    first = evaluate_suite(specs, "scripted", cache=cache)
+    whole = cache.read_text()
+    cache.write_text(whole + whole[: len(whole) // 2])  # a second task's line, half written when the process died
+    again = evaluate_suite(specs + [get_task("novel_hook_hammer")], "scripted", cache=cache)
+    assert again["tasks"][0] == first["tasks"][0], "the complete line is reused"
+    lines = cache.read_text().splitlines()
+    assert len(lines) == 3 and json.loads(lines[2])["task"] == "novel_hook_hammer", "the cut line is ended, not extended"
