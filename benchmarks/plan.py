@@ -25,7 +25,8 @@ import torch
 
 from gvf_data.env import TabletopEnv
 from gvf_data.tasks import get_task, task_pixels
-from policies.cem import CEMConfig, pixel_cost, plan
+from policies.cem import CEMConfig, plan
+from policies.prediction import PlanningContext
 from policies.mpc import LearnedPredictor
 from policies.oracle_predictor import SimOraclePredictor
 from policies.predictor import PredictorConfig, VideoPredictor, step_flops
@@ -48,10 +49,10 @@ def replan_seconds(preset: str, cem: CEMConfig) -> dict:
     pred = LearnedPredictor(VideoPredictor(cfg))
     rng = np.random.default_rng(0)
     frames = (rng.random((cfg.context_frames, 48, 64, 3)) * 255).astype(np.uint8)
-    pred.set_context(frames, np.zeros(5, np.float32), np.zeros(((cfg.context_frames - 1) * cfg.action_repeat, 4), np.float32),
-                     np.array([[30.0, 20.0]]))
+    pred.set_context(PlanningContext(frames, np.zeros(5, np.float32), np.zeros(((cfg.context_frames - 1) * cfg.action_repeat, 4), np.float32),
+                                     np.array([[30.0, 20.0]]), np.array([[30.0, 20.0]])))
     goal = np.array([[40.0, 10.0]])
-    cost = lambda seqs: pixel_cost(pred.predict(seqs).pixel_maps, goal)
+    cost = lambda seqs: pred.predict(seqs, images=False).cost(goal)
     plan(cost, CEMConfig(samples=4, horizon=cem.horizon, iterations=1, elites=2, action_repeat=cem.action_repeat), rng)  # warm-up
     t0 = time.perf_counter()
     plan(cost, cem, rng)
@@ -63,15 +64,17 @@ def replan_seconds(preset: str, cem: CEMConfig) -> dict:
             "gflops_per_s": round(flops / seconds / 1e9, 1), "parameters": sum(p.numel() for p in pred.model.parameters())}
 
 
-def oracle_ms_per_step(samples: int = 10, horizon: int = 21) -> float:
+def oracle_ms_per_step(samples: int = 20, horizon: int = 21, workers: int = 1, images: bool = True) -> float:
+    """The sim oracle's cost per predicted control step: one worker rendering (as before), or `workers` threads
+    predicting only where the designated points go (what planning needs)."""
     task = get_task("seen_sweep_t_rake").instance()
     env = TabletopEnv()
     env.reset(task.layout, task.allowed_region)
-    oracle = SimOraclePredictor(env)
+    oracle = SimOraclePredictor(env, workers=workers)
     oracle.set_context(task_pixels(task, oracle.camera)[0])
     actions = np.random.default_rng(0).normal(0, 0.02, (samples, horizon, 4))
     t0 = time.perf_counter()
-    oracle.predict(actions)
+    oracle.predict(actions, images=images)
     ms = 1e3 * (time.perf_counter() - t0) / (samples * horizon)
     oracle.close()
     env.close()
@@ -95,12 +98,17 @@ def main() -> None:
         rows.append(row)
         print(f"{preset:6s} {row['seconds_per_replan']:7.2f} s per replan  {row['mflop_per_frame']:7.1f} MFLOP/frame  "
               f"{row['gflops_per_s']:6.1f} GFLOP/s ({row['share_of_conv_throughput']:.0%} of the conv reference)")
-    oracle = oracle_ms_per_step()
-    print(f"reference conv {reference:.1f} GFLOP/s; sim oracle {oracle:.1f} ms per predicted step "
-          f"(= {oracle * args.samples * args.horizon * args.iterations / 1e3:.0f} s per replan)")
+    per_replan = args.samples * args.horizon * args.iterations / 1e3
+    oracle = oracle_ms_per_step()  # one simulator, rendering every step (the oracle before it was parallel)
+    fast = oracle_ms_per_step(workers=os.cpu_count() or 1, images=False)
+    print(f"reference conv {reference:.1f} GFLOP/s; sim oracle {oracle:.2f} ms per predicted step rendering on one thread "
+          f"(= {oracle * per_replan:.0f} s per replan), {fast:.2f} ms cost-only on {os.cpu_count()} threads (= {fast * per_replan:.1f} s; "
+          f"{oracle / fast:.2f}x)")
     result = {"cem": {"samples": args.samples, "horizon": args.horizon, "iterations": args.iterations},
               "torch_threads": torch.get_num_threads(), "conv_reference_gflops_per_s": round(reference, 1), "presets": rows,
-              "oracle_ms_per_step": round(oracle, 2), "oracle_seconds_per_replan": round(oracle * args.samples * args.horizon * args.iterations / 1e3, 1)}
+              "oracle_ms_per_step_rendering_one_thread": round(oracle, 2), "oracle_ms_per_step_cost_only": round(fast, 2),
+              "oracle_threads": os.cpu_count(), "oracle_speedup": round(oracle / fast, 2),
+              "oracle_seconds_per_replan": round(fast * per_replan, 1)}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))
     print(f"wrote {args.out}")

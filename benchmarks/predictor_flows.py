@@ -5,8 +5,11 @@
         head's weight-gradient norms on that batch, and the share of pixels that change per model step
     .venv/bin/python benchmarks/predictor_flows.py --checkpoint CKPT --proposal PROP --task NAME
         the spread of predicted costs over the first replan's proposal samples in that task
-    .venv/bin/python benchmarks/predictor_flows.py --train STEPS --dataset DIR [--dataset DIR] [--action-repeat K] [--flow-scale S]
-        a lean model trained from scratch (batch 16, scheduled sampling, seed 0), flow magnitude every 150 steps
+    .venv/bin/python benchmarks/predictor_flows.py --train STEPS --dataset DIR [--dataset DIR] [--action-repeat K] [--transforms flow]
+        a lean model trained from scratch (batch 16, scheduled sampling, seed 0), motion magnitude every 150 steps
+
+The README's diagnosis of the flow-only predictor (flows ~0.003 px) was made with this script at commit a5532e1,
+when the model had one flow head (its --flow-scale option scaled it); today it reports every transformation.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import numpy as np
 import torch
 
-from pipelines.train_predictor import load_predictor, sample_sequences, sequence_batch, span
+from pipelines.train_predictor import load_predictor, min_frames, sample_sequences, sequence_batch
 from pipelines.training import load_episodes
 from policies.predictor import IMAGE_KEY, PredictorConfig, VideoPredictor, ground_truth_probability
 
@@ -30,21 +33,23 @@ from policies.predictor import IMAGE_KEY, PredictorConfig, VideoPredictor, groun
 def flow_stats(model: VideoPredictor, batch: dict) -> str:
     with torch.no_grad():
         out = model.rollout(batch[IMAGE_KEY], batch["observation.state"][:, 0], batch["action"])
-    f = out.flows.norm(dim=3)  # (B, T, N, H, W) px
+    f = out.motion.norm(dim=3)  # (B, T, N, H, W) px
     shares = out.masks.mean(dim=(0, 1, 3, 4)).numpy().round(3)
-    return f"flow mean {f.mean():.4f} px, p99 {f.flatten().quantile(0.99):.4f} px; mask shares (warped..., previous, first) {shares}"
+    return (f"motion per candidate {f.mean(dim=(0, 1, 3, 4)).numpy().round(4)} px; "
+            f"mask shares (candidates..., previous, first) {shares}")
 
 
 def diagnose(checkpoint: Path, datasets: list[Path]) -> None:
     model = load_predictor(checkpoint).cpu()
-    ep = load_episodes(tuple(datasets), span(model.config))
-    batch = sequence_batch(ep, ep.starts[:16], model.config, "cpu")
+    ep = load_episodes(tuple(datasets), min_frames(model.config))
+    batch = sequence_batch(ep, ep.starts[:16], model.config, "cpu", ep.ends[:16])
     print(flow_stats(model, batch))
     model.train()
     out = model.rollout(batch[IMAGE_KEY], batch["observation.state"][:, 0], batch["action"])
     (out.images - batch[IMAGE_KEY][:, 1:]).abs().mean().backward()
-    print(f"weight-gradient norm of the l1 loss: flow head {model.flow_head.weight.grad.norm():.3e}, "
-          f"mask head {model.mask_head.weight.grad.norm():.3e}")
+    grads = {name: sum(float(p.grad.norm()) for p in t.parameters() if p.grad is not None)
+             for name, t in zip(model.config.transforms, model.transforms)}
+    print(f"weight-gradient norm of the l1 loss: transformations {grads}, mask head {model.mask_head.weight.grad.norm():.3e}")
     change = (batch[IMAGE_KEY][:, 1:] - batch[IMAGE_KEY][:, :-1]).abs().amax(2)
     print(f"pixels changing by more than 0.1 per model step: {100 * (change > 0.1).float().mean():.2f} %")
 
@@ -66,16 +71,14 @@ def cost_spread(checkpoint: Path, proposal: Path, task_name: str) -> None:
     env.close()
 
 
-def train_from_scratch(datasets: list[Path], steps: int, action_repeat: int, flow_scale: float) -> None:
-    cfg = PredictorConfig.preset("lean", action_repeat=action_repeat, device="cpu", push_to_hub=False)
-    ep = load_episodes(tuple(datasets), span(cfg))
+def train_from_scratch(datasets: list[Path], steps: int, action_repeat: int, transforms: tuple[str, ...]) -> None:
+    cfg = PredictorConfig.preset("lean", action_repeat=action_repeat, device="cpu", push_to_hub=False, transforms=transforms,
+                                 schedule_k=900.0)
+    ep = load_episodes(tuple(datasets), min_frames(cfg))
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     model = VideoPredictor(cfg)
     model.set_normalization(ep.stats)
-    if flow_scale != 1.0:  # a larger effective learning rate for the flows only
-        head = model.flow_head.forward
-        model.flow_head.forward = lambda x: flow_scale * head(x)
     opt = torch.optim.Adam(model.parameters(), cfg.lr)
     probe = sample_sequences(ep, np.random.default_rng(1), 32, cfg, "cpu")
     t0 = time.time()
@@ -99,12 +102,12 @@ def main() -> None:
     parser.add_argument("--task")
     parser.add_argument("--train", type=int, default=0, help="train a lean model from scratch for this many steps")
     parser.add_argument("--action-repeat", type=int, default=3)
-    parser.add_argument("--flow-scale", type=float, default=1.0)
+    parser.add_argument("--transforms", default="flow", help="comma-separated (policies/transforms.TRANSFORMS)")
     args = parser.parse_args()
     if args.train:
         if not args.dataset:
             parser.error("--train needs --dataset")
-        train_from_scratch(args.dataset, args.train, args.action_repeat, args.flow_scale)
+        train_from_scratch(args.dataset, args.train, args.action_repeat, tuple(args.transforms.split(",")))
     elif args.checkpoint and args.task and args.proposal:
         cost_spread(args.checkpoint, args.proposal, args.task)
     elif args.checkpoint and args.dataset:

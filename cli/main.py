@@ -205,6 +205,12 @@ def _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations
     from policies.cem import CEMConfig
     from policies.mpc import MPCConfig
 
+    for flag, value in (("--samples", samples), ("--oracle-samples", oracle_samples)):
+        if value is not None and value < 2:
+            raise ValueError(f"{flag} must be at least 2 (CEM ranks samples), got {value}")
+    for flag, value in (("--iterations", iterations), ("--oracle-iterations", oracle_iterations), ("--replan-every", replan_every)):
+        if value is not None and value < 1:
+            raise ValueError(f"{flag} must be at least 1, got {value}")
     cem = CEMConfig(samples=samples, horizon=horizon, iterations=iterations, elites=min(elites, samples), proposal_share=proposal_share,
                     action_repeat=3 if horizon % 3 == 0 else 1)
     return EvalSetup(proposal, imitation, predictor, predictor_nodemo, MPCConfig(cem, replan_every=replan_every),
@@ -223,13 +229,13 @@ HORIZON = typer.Option(21, help="CEM: actions per sequence (H).")
 ELITES = typer.Option(10, help="CEM: sequences the Gaussian is refit to.")
 REPLAN_EVERY = typer.Option(3, help="Control steps executed between replans.")
 PROPOSAL_SHARE = typer.Option(1.0, help="Share of iteration-0 samples from the proposal (0.5: the paper's mix).")
-ORACLE_SAMPLES = typer.Option(None, help="oracle: CEM samples (physics is slow; default --samples).")
+ORACLE_SAMPLES = typer.Option(None, help="oracle*: CEM samples (physics is slow; default --samples; elites follow, as for --samples).")
 ORACLE_ITERATIONS = typer.Option(None, help="oracle: CEM iterations (default --iterations).")
 
 
 @eval_app.callback()
 def eval_cmd(ctx: typer.Context,
-             method: list[str] = typer.Option([], help="Method (repeatable): gvf, vmpc, imitation, gvf-nodemo, oracle, scripted."),
+             method: list[str] = typer.Option([], help="Method (repeatable): gvf, vmpc, imitation, gvf-nodemo, oracle, oracle-vmpc, oracle-hand, scripted."),
              suite: str = typer.Option("all", help="seen, novel, choice or all."),
              task: list[str] = typer.Option([], help="Run only these tasks (repeatable)."),
              seeds: int = typer.Option(1, help="Runs per task."),
@@ -246,6 +252,7 @@ def eval_cmd(ctx: typer.Context,
         return
     import shlex
 
+    from gvf_data.dataset import write_atomic
     from gvf_data.tasks import get_task, suite as get_suite
     from pipelines.evaluate import check_setup, evaluate_suite, get_method, write_reports
 
@@ -271,7 +278,7 @@ def eval_cmd(ctx: typer.Context,
                 reports.append(evaluate_suite(specs, m, seeds, progress=lambda d, n: bar.update(job, completed=d),
                                               overrides=override, setup=setup, cache=cache))
             if cache is not None and override is None and not task:
-                (out / "runs" / f"{m}.complete").write_text(json.dumps(reports[-1]["splits"]))
+                write_atomic(out / "runs" / f"{m}.complete", json.dumps(reports[-1]["splits"]).encode())
     except _user_errors() as e:
         _fail(_message(e))
     if out is not None:
@@ -293,7 +300,7 @@ def eval_cmd(ctx: typer.Context,
 
 @app.command("plan")
 def plan_cmd(task: str = typer.Option(..., help="Task name (gvf tasks lists them)."),
-             method: str = typer.Option("gvf", help="gvf, vmpc, imitation, gvf-nodemo, oracle or scripted."),
+             method: str = typer.Option("gvf", help="gvf, vmpc, imitation, gvf-nodemo, oracle, oracle-vmpc, oracle-hand or scripted."),
              seed: int = typer.Option(0, help="Run index (as gvf eval's seeds)."),
              save: Optional[Path] = typer.Option(None, help="Write the Rerun recording (.rrd) here."),
              web: bool = typer.Option(False, help="Serve Rerun's web viewer locally instead."),
@@ -324,14 +331,28 @@ def plan_cmd(task: str = typer.Option(..., help="Task name (gvf tasks lists them
 def eval_predictor(checkpoint: Path = typer.Option(..., help="The --out of gvf train predictor (or its pretrained_model)."),
                    dataset: Path = typer.Option(..., help="Dataset to evaluate on (its held-out episodes if it was trained on)."),
                    episodes: int = typer.Option(20, help="At most this many episodes."),
+                   proposal: Optional[Path] = typer.Option(None, help="Also measure ranking agreement with the sim oracle on "
+                                                           "proposal samples (the --out of gvf train proposal)."),
+                   suite: str = typer.Option("seen", help="Tasks for the ranking agreement: seen, novel, choice or all."),
+                   samples: int = typer.Option(100, help="Proposal samples per task for the ranking agreement."),
+                   curve: bool = typer.Option(False, help="Score every checkpoint of the run and draw the learning curve "
+                                              "(PNG beside --out)."),
                    out: Optional[Path] = typer.Option(None, help="Also write the report as JSON to this file."),
                    as_json: bool = typer.Option(False, "--json")):
-    """PSNR and SSIM per predicted step against copying the last frame, and designated-pixel tracking error."""
+    """Tracking error of designated pixels, action sensitivity, ranking agreement with the oracle, PSNR/SSIM."""
     from gvf_data.dataset import write_atomic
-    from pipelines.eval_predictor import evaluate_predictor
+    from gvf_data.tasks import suite as get_suite
+    from pipelines.eval_predictor import evaluate_predictor, learning_curve
 
     try:
-        report = evaluate_predictor(checkpoint, dataset, episodes)
+        get_suite(suite)
+        if samples < 2:
+            raise ValueError(f"--samples must be at least 2 (a ranking needs two), got {samples}")
+        report = evaluate_predictor(checkpoint, dataset, episodes, proposal=proposal, suite_name=suite, samples=samples)
+        if curve:
+            png = (out.with_suffix(".png") if out is not None else Path(checkpoint) / "learning_curve.png")
+            report["learning_curve"] = learning_curve(checkpoint, dataset, png, proposal, suite, min(samples, 32), episodes)
+            report["learning_curve"]["png"] = str(png)
     except _user_errors() as e:
         _fail(_message(e))
     if out is not None:
@@ -342,9 +363,16 @@ def eval_predictor(checkpoint: Path = typer.Option(..., help="The --out of gvf t
     table = Table("step", "PSNR model", "PSNR copy-last", "SSIM model", "SSIM copy-last", "tracking error (px)")
     for i, row in enumerate(report["per_step"]):
         table.add_row(str(i + 1), f"{row['psnr']:.2f}", f"{row['psnr_copy']:.2f}", f"{row['ssim']:.3f}", f"{row['ssim_copy']:.3f}",
-                      f"{row['tracking_px']:.2f} (copy {row['tracking_px_copy']:.2f})")
+                      f"{row['tracking_px']:.2f} (leave in place {row['tracking_px_copy']:.2f})")
     Console().print(table)
     err.print(f"{report['sequences']} sequences from {report['episodes']} episodes ({report['which']})", highlight=False)
+    if report.get("action_sensitivity"):
+        s = report["action_sensitivity"]
+        err.print(f"action sensitivity: last frame changes by {s['image']:.4f}, tracked point by {s['point_px']:.2f} px "
+                  f"when the actions are shuffled", highlight=False)
+    if "ranking" in report:
+        err.print(f"ranking agreement with the oracle: mean Spearman {report['ranking']['mean_spearman']:.3f} over "
+                  f"{len(report['ranking']['tasks'])} tasks", highlight=False)
 
 
 TRAINABLE = {"proposal": "the action proposal model g_theta (MDN over action sequences)",
@@ -363,6 +391,11 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
               components: int = typer.Option(10, help="proposal/imitation: mixture components (1: the unimodal ablation)."),
               preset: str = typer.Option("lean", help="predictor: size preset, paper, lean or tiny."),
               loss: str = typer.Option("l1", help="predictor: image loss, l1 or l2."),
+              transforms: Optional[str] = typer.Option(None, help="predictor: transformations, comma-separated (flow, flow_coarse, "
+                                                       "cdna, hand; default cdna,hand)."),
+              warmup: Optional[int] = typer.Option(None, help="predictor: steps with the copy candidates withheld (default a quarter)."),
+              track_weight: float = typer.Option(0.0, help="predictor: weight of the optional tracked-point supervision "
+                                                 "(privileged; 0 = pixels only)."),
               resume: bool = typer.Option(False, help="Continue from the last checkpoint in --out."),
               init_from: Optional[Path] = typer.Option(None, help="proposal/imitation: local VGG-16 state dict for the first conv layer."),
               save_every: int = typer.Option(500, help="Checkpoint period (steps)."),
@@ -378,7 +411,9 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
             from pipelines.train_predictor import PredictorTrainConfig, train
 
             cfg = PredictorTrainConfig(datasets=pairs, out=out, preset=preset, steps=steps or 2000, batch_size=batch_size or 16,
-                                       seed=seed, device=device, loss=loss, resume=resume, save_every=save_every)
+                                       seed=seed, device=device, loss=loss, resume=resume, save_every=save_every,
+                                       transforms=tuple(t.strip() for t in transforms.split(",")) if transforms else None,
+                                       warmup=warmup, track_weight=track_weight)
             label = "loss"
         else:
             from pipelines.train_proposal import TrainConfig, train

@@ -1,7 +1,7 @@
 """Crash-safe LeRobot v3.0 datasets: a per-episode journal, materialised with LeRobot's own writer.
 
 LeRobot's writer keeps its parquet files open until `finalize()`; a process killed before that leaves
-every episode of the session unreadable (shared/NOTES.md, huggingface/lerobot#2495). So a collection
+every episode of the session unreadable (seen with lerobot 0.4.4 and 0.6.1; huggingface/lerobot#2495). So a collection
 commits each finished episode on its own to `ROOT/.gvf/episodes/episode_NNNNNN.npz` (temp file, fsync,
 `os.replace`: an episode file is either complete or absent). Once all N episodes are committed, the
 journal is written out as a LeRobot dataset with `LeRobotDataset.create / add_frame / save_episode /

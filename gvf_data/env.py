@@ -119,7 +119,7 @@ class TabletopEnv:
         self.data.qpos[self._finger_q] = MAX_HALF_OPENING
         self.reflex_closed = False
         self._apply_controls()
-        mujoco.mj_forward(self.model, self.data)  # without it the first render is black (NOTES)
+        mujoco.mj_forward(self.model, self.data)  # without it the first render is black
         self.rest_z = self.data.xpos[self._obj_bodies, 2].copy()
         self.holding: int | None = None  # index into layout.objects of a lifted object, if any
         self.ever_lifted: int | None = None
@@ -143,6 +143,11 @@ class TabletopEnv:
 
     def step(self, action: np.ndarray) -> Observation:
         """Apply one clipped displacement for 1/control_hz seconds, with the grasp reflex running."""
+        self.advance(action)
+        return self.observe()
+
+    def advance(self, action: np.ndarray) -> None:
+        """`step` without the observation (no rendering): for planners that only need where things went."""
         cfg = self.config
         action = np.clip(np.asarray(action, dtype=np.float64), -np.asarray(cfg.max_delta), cfg.max_delta)
         self.target = self._clip_target(self.target + action)
@@ -157,7 +162,6 @@ class TabletopEnv:
         if self.reflex_closed and self.holding is None and self.data.qpos[self._hand_q[2]] > cfg.reflex_open_height:
             self.reflex_closed = False
             self._apply_controls()
-        return self.observe()
 
     def _clip_target(self, target: np.ndarray) -> np.ndarray:
         (x0, x1), (y0, y1), (z0, z1) = self.config.workspace
@@ -195,10 +199,18 @@ class TabletopEnv:
     # ---- observation --------------------------------------------------------------------------------
 
     def observe(self) -> Observation:
+        return Observation(self.render(), self.robot_state(), self.env_state())
+
+    def robot_state(self) -> np.ndarray:
+        """(5,) the fingertips' x, y, z, yaw and the opening: what observation.state holds."""
         d = self.data
         opening = 2.0 * float(np.mean(d.qpos[self._finger_q]))
-        state = np.array([*d.qpos[self._hand_q], opening], dtype=np.float32)
-        return Observation(self.render(), state, self.env_state())
+        return np.array([*d.qpos[self._hand_q], opening], dtype=np.float32)
+
+    def body_pose(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """World position (3,) and rotation (3, 3) of the layout's object `index`."""
+        body = self._obj_bodies[index]
+        return self.data.xpos[body].copy(), self.data.xmat[body].reshape(3, 3).copy()
 
     def render(self) -> np.ndarray:
         self._renderer.update_scene(self.data, camera="front")
@@ -249,7 +261,7 @@ class TabletopEnv:
         """Everything that determines the future: MuJoCo's integration state and the controller's own."""
         spec = mujoco.mjtState.mjSTATE_INTEGRATION
         physics = np.empty(mujoco.mj_stateSize(self.model, spec))
-        mujoco.mj_getState(self.model, self.data, physics, spec)  # copying only qpos/qvel drifts (NOTES)
+        mujoco.mj_getState(self.model, self.data, physics, spec)  # copying only qpos/qvel drifts
         return {"physics": physics, "target": self.target.copy(), "reflex_closed": self.reflex_closed,
                 "holding": self.holding, "ever_lifted": self.ever_lifted, "rest_z": self.rest_z.copy()}
 

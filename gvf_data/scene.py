@@ -2,7 +2,7 @@
 
 `SceneConfig` holds what is fixed across episodes (physics, camera, sizes); `Layout` holds what varies
 (which objects, where); `build_model(config, layout)` turns both into a compiled MjModel. Contact settings
-follow the measurements in shared/NOTES.md: elliptic cones, impratio 10 and stiff, high-priority finger
+follow measurements of a grasped rake's slip: elliptic cones, impratio 10 and stiff, high-priority finger
 pads, so a grasped thin tool is held by friction (no weld) and keeps its pose in the hand while sweeping.
 """
 
@@ -110,9 +110,9 @@ def build_model(config: SceneConfig, layout: Layout) -> mujoco.MjModel:
 def _physics(spec: mujoco.MjSpec, config: SceneConfig) -> None:
     spec.option.timestep = config.timestep
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
-    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC  # pyramidal cones let a thin tool slip 66 mm (NOTES)
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC  # pyramidal cones let a thin tool slip 66 mm (measured)
     spec.option.impratio = 10
-    # CPU rendering: shadows and multisampling cost 40x in frame rate (NOTES); neither helps a 48x64 image.
+    # CPU rendering: shadows and multisampling cost 40x in frame rate (measured); neither helps a 48x64 image.
     spec.visual.quality.shadowsize = 0
     spec.visual.quality.offsamples = 0
     spec.visual.headlight.ambient = [0.45, 0.45, 0.45]
@@ -163,7 +163,7 @@ def _gripper(spec: mujoco.MjSpec, config: SceneConfig) -> None:
         finger.add_geom(name=f"finger_{name}", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.01, 0.004, FINGER_LENGTH / 2],
                         pos=[0, sign * 0.008, FINGER_LENGTH / 2], rgba=[0.3, 0.3, 0.35, 1])
         # Pads: stiff, soft-contact-free, condim 4 (torsional friction) and priority over the tool's
-        # contact parameters; these took the slip of a grasped rake from 13 mm to 3.5 mm (NOTES).
+        # contact parameters; these took the slip of a grasped rake from 13 mm to 3.5 mm (measured).
         finger.add_geom(name=f"pad_{name}", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.011, 0.002, 0.014],
                         pos=[0, sign * 0.002, 0.014], rgba=[0.1, 0.1, 0.1, 1], condim=4, friction=[1.5, 0.02, 0.001],
                         solref=[0.004, 1], solimp=[0.95, 0.99, 0.001, 0.5, 2], priority=1)
@@ -178,7 +178,7 @@ def _gripper(spec: mujoco.MjSpec, config: SceneConfig) -> None:
     yaw.set_to_position(kp=40.0, kv=3.0)
     for name in ("left", "right"):
         act = spec.add_actuator(name=f"finger_{name}", target=f"finger_{name}", trntype=mujoco.mjtTrn.mjTRN_JOINT)
-        # kp x (any gap) exceeds the force range, so a closed grip pushes with exactly grip_force (NOTES).
+        # kp x (any gap) exceeds the force range, so a closed grip pushes with exactly grip_force.
         act.set_to_position(kp=4000.0, kv=30.0)
         act.forcelimited, act.forcerange = True, [-config.grip_force, config.grip_force]
 

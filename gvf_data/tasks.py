@@ -56,6 +56,14 @@ class TaskInstance:
         return tools[0].spec if tools else None
 
 
+def without_tools(task: TaskInstance) -> TaskInstance:
+    """The same task with its tools taken out of the scene (the hand-only control: can the fingers do it alone?)."""
+    keep = [i for i, p in enumerate(task.layout.objects) if p.spec.kind != "tool"]
+    index = {old: new for new, old in enumerate(keep)}
+    layout = replace(task.layout, objects=tuple(task.layout.objects[i] for i in keep))
+    return replace(task, layout=layout, designated=tuple(index[d] for d in task.designated))
+
+
 def hook_reach(tool: ObjectSpec) -> float:
     """How far beyond the hand a tool's head reaches when grasped near the handle's end (m), 0 if it has no head."""
     inner = faces(tool).get("inner")

@@ -127,10 +127,10 @@ class Collection:
         self.model = None
         if self.source.needs_model:
             from pipelines.train_proposal import load_policy
+            from policies.factory import model_folder
 
             self.model = load_policy(cfg.policy)
-            weights = Path(cfg.policy) / "pretrained_model" / "model.safetensors"
-            weights = weights if weights.exists() else Path(cfg.policy) / "model.safetensors"
+            weights = model_folder(cfg.policy) / "model.safetensors"
             self.identity["policy_sha256"] = hashlib.sha256(weights.read_bytes()).hexdigest()[:16]
         self.journal = EpisodeJournal(Path(cfg.root), self.identity)
         self.journal.check_compatible()

@@ -1,15 +1,23 @@
-"""`gvf eval predictor`: how good are the predictions, next to the trivial copy-last-frame baseline.
+"""`gvf eval predictor`: what the planner needs from a predictor, next to the trivial baselines.
 
 On held-out episodes (those the training run recorded as held out, when the dataset is one it trained
 on; otherwise every episode), each non-overlapping sequence is predicted from its context frames and
 all its actions, with no ground truth afterwards. Per predicted step:
-- PSNR and SSIM of the predicted frame, and of the last context frame copied forward;
+- PSNR and SSIM of the predicted frame, and of the last context frame copied forward (a sanity check:
+  perceptual metrics predict planning success poorly, VP2);
 - designated-pixel tracking error: a one-hot map at the true image position of an object point (from
   the privileged observation.environment_state) at the last context frame is propagated with the
-  predicted flows and masks; the error is the distance (px) from the map's expected position to the
-  point's true projection. The copy baseline leaves the point where it was. Only points that really
-  move (more than 1 px over the sequence) are scored: a still point is trivially tracked by both.
-Perceptual metrics predict planning success poorly (VP2); this is a sanity check, planning is the test.
+  predicted transformations and masks; the error is the distance (px) from the map's expected position
+  to the point's true projection. The baseline leaves the point in place. Only points that really
+  move (more than 1 px over the sequence) are scored: a still point is trivially tracked by both;
+- false motion: how far a point of an object that stays put is predicted to drift (px; 0 is right);
+- action sensitivity: how much the last predicted frame (mean absolute difference, pixels in [0, 1]) and
+  the tracked point (px) change when the actions are shuffled across the batch; a predictor that ignores
+  its actions cannot rank action sequences.
+Ranking agreement (`ranking_agreement`, with a proposal model): on each task of a suite, M proposal
+samples from the first frame are scored by this predictor and by the sim oracle (the executed truth);
+the Spearman correlation of the two costs says whether CEM would pick what the truth would pick.
+`learning_curve` scores every checkpoint of a run (tracking at the last step, ranking) and draws a PNG.
 """
 
 from __future__ import annotations
@@ -23,10 +31,9 @@ import torch.nn.functional as F
 
 from gvf_data.camera import Camera
 from gvf_data.dataset import open_dataset
-from gvf_data.env import env_slots
-from pipelines.train_predictor import all_sequences, load_predictor, sequence_batch, span
-from pipelines.training import fingerprint, load_episodes
-from policies.warp import pixel_grid, point_maps
+from pipelines.train_predictor import (all_sequences, expected_pixels, load_predictor, min_frames, sequence_batch,
+                                       track_targets)
+from pipelines.training import fingerprint, last_checkpoint, load_episodes
 
 
 def psnr(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -49,80 +56,235 @@ def ssim(a: torch.Tensor, b: torch.Tensor, window: int = 7, sigma: float = 1.5) 
     return s.mean(dim=(-3, -2, -1))
 
 
-def object_pixels(env_state: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
-    """(..., E) environment states -> (..., K, 2) projected object positions and (..., K) presence."""
-    slots = env_slots(env_state)
-    pix = camera.project(slots[..., 1:4].reshape(-1, 3)).reshape(*slots.shape[:-1], 2)
-    return pix, slots[..., 0] > 0.5
+def train_info(checkpoint: Path) -> dict:
+    """What the training run recorded (datasets, held-out episodes): from its train_info.json, or, for a run still
+    training or one of its checkpoints, from the newest training_state.pt."""
+    ck = Path(checkpoint)
+    for path in (ck / "train_info.json", ck / "pretrained_model" / "train_info.json"):
+        if path.exists():
+            return json.loads(path.read_text())
+    states = [ck / "training_state.pt", ck.parent / "training_state.pt"]
+    newest = last_checkpoint(ck)
+    states += [newest / "training_state.pt"] if newest is not None else []
+    for path in states:
+        if path.exists():
+            return torch.load(path, map_location="cpu", weights_only=False)["info"]
+    return {}
 
 
-def tracked_point(pix: np.ndarray, present: np.ndarray, context: int) -> tuple[np.ndarray, np.ndarray]:
-    """The object point to track in each sequence: the present one that moves most after the context.
-
-    pix (B, T, K, 2), present (B, T, K) -> (index (B,), its largest image displacement (B,) in px)."""
-    moved = np.linalg.norm(pix[:, context:] - pix[:, context - 1:context], axis=-1).max(1)  # (B, K)
-    pick = np.argmax(np.where(present[:, context - 1], moved, -1), axis=1)
-    return pick, moved[np.arange(len(pick)), pick]
+def held_out_episodes(checkpoint: Path, dataset: Path, cfg, max_episodes: int):
+    """(episodes, which) to evaluate on: the run's held-out ones of a training dataset, else the first of another."""
+    info = train_info(checkpoint)
+    ep = load_episodes((Path(dataset),), min_frames(cfg))
+    root = fingerprint(dataset)["root"]
+    if any(d["root"] == root for d in info.get("datasets", [])):
+        held = {i for r, i in info.get("held_out", []) if r == root}
+        keep = np.array([i for i, e in enumerate(ep.index) if e in held], dtype=int)
+        if not len(keep):
+            return None, "no held-out episode of this training dataset (evaluate on one collected with another --seed)"
+        return ep.subset(keep[:max_episodes]), "held-out episodes of a training dataset"
+    return ep.subset(np.arange(min(max_episodes, len(ep.starts)))), "a dataset the model did not train on"
 
 
 @torch.no_grad()
-def evaluate_predictor(checkpoint: Path, dataset: Path, max_episodes: int = 20, batch: int = 32) -> dict:
-    model = load_predictor(checkpoint).cpu()  # small batches of small images: the CPU is fine, and inputs live there
+def sequence_quality(model, ep, batch: int = 32, image_metrics: bool = True) -> dict:
+    """Per-step PSNR/SSIM (with copy-last), tracking error (with leave-in-place) and action sensitivity."""
     cfg = model.config
-    open_dataset(dataset)
-    info_path = Path(checkpoint) / "train_info.json"
-    if not info_path.exists():
-        info_path = Path(checkpoint) / "pretrained_model" / "train_info.json"
-    info = json.loads(info_path.read_text()) if info_path.exists() else {}
-    ep = load_episodes((Path(dataset),), span(cfg))
-    root = fingerprint(dataset)["root"]
-    trained_on = any(d["root"] == root for d in info.get("datasets", []))
-    if trained_on:
-        held = {i for r, i in info.get("held_out", []) if r == root}
-        keep = np.array([i for i, e in enumerate(ep.index) if e in held], dtype=int)
-        if not len(keep):  # nothing unseen to score: say so rather than score training data
-            return {"checkpoint": str(checkpoint), "dataset": str(dataset), "which": "no held-out episode of this training dataset "
-                    "(evaluate on one collected with another --seed)", "episodes": 0, "sequences": 0, "per_step": [],
-                    "beats_copy_every_step": None}
-        ep, which = ep.subset(keep[:max_episodes]), "held-out episodes of a training dataset"
-    else:
-        ep, which = ep.subset(np.arange(min(max_episodes, len(ep.starts)))), "a dataset the model did not train on"
     h, w = cfg.image_shape[1:]
     camera = Camera.for_scene(h, w)
-    starts = all_sequences(ep, cfg)
-    c = cfg.context_frames
-    steps = cfg.sequence_length - c
-    sums = {k: np.zeros(steps) for k in ("psnr", "psnr_copy", "ssim", "ssim_copy", "track", "track_copy")}
-    tracked = np.zeros(steps)
-    grid = pixel_grid(h, w)[0]  # (H, W, 2)
+    starts, ends = all_sequences(ep, cfg)
+    c, steps = cfg.context_frames, cfg.sequence_length - cfg.context_frames
+    sums = {k: np.zeros(steps) for k in ("psnr", "psnr_copy", "ssim", "ssim_copy", "track", "track_copy", "still")}
+    tracked, stills, sens_image, sens_point, n_sens = np.zeros(steps), 0, 0.0, 0.0, 0
     for k in range(0, len(starts), batch):
-        b = sequence_batch(ep, starts[k:k + batch], cfg, "cpu")
-        frames = starts[k:k + batch, None] + cfg.action_repeat * np.arange(cfg.sequence_length)[None]  # (B, T)
-        pix, present = object_pixels(ep.env_state[frames], camera)  # (B, T, K, 2), (B, T, K)
-        pick, moved = tracked_point(pix, present, c)
-        rows = np.arange(len(pick))
-        start_pix = np.clip(np.floor(pix[rows, c - 1, pick]), 0, [w - 1, h - 1])  # the pixel the point starts in
-        maps = point_maps(pix[rows, c - 1, pick][:, None], h, w)  # (B, 1, H, W)
-        first = point_maps(pix[rows, 0, pick][:, None], h, w)
-        out = model.rollout(b["observation.images.front"], b["observation.state"][:, 0], b["action"], pixel_maps=maps, first_maps=first)
-        pred, true = out.images[:, c - 1:].clamp(0, 1), b["observation.images.front"][:, c:]  # (B, steps, 3, H, W)
-        copy = b["observation.images.front"][:, c - 1:c].expand_as(true)
-        n = len(pick)
-        sums["psnr"] += psnr(pred, true).sum(0).numpy()
-        sums["psnr_copy"] += psnr(copy, true).sum(0).numpy()
-        sums["ssim"] += ssim(pred.flatten(0, 1), true.flatten(0, 1)).reshape(n, steps).sum(0).numpy()
-        sums["ssim_copy"] += ssim(copy.flatten(0, 1), true.flatten(0, 1)).reshape(n, steps).sum(0).numpy()
-        expected = (out.pixel_maps[:, :, 0, :, :, None] * grid).sum(dim=(2, 3)).numpy() + 0.5  # (B, steps, 2) camera coords
-        truth = pix[:, c:][rows, :, pick]  # (B, steps, 2) the point's true positions
-        valid = moved > 1.0
-        sums["track"] += (np.linalg.norm(expected - truth, axis=-1) * valid[:, None]).sum(0)
-        sums["track_copy"] += (np.linalg.norm(start_pix[:, None] + 0.5 - truth, axis=-1) * valid[:, None]).sum(0)
+        b = sequence_batch(ep, starts[k:k + batch], cfg, "cpu", ends[k:k + batch])
+        t = track_targets(ep, b["frames"], cfg, camera)
+        images = b["observation.images.front"]
+        run = lambda acts: model.rollout(images, b["observation.state"][:, 0], acts, pixel_maps=t["maps"], first_maps=t["first_maps"])
+        out = run(b["action"])
+        pred, true = out.images[:, c - 1:].clamp(0, 1), images[:, c:]  # (B, steps, 3, H, W)
+        n = len(pred)
+        if image_metrics:
+            copy = images[:, c - 1:c].expand_as(true)
+            sums["psnr"] += psnr(pred, true).sum(0).numpy()
+            sums["psnr_copy"] += psnr(copy, true).sum(0).numpy()
+            sums["ssim"] += ssim(pred.flatten(0, 1), true.flatten(0, 1)).reshape(n, steps).sum(0).numpy()
+            sums["ssim_copy"] += ssim(copy.flatten(0, 1), true.flatten(0, 1)).reshape(n, steps).sum(0).numpy()
+        expected = expected_pixels(out.pixel_maps[:, :, 0]).numpy()  # (B, steps, 2)
+        valid = t["moved"] > 1.0
+        sums["track"] += (np.linalg.norm(expected - t["truth"], axis=-1) * valid[:, None]).sum(0)
+        sums["track_copy"] += (np.linalg.norm(t["start"][:, 0][:, None] - t["truth"], axis=-1) * valid[:, None]).sum(0)
         tracked += valid.sum()
+        # false motion: how far a point that stays put is predicted to go
+        drift = np.linalg.norm(expected_pixels(out.pixel_maps[:, :, 1]).numpy() - t["start"][:, 1][:, None], axis=-1)  # (B, steps)
+        sums["still"] += (drift * t["still"][:, None]).sum(0)
+        stills += int(t["still"].sum())
+        if n > 1:  # the same frames with another sequence's actions
+            other = run(b["action"].roll(1, dims=0))
+            sens_image += (other.images[:, -1] - out.images[:, -1]).abs().mean().item() * n
+            sens_point += np.linalg.norm(expected_pixels(other.pixel_maps[:, -1, 0]).numpy() - expected[:, -1], axis=-1).sum()
+            n_sens += n
     n = len(starts)
     per_step = [{"psnr": round(sums["psnr"][i] / n, 3), "psnr_copy": round(sums["psnr_copy"][i] / n, 3),
                  "ssim": round(sums["ssim"][i] / n, 4), "ssim_copy": round(sums["ssim_copy"][i] / n, 4),
                  "tracking_px": round(sums["track"][i] / max(tracked[i], 1), 3),
-                 "tracking_px_copy": round(sums["track_copy"][i] / max(tracked[i], 1), 3)} for i in range(steps)]
-    return {"checkpoint": str(checkpoint), "dataset": str(dataset), "which": which, "episodes": int(len(ep.starts)),
-            "sequences": int(n), "tracked_sequences": int(tracked[0]), "context_frames": c, "action_repeat": cfg.action_repeat,
-            "per_step": per_step, "beats_copy_every_step": bool(all(r["psnr"] > r["psnr_copy"] for r in per_step))}
+                 "tracking_px_copy": round(sums["track_copy"][i] / max(tracked[i], 1), 3),
+                 "still_point_drift_px": round(sums["still"][i] / max(stills, 1), 3)} for i in range(steps)]
+    last = per_step[-1]
+    return {"sequences": int(n), "tracked_sequences": int(tracked[0]), "still_sequences": stills, "per_step": per_step,
+            "tracking_ratio_last": round(last["tracking_px"] / max(last["tracking_px_copy"], 1e-9), 4),
+            "action_sensitivity": {"image": round(sens_image / max(n_sens, 1), 5), "point_px": round(sens_point / max(n_sens, 1), 4),
+                                   "sequences": n_sens}}
+
+
+def spearman(a: np.ndarray, b: np.ndarray) -> float:
+    """Rank correlation of two score vectors (average ranks for ties); 0 when either is constant."""
+    def ranks(x):
+        order = np.argsort(x, kind="stable")
+        r = np.empty(len(x))
+        r[order] = np.arange(len(x))
+        for v in np.unique(x):  # ties share their mean rank
+            r[x == v] = r[x == v].mean()
+        return r
+    ra, rb = ranks(np.asarray(a, float)), ranks(np.asarray(b, float))
+    if ra.std() == 0 or rb.std() == 0:
+        return 0.0
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def ranking_samples(proposal_path: Path, tasks: list, samples: int, horizon: int, after: int = 12, seed: int = 0) -> list[dict]:
+    """Per task, the situation after `after` steps of the scripted demonstrator (by then the tool is in hand and near
+    the pieces: from the first frame nothing moves within a horizon and every sample ties), M proposal samples from
+    there and their sim-oracle cost (the truth), computed once and shared by every checkpoint scored."""
+    from gvf_data.env import TabletopEnv
+    from gvf_data.tasks import task_pixels
+    from pipelines.demonstrator import ScriptedDemonstrator
+    from pipelines.train_proposal import load_policy
+    from policies.oracle_predictor import SimOraclePredictor
+    from policies.proposal import observation_batch
+
+    proposal = load_policy(proposal_path).eval()
+    device = next(proposal.parameters()).device
+    out = []
+    for spec in tasks:
+        task = spec.instance()
+        env = TabletopEnv()
+        try:
+            obs = env.reset(task.layout, task.allowed_region)
+            camera = Camera.from_model(env.model, env.config.scene.height, env.config.scene.width)
+            _, goals = task_pixels(task, camera)
+            designated = lambda: camera.project(env.object_centres()[list(task.designated)])
+            demo = ScriptedDemonstrator(task, env, np.random.default_rng(seed))
+            frames, states, actions, pixels = [obs.image], [obs.state], [], [designated()]
+            for _ in range(after):
+                actions.append(np.asarray(demo.act(obs), np.float32))
+                obs = env.step(actions[-1])
+                frames.append(obs.image), states.append(obs.state), pixels.append(designated())
+            batch = {k: v.to(device) for k, v in observation_batch(obs.image, obs.state).items()}
+            gen = torch.Generator(device).manual_seed(seed)
+            seqs = proposal.sample(batch, samples, horizon=horizon, generator=gen)[0].cpu().numpy()
+            seqs = np.clip(seqs, -np.asarray(env.config.max_delta), env.config.max_delta)
+            oracle = SimOraclePredictor(env)
+            oracle.set_context(pixels[-1])
+            truth = oracle.predict(seqs, images=False).cost(goals)
+            oracle.close()
+        finally:
+            env.close()
+        out.append({"task": spec.name, "history": (frames, states, actions, pixels), "goals": goals, "samples": seqs,
+                    "oracle_cost": truth})
+    return out
+
+
+@torch.no_grad()
+def ranking_agreement(model, cases: list[dict]) -> dict:
+    """Spearman correlation between the learned predictor's and the oracle's cost of the same samples, per task."""
+    from policies.mpc import LearnedPredictor
+    from policies.prediction import context_from_history
+
+    pred = LearnedPredictor(model)
+    per_task = {}
+    for case in cases:
+        pred.set_context(context_from_history(*case["history"], pred.action_repeat, pred.context_frames, model.config.action_dim))
+        learned = pred.predict(case["samples"], images=False).cost(case["goals"])
+        per_task[case["task"]] = {"spearman": round(spearman(learned, case["oracle_cost"]), 4),
+                                  "learned_cost_std": round(float(np.std(learned)), 4), "oracle_cost_std": round(float(np.std(case["oracle_cost"])), 4)}
+    mean = float(np.mean([v["spearman"] for v in per_task.values()])) if per_task else float("nan")
+    return {"mean_spearman": round(mean, 4), "tasks": per_task, "samples": int(len(cases[0]["samples"])) if cases else 0}
+
+
+def evaluate_predictor(checkpoint: Path, dataset: Path, max_episodes: int = 20, batch: int = 32, proposal: Path | None = None,
+                       suite_name: str = "seen", samples: int = 100) -> dict:
+    model = load_predictor(checkpoint).cpu()  # small batches of small images: the CPU is fine, and inputs live there
+    cfg = model.config
+    open_dataset(dataset)
+    ep, which = held_out_episodes(checkpoint, dataset, cfg, max_episodes)
+    report = {"checkpoint": str(checkpoint), "dataset": str(dataset), "which": which, "transforms": list(cfg.transforms),
+              "supervision": train_info(checkpoint).get("supervision", "pixels"), "context_frames": cfg.context_frames,
+              "action_repeat": cfg.action_repeat}
+    if ep is None:
+        return {**report, "episodes": 0, "sequences": 0, "per_step": [], "beats_copy_every_step": None}
+    q = sequence_quality(model, ep, batch)
+    report.update(episodes=int(len(ep.starts)), **q, beats_copy_every_step=bool(all(r["psnr"] > r["psnr_copy"] for r in q["per_step"])))
+    if proposal is not None:
+        from gvf_data.tasks import suite
+
+        report["ranking"] = ranking_agreement(model, ranking_samples(proposal, suite(suite_name), samples, 21))
+    return report
+
+
+def learning_curve(run: Path, dataset: Path, png: Path, proposal: Path | None = None, suite_name: str = "seen",
+                   samples: int = 32, max_episodes: int = 20) -> dict:
+    """Tracking error at the last step (ratio to leave-in-place) and ranking agreement of every checkpoint of a run."""
+    ckpts = sorted(p for p in (Path(run) / "checkpoints").glob("[0-9]*") if (p / "pretrained_model" / "config.json").exists())
+    if not ckpts:
+        raise ValueError(f"{run} has no checkpoints (the --out of gvf train predictor)")
+    cases = None
+    if proposal is not None:
+        from gvf_data.tasks import suite
+
+        cases = ranking_samples(proposal, suite(suite_name), samples, 21)
+    rows = []
+    for ck in ckpts:
+        model = load_predictor(ck / "pretrained_model").cpu()
+        ep, _ = held_out_episodes(run, dataset, model.config, max_episodes)
+        q = sequence_quality(model, ep, image_metrics=False)
+        row = {"step": int(ck.name), "tracking_px": q["per_step"][-1]["tracking_px"], "tracking_px_copy": q["per_step"][-1]["tracking_px_copy"],
+               "tracking_ratio": q["tracking_ratio_last"], "action_sensitivity_image": q["action_sensitivity"]["image"]}
+        if cases is not None:
+            row["ranking_spearman"] = ranking_agreement(model, cases)["mean_spearman"]
+        rows.append(row)
+    series = [("tracking error / leave-in-place (last step)", [r["tracking_ratio"] for r in rows], (200, 90, 30))]
+    if cases is not None:
+        series.append(("ranking agreement with the oracle (Spearman)", [r["ranking_spearman"] for r in rows], (40, 120, 200)))
+    line_chart([r["step"] for r in rows], series, png, title=f"{Path(run).name}: training step", guides=(0.0, 0.5, 1.0))
+    return {"run": str(run), "dataset": str(dataset), "points": rows}
+
+
+def line_chart(xs: list, series: list[tuple[str, list, tuple]], path: Path, title: str, guides=(), size=(640, 360)) -> None:
+    """A small line chart (cv2, no plotting library in the venv): series of (label, values, BGR colour) over xs."""
+    import cv2
+
+    w, h = size
+    left, right, top, bottom = 50, 20, 50, 40
+    img = np.full((h, w, 3), 255, np.uint8)
+    values = [v for _, vs, _ in series for v in vs if np.isfinite(v)] + list(guides)
+    lo, hi = min(values), max(values)
+    hi = hi if hi > lo else lo + 1
+    x0, x1 = min(xs), max(xs) if max(xs) > min(xs) else min(xs) + 1
+    px = lambda x: int(left + (x - x0) / (x1 - x0) * (w - left - right))
+    py = lambda y: int(h - bottom - (y - lo) / (hi - lo) * (h - top - bottom))
+    for g in guides:
+        cv2.line(img, (left, py(g)), (w - right, py(g)), (200, 200, 200), 1)
+        cv2.putText(img, f"{g:g}", (5, py(g) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (90, 90, 90), 1, cv2.LINE_AA)
+    for x in xs:
+        cv2.putText(img, str(x), (px(x) - 12, h - bottom + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (90, 90, 90), 1, cv2.LINE_AA)
+    for k, (label, vs, colour) in enumerate(series):
+        pts = [(px(x), py(v)) for x, v in zip(xs, vs) if np.isfinite(v)]
+        for a, b in zip(pts, pts[1:]):
+            cv2.line(img, a, b, colour, 2, cv2.LINE_AA)
+        for p in pts:
+            cv2.circle(img, p, 3, colour, -1, cv2.LINE_AA)
+        cv2.putText(img, label, (left, 16 + 15 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.42, colour, 1, cv2.LINE_AA)
+    cv2.putText(img, title, (left, h - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), img)

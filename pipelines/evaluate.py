@@ -6,6 +6,8 @@ Methods are a registry; each names the trained models it needs:
     imitation   the goal-image-conditioned proposal network, sampled and executed (no predictor)
     gvf-nodemo  guided CEM with a predictor trained on random data only
     oracle      guided CEM with the sim-oracle predictor (separates planning from prediction failures)
+    oracle-vmpc Gaussian CEM with the sim oracle: plain visual MPC with perfect predictions
+    oracle-hand Gaussian CEM with the sim oracle, the tools taken out of the scene: what the hand alone can do
     scripted    the privileged scripted demonstrator (the upper reference)
 
 Results are cached per method and task in OUT/runs/<method>.jsonl, so an interrupted evaluation resumes
@@ -26,9 +28,10 @@ import numpy as np
 
 from gvf_data.dataset import DatasetError, write_atomic
 from gvf_data.env import EnvConfig, TabletopEnv
-from gvf_data.tasks import TaskInstance, TaskSpec, evaluate
+from gvf_data.tasks import TaskInstance, TaskSpec, evaluate, without_tools
 from pipelines.demonstrator import ScriptedDemonstrator
 from policies.cem import CEMConfig
+from policies.factory import ModelError, model_folder
 from policies.mpc import LearnedPredictor, MPCConfig, VisualMPC
 
 
@@ -109,11 +112,16 @@ def _mpc(predictor: str | None, guided: bool) -> Callable:
             from policies.oracle_predictor import SimOraclePredictor
 
             pred = SimOraclePredictor(env)
-            cem = replace(cfg.cem, samples=setup.oracle_samples or cfg.cem.samples, iterations=setup.oracle_iterations or cfg.cem.iterations)
-            cem = replace(cem, elites=min(cem.elites, cem.samples))
-            cfg = replace(cfg, cem=cem)
+            samples = setup.oracle_samples or cfg.cem.samples
+            # elites follow a smaller sample count (the same rule as --samples), rather than refusing an option not given
+            cfg = replace(cfg, cem=replace(cfg.cem, samples=samples, iterations=setup.oracle_iterations or cfg.cem.iterations,
+                                           elites=min(cfg.cem.elites, samples)))
         else:
             pred = LearnedPredictor(models.get(predictor))
+            trained_on, scene = tuple(pred.config.image_shape[1:]), (env.config.scene.height, env.config.scene.width)
+            if trained_on != scene:
+                raise ValueError(f"--{predictor.replace('_', '-')} was trained on {trained_on[0]}x{trained_on[1]} images; "
+                                 f"the scene renders {scene[0]}x{scene[1]}")
             if cfg.cem.horizon % pred.config.action_repeat:
                 raise ValueError(f"--horizon {cfg.cem.horizon} must be a multiple of the predictor's action_repeat "
                                  f"({pred.config.action_repeat}): it predicts one frame per {pred.config.action_repeat} actions")
@@ -136,6 +144,8 @@ class Method:
     """(task, env, rng, models, record=False) -> the acting policy (`act(obs)`; optional `done`, `close`)."""
     needs: tuple[str, ...] = ()
     """EvalSetup fields it needs (trained models)."""
+    hand_only: bool = False
+    """Play the task with its tools taken out of the scene (the control for 'does this task need a tool?')."""
 
 
 METHODS: dict[str, Method] = {m.name: m for m in [
@@ -147,6 +157,9 @@ METHODS: dict[str, Method] = {m.name: m for m in [
     Method("gvf-nodemo", "proposal-guided CEM with a predictor trained on random data only", _mpc("predictor_nodemo", True),
            ("proposal", "predictor_nodemo")),
     Method("oracle", "proposal-guided CEM with the sim-oracle predictor (perfect predictions)", _mpc(None, True), ("proposal",)),
+    Method("oracle-vmpc", "Gaussian CEM with the sim-oracle predictor (plain visual MPC with perfect predictions)", _mpc(None, False)),
+    Method("oracle-hand", "Gaussian CEM with the sim oracle and the tools taken out of the scene (what the hand alone does)",
+           _mpc(None, False), hand_only=True),
     Method("scripted", "the privileged scripted demonstrator (upper reference)",
            lambda task, env, rng, models, record=False: ScriptedDemonstrator(task, env, rng)),
 ]}
@@ -166,8 +179,10 @@ def check_setup(methods: list[str], setup: EvalSetup) -> None:
             flag = "--" + need.replace("_", "-")
             if path is None:
                 raise ValueError(f"method {name} needs {flag} DIR (the --out of gvf train)")
-            if not (Path(path) / "pretrained_model" / "config.json").exists() and not (Path(path) / "config.json").exists():
-                raise DatasetError(f"{flag} {path} holds no trained model (no pretrained_model/config.json)")
+            try:
+                model_folder(path)
+            except ModelError as e:
+                raise DatasetError(f"{flag}: {e}") from None
 
 
 def run_seed(spec: TaskSpec, s: int) -> int:
@@ -186,20 +201,24 @@ class Played:
 
 def play(task: TaskInstance, method: Method, seed: int, env: TabletopEnv, models: Models, record: bool = False) -> Played:
     """Run `method` on `task` in `env` until the step budget is spent or the policy is done."""
+    task = without_tools(task) if method.hand_only else task
     obs = env.reset(task.layout, task.allowed_region)
     policy = method.build(task, env, np.random.default_rng([seed, 1234]), models, record=record)
-    observations, steps = [obs], 0
+    observations, steps, grasp_step = [obs], 0, None
     try:
         for steps in range(1, task.steps + 1):
             obs = env.step(policy.act(obs))
             observations.append(obs)
+            if grasp_step is None and env.ever_lifted is not None and task.layout.objects[env.ever_lifted].spec.kind == "tool":
+                grasp_step = steps  # when the executed plan first lifted the tool
             if getattr(policy, "done", False):
                 break
     finally:
         if hasattr(getattr(policy, "predictor", None), "close"):  # the oracle owns a second simulator
             policy.predictor.close()
     tool_grasped = env.ever_lifted is not None and task.layout.objects[env.ever_lifted].spec.kind == "tool"
-    result = {**evaluate(env.object_positions(), task), "steps": steps, "tool_grasped": bool(tool_grasped)}
+    result = {**evaluate(env.object_positions(), task), "steps": steps, "tool_grasped": bool(tool_grasped),
+              "tool_grasp_step": grasp_step}
     return Played(result, policy, observations)
 
 
@@ -269,7 +288,7 @@ def evaluate_suite(specs: list[TaskSpec], method: str, seeds: int = 1, progress:
 
 def weights_hash(path: Path) -> str:
     """The model's identity: a hash of its weights (a model retrained into the same directory is another model)."""
-    folder = Path(path) / "pretrained_model" if (Path(path) / "pretrained_model").is_dir() else Path(path)
+    folder = model_folder(path)
     return hashlib.sha256((folder / "model.safetensors").read_bytes()).hexdigest()[:16]
 
 

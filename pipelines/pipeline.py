@@ -62,6 +62,8 @@ class PipelinePreset:
     """Extra planner options passed to gvf eval (e.g. the oracle's smaller sample count)."""
     steps_per_episode: int = 30
     """Frames per collected episode."""
+    predictor_args: tuple[str, ...] = ()
+    """Extra gvf train predictor options (the small preset's optional tracked-point supervision)."""
 
     def __post_init__(self):
         if min(self.random_episodes, self.household_episodes, self.demo_episodes, self.onpolicy_episodes) < 1:
@@ -75,8 +77,10 @@ ALL_METHODS = ("gvf", "vmpc", "imitation", "gvf-nodemo", "scripted", "oracle")  
 PRESETS: dict[str, PipelinePreset] = {
     # about 2 hours on 2 CPU cores (measured: README)
     "small": PipelinePreset("small", random_episodes=300, household_episodes=100, demo_episodes=300, onpolicy_episodes=100,
-                            proposal_steps=1500, predictor_preset="lean", predictor_steps=1000, eval_seeds=1, suite="all",
-                            methods=ALL_METHODS, planner=("--replan-every", "6", "--oracle-samples", "20", "--oracle-iterations", "2")),
+                            proposal_steps=1500, predictor_preset="lean", predictor_steps=2400, eval_seeds=1, suite="all",
+                            methods=ALL_METHODS, planner=("--replan-every", "6", "--oracle-samples", "20", "--oracle-iterations", "2"),
+                            # pixels alone stayed in the copy trap at this budget (README, "Predictions that move")
+                            predictor_args=("--track-weight", "1.0")),
     # the paper's scale (days on a CPU; a GPU is detected and used)
     "paper": PipelinePreset("paper", random_episodes=5000, household_episodes=2000, demo_episodes=1000, onpolicy_episodes=1000,
                             proposal_steps=20000, predictor_preset="paper", predictor_steps=100000, eval_seeds=3, suite="all",
@@ -154,9 +158,9 @@ def stages(preset: PipelinePreset, run: Path) -> list[Stage]:
         train("imitation", "imitation", [str(d / "demo")], p.proposal_steps),
         collect("onpolicy", "proposal", p.onpolicy_episodes, 3, "--policy", str(m / "proposal")),
         train("predictor", "predictor", [f"{d / 'random'}:1", f"{d / 'random_household'}:0.5", f"{d / 'demo'}:1", f"{d / 'onpolicy'}:0.5"],
-              p.predictor_steps, "--preset", p.predictor_preset),
+              p.predictor_steps, "--preset", p.predictor_preset, *p.predictor_args),
         train("predictor_nodemo", "predictor", [f"{d / 'random'}:1", f"{d / 'random_household'}:0.5"], p.predictor_steps,
-              "--preset", p.predictor_preset),
+              "--preset", p.predictor_preset, *p.predictor_args),
         *quality,
         *evals,
         table,

@@ -63,7 +63,7 @@ def plan_task(task_name: str, method: str, setup: EvalSetup, seed: int = 0, save
         rr.log("camera/image", rr.Image(obs.image))
         positions = _object_positions(env_slots(obs.env_state), task, env.config)  # privileged, for the metric only
         for d, dist in enumerate(goal_distances(positions, task)):
-            rr.log(f"metrics/distance_cm/object_{d}", rr.Scalars(100 * float(dist)))
+            rr.log(f"metrics/distance_cm/object_{d}", rr.Scalars(float(dist)))  # goal_distances is in cm already
     for step, designated, result, prediction in plans:
         rr.set_time("step", sequence=step)
         rr.log("camera/designated", rr.Points2D(designated, radii=1.2, colors=[[0, 255, 0]]))

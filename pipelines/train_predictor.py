@@ -3,10 +3,15 @@
 A sample is a sequence of `sequence_length` frames spaced `action_repeat` control steps apart, with the
 robot state and every control action between them, cut from episodes decoded into memory once
 (pipelines/training.py). Several datasets mix with weights (`--dataset DIR[:WEIGHT]`: a dataset's share
-of the samples is its weight, whatever its size). The loss is the config's l1/l2 image loss plus the flow
+of the samples is its weight, whatever its size). Episodes shorter than a sequence are used too: their
+last frame is held with zero actions after it. The loss is the config's l1/l2 image loss plus the flow
 total-variation and state terms; scheduled sampling feeds the true frame with the inverse-sigmoid
-probability k / (k + exp(step / k)), per sequence and step (SAVP). Adam, clipping, atomic checkpoints and
---resume come from the shared loop.
+probability k / (k + exp(step / k)), per sequence and step (SAVP), with k scaled to the run so the second
+half trains mostly on the model's own predictions. The recipe against the copy trap: for `warmup` steps the
+previous- and first-frame candidates are withheld, so the masks learn to use the transformations first.
+Optional and reported apart (`track_weight`): supervision of the designated-pixel maps with tracked object
+points, the most-moving one and up to three others, moving or not (from the privileged state here, as a
+point tracker would give on a robot); the model's inputs stay pixels, state and actions. Adam, clipping, atomic checkpoints and --resume come from the shared loop.
 """
 
 from __future__ import annotations
@@ -21,11 +26,15 @@ from typing import Callable
 import numpy as np
 import torch
 
+from gvf_data.camera import Camera
 from gvf_data.card import package_versions
 from gvf_data.dataset import IMAGE_KEY, open_dataset
+from gvf_data.env import env_slots
 from pipelines.training import (Episodes, check_output, fit, images_tensor, load_episodes, load_pretrained, resolve_device,
                                 save_final, split_episodes)
-from policies.predictor import PRESETS, PredictorConfig, VideoPredictor, ground_truth_probability, step_flops
+from policies.predictor import PRESETS, PredictorConfig, VideoPredictor, ground_truth_probability, schedule_k_for, step_flops
+from policies.transforms import TRANSFORMS
+from policies.warp import pixel_grid, point_maps
 
 
 @dataclass(frozen=True)
@@ -38,6 +47,12 @@ class PredictorTrainConfig:
     """Output directory."""
     preset: str = "lean"
     """Model size preset: paper, lean or tiny (policies/predictor.PRESETS)."""
+    transforms: tuple[str, ...] | None = None
+    """Transformations (policies/transforms.TRANSFORMS); None: the model's default."""
+    warmup: int | None = None
+    """Steps with the copy candidates withheld; None: a quarter of the run."""
+    track_weight: float = 0.0
+    """Weight of the optional tracked-point supervision of the pixel maps (0: pixels only, the paper's setting)."""
     steps: int = 2000
     """Optimiser steps."""
     batch_size: int = 16
@@ -68,14 +83,95 @@ class PredictorTrainConfig:
             raise ValueError(f"--val-fraction must be in (0, 1), got {self.val_fraction}")
         if any(w <= 0 for _, w in self.datasets):
             raise ValueError("dataset weights must be positive")
+        if self.transforms is not None:
+            unknown = [t for t in self.transforms if t not in TRANSFORMS]
+            if unknown or not self.transforms:
+                raise ValueError(f"unknown transformation {(unknown or [''])[0]!r}; valid transformations: {', '.join(TRANSFORMS)}")
+        if self.warmup is not None and not 0 <= self.warmup <= self.steps:
+            raise ValueError(f"--warmup must be in [0, --steps={self.steps}], got {self.warmup}")
+        if self.track_weight < 0:
+            raise ValueError(f"--track-weight must be >= 0, got {self.track_weight}")
 
 
-def sequence_batch(ep: Episodes, starts: np.ndarray, cfg: PredictorConfig, device: str) -> dict:
-    """Sequences starting at frames `starts` (B,): images (B, T, 3, H, W), states (B, T, S), actions (B, (T-1)k, A)."""
-    frames = starts[:, None] + cfg.action_repeat * np.arange(cfg.sequence_length)[None]  # (B, T)
-    acts = starts[:, None] + np.arange((cfg.sequence_length - 1) * cfg.action_repeat)[None]  # (B, (T-1)k)
+def sequence_frames(starts: np.ndarray, ends: np.ndarray, cfg: PredictorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Frame indices (B, T), action indices (B, (T-1)k) and which actions are real (B, (T-1)k) of sequences
+    starting at `starts` in episodes ending (one past the last frame) at `ends`: past the end the last frame
+    is held and the actions are zero (a short demo is padded rather than dropped)."""
+    frames = starts[:, None] + cfg.action_repeat * np.arange(cfg.sequence_length)[None]
+    acts = starts[:, None] + np.arange((cfg.sequence_length - 1) * cfg.action_repeat)[None]
+    last = np.asarray(ends)[:, None] - 1
+    return np.minimum(frames, last), np.minimum(acts, last), acts < last
+
+
+def sequence_batch(ep: Episodes, starts: np.ndarray, cfg: PredictorConfig, device: str, ends: np.ndarray | None = None) -> dict:
+    """Sequences starting at frames `starts` (B,): images (B, T, 3, H, W), states (B, T, S), actions (B, (T-1)k, A);
+    `ends` (B,) the ends of their episodes (default: the data's end)."""
+    ends = np.full(len(starts), len(ep.images)) if ends is None else ends
+    frames, acts, real = sequence_frames(np.asarray(starts), ends, cfg)
     return {IMAGE_KEY: images_tensor(ep.images[frames], device), "observation.state": torch.as_tensor(ep.state[frames], device=device),
-            "action": torch.as_tensor(ep.action[acts], device=device)}
+            "action": torch.as_tensor(ep.action[acts] * real[..., None], device=device), "frames": frames}
+
+
+def object_pixels(env_state: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """(..., E) environment states -> (..., K, 2) projected object positions and (..., K) presence."""
+    slots = env_slots(env_state)
+    pix = camera.project(slots[..., 1:4].reshape(-1, 3)).reshape(*slots.shape[:-1], 2)
+    return pix, slots[..., 0] > 0.5
+
+
+def tracked_point(pix: np.ndarray, present: np.ndarray, context: int) -> tuple[np.ndarray, np.ndarray]:
+    """The object point to track in each sequence: the present one that moves most after the context.
+
+    pix (B, T, K, 2), present (B, T, K) -> (index (B,), its largest image displacement (B,) in px)."""
+    moved = np.linalg.norm(pix[:, context:] - pix[:, context - 1:context], axis=-1).max(1)  # (B, K)
+    pick = np.argmax(np.where(present[:, context - 1], moved, -1), axis=1)
+    return pick, moved[np.arange(len(pick)), pick]
+
+
+def track_targets(ep: Episodes, frames: np.ndarray, cfg: PredictorConfig, camera: Camera) -> dict:
+    """Two object points per sequence: the most-moving one (map 0) and one that stays put (map 1; `still` says
+    whether there was one): their one-hot maps at the last context frame and the first frame, the moving one's
+    true positions (B, T - C, 2) (camera coordinates), how far it moves (B,) after the context, and where both
+    start (B, 2, 2)."""
+    h, w = cfg.image_shape[1:]
+    c = cfg.context_frames
+    pix, present = object_pixels(ep.env_state[frames], camera)  # (B, T, K, 2), (B, T, K)
+    pick, moved = tracked_point(pix, present, c)
+    travel = np.linalg.norm(pix[:, c:] - pix[:, c - 1:c], axis=-1).max(1)  # (B, K)
+    calm = present[:, c - 1] & (travel < 0.5)
+    still = calm.any(1)
+    other = np.where(still, np.argmax(calm, axis=1), pick)
+    rows = np.arange(len(pick))
+    both = np.stack([pick, other], 1)  # (B, 2)
+    return {"maps": point_maps(pix[rows[:, None], c - 1, both], h, w), "first_maps": point_maps(pix[rows[:, None], 0, both], h, w),
+            "start": np.clip(np.floor(pix[rows[:, None], c - 1, both]), 0, [w - 1, h - 1]) + 0.5, "truth": pix[rows, c:, pick],
+            "moved": moved, "still": still}
+
+
+def supervision_points(ep: Episodes, frames: np.ndarray, cfg: PredictorConfig, camera: Camera, rng: np.random.Generator,
+                       count: int = 4) -> dict:
+    """Object points to supervise per sequence: the most-moving one and up to count - 1 other present objects at
+    random, moving or not (supervising only points that move taught a model that everything moves: static points
+    were predicted 15 px off). maps / first_maps (B, count, H, W), truth (B, T - C, count, 2), weight (B, count)."""
+    h, w = cfg.image_shape[1:]
+    c = cfg.context_frames
+    pix, present = object_pixels(ep.env_state[frames], camera)  # (B, T, K, 2), (B, T, K)
+    pick, _ = tracked_point(pix, present, c)
+    b, k = present.shape[0], present.shape[2]
+    chosen, weight = np.repeat(pick[:, None], count, 1), np.zeros((b, count), np.float32)
+    weight[:, 0] = 1.0
+    for i in range(b):
+        others = [j for j in rng.permutation(k) if present[i, c - 1, j] and j != pick[i]][:count - 1]
+        chosen[i, 1:1 + len(others)], weight[i, 1:1 + len(others)] = others, 1.0
+    rows = np.arange(b)[:, None]
+    return {"maps": point_maps(pix[rows, c - 1, chosen], h, w), "first_maps": point_maps(pix[rows, 0, chosen], h, w),
+            "truth": pix[:, c:][rows[:, :, None], np.arange(pix.shape[1] - c)[None, :, None], chosen[:, None, :]], "weight": weight}
+
+
+def expected_pixels(maps: torch.Tensor) -> torch.Tensor:
+    """(..., H, W) distributions -> (..., 2) expected position in camera coordinates (pixel centres at +0.5)."""
+    grid = pixel_grid(*maps.shape[-2:], device=maps.device, dtype=maps.dtype)[0]  # (H, W, 2)
+    return (maps[..., None] * grid).sum(dim=(-3, -2)) + 0.5
 
 
 def span(cfg: PredictorConfig) -> int:
@@ -83,27 +179,34 @@ def span(cfg: PredictorConfig) -> int:
     return (cfg.sequence_length - 1) * cfg.action_repeat + 1
 
 
+def min_frames(cfg: PredictorConfig) -> int:
+    """The shortest episode a sequence can be cut from (padded past its end): the context and one step more."""
+    return cfg.context_frames * cfg.action_repeat + 1
+
+
 def sample_sequences(ep: Episodes, rng: np.random.Generator, batch: int, cfg: PredictorConfig, device: str,
                      weights: tuple[float, ...] | None = None) -> dict:
     e = ep.draw(rng, batch, weights)
-    room = ep.ends[e] - ep.starts[e] - span(cfg) + 1  # start positions that fit the episode
-    return sequence_batch(ep, ep.starts[e] + (rng.random(batch) * room).astype(int), cfg, device)
+    room = np.maximum(ep.ends[e] - ep.starts[e] - span(cfg) + 1, 1)  # start positions that fit (a short episode: its first)
+    return sequence_batch(ep, ep.starts[e] + (rng.random(batch) * room).astype(int), cfg, device, ep.ends[e])
 
 
-def all_sequences(ep: Episodes, cfg: PredictorConfig, stride: int | None = None) -> np.ndarray:
-    """Start frames of non-overlapping sequences in every episode (deterministic: validation and evaluation)."""
+def all_sequences(ep: Episodes, cfg: PredictorConfig, stride: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(start frames, episode ends) of non-overlapping sequences in every episode (deterministic: validation and
+    evaluation); an episode shorter than a sequence gives one, padded."""
     stride = stride or span(cfg)
-    return np.concatenate([np.arange(s, e - span(cfg) + 1, stride) for s, e in zip(ep.starts, ep.ends)])
+    starts = [np.arange(s, max(e - span(cfg) + 1, s + 1), stride) for s, e in zip(ep.starts, ep.ends)]
+    return np.concatenate(starts), np.concatenate([np.full(len(st), e) for st, e in zip(starts, ep.ends)])
 
 
 @torch.no_grad()
 def validation_loss(model: VideoPredictor, ep: Episodes, device: str, batch: int = 32) -> float:
     """Mean training loss (no ground truth past the context) over the held-out sequences."""
     model.eval()
-    starts = all_sequences(ep, model.config)
+    starts, ends = all_sequences(ep, model.config)
     total = 0.0
     for k in range(0, len(starts), batch):
-        loss, _ = model(sequence_batch(ep, starts[k:k + batch], model.config, device), p_true=0.0)
+        loss, _ = model(sequence_batch(ep, starts[k:k + batch], model.config, device, ends[k:k + batch]), p_true=0.0)
         total += loss.item() * len(starts[k:k + batch])
     model.train()
     return total / len(starts)
@@ -141,11 +244,14 @@ def train(cfg: PredictorTrainConfig, progress: Callable[[int, int, float], None]
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     probe = PredictorConfig.preset(cfg.preset)
-    episodes = load_episodes(roots, span(probe))
+    episodes = load_episodes(roots, min_frames(probe))
     train_set, val = split_episodes(episodes, cfg.val_fraction, cfg.seed)
     h, w = episodes.images.shape[1:3]
+    extra = {"transforms": tuple(cfg.transforms)} if cfg.transforms else {}
+    warmup = cfg.steps // 4 if cfg.warmup is None else cfg.warmup
     mconf = PredictorConfig.preset(cfg.preset, device=device, image_shape=(3, h, w), state_dim=episodes.state.shape[1],
-                                   action_dim=episodes.action.shape[1], loss=cfg.loss, push_to_hub=False)
+                                   action_dim=episodes.action.shape[1], loss=cfg.loss, push_to_hub=False,
+                                   schedule_k=schedule_k_for(cfg.steps), warmup_steps=warmup, **extra)
     speed = planning_speed(mconf)
     if announce:
         announce(speed)
@@ -155,11 +261,24 @@ def train(cfg: PredictorTrainConfig, progress: Callable[[int, int, float], None]
     info = {"kind": "predictor", "preset": cfg.preset, "command": cfg.command, "seed": cfg.seed, "versions": package_versions(),
             "device": device, "datasets": episodes.fingerprints, "weights": list(weights),
             "train_episodes": int(len(train_set.starts)), "val_episodes": int(len(val.starts)), "held_out": val.held_out(),
-            "steps": cfg.steps, "batch_size": cfg.batch_size, "speed": speed}
+            "steps": cfg.steps, "batch_size": cfg.batch_size, "speed": speed, "transforms": list(mconf.transforms),
+            "schedule_k": mconf.schedule_k, "warmup_steps": warmup, "track_weight": cfg.track_weight,
+            "supervision": "pixels + tracked points (privileged)" if cfg.track_weight > 0 else "pixels"}
+    camera = Camera.for_scene(h, w)
 
     def loss_fn(step: int):
         p_true = ground_truth_probability(step, mconf.schedule_k)
-        return model(sample_sequences(train_set, rng, cfg.batch_size, mconf, device, weights), p_true=p_true)
+        batch = sample_sequences(train_set, rng, cfg.batch_size, mconf, device, weights)
+        track = None
+        if cfg.track_weight > 0:
+            t = supervision_points(train_set, batch["frames"], mconf, camera, rng)
+            track = {"maps": t["maps"].to(device), "first_maps": t["first_maps"].to(device),
+                     "truth": torch.as_tensor(t["truth"], dtype=torch.float32, device=device),
+                     "weight": torch.as_tensor(t["weight"], device=device)}
+        loss, parts = model(batch, p_true=p_true, withhold_copies=step <= warmup, track=track)
+        if track is not None:
+            loss = loss + cfg.track_weight * parts.pop("track_loss")
+        return loss, parts
 
     last = fit(model, Path(cfg.out), cfg.steps, cfg.save_every, rng, info, loss_fn, cfg.resume, progress)
     info["train_loss"] = round(last, 5)
@@ -170,4 +289,4 @@ def train(cfg: PredictorTrainConfig, progress: Callable[[int, int, float], None]
 
 def load_predictor(path: Path) -> VideoPredictor:
     """A trained video predictor from a pretrained_model folder (or a training output dir)."""
-    return load_pretrained(path, {"gvf_predictor": VideoPredictor}).eval()
+    return load_pretrained(path, "gvf_predictor")

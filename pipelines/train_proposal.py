@@ -160,6 +160,4 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
 
 def load_policy(path: Path):
     """A trained proposal or imitation model from a pretrained_model folder (or a training output dir)."""
-    from policies.proposal import ImitationPolicy, ProposalPolicy
-
-    return load_pretrained(path, {"gvf_proposal": ProposalPolicy, "gvf_imitation": ImitationPolicy})
+    return load_pretrained(path, ("gvf_proposal", "gvf_imitation"))

@@ -12,12 +12,10 @@ Output directory of a run:
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import os
 import shutil
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -107,7 +105,7 @@ def fingerprint(root: Path) -> dict:
 def load_episodes(roots: tuple[Path, ...], min_length: int) -> Episodes:
     """Decode every frame of the datasets once; episodes shorter than `min_length` are skipped.
 
-    Measured faster than LeRobot's per-sample delta_timestamps reader for these small images (NOTES.md:
+    Measured faster than LeRobot's per-sample delta_timestamps reader for these small images (benchmarks/loader.py:
     ~6 ms per 15-frame sample there, against a numpy slice here).
     """
     images, state, action, env_state, starts, ends, source, index, offset = [], [], [], [], [], [], [], [], 0
@@ -247,18 +245,8 @@ def fit(policy, out: Path, steps: int, save_every: int, rng: np.random.Generator
     return loss_value
 
 
-def load_pretrained(path: Path, classes: dict):
-    """A model from a pretrained_model folder (or a training output dir holding one); `classes` maps config type -> class."""
-    from lerobot.configs.policies import PreTrainedConfig
+def load_pretrained(path: Path, types: str | tuple[str, ...]):
+    """A model of one of `types` from a pretrained_model folder or a training output dir (policies/factory.py)."""
+    from policies.factory import load_model
 
-    path = Path(path)
-    if (path / "pretrained_model").is_dir():
-        path = path / "pretrained_model"
-    if not (path / "config.json").exists():
-        raise DatasetError(f"{path} is not a pretrained_model folder (no config.json); give the --out of gvf train")
-    config = PreTrainedConfig.from_pretrained(path)
-    if config.type not in classes:
-        raise DatasetError(f"{path} holds a {config.type!r} model; expected one of: {', '.join(classes)}")
-    config.device = "cuda" if torch.cuda.is_available() else "cpu"
-    with contextlib.redirect_stdout(sys.stderr):  # LeRobot prints a progress line; stdout is for --json
-        return classes[config.type].from_pretrained(path, config=config)
+    return load_model(path, types)

@@ -110,18 +110,30 @@ def heatmap(prob: np.ndarray) -> np.ndarray:
     return cv2.applyColorMap(scaled, cv2.COLORMAP_INFERNO)[..., ::-1].copy()
 
 
+def flow_image(motion: np.ndarray, scale: float = 8.0) -> np.ndarray:
+    """(2, H, W) displacement in pixels -> (H, W, 3) uint8: hue is the direction, brightness the length (full at `scale` px)."""
+    import cv2
+
+    dx, dy = motion
+    mag, ang = cv2.cartToPolar(dx.astype(np.float32), dy.astype(np.float32), angleInDegrees=True)
+    hsv = np.zeros((*dx.shape, 3), np.uint8)
+    hsv[..., 0] = (ang / 2).astype(np.uint8)
+    hsv[..., 1] = 255
+    hsv[..., 2] = np.clip(255 * mag / scale, 0, 255).astype(np.uint8)
+    return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+
+
 def log_prediction(checkpoint: Path, root: Path, episode: int, save: Path | None = None, web: bool = False,
                    web_port: int = 9090) -> Path | None:
-    """Predict an episode's first sequence from its context frames and all its actions; log truth, prediction and maps."""
+    """Predict an episode's first sequence from its context frames and all its actions; log truth, prediction, the
+    designated-pixel map, and what each transformation does (flow images, CDNA kernels) with its mask."""
     import rerun as rr
     import rerun.blueprint as rrb
     import torch
 
     from gvf_data.camera import Camera
-    from pipelines.eval_predictor import object_pixels, tracked_point
-    from pipelines.train_predictor import load_predictor, sequence_batch, span
+    from pipelines.train_predictor import load_predictor, min_frames, sequence_batch, track_targets
     from pipelines.training import load_episodes
-    from policies.warp import point_maps
 
     model = load_predictor(checkpoint).cpu()
     cfg = model.config
@@ -129,35 +141,42 @@ def log_prediction(checkpoint: Path, root: Path, episode: int, save: Path | None
     if not 0 <= episode < len(ep.starts):
         raise DatasetError(f"episode {episode} does not exist; {root} holds episodes 0..{len(ep.starts) - 1}")
     start, length = int(ep.starts[episode]), int(ep.ends[episode] - ep.starts[episode])
-    if length < span(cfg):
-        raise DatasetError(f"episode {episode} has {length} frames; the predictor's sequences need {span(cfg)}")
+    if length < min_frames(cfg):
+        raise DatasetError(f"episode {episode} has {length} frames; the predictor needs at least {min_frames(cfg)}")
     h, w = cfg.image_shape[1:]
-    camera = Camera.for_scene(h, w)
     c = cfg.context_frames
-    frames = start + cfg.action_repeat * np.arange(cfg.sequence_length)
-    pix, present = object_pixels(ep.env_state[frames], camera)  # (T, K, 2)
-    k = int(tracked_point(pix[None], present[None], c)[0][0])  # track the object point that moves most
-    maps = point_maps(pix[None, c - 1, k][:, None], h, w)  # (1, 1, H, W)
-    first = point_maps(pix[None, 0, k][:, None], h, w)  # where the point is in the first frame
-    b = sequence_batch(ep, np.array([start]), cfg, "cpu")
+    b = sequence_batch(ep, np.array([start]), cfg, "cpu", np.array([ep.ends[episode]]))
+    frames = b["frames"][0]
+    t = track_targets(ep, b["frames"], cfg, Camera.for_scene(h, w))  # the object point that moves most
     with torch.no_grad():
-        out = model.rollout(b[IMAGE_KEY], b["observation.state"][:, 0], b["action"], pixel_maps=maps, first_maps=first)
-    views = rrb.Blueprint(rrb.Horizontal(rrb.Spatial2DView(origin="truth", name="ground truth"),
-                                         rrb.Spatial2DView(origin="prediction", name="prediction"),
-                                         rrb.Spatial2DView(origin="pixel_map", name="designated-pixel map")))
+        out = model.rollout(b[IMAGE_KEY], b["observation.state"][:, 0], b["action"], pixel_maps=t["maps"], first_maps=t["first_maps"])
+    names = [f"{name}_{j}" for name, tr in zip(cfg.transforms, model.transforms) for j in range(tr.count)] + ["previous", "first"]
+    views = rrb.Blueprint(rrb.Vertical(
+        rrb.Horizontal(rrb.Spatial2DView(origin="truth", name="ground truth"), rrb.Spatial2DView(origin="prediction", name="prediction"),
+                       rrb.Spatial2DView(origin="pixel_map", name="designated-pixel map")),
+        rrb.Horizontal(*[rrb.Spatial2DView(origin=f"transform/{n}", name=n) for n in names])))
     start_recording(f"prediction/{Path(root).name}/episode_{episode}", views, save, web, web_port)
     truth = ep.images[frames]
-    for t in range(cfg.sequence_length):
-        rr.set_time("model_step", sequence=t)
-        rr.log("truth/image", rr.Image(truth[t]))
-        rr.log("truth/point", rr.Points2D([pix[t, k]], radii=1.0, colors=[[0, 255, 0]]))
-        if t >= c:
-            img = (out.images[0, t - 1].clamp(0, 1) * 255).round().byte().permute(1, 2, 0).numpy()
+    track = np.concatenate([np.full((c, 2), np.nan), t["truth"][0]])  # the point's true position per frame (after the context)
+    for i in range(cfg.sequence_length):
+        rr.set_time("model_step", sequence=i)
+        rr.log("truth/image", rr.Image(truth[i]))
+        if i >= c:
+            rr.log("truth/point", rr.Points2D([track[i]], radii=1.0, colors=[[0, 255, 0]]))
+            img = (out.images[0, i - 1].clamp(0, 1) * 255).round().byte().permute(1, 2, 0).numpy()
             rr.log("prediction/image", rr.Image(img))
-            rr.log("pixel_map/image", rr.Image(heatmap(out.pixel_maps[0, t - c, 0].numpy())))
-            rr.log("pixel_map/true_point", rr.Points2D([pix[t, k]], radii=1.0, colors=[[0, 255, 0]]))
+            rr.log("pixel_map/image", rr.Image(heatmap(out.pixel_maps[0, i - c, 0].numpy())))
+            rr.log("pixel_map/true_point", rr.Points2D([track[i]], radii=1.0, colors=[[0, 255, 0]]))
         else:
-            rr.log("prediction/image", rr.Image(truth[t]))  # context frames are given, not predicted
-            rr.log("pixel_map/image", rr.Image(heatmap(maps[0, 0].numpy())))
+            rr.log("prediction/image", rr.Image(truth[i]))  # context frames are given, not predicted
+            rr.log("pixel_map/image", rr.Image(heatmap(t["maps"][0, 0].numpy())))
+        if i >= 1:  # what produced frame i: each candidate's motion (hue = direction) and its mask
+            for j, n in enumerate(names):
+                if j < model.num_candidates:
+                    rr.log(f"transform/{n}/motion", rr.Image(flow_image(out.motion[0, i - 1, j].numpy())))
+                rr.log(f"transform/{n}/mask", rr.Image(heatmap(out.masks[0, i - 1, j].numpy())))
+            if out.kernels is not None:
+                for j in range(out.kernels.shape[2]):
+                    rr.log(f"transform/cdna_{j}/kernel", rr.Image(heatmap(out.kernels[0, i - 1, j].numpy())))
     serve_until_interrupted(web and save is None, web_port)
     return save

@@ -66,11 +66,14 @@ class PlanResult:
 
 @torch.no_grad()
 def plan(cost: Callable[[np.ndarray], np.ndarray], cfg: CEMConfig, rng: np.random.Generator,
-         proposal: Callable[[int], np.ndarray] | None = None, mean: np.ndarray | None = None) -> PlanResult:
+         proposal: Callable[[int], np.ndarray] | None = None, mean: np.ndarray | None = None,
+         candidates: list[np.ndarray] = ()) -> PlanResult:
     """Minimise `cost` ((M, H, A) -> (M,)) over action sequences.
 
     `proposal(n)` returns n (H, A) sequences from the proposal model; `mean` (H, A) warm-starts the
-    Gaussian (e.g. the previous plan shifted by one step).
+    Gaussian (e.g. the previous plan shifted by one step); `candidates` are (H, A) sequences scored in
+    iteration 0 beside the M samples (keeping still, the previous plan), so the best found is never
+    predicted worse than they are.
     """
     h, a, r = cfg.horizon, len(cfg.init_std), cfg.action_repeat
     hb = h // r  # the Gaussian lives on blocks of r repeated actions
@@ -85,7 +88,9 @@ def plan(cost: Callable[[np.ndarray], np.ndarray], cfg: CEMConfig, rng: np.rando
         n_prop = int(round(cfg.proposal_share * cfg.samples)) if (it == 0 and proposal is not None) else 0
         gauss = rng.multivariate_normal(mu.reshape(-1), cov, size=cfg.samples - n_prop).reshape(-1, hb, a).repeat(r, axis=1)
         samples = np.concatenate([np.asarray(proposal(n_prop)).reshape(n_prop, h, a), gauss]) if n_prop else gauss
-        samples = np.clip(samples, -limit, limit)  # (M, H, A)
+        if it == 0 and len(candidates):
+            samples = np.concatenate([samples, np.asarray(candidates, dtype=np.float64).reshape(-1, h, a)])
+        samples = np.clip(samples, -limit, limit)  # (M [+ candidates], H, A)
         # -- rank by predicted cost
         c = np.asarray(cost(samples), dtype=np.float64)  # (M,)
         order = np.argsort(c, kind="stable")

@@ -8,7 +8,9 @@ Every `replan_every` control steps the agent
      (guided) or from a Gaussian (plain visual MPC), ranked by the pixel-distance cost of equation 9,
   4. executes the first `replan_every` actions of the best sequence; the rest, shifted, warm-starts
      the next Gaussian.
-`LearnedPredictor` puts the video predictor behind the same interface as the sim oracle.
+`LearnedPredictor` puts the video predictor behind the same interface as the sim oracle
+(policies/prediction.Predictor). Each replan also scores two fixed candidates beside the samples, keeping
+still and the previous plan shifted, so the chosen plan is never predicted to do worse than either.
 """
 
 from __future__ import annotations
@@ -21,8 +23,8 @@ import torch
 from gvf_data.camera import Camera
 from gvf_data.env import TabletopEnv
 from gvf_data.tasks import TaskInstance, task_pixels
-from policies.cem import CEMConfig, PlanResult, pixel_cost, plan
-from policies.oracle_predictor import Prediction
+from policies.cem import CEMConfig, PlanResult, plan
+from policies.prediction import PlanningContext, Prediction, Predictor, context_from_history
 from policies.warp import point_maps
 
 
@@ -45,41 +47,41 @@ class MPCConfig:
 
 
 class LearnedPredictor:
-    """The video predictor with the oracle's interface: `set_context(...)`, then `predict(actions)`."""
+    """The video predictor as a `Predictor`: `set_context(PlanningContext)`, then `predict(actions)`."""
 
     def __init__(self, model):
         self.model, self.device = model.eval(), next(model.parameters()).device  # inputs go where the model is
         self.config = model.config
+        self.action_repeat, self.context_frames = model.config.action_repeat, model.config.context_frames
 
-    def set_context(self, frames: np.ndarray, state: np.ndarray, actions: np.ndarray, designated: np.ndarray,
-                    first_designated: np.ndarray | None = None) -> None:
-        """frames (C, H, W, 3) uint8 spaced action_repeat steps apart, state (S,) at the first of them,
-        actions ((C-1) k, A) between them, designated (D, 2) pixels (camera coordinates) at the last frame
-        and, if known, the same points in the first frame (`first_designated`)."""
-        h, w = frames.shape[1:3]
-        self.frames = torch.as_tensor(frames, device=self.device).permute(0, 3, 1, 2).float().div(255.0)  # (C, 3, H, W)
-        self.state = torch.as_tensor(state, dtype=torch.float32, device=self.device)
-        self.past = torch.as_tensor(actions, dtype=torch.float32, device=self.device).reshape(-1, self.config.action_dim)
-        self.maps = point_maps(np.asarray(designated)[None], h, w).to(self.device)  # (1, D, H, W)
-        self.first_maps = point_maps(np.asarray(first_designated)[None], h, w).to(self.device) if first_designated is not None else self.maps
+    def set_context(self, context: PlanningContext) -> None:
+        """Frames (C, H, W, 3) spaced action_repeat steps apart, the state at the first, the actions between, and
+        the designated pixels now and in the first frame."""
+        h, w = context.frames.shape[1:3]
+        self.frames = torch.as_tensor(context.frames, device=self.device).permute(0, 3, 1, 2).float().div(255.0)  # (C, 3, H, W)
+        self.state = torch.as_tensor(context.state, dtype=torch.float32, device=self.device)
+        self.past = torch.as_tensor(context.actions, dtype=torch.float32, device=self.device).reshape(-1, self.config.action_dim)
+        self.maps = point_maps(np.asarray(context.designated)[None], h, w).to(self.device)  # (1, D, H, W)
+        self.first_maps = point_maps(np.asarray(context.first_designated)[None], h, w).to(self.device)
 
     @torch.no_grad()
-    def predict(self, actions: np.ndarray) -> Prediction:
+    def predict(self, actions: np.ndarray, images: bool = True) -> Prediction:
         """(M, T, A) action sequences (T a multiple of action_repeat) -> one predicted frame per model step."""
         m = actions.shape[0]
         future = torch.as_tensor(np.asarray(actions), dtype=torch.float32, device=self.device)
         acts = torch.cat([self.past.expand(m, -1, -1), future], dim=1)  # (M, (C-1)k + T, A)
         out = self.model.rollout(self.frames.expand(m, -1, -1, -1, -1), self.state.expand(m, -1), acts,
-                                 pixel_maps=self.maps.expand(m, -1, -1, -1), first_maps=self.first_maps.expand(m, -1, -1, -1))
+                                 pixel_maps=self.maps.expand(m, -1, -1, -1), first_maps=self.first_maps.expand(m, -1, -1, -1),
+                                 details=False)
         c = self.config.context_frames
-        images = (out.images[:, c - 1:].clamp(0, 1) * 255).round().byte().permute(0, 1, 3, 4, 2).cpu().numpy()
-        return Prediction(images, out.pixel_maps.cpu().numpy(), out.states[:, c - 1:].cpu().numpy())
+        frames = (out.images[:, c - 1:].clamp(0, 1) * 255).round().byte().permute(0, 1, 3, 4, 2).cpu().numpy() if images else None
+        return Prediction(frames, out.pixel_maps.cpu().numpy(), out.states[:, c - 1:].cpu().numpy())
 
 
 class VisualMPC:
     """Acts in `env` on `task` by replanning; `act(obs)` is called once per control step."""
 
-    def __init__(self, task: TaskInstance, env: TabletopEnv, rng: np.random.Generator, predictor, cfg: MPCConfig,
+    def __init__(self, task: TaskInstance, env: TabletopEnv, rng: np.random.Generator, predictor: Predictor, cfg: MPCConfig,
                  proposal=None, record: bool = False):
         self.task, self.env, self.rng, self.predictor, self.cfg, self.proposal = task, env, rng, predictor, cfg, proposal
         self.camera = Camera.from_model(env.model, env.config.scene.height, env.config.scene.width)
@@ -93,23 +95,15 @@ class VisualMPC:
     def designated_pixels(self) -> np.ndarray:
         return self.camera.project(self.env.object_centres()[list(self.task.designated)])
 
-    def context(self, obs) -> np.ndarray:
-        """Give the predictor its context at the current step (the oracle only needs the simulator's state);
-        returns the designated pixels (D, 2)."""
-        designated = self.pixels[-1]
-        if not isinstance(self.predictor, LearnedPredictor):
-            self.predictor.set_context(designated)
-            return designated
-        k, c = self.predictor.config.action_repeat, self.predictor.config.context_frames
-        now = len(self.frames) - 1
-        index = [now - k * (c - 1 - i) for i in range(c)]  # frames k steps apart, ending now
-        frames = np.stack([self.frames[max(i, 0)] for i in index])
-        acts = np.stack([self.actions[j] if j >= 0 else np.zeros(4, np.float32) for j in range(index[0], now)]) if c > 1 else np.zeros((0, 4))
-        self.predictor.set_context(frames, self.states[max(index[0], 0)], acts, designated, self.pixels[max(index[0], 0)])
-        return designated
+    def context(self) -> PlanningContext:
+        """The predictor's context now (policies/prediction.context_from_history)."""
+        return context_from_history(self.frames, self.states, self.actions, self.pixels, self.predictor.action_repeat,
+                                    self.predictor.context_frames, len(self.cfg.cem.action_limit))
 
     def replan(self, obs) -> PlanResult:
-        designated = self.context(obs)
+        context = self.context()
+        self.predictor.set_context(context)
+        designated = context.designated
         proposal = None
         if self.proposal is not None:
             from policies.proposal import observation_batch
@@ -118,8 +112,10 @@ class VisualMPC:
             batch = {k: v.to(device) for k, v in observation_batch(obs.image, obs.state).items()}
             proposal = lambda n: self.proposal.sample(batch, n, horizon=self.cfg.cem.horizon, temperature=self.cfg.temperature,
                                                       generator=self.generator)[0].cpu().numpy()
-        cost = lambda seqs: pixel_cost(self.predictor.predict(seqs).pixel_maps, self.goal_pixels)
-        result = plan(cost, self.cfg.cem, self.rng, proposal, self.mean if self.cfg.warm_start else None)
+        cost = lambda seqs: self.predictor.predict(seqs, images=False).cost(self.goal_pixels)
+        h, a = self.cfg.cem.horizon, len(self.cfg.cem.action_limit)
+        fixed = [np.zeros((h, a))] + ([self.mean] if self.mean is not None else [])  # keep still; the previous plan, shifted
+        result = plan(cost, self.cfg.cem, self.rng, proposal, self.mean if self.cfg.warm_start else None, candidates=fixed)
         n = self.cfg.replan_every
         self.queue = list(result.best[:n])
         self.mean = np.concatenate([result.best[n:], np.zeros((n, result.best.shape[1]))])  # the plan shifted by n steps

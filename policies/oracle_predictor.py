@@ -1,74 +1,109 @@
-"""The sim-oracle predictor (beyond the paper): 'predicts' by rolling actions out in a copy of the scene.
+"""The sim-oracle predictor (beyond the paper): 'predicts' by rolling actions out in copies of the scene.
 
-Same role as the learned video predictor: given the current situation, M action sequences and the
-designated pixels, return the future frames and, per designated pixel, a map over image locations. Here
-each sequence is played in a private TabletopEnv restored exactly (mj_setState) to the real env's
-snapshot, and the maps are one-hot at the true projection of the designated object points. It is the
-upper bound that separates planning failures from prediction failures.
+Same role as the learned video predictor (policies/prediction.Predictor): given the current situation and
+M action sequences, return where the designated pixels go. Each sequence is played in a private
+TabletopEnv restored exactly (mj_setState) to the real env's snapshot; the designated points are the
+object points under the designated pixels, followed exactly (`Prediction.points`, not clipped to the
+image) and, when images are asked for, rendered with their one-hot maps. It is the upper bound that
+separates planning failures from prediction failures.
+
+Speed: the M rollouts are split over `workers` threads, one simulator each, built once per scene (MuJoCo
+releases the GIL inside mj_step); a cost-only call renders nothing. A call that asks for images runs on the
+calling thread (the renderers' EGL contexts are bound to it).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import os
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
 from gvf_data.camera import Camera
 from gvf_data.env import TabletopEnv
+from policies.prediction import PlanningContext, Prediction
 
 
-@dataclass
-class Prediction:
-    """What a predictor returns for M sequences of T actions and D designated pixels."""
-
-    images: np.ndarray
-    """(M, T, H, W, 3) uint8: the frame after each action."""
-    pixel_maps: np.ndarray
-    """(M, T, D, H, W) float32: where each designated pixel is after each action (each map sums to 1)."""
-    states: np.ndarray
-    """(M, T, 5) float32: the robot state after each action."""
+def default_workers() -> int:
+    return max(1, min(8, os.cpu_count() or 1))
 
 
 class SimOraclePredictor:
-    """Predictions from the simulator itself; `set_context` takes the real env's current situation."""
+    """Predictions from the simulator itself; `set_context` snapshots the real env's current situation."""
 
-    def __init__(self, env: TabletopEnv):
+    action_repeat = 1
+    context_frames = 1
+
+    def __init__(self, env: TabletopEnv, workers: int | None = None):
         self.real = env
-        self.sim = TabletopEnv(env.config)
-        self.sim.reset(env.layout, env.allowed_region)
-        self.camera = Camera.from_model(self.sim.model, env.config.scene.height, env.config.scene.width)
+        self.sims = []
+        for _ in range(workers or default_workers()):
+            sim = TabletopEnv(env.config)
+            sim.reset(env.layout, env.allowed_region)
+            self.sims.append(sim)
+        self.camera = Camera.from_model(self.sims[0].model, env.config.scene.height, env.config.scene.width)
+        self.pool = ThreadPoolExecutor(len(self.sims)) if len(self.sims) > 1 else None
 
-    def set_context(self, designated_pixels: np.ndarray) -> None:
+    def set_context(self, context: PlanningContext | np.ndarray) -> None:
         """Snapshot the real env; attach each designated pixel (D, 2) to the object point under it."""
+        designated = context.designated if isinstance(context, PlanningContext) else context
         self.snap = self.real.snapshot()
-        self.sim.restore(self.snap)
-        bodies = self.sim._obj_bodies
-        centres = self.sim.object_centres()  # (n, 3) object centres in the world
+        sim = self.sims[0]
+        sim.restore(self.snap)
+        centres = sim.object_centres()  # (n, 3) object centres in the world
         seen = self.camera.project(centres)
         self.tracked = []
-        for pix in np.asarray(designated_pixels, dtype=float).reshape(-1, 2):
+        for pix in np.asarray(designated, dtype=float).reshape(-1, 2):
             k = int(np.argmin(np.linalg.norm(seen - pix, axis=1)))  # the object under (nearest to) the pixel
-            body = bodies[k]
-            local = self.sim.data.xmat[body].reshape(3, 3).T @ (centres[k] - self.sim.data.xpos[body])
-            self.tracked.append((body, local))
+            pos, rot = sim.body_pose(k)
+            self.tracked.append((k, rot.T @ (centres[k] - pos)))  # the point in the object's frame
 
-    def predict(self, actions: np.ndarray) -> Prediction:
-        """Roll out (M, T, 4) action sequences from the context; the real env is left untouched."""
-        m, t, _ = actions.shape
+    def _points(self, sim: TabletopEnv) -> np.ndarray:
+        """(D, 3) world positions of the tracked points now."""
+        out = []
+        for k, local in self.tracked:
+            pos, rot = sim.body_pose(k)
+            out.append(pos + rot @ local)
+        return np.array(out).reshape(-1, 3)
+
+    def _rollout(self, sim: TabletopEnv, seqs: np.ndarray, images: bool):
+        m, t, _ = seqs.shape
         h, w = self.real.config.scene.height, self.real.config.scene.width
-        images = np.zeros((m, t, h, w, 3), np.uint8)
-        maps = np.zeros((m, t, len(self.tracked), h, w), np.float32)
+        frames = np.zeros((m, t, h, w, 3), np.uint8) if images else None
+        points = np.zeros((m, t, len(self.tracked), 3))
         states = np.zeros((m, t, 5), np.float32)
         for i in range(m):
-            self.sim.restore(self.snap)
+            sim.restore(self.snap)
             for j in range(t):
-                obs = self.sim.step(actions[i, j])
-                images[i, j], states[i, j] = obs.image, obs.state
-                for d, (body, local) in enumerate(self.tracked):
-                    point = self.sim.data.xpos[body] + self.sim.data.xmat[body].reshape(3, 3) @ local
-                    u, v = self.camera.project(point[None])[0]
-                    maps[i, j, d, int(np.clip(v, 0, h - 1)), int(np.clip(u, 0, w - 1))] = 1.0
-        return Prediction(images, maps, states)
+                sim.advance(seqs[i, j])
+                points[i, j], states[i, j] = self._points(sim), sim.robot_state()
+                if images:
+                    frames[i, j] = sim.render()
+        return frames, points, states
+
+    def predict(self, actions: np.ndarray, images: bool = True) -> Prediction:
+        """Roll out (M, T, 4) action sequences from the context; the real env is left untouched."""
+        actions = np.asarray(actions)
+        m, t, _ = actions.shape
+        chunks = [c for c in np.array_split(np.arange(m), len(self.sims)) if len(c)]
+        jobs = [(sim, actions[c], images) for sim, c in zip(self.sims, chunks)]
+        # threads only without rendering: an EGL context belongs to the thread that made it current
+        threaded = self.pool is not None and len(jobs) > 1 and not images
+        parts = list(self.pool.map(lambda job: self._rollout(*job), jobs)) if threaded else [self._rollout(*job) for job in jobs]
+        points = np.concatenate([p[1] for p in parts])  # (M, T, D, 3)
+        pix = self.camera.project(points.reshape(-1, 3)).reshape(m, t, -1, 2)
+        maps = None
+        if images:  # one-hot maps at the true projections, clipped to the image (what the viewer shows)
+            h, w = self.real.config.scene.height, self.real.config.scene.width
+            maps = np.zeros((m, t, pix.shape[2], h, w), np.float32)
+            v, u = np.clip(pix[..., 1].astype(int), 0, h - 1), np.clip(pix[..., 0].astype(int), 0, w - 1)
+            mi, ti, di = np.indices(pix.shape[:3])
+            maps[mi, ti, di, v, u] = 1.0
+        return Prediction(np.concatenate([p[0] for p in parts]) if images else None, maps,
+                          np.concatenate([p[2] for p in parts]), pix)
 
     def close(self) -> None:
-        self.sim.close()
+        if self.pool is not None:
+            self.pool.shutdown()
+        for sim in self.sims:
+            sim.close()

@@ -2,20 +2,23 @@
 
 A deterministic recurrent transformation model. At each step it reads the previous image (a true frame
 for the context, its own prediction afterwards), the action(s) since that frame and the robot state, and
-outputs N flow fields that warp the previous frame by bilinear sampling plus K = N + 2 compositing masks
-(softmax over candidates) that blend the N warped images, the unwarped previous frame and the FIRST frame
-(what the paper adds so that occluded parts can be recovered from the first frame):
+outputs the parameters of its transformations (policies/transforms.py: dense or coarse-to-fine flows,
+CDNA kernels, the robot-aware hand motion) plus compositing masks (softmax over candidates) that blend
+the transformed previous frames, the unwarped previous frame and the FIRST frame (what the paper adds so
+that occluded parts can be recovered from the first frame):
 
-    e_1 = conv_s2(I_t);  h_1 = ConvLSTM_1(e_1 + A(a_t, s_t))                 H/2 x W/2, ngf
-    e_2 = conv_s2(h_1);  h_2 = ConvLSTM_2(e_2 + A(..))                      H/4 x W/4, 2 ngf
-    e_3 = conv_s2(h_2);  h_3 = ConvLSTM_3(e_3 + A(..))                      H/8 x W/8, 4 ngf
-    d_2 = conv(up(h_3) ++ h_2);  d_1 = conv(up(d_2) ++ h_1);  d_0 = conv(up(d_1) ++ I_t)
-    flows_{1..N} = conv(d_0);  masks = softmax(conv(d_0))
-    I_{t+1} = sum_k mask_k * [warp(I_t, flow_1..N), I_t, I_1]_k
+    e_1 = conv_s2(I_t);  h_1 = ConvLSTM_1(e_1 + A_1(a_t, s_t))              H/2 x W/2, ngf
+    e_2 = conv_s2(h_1);  h_2 = ConvLSTM_2(e_2 + A_2(..))                    H/4 x W/4, 2 ngf
+    e_3 = conv_s2(h_2);  h_3 = ConvLSTM_3(e_3 + A_3(..))                    H/8 x W/8, 4 ngf
+    d_2 = conv(up(h_3) ++ h_2) + A_4;  d_1 = conv(up(d_2) ++ h_1) + A_5;  d_0 = conv(up(d_1) ++ I_t)
+    params_j = transform_j(d_0, d_2, [pool(h_3), a_t, s_t], s_t, a_t);  masks = softmax(conv(d_0))
+    I_{t+1} = sum_k mask_k * [transform_1(I_t), ..., I_t, I_1]_k
     s_{t+1} = s_t + MLP(pool(h_3), a_t, s_t)
 
-Designated-pixel propagation (equation 8) applies the same flows and masks to a probability map per
-designated pixel (policies/warp.propagate), so the planner's cost is read off the predicted maps.
+The actions and state enter every level (A_i: a learned per-channel bias, which is what tiling them as
+channels into a conv amounts to away from the border). Designated-pixel propagation (equation 8) moves the
+maps with the very same operators: each transformation is applied once to the image and the maps stacked
+along the channels, and the same masks blend them (the maps renormalised to sum 1).
 
 Action repeat: with `action_repeat = k` one model step spans k control steps and takes the k actions
 concatenated; the planner then predicts 7 frames for a 21-step horizon. It is the lean preset's main
@@ -24,6 +27,7 @@ saving on a CPU.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import torch
@@ -37,18 +41,22 @@ from lerobot.optim.optimizers import AdamConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
 
 from policies.normalize import Standardizer
-from policies.warp import flow_warp, propagate
+from policies.transforms import CDNA, StepFeatures, TRANSFORMS, build_transform
+from policies.warp import composite
 
 IMAGE_KEY = "observation.images.front"
+
+DEFAULT_TRANSFORMS = ("cdna", "hand")  # measured best here (README, "Predictions that move")
 
 PRESETS = {
     # close to the reference (SAVP 'appflow' at 48x64): 5x5 conv-LSTMs, ngf 32, one frame per action
     "paper": dict(ngf=32, kernel=5, num_flows=4, action_repeat=1, context_frames=2, sequence_length=15),
-    # CPU planning: 3x3 kernels, ngf 8, 2 flows and one predicted frame per 3 actions
+    # CPU planning: 3x3 kernels, ngf 8, one predicted frame per 3 actions
     "lean": dict(ngf=8, kernel=3, num_flows=2, action_repeat=3, context_frames=2, sequence_length=9),
     # tests: everything shrunk so a training run takes seconds
-    "tiny": dict(ngf=4, kernel=3, num_flows=2, action_repeat=3, context_frames=2, sequence_length=5),
+    "tiny": dict(ngf=4, kernel=3, num_flows=2, action_repeat=3, context_frames=2, sequence_length=5, kernel_size=9),
 }
+COPY_CANDIDATES = 2  # the unwarped previous frame and the first frame, after the transformations' candidates
 
 
 @PreTrainedConfig.register_subclass("gvf_predictor")
@@ -65,12 +73,21 @@ class PredictorConfig(PreTrainedConfig):
         sequence_length: frames per training sequence, context included (model steps, not control steps).
         ngf: channels of the first conv-LSTM (the others have 2 ngf and 4 ngf).
         kernel: kernel size of the conv-LSTMs (5 in the reference, 3 for the lean preset).
-        num_flows: flow fields that warp the previous frame (the candidates are these, the previous and the first frame).
+        transforms: the transformations that make candidates (policies/transforms.TRANSFORMS, any combination).
+        num_flows: flow fields of each flow / flow_coarse transformation.
+        num_kernels: kernels of the cdna transformation.
+        kernel_size: side of a cdna kernel (odd; K//2 is the largest shift it expresses, in pixels).
+        camera: the rendering camera {pos, rot (row-major 3x3), fovy} (the hand transformation projects with it);
+            None: the scene's fixed camera at image_shape, filled in when the model is built.
+        max_delta: the env's per-step action limits (dx, dy, dz, dyaw): the hand transformation clips as the env does.
         lr: Adam learning rate (1e-3 as SAVP).
         tv_weight: weight of the flows' total-variation smoothness term (1e-3 as the reference).
         state_weight: weight of the predicted-state loss (squared error in normalised units).
         loss: image reconstruction loss, l1 (reference) or l2.
-        schedule_k: k of the inverse-sigmoid scheduled-sampling schedule p_true(step) = k / (k + exp(step / k)).
+        schedule_k: k of the inverse-sigmoid scheduled-sampling schedule p_true(step) = k / (k + exp(step / k));
+            None: the trainer scales it to the run, so p_true falls to 1/2 halfway (schedule_k_for).
+        warmup_steps: training steps in which the copy candidates (previous and first frame) are withheld, so the
+            masks learn to use the transformations before copying becomes an easy way out (0: none).
     """
 
     image_shape: tuple[int, int, int] = (3, 48, 64)
@@ -81,12 +98,18 @@ class PredictorConfig(PreTrainedConfig):
     sequence_length: int = 9
     ngf: int = 8
     kernel: int = 3
+    transforms: tuple[str, ...] = DEFAULT_TRANSFORMS
     num_flows: int = 2
+    num_kernels: int = 2
+    kernel_size: int = 27
+    camera: dict | None = None
+    max_delta: tuple[float, float, float, float] = (0.05, 0.05, 0.05, 0.4)
     lr: float = 1e-3
     tv_weight: float = 1e-3
     state_weight: float = 1e-2
     loss: str = "l1"
-    schedule_k: float = 900.0
+    schedule_k: float | None = None
+    warmup_steps: int = 0
     normalization_mapping: dict[str, NormalizationMode] = field(default_factory=lambda: {
         "VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.MEAN_STD, "ACTION": NormalizationMode.MEAN_STD})
 
@@ -95,15 +118,25 @@ class PredictorConfig(PreTrainedConfig):
         c, h, w = self.image_shape
         if c != 3 or h % 8 or w % 8:
             raise ValueError(f"image_shape must be (3, H, W) with H and W divisible by 8 (three stride-2 stages), got {self.image_shape}")
-        if self.action_repeat < 1 or self.context_frames < 1 or self.num_flows < 1 or self.ngf < 1:
-            raise ValueError("action_repeat, context_frames, num_flows and ngf must be >= 1")
+        if self.action_repeat < 1 or self.context_frames < 1 or self.num_flows < 1 or self.num_kernels < 1 or self.ngf < 1:
+            raise ValueError("action_repeat, context_frames, num_flows, num_kernels and ngf must be >= 1")
+        self.transforms = tuple(self.transforms)
+        if not self.transforms or len(set(self.transforms)) != len(self.transforms):
+            raise ValueError(f"transforms must name each transformation once, got {self.transforms}")
+        unknown = [t for t in self.transforms if t not in TRANSFORMS]
+        if unknown:
+            raise ValueError(f"unknown transformation {unknown[0]!r}; valid transformations: {', '.join(TRANSFORMS)}")
+        if "cdna" in self.transforms and (self.kernel_size % 2 == 0 or self.kernel_size > min(h, w)):
+            raise ValueError(f"kernel_size must be odd and at most the image's smaller side ({min(h, w)}), got {self.kernel_size}")
+        if self.warmup_steps < 0:
+            raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
         if self.sequence_length <= self.context_frames:
             raise ValueError(f"sequence_length ({self.sequence_length}) must exceed context_frames ({self.context_frames})")
         if self.kernel % 2 == 0 or self.kernel < 1:
             raise ValueError(f"kernel must be odd (same padding), got {self.kernel}")
         if self.loss not in ("l1", "l2"):
             raise ValueError(f"loss must be l1 or l2, got {self.loss!r}")
-        if self.schedule_k <= 0:
+        if self.schedule_k is not None and self.schedule_k <= 0:
             raise ValueError(f"schedule_k must be positive, got {self.schedule_k}")
         if not self.input_features:
             self.input_features = {IMAGE_KEY: PolicyFeature(FeatureType.VISUAL, tuple(self.image_shape)),
@@ -146,7 +179,19 @@ class PredictorConfig(PreTrainedConfig):
 
 def ground_truth_probability(step: int | Tensor, k: float) -> float:
     """Scheduled sampling (inverse sigmoid): the chance a step is fed the true frame, k / (k + exp(step / k))."""
-    return float(k / (k + torch.exp(torch.as_tensor(float(step) / k))))
+    return float(k / (k + torch.exp(torch.as_tensor(float(step) / k, dtype=torch.float64))))
+
+
+def schedule_k_for(steps: int) -> float:
+    """The k whose schedule feeds the true frame with probability 1/2 at half the run (k ln k = steps / 2).
+
+    SAVP's fixed k = 900 reaches 1/2 only at step 6,100: a run of a few thousand steps would never train on
+    its own predictions, though it is used free-running for 7 steps."""
+    lo, hi = 1.0 + 1e-9, max(3.0, steps)
+    for _ in range(100):  # bisection: k ln k is increasing for k > 1
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if mid * math.log(mid) < steps / 2 else (lo, mid)
+    return round(0.5 * (lo + hi), 3)
 
 
 class ConvLSTM(nn.Module):
@@ -177,10 +222,14 @@ class StepOutput:
     """(B, 3, H, W) in [0, 1]."""
     state: Tensor
     """(B, S) normalised."""
-    flows: Tensor
-    """(B, N, 2, H, W) in pixels."""
+    maps: Tensor | None
+    """(B, D, H, W) the designated-pixel maps moved with the image (each sums to 1), when maps were given."""
+    motion: Tensor | None
+    """(B, N, 2, H, W) displacement (px, source - target) of each transformation's candidate (None without details)."""
     masks: Tensor
-    """(B, N + 2, H, W): weights of the N warped frames, the previous frame, the first frame."""
+    """(B, N + 2, H, W): weights of the N transformed frames, the previous frame, the first frame."""
+    params: list[Tensor]
+    """Each transformation's raw parameters (flows, kernels), in config.transforms order."""
 
 
 @dataclass
@@ -191,12 +240,16 @@ class Rollout:
     """(B, T-1, 3, H, W) predicted frames 2..T."""
     states: Tensor
     """(B, T-1, S) predicted robot states (data units)."""
-    flows: Tensor
-    """(B, T-1, N, 2, H, W)."""
-    masks: Tensor
-    """(B, T-1, N + 2, H, W)."""
+    motion: Tensor | None
+    """(B, T-1, N, 2, H, W) each candidate's displacement in pixels (None with details=False)."""
+    masks: Tensor | None
+    """(B, T-1, N + 2, H, W) (None with details=False)."""
     pixel_maps: Tensor | None
     """(B, T-C, D, H, W) designated-pixel distributions of the predicted frames C+1..T (C context frames), when maps were given."""
+    kernels: Tensor | None = None
+    """(B, T-1, n, K, K) the cdna kernels, when the model has them."""
+    regularizer: Tensor | None = None
+    """() the transformations' smoothness penalty, averaged over the steps."""
 
 
 class VideoPredictor(PreTrainedPolicy):
@@ -208,7 +261,13 @@ class VideoPredictor(PreTrainedPolicy):
     def __init__(self, config: PredictorConfig, **kwargs):
         super().__init__(config)
         cfg = config
-        g, k, n = cfg.ngf, cfg.kernel, cfg.num_flows
+        if "hand" in cfg.transforms and cfg.camera is None:  # the world the data were rendered in, saved with the model
+            from gvf_data.camera import Camera
+
+            cam = Camera.for_scene(*cfg.image_shape[1:])
+            cfg.camera = {"pos": cam.pos.tolist(), "rot": cam.rot.flatten().tolist(), "fovy": cam.fovy}
+        g, k = cfg.ngf, cfg.kernel
+        h, w = cfg.image_shape[1:]
         cond = cfg.model_action_dim + cfg.state_dim
         self.norm = Standardizer(cfg.state_dim, cfg.action_dim)
         self.enc = nn.ModuleList([nn.Conv2d(3, g, 3, stride=2, padding=1), nn.Conv2d(g, 2 * g, 3, stride=2, padding=1),
@@ -216,14 +275,23 @@ class VideoPredictor(PreTrainedPolicy):
         self.lstm = nn.ModuleList([ConvLSTM(g, g, k), ConvLSTM(2 * g, 2 * g, k), ConvLSTM(4 * g, 4 * g, k)])
         # A constant (tiled) input through a conv is, away from the zero-padded border, a learned linear
         # function of it added to every pixel: conditioning as a per-channel bias costs no convolution.
-        self.cond = nn.ModuleList([nn.Linear(cond, c) for c in (g, 2 * g, 4 * g)])
+        # Encoder levels, then the two decoder levels.
+        self.cond = nn.ModuleList([nn.Linear(cond, c) for c in (g, 2 * g, 4 * g, 2 * g, g)])
+        summary = 2 * 4 * g + cond  # the bottleneck mean- and max-pooled, with the actions and state
+        counts = {"flow": cfg.num_flows, "flow_coarse": cfg.num_flows, "cdna": cfg.num_kernels, "hand": 2}
+        self.transforms = nn.ModuleList([build_transform(
+            name, channels=g, count=counts[name], summary=summary, kernel_size=cfg.kernel_size, image_hw=(h, w),
+            camera=cfg.camera, max_delta=cfg.max_delta) for name in cfg.transforms])
+        # robot-aware input: where the hand is now, as an image channel of the last decoder level (the masks read it)
+        self.hand = next((t for t in self.transforms if hasattr(t, "proximity")), None)
+        starts = [sum(t.count for t in self.transforms[:i]) for i in range(len(self.transforms))]
+        self.hand_index = next((i0 for i0, t in zip(starts, self.transforms) if t is self.hand), None)  # its held-plane candidate
+        extra = 2 if self.hand is not None else 0
         self.dec = nn.ModuleList([nn.Conv2d(4 * g + 2 * g, 2 * g, 3, padding=1), nn.Conv2d(2 * g + g, g, 3, padding=1),
-                                  nn.Conv2d(g + 3, g, 3, padding=1)])
-        self.flow_head = nn.Conv2d(g, 2 * n, 3, padding=1)
-        self.mask_head = nn.Conv2d(g, n + 2, 3, padding=1)
+                                  nn.Conv2d(g + 3 + extra, g, 3, padding=1)])
+        self.num_candidates = sum(t.count for t in self.transforms)
+        self.mask_head = nn.Conv2d(g, self.num_candidates + COPY_CANDIDATES, 3, padding=1)
         self.state_head = nn.Sequential(nn.Linear(4 * g + cond, 64), nn.ReLU(), nn.Linear(64, cfg.state_dim))
-        nn.init.zeros_(self.flow_head.weight)  # start from zero flow: the identity transformation
-        nn.init.zeros_(self.flow_head.bias)
 
     # ---- LeRobot's policy interface ----------------------------------------------------------------
 
@@ -244,8 +312,11 @@ class VideoPredictor(PreTrainedPolicy):
 
     # ---- the model ---------------------------------------------------------------------------------
 
-    def step(self, image: Tensor, first: Tensor, action: Tensor, state: Tensor, hidden: list | None):
-        """image, first (B, 3, H, W); action (B, k*A), state (B, S) normalised -> (StepOutput, hidden)."""
+    def step(self, image: Tensor, first: Tensor, action: Tensor, state: Tensor, hidden: list | None,
+             maps: Tensor | None = None, first_maps: Tensor | None = None, withhold_copies: bool = False, details: bool = True):
+        """One step. image, first (B, 3, H, W); action (B, k*A), state (B, S) normalised; maps, first_maps
+        (B, D, H, W) designated-pixel maps now and in the first frame (optional) -> (StepOutput, hidden).
+        `withhold_copies`: no weight on the previous / first frame (the warm-up of the training recipe)."""
         hidden = hidden or [None, None, None]
         cond = torch.cat([action, state], dim=-1)  # (B, kA + S)
         x, skips, new_hidden = image, [], []
@@ -255,17 +326,39 @@ class VideoPredictor(PreTrainedPolicy):
             new_hidden.append(hc)
             x = hc[0]
             skips.append(x)
-        d = x  # (B, 4g, H/8, W/8)
-        for dec, skip in zip(self.dec, [skips[1], skips[0], image]):
+        d, levels = x, []  # (B, 4g, H/8, W/8)
+        raw_state = self.norm.unstate(state)
+        step_actions = self.norm.unaction(action.reshape(action.shape[0], self.config.action_repeat, -1))  # (B, k, A) data units
+        prox = self.hand.proximity(raw_state, step_actions) if self.hand is not None else None  # (B, 2, H, W)
+        top = image if prox is None else torch.cat([image, prox], dim=1)
+        for i, (dec, skip) in enumerate(zip(self.dec, [skips[1], skips[0], top])):
             d = F.relu(dec(torch.cat([F.interpolate(d, size=skip.shape[-2:], mode="nearest"), skip], dim=1)))
-        b, _, h, w = image.shape
-        flows = self.flow_head(d).reshape(b, self.config.num_flows, 2, h, w)  # (B, N, 2, H, W) pixels
-        masks = torch.softmax(self.mask_head(d), dim=1)  # (B, N + 2, H, W), sums to 1
-        warped = [flow_warp(image, flows[:, j]) for j in range(self.config.num_flows)]
-        candidates = torch.stack(warped + [image, first], dim=1)  # (B, N + 2, 3, H, W)
-        next_image = (masks.unsqueeze(2) * candidates).sum(1)
+            if i < 2:
+                d = d + self.cond[3 + i](cond)[:, :, None, None]
+            levels.append(d)
+        b = image.shape[0]
+        feats = StepFeatures(decoded=d, coarse=levels[0], summary=torch.cat([x.mean(dim=(-2, -1)), x.amax(dim=(-2, -1)), cond], dim=1),
+                             state=raw_state, actions=step_actions)
+        # -- transform the image and the maps together: one set of operators for both
+        stacked = image if maps is None else torch.cat([image, maps], dim=1)  # (B, 3 + D, H, W)
+        first_stacked = first if maps is None else torch.cat([first, first_maps if first_maps is not None else maps], dim=1)
+        params = [t(feats) for t in self.transforms]
+        moved = [t.apply(p, stacked) for t, p in zip(self.transforms, params)]  # each (B, n_j, 3 + D, H, W)
+        candidates = moved + [stacked[:, None], first_stacked[:, None]]  # groups of (B, n, 3 + D, H, W): N + 2 in all
+        logits = self.mask_head(d)  # (B, N + 2, H, W)
+        if prox is not None:  # the robot-aware prior: the held-plane candidate where the hand is
+            i = self.hand_index
+            logits = torch.cat([logits[:, :i], logits[:, i:i + 1] + self.hand.mask_prior(prox)[:, None], logits[:, i + 1:]], dim=1)
+        if withhold_copies:
+            logits = torch.cat([logits[:, :-COPY_CANDIDATES], torch.full_like(logits[:, -COPY_CANDIDATES:], -1e4)], dim=1)
+        blend, masks = composite(candidates, logits)  # (B, 3 + D, H, W); masks sum to 1 over the candidates
+        next_maps = None
+        if maps is not None:
+            next_maps = blend[:, 3:]
+            next_maps = next_maps / next_maps.sum(dim=(-2, -1), keepdim=True).clamp_min(1e-12)  # mass leaving the image
+        motion = torch.cat([t.motion(p) for t, p in zip(self.transforms, params)], dim=1) if details else None  # (B, N, 2, H, W)
         next_state = state + self.state_head(torch.cat([x.mean(dim=(-2, -1)), cond], dim=-1))
-        return StepOutput(next_image, next_state, flows, masks), new_hidden
+        return StepOutput(blend[:, :3], next_state, next_maps, motion, masks, params), new_hidden
 
     def group_actions(self, actions: Tensor) -> Tensor:
         """(B, T*k, A) control actions (data units) -> (B, T, k*A) normalised model actions."""
@@ -276,7 +369,8 @@ class VideoPredictor(PreTrainedPolicy):
         return self.norm.action(actions).reshape(b, tk // k, k * a)
 
     def rollout(self, images: Tensor, states: Tensor, actions: Tensor, pixel_maps: Tensor | None = None,
-                true_mask: Tensor | None = None, first_maps: Tensor | None = None) -> Rollout:
+                true_mask: Tensor | None = None, first_maps: Tensor | None = None, withhold_copies: bool = False,
+                details: bool = True) -> Rollout:
         """Predict T-1 frames from T input frames.
 
         images (B, T_in, 3, H, W) in [0, 1]: the true frames; frame t+1 is predicted from the true frame t
@@ -286,47 +380,70 @@ class VideoPredictor(PreTrainedPolicy):
         (B, (T-1)*k, A) data units. pixel_maps (B, D, H, W): designated-pixel maps at the last context
         frame, propagated from there on; first_maps (B, D, H, W): the same points in the first frame (what
         the first-frame candidate carries; default pixel_maps, right when nothing moved in the context).
+        `details=False` leaves motion, masks and kernels out (None): planning and training need only the
+        images, states and maps, and stacking the rest cost a quarter of a planning rollout.
         """
         cfg = self.config
         acts = self.group_actions(actions)  # (B, T-1, kA)
         steps, context = acts.shape[1], cfg.context_frames
         state = self.norm.state(states)
         first, image, hidden = images[:, 0], images[:, 0], None
-        first_map, maps = (first_maps if first_maps is not None else pixel_maps), pixel_maps
-        out_images, out_states, out_flows, out_masks, out_maps = [], [], [], [], []
+        first_map = first_maps if first_maps is not None else pixel_maps
+        maps, outs, out_maps = None, [], []
         for t in range(steps):
             if t > 0:
                 if t < context:
                     image = images[:, t]  # context: always the true frame
                 elif true_mask is not None:
                     image = torch.where(true_mask[:, t, None, None, None], images[:, t], image)
-            out, hidden = self.step(image, first, acts[:, t], state, hidden)
-            image, state = out.image, out.state
-            if maps is not None and t >= context - 1:  # the maps start at the last context frame
-                maps = propagate(maps, out.flows, out.masks, first=first_map)
+            if pixel_maps is not None and t == context - 1:  # the maps start at the last context frame
+                maps = pixel_maps
+            out, hidden = self.step(image, first, acts[:, t], state, hidden, maps, first_map, withhold_copies, details)
+            image, state, maps = out.image, out.state, out.maps
+            if maps is not None:
                 out_maps.append(maps)
-            out_images.append(out.image)
-            out_states.append(state)
-            out_flows.append(out.flows)
-            out_masks.append(out.masks)
-        return Rollout(torch.stack(out_images, 1), self.norm.unstate(torch.stack(out_states, 1)), torch.stack(out_flows, 1),
-                       torch.stack(out_masks, 1), torch.stack(out_maps, 1) if maps is not None else None)
+            outs.append(out)
+        stack = lambda xs: torch.stack(xs, 1)
+        reg = torch.stack([tr.regularizer(p) for o in outs for tr, p in zip(self.transforms, o.params)]).mean()
+        motion = masks = kernels = None
+        if details:
+            motion, masks = stack([o.motion for o in outs]), stack([o.masks for o in outs])
+            cdna = [[p for tr, p in zip(self.transforms, o.params) if isinstance(tr, CDNA)] for o in outs]
+            kernels = stack([torch.cat(k, 1) for k in cdna]) if cdna[0] else None  # (B, T-1, n, K, K)
+        return Rollout(stack([o.image for o in outs]), self.norm.unstate(stack([o.state for o in outs])), motion, masks,
+                       stack(out_maps) if out_maps else None, kernels, reg)
 
-    def forward(self, batch: dict[str, Tensor], p_true: float = 0.0) -> tuple[Tensor, dict]:
-        """Training loss on a batch of sequences: image (B, T, 3, H, W), state (B, T, S), action (B, (T-1)k, A)."""
+    def forward(self, batch: dict[str, Tensor], p_true: float = 0.0, withhold_copies: bool = False,
+                track: dict | None = None) -> tuple[Tensor, dict]:
+        """Training loss on a batch of sequences: image (B, T, 3, H, W), state (B, T, S), action (B, (T-1)k, A).
+
+        `track` (optional supervision): {"maps", "first_maps"} (B, D, H, W) one-hot maps of D object points at the
+        last context frame and the first frame, "truth" (B, T - C, D, 2) their true positions, "weight" (B, D); parts
+        then holds "track_loss", the weighted Huber distance (in units of 4 px) of each propagated map's expected
+        position from the truth."""
         cfg = self.config
         images, states = batch[IMAGE_KEY], batch["observation.state"]
         b, t = images.shape[:2]
         true_mask = torch.rand(b, t - 1, device=images.device) < p_true
-        out = self.rollout(images, states[:, 0], batch["action"], true_mask=true_mask)
+        maps = track["maps"] if track is not None else None
+        out = self.rollout(images, states[:, 0], batch["action"], pixel_maps=maps, true_mask=true_mask,
+                           first_maps=track["first_maps"] if track is not None else None, withhold_copies=withhold_copies,
+                           details=False)
         target = images[:, 1:]
         diff = out.images - target
         image_loss = diff.abs().mean() if cfg.loss == "l1" else diff.square().mean()
-        flows = out.flows
-        tv = (flows[..., 1:, :] - flows[..., :-1, :]).abs().mean() + (flows[..., :, 1:] - flows[..., :, :-1]).abs().mean()
         state_loss = (self.norm.state(out.states) - self.norm.state(states[:, 1:])).square().mean()
-        loss = image_loss + cfg.tv_weight * tv + cfg.state_weight * state_loss
-        return loss, {"image_loss": image_loss.item(), "tv": tv.item(), "state_loss": state_loss.item()}
+        loss = image_loss + cfg.tv_weight * out.regularizer + cfg.state_weight * state_loss
+        parts = {"image_loss": image_loss.item(), "tv": out.regularizer.item(), "state_loss": state_loss.item()}
+        if track is not None:
+            h, w = images.shape[-2:]
+            grid = torch.stack(torch.meshgrid(torch.arange(w, dtype=images.dtype, device=images.device),
+                                              torch.arange(h, dtype=images.dtype, device=images.device), indexing="xy"), -1)
+            expected = (out.pixel_maps[..., None] * grid).sum(dim=(-3, -2)) + 0.5  # (B, T - C, D, 2)
+            huber = F.smooth_l1_loss(expected / 4.0, track["truth"] / 4.0, reduction="none").sum(-1)  # (B, T - C, D)
+            w = track["weight"][:, None].expand_as(huber)
+            parts["track_loss"] = (huber * w).sum() / w.sum().clamp_min(1.0)
+        return loss, parts
 
 
 def step_flops(config: PredictorConfig) -> int:
@@ -340,6 +457,16 @@ def step_flops(config: PredictorConfig) -> int:
         total += lstm.gates.weight.numel() * hh * ww
     for conv, (hh, ww) in zip(model.dec, [sizes[1], sizes[0], (h, w)]):
         total += conv.weight.numel() * hh * ww
-    total += (model.flow_head.weight.numel() + model.mask_head.weight.numel()) * h * w
-    warp = config.num_flows * 3 * h * w * 8 + (config.num_flows + 2) * 3 * h * w  # bilinear taps + compositing
-    return 2 * total + warp
+    total += model.mask_head.weight.numel() * h * w
+    extra = 0
+    for t in model.transforms:
+        if isinstance(t, CDNA):  # FFT of 3 channels + the kernels, products, inverse: ~5 N log N per transform
+            n = (h + t.k - 1) * (w + t.k - 1)
+            extra += (3 + 2 * t.count * 3) * 5 * n * math.log2(n) // 2 + t.count * 3 * n * 4
+            total += sum(p.numel() for p in t.net.parameters())
+        else:  # flows: conv heads (the coarse one at H/4) and bilinear taps
+            total += t.head.weight.numel() * h * w if hasattr(t, "head") else 0
+            total += t.coarse.weight.numel() * (h // 4) * (w // 4) if hasattr(t, "coarse") else 0
+            extra += t.count * 3 * h * w * 8
+    composite = (model.num_candidates + COPY_CANDIDATES) * 3 * h * w
+    return int(2 * total + extra + composite)

@@ -1,11 +1,11 @@
-"""Transformations of a flow-based video predictor (SNA/SAVP style) and designated-pixel propagation.
+"""Pixel-space helpers of the video predictor and the planner cost: warping, compositing, pixel maps.
 
-These are the parts of the predictor that the planner's cost depends on, kept apart from any
-network so they can be tested exactly:
+Kept apart from any network so they can be tested exactly:
 - `flow_warp`: backward bilinear warping by a flow field in pixel units: out(x) = image(x + flow(x)).
 - `composite`: blend candidate images with compositing masks (softmax over candidates, so they sum to 1).
-- `propagate`: the paper's equation 8, P_{t+1} = F_{t+1<-t} o P_t: the same flows and masks applied to
-  probability maps over image locations (one per designated pixel), renormalised to sum 1.
+- one-hot designated-pixel maps and the expected distance of a map to a goal (equation 9's c_t).
+The transformations themselves, which move images and designated-pixel maps alike (equation 8), are in
+policies/transforms.py.
 """
 
 from __future__ import annotations
@@ -32,28 +32,18 @@ def flow_warp(image: Tensor, flow: Tensor) -> Tensor:
     return F.grid_sample(image, 2 * src / scale - 1, mode="bilinear", padding_mode="zeros", align_corners=True)
 
 
-def composite(candidates: Tensor, mask_logits: Tensor) -> tuple[Tensor, Tensor]:
-    """candidates (B, K, C, H, W), mask logits (B, K, H, W) -> (blend (B, C, H, W), masks (B, K, H, W))."""
+def composite(candidates: Tensor | list[Tensor], mask_logits: Tensor) -> tuple[Tensor, Tensor]:
+    """candidates (B, K, C, H, W), or a list of groups (B, K_j, C, H, W) with K_j summing to K; mask logits (B, K, H, W)
+    -> (blend (B, C, H, W), masks (B, K, H, W)). Groups are blended one by one: no (B, K, C, H, W) copy is made."""
     masks = torch.softmax(mask_logits, dim=1)  # sums to 1 over the K candidates at every pixel
-    return (masks.unsqueeze(2) * candidates).sum(1), masks
-
-
-def propagate(prob: Tensor, flows: Tensor, masks: Tensor, first: Tensor | None = None, eps: float = 1e-12) -> Tensor:
-    """One step of designated-pixel propagation.
-
-    prob (B, D, H, W): the distribution of each of D designated pixels at time t (each sums to 1).
-    flows (B, N, 2, H, W): the N flows that warp the previous frame; masks (B, K, H, W) with K = N + 1
-    (+ 1 if `first`): weights of the N warped maps, the unwarped previous map, and the first-frame map
-    `first` (B, D, H, W). Returns P_{t+1} (B, D, H, W), renormalised to sum 1.
-    """
-    b, d, h, w = prob.shape
-    n = flows.shape[1]
-    warped = [flow_warp(prob, flows[:, k]) for k in range(n)]  # each (B, D, H, W)
-    candidates = torch.stack(warped + [prob] + ([first] if first is not None else []), dim=1)  # (B, K, D, H, W)
-    if masks.shape[1] != candidates.shape[1]:
-        raise ValueError(f"need {candidates.shape[1]} masks (flows + previous{' + first' if first is not None else ''}), got {masks.shape[1]}")
-    out = (masks.unsqueeze(2) * candidates).sum(1)
-    return out / out.sum(dim=(-2, -1), keepdim=True).clamp_min(eps)
+    groups = [candidates] if isinstance(candidates, Tensor) else candidates
+    blend, k = None, 0
+    for g in groups:
+        part = (masks[:, k:k + g.shape[1]].unsqueeze(2) * g).sum(1)
+        blend, k = (part if blend is None else blend + part), k + g.shape[1]
+    if k != masks.shape[1]:
+        raise ValueError(f"{k} candidates for {masks.shape[1]} masks")
+    return blend, masks
 
 
 def one_hot_maps(pixels: Tensor, height: int, width: int) -> Tensor:

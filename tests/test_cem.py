@@ -64,7 +64,7 @@ def test_oracle_guided_cem_solves_an_easy_push():
     for _ in range(4):  # MPC: plan, execute 2 steps, replan from the new state
         designated = cam.project((env.object_positions()[0] + [0, 0, 0.016])[None])
         oracle.set_context(designated)
-        result = plan(lambda s: pixel_cost(oracle.predict(s).pixel_maps, goal_px), cfg, rng, mean=mean)
+        result = plan(lambda s: oracle.predict(s, images=False).cost(goal_px), cfg, rng, mean=mean)
         for action in result.best[:2]:
             env.step(action)
         mean = np.concatenate([result.best[2:], np.zeros((2, 4))])  # warm start: the plan shifted
@@ -86,3 +86,15 @@ def test_action_repeat_holds_gaussian_actions_and_still_finds_a_blocky_optimum()
     np.testing.assert_allclose(result.best, target, atol=6e-3)
     with pytest.raises(ValueError, match="must divide the horizon"):
         CEMConfig(horizon=10, action_repeat=3)
+
+
+def test_fixed_candidates_make_the_plan_never_predicted_worse_than_keeping_still():
+    """Every sample moves away from a cost that is lowest at rest: the plan must be the keep-still candidate."""
+    cost = lambda s: np.abs(s).sum(axis=(1, 2))  # doing nothing is optimal
+    cfg = CEMConfig(samples=8, horizon=6, iterations=2, elites=3)
+    proposal = lambda n: np.full((n, 6, 4), 0.02)
+    result = plan(cost, cfg, np.random.default_rng(0), proposal=proposal, candidates=[np.zeros((6, 4))])
+    assert result.best_cost == 0.0 and np.array_equal(result.best, np.zeros((6, 4)))
+    assert len(result.samples[0]) == 9 and len(result.samples[1]) == 8, "candidates join iteration 0 only"
+    without = plan(cost, cfg, np.random.default_rng(0), proposal=proposal)
+    assert without.best_cost > 0

@@ -51,3 +51,26 @@ def test_oracle_predicts_exactly_what_then_happens_and_tracks_the_objects():
     assert first != last, "the tracked pixel moved with the piece"
     oracle.close()
     env.close()
+
+
+def test_parallel_cost_only_predictions_equal_one_worker_rendering():
+    task = get_task("choice_one_object").instance()
+    env = TabletopEnv()
+    env.reset(task.layout, task.allowed_region)
+    start_px, goal_px = task_pixels(task, Camera.from_model(env.model, 48, 64))
+    actions = np.random.default_rng(1).normal(0, 0.03, (5, 6, 4)).astype(np.float32)
+    one, two = SimOraclePredictor(env, workers=1), SimOraclePredictor(env, workers=2)
+    for o in (one, two):
+        o.set_context(start_px)
+    full, fast = one.predict(actions), two.predict(actions, images=False)
+    assert fast.images is None and fast.pixel_maps is None and full.images.shape == (5, 6, 48, 64, 3)
+    np.testing.assert_array_equal(full.points, fast.points)  # the same physics, whichever thread ran it
+    np.testing.assert_array_equal(full.states, fast.states)
+    expected = np.linalg.norm(fast.points - goal_px[None, None], axis=-1).sum(axis=(1, 2))
+    np.testing.assert_allclose(fast.cost(goal_px), expected)
+    # the points are exact, the maps their pixel: the two costs agree to within the quantisation
+    from policies.cem import pixel_cost
+    assert np.abs(pixel_cost(full.pixel_maps, goal_px) - expected).max() < 6 * 0.71 + 1e-6
+    for o in (one, two):
+        o.close()
+    env.close()

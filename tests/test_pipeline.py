@@ -3,6 +3,7 @@
 import json
 import subprocess
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -74,9 +75,9 @@ def test_gvf_plan_logs_the_cem_iterations_and_the_best_prediction(tiny_run, tmp_
                    "--save", rrd, "--json")
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     assert result["steps"] == 30 and result["mean_distance_cm"] >= 0
-    verify = subprocess.run([str(GVF).replace("gvf", "rerun"), "rrd", "verify", str(rrd)], capture_output=True, text=True)
+    verify = subprocess.run([str(Path(GVF).with_name("rerun")), "rrd", "verify", str(rrd)], capture_output=True, text=True)
     assert verify.returncode == 0, verify.stderr
-    printed = subprocess.run([str(GVF).replace("gvf", "rerun"), "rrd", "print", "--verbose", str(rrd)], capture_output=True, text=True).stdout
+    printed = subprocess.run([str(Path(GVF).with_name("rerun")), "rrd", "print", "--verbose", str(rrd)], capture_output=True, text=True).stdout
     for entity in ("/camera/image", "/camera/goal", "/plan/iteration_0/costs", "/plan/iteration_1/paths", "/prediction/image",
                    "/prediction/pixel_map", "/metrics/distance_cm/object_0"):
         assert entity in printed, entity
@@ -96,3 +97,48 @@ def test_eval_cache_is_not_reused_for_other_settings(tiny_run, tmp_path):
     assert fresh["tasks"][0]["runs"] == first["tasks"][0]["runs"], "the planner is deterministic given the seed"
     other = json.loads(run_gvf(*args[:-3], "--elites", 3, "--out", out, "--json").stdout)
     assert len((out / "runs" / "vmpc.jsonl").read_text().splitlines()) == 2 and other["tasks"][0]["task"] == "choice_one_object"
+
+
+def test_eval_predictor_measures_what_planning_needs_and_draws_the_learning_curve(tiny_run, tmp_path):
+    run, _, _ = tiny_run
+    out = tmp_path / "quality.json"
+    report = json.loads(run_gvf("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", run / "data" / "demo",
+                                "--proposal", run / "models" / "proposal", "--suite", "choice", "--samples", 6, "--curve",
+                                "--out", out, "--json").stdout)
+    assert report["transforms"] == ["cdna", "hand"] and report["supervision"] == "pixels"
+    last = report["per_step"][-1]
+    assert report["tracking_ratio_last"] == pytest.approx(last["tracking_px"] / last["tracking_px_copy"], rel=1e-3)
+    assert report["action_sensitivity"]["image"] > 0 and report["action_sensitivity"]["sequences"] >= 2
+    ranking = report["ranking"]
+    assert sorted(ranking["tasks"]) == ["choice_one_object", "choice_two_objects"] and ranking["samples"] == 6
+    assert all(-1 <= t["spearman"] <= 1 and t["oracle_cost_std"] >= 0 for t in ranking["tasks"].values())
+    assert ranking["mean_spearman"] == pytest.approx(np.mean([t["spearman"] for t in ranking["tasks"].values()]), abs=1e-3)
+    curve = report["learning_curve"]
+    assert [p["step"] for p in curve["points"]] == sorted(p["step"] for p in curve["points"]) and len(curve["points"]) >= 1
+    png = cv2.imread(curve["png"])
+    assert png is not None and png.std() > 5 and json.loads(out.read_text())["ranking"] == ranking
+    bad = run_gvf("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", run / "data" / "demo",
+                  "--samples", 1, check=False)
+    assert bad.returncode == 2 and "--samples must be at least 2" in bad.stderr
+
+
+def test_oracle_controls_run_with_a_small_sample_count(tiny_run, tmp_path):
+    """oracle-hand plays the task with the tool taken out; --oracle-samples below the default elites just works."""
+    run, _, _ = tiny_run
+    args = ["eval", "--task", "choice_two_objects", "--oracle-samples", 4, "--oracle-iterations", 1, "--replan-every", 15, "--json"]
+    hand = json.loads(run_gvf(*args, "--method", "oracle-hand").stdout)
+    assert hand["tasks"][0]["tool_grasped"] == 0 and hand["tasks"][0]["runs"][0]["tool_grasp_step"] is None
+    gauss = json.loads(run_gvf(*args, "--method", "oracle-vmpc").stdout)
+    assert 0 <= gauss["tasks"][0]["mean_distance_cm"] < 60
+    bad = run_gvf(*args[:-1], "--method", "oracle-vmpc", "--oracle-samples", 1, check=False)
+    assert bad.returncode == 2 and "--oracle-samples must be at least 2" in bad.stderr
+
+
+def test_gvf_view_predictor_shows_each_transformation(tiny_run, tmp_path):
+    run, _, _ = tiny_run
+    rrd = tmp_path / "pred.rrd"
+    run_gvf("view", "--root", run / "data" / "demo", "--episode", 0, "--predictor", run / "models" / "predictor", "--save", rrd)
+    printed = subprocess.run([str(Path(GVF).with_name("rerun")), "rrd", "print", "--verbose", str(rrd)], capture_output=True, text=True).stdout
+    for entity in ("/truth/image", "/prediction/image", "/pixel_map/image", "/transform/cdna_0/kernel", "/transform/cdna_1/motion",
+                   "/transform/hand_0/motion", "/transform/hand_1/mask", "/transform/previous/mask", "/transform/first/mask"):
+        assert entity in printed, entity

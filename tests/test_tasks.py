@@ -172,3 +172,13 @@ def test_eval_cache_survives_a_line_cut_short_by_a_kill(tmp_path):
     assert again["tasks"][0] == first["tasks"][0], "the complete line is reused"
     lines = cache.read_text().splitlines()
     assert len(lines) == 3 and json.loads(lines[2])["task"] == "novel_hook_hammer", "the cut line is ended, not extended"
+
+
+def test_without_tools_keeps_the_pieces_and_their_goals():
+    from gvf_data.tasks import without_tools
+
+    task = get_task("seen_sweep_t_rake").instance()
+    bare = without_tools(task)
+    assert task.layout.tools and not bare.layout.tools and len(bare.layout.objects) == len(task.layout.objects) - len(task.layout.tools)
+    assert [bare.layout.objects[i].spec.name for i in bare.designated] == [task.layout.objects[i].spec.name for i in task.designated]
+    assert bare.goals == task.goals and [bare.layout.objects[i].xy for i in bare.designated] == [task.layout.objects[i].xy for i in task.designated]

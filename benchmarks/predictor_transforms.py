@@ -1,0 +1,92 @@
+"""Which transformation learns motion here? Each variant trained the same short way, scored in the planner's currency.
+
+    .venv/bin/python benchmarks/predictor_transforms.py --dataset DIR [--dataset DIR:W ...] --eval DIR --out DIR
+        [--steps 300] [--variants flow,flow_coarse,cdna,hand,cdna+hand] [--workers 2]
+
+Every variant is a real `gvf train predictor` run (lean preset, the default recipe: copies withheld for the
+first quarter, scheduled sampling scaled to the run), pixels only unless the variant ends in `+track` (the
+optional privileged tracked-point supervision, reported apart). Each is then scored on the `--eval` dataset
+(episodes it did not train on): designated-pixel tracking error at the last predicted step against leaving
+the point in place, how far a point that stays put is predicted to drift, action sensitivity, and the cost
+per predicted frame (ms at batch 100, as `gvf train predictor` measured it while training ran beside it).
+Finished runs are reused, so an interrupted benchmark resumes; results go to OUT/transforms.json and .md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+GVF = str(Path(sys.executable).with_name("gvf"))
+
+
+def train(variant: str, datasets: list[str], out: Path, steps: int) -> Path:
+    run = out / variant.replace("+", "_")
+    if (run / "train_info.json").exists():
+        return run
+    transforms, track = variant.removesuffix("+track"), variant.endswith("+track")
+    cmd = [GVF, "train", "predictor", *[a for d in datasets for a in ("--dataset", d)], "--out", str(run), "--steps", str(steps),
+           "--warmup", str(steps // 4), "--save-every", str(max(steps // 4, 1)), "--transforms", transforms.replace("+", ","),
+           "--track-weight", "1.0" if track else "0", "--json"]
+    if (run / "checkpoints").exists():
+        cmd.append("--resume")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}  # two runs side by side: one thread each
+    subprocess.run(cmd, check=True, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return run
+
+
+def score(run: Path, eval_root: Path) -> dict:
+    from pipelines.eval_predictor import held_out_episodes, sequence_quality, train_info
+    from pipelines.train_predictor import load_predictor
+
+    model = load_predictor(run).cpu()
+    ep, _ = held_out_episodes(run, eval_root, model.config, 40)
+    q = sequence_quality(model, ep, image_metrics=False)
+    info = train_info(run)
+    last = q["per_step"][-1]
+    return {"transforms": list(model.config.transforms), "supervision": info.get("supervision"), "steps": info.get("steps"),
+            "tracking_px_last": last["tracking_px"], "leave_in_place_px_last": last["tracking_px_copy"],
+            "tracking_ratio_last": q["tracking_ratio_last"], "still_point_drift_px_last": last["still_point_drift_px"],
+            "action_sensitivity": q["action_sensitivity"],
+            "ms_per_frame_batch100": info["speed"]["ms_per_frame"], "sequences": q["sequences"]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--dataset", action="append", required=True)
+    parser.add_argument("--eval", type=Path, required=True, help="episodes none of the runs trained on")
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--variants", default="flow,flow_coarse,cdna,hand,cdna+hand")
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+    variants = args.variants.split(",")
+    args.out.mkdir(parents=True, exist_ok=True)
+    with ThreadPoolExecutor(args.workers) as pool:
+        runs = list(pool.map(lambda v: train(v, args.dataset, args.out, args.steps), variants))
+    rows = {v: score(r, args.eval) for v, r in zip(variants, runs)}
+    result = {"command": " ".join([Path(sys.argv[0]).as_posix(), *sys.argv[1:]]), "steps": args.steps, "variants": rows}
+    (args.out / "transforms.json").write_text(json.dumps(result, indent=2))
+    lines = [f"{args.steps} training steps each (lean preset, batch 16), scored on {args.eval.name}", "",
+             "| transformations | supervision | tracking error, last step (px) | leave in place (px) | ratio | "
+             "still point's drift (px) | action sensitivity (image / point px) | ms per frame at batch 100 |",
+             "|---|---|---|---|---|---|---|---|"]
+    for v, r in rows.items():
+        s = r["action_sensitivity"]
+        lines.append(f"| {v.removesuffix('+track')} | {r['supervision']} | {r['tracking_px_last']:.2f} | {r['leave_in_place_px_last']:.2f} | "
+                     f"{r['tracking_ratio_last']:.2f} | {r['still_point_drift_px_last']:.2f} | {s['image']:.4f} / {s['point_px']:.2f} | "
+                     f"{r['ms_per_frame_batch100']:.2f} |")
+    (args.out / "transforms.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,55 @@
+"""One way to load any gvf model: a folder in, the model its config names out (as LeRobot's get_policy_class).
+
+A model folder is a `pretrained_model/` (config.json + model.safetensors) or a training output directory
+that holds one (`gvf train --out`); the config's registered type picks the class.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+from pathlib import Path
+
+
+class ModelError(ValueError):
+    """A folder that holds no gvf model, or not the kind asked for."""
+
+
+def model_classes() -> dict:
+    """Registered config type -> model class, for every gvf model."""
+    from policies.predictor import VideoPredictor
+    from policies.proposal import ImitationPolicy, ProposalPolicy
+
+    return {"gvf_proposal": ProposalPolicy, "gvf_imitation": ImitationPolicy, "gvf_predictor": VideoPredictor}
+
+
+def model_folder(path: Path) -> Path:
+    """The pretrained_model folder of `path` (itself, or its pretrained_model/ subfolder)."""
+    path = Path(path)
+    if (path / "pretrained_model").is_dir():
+        path = path / "pretrained_model"
+    if not (path / "config.json").exists():
+        raise ModelError(f"{path} holds no trained model (no config.json); give the --out of gvf train or its pretrained_model/")
+    return path
+
+
+def model_type(path: Path) -> str:
+    import json
+
+    return json.loads((model_folder(path) / "config.json").read_text())["type"]
+
+
+def load_model(path: Path, expect: str | tuple[str, ...] | None = None, device: str | None = None):
+    """The model in `path` (eval mode), on `device` (default cuda if available); `expect` names the allowed types."""
+    import torch
+    from lerobot.configs.policies import PreTrainedConfig
+
+    folder = model_folder(path)
+    classes = model_classes()
+    config = PreTrainedConfig.from_pretrained(folder)
+    allowed = (expect,) if isinstance(expect, str) else (expect or tuple(classes))
+    if config.type not in allowed:
+        raise ModelError(f"{path} holds a {config.type!r} model; expected {' or '.join(allowed)}")
+    config.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    with contextlib.redirect_stdout(sys.stderr):  # LeRobot prints a progress line; stdout is for --json
+        return classes[config.type].from_pretrained(folder, config=config).eval()
