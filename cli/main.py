@@ -396,6 +396,8 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
               warmup: Optional[int] = typer.Option(None, help="predictor: steps with the copy candidates withheld (default a quarter)."),
               track_weight: float = typer.Option(0.0, help="predictor: weight of the optional tracked-point supervision "
                                                  "(privileged; 0 = pixels only)."),
+              track_points: int = typer.Option(1, help="predictor: points supervised per sequence (the most-moving one, "
+                                               "then others at random, weighted as much as it together)."),
               resume: bool = typer.Option(False, help="Continue from the last checkpoint in --out."),
               init_from: Optional[Path] = typer.Option(None, help="proposal/imitation: local VGG-16 state dict for the first conv layer."),
               save_every: int = typer.Option(500, help="Checkpoint period (steps)."),
@@ -413,7 +415,7 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
             cfg = PredictorTrainConfig(datasets=pairs, out=out, preset=preset, steps=steps or 2000, batch_size=batch_size or 16,
                                        seed=seed, device=device, loss=loss, resume=resume, save_every=save_every,
                                        transforms=tuple(t.strip() for t in transforms.split(",")) if transforms else None,
-                                       warmup=warmup, track_weight=track_weight)
+                                       warmup=warmup, track_weight=track_weight, track_points=track_points)
             label = "loss"
         else:
             from pipelines.train_proposal import TrainConfig, train

@@ -125,15 +125,15 @@ def sequence_quality(model, ep, batch: int = 32, image_metrics: bool = True) -> 
             sens_point += np.linalg.norm(expected_pixels(other.pixel_maps[:, -1, 0]).numpy() - expected[:, -1], axis=-1).sum()
             n_sens += n
     n = len(starts)
-    per_step = [{"psnr": round(sums["psnr"][i] / n, 3), "psnr_copy": round(sums["psnr_copy"][i] / n, 3),
-                 "ssim": round(sums["ssim"][i] / n, 4), "ssim_copy": round(sums["ssim_copy"][i] / n, 4),
-                 "tracking_px": round(sums["track"][i] / max(tracked[i], 1), 3),
-                 "tracking_px_copy": round(sums["track_copy"][i] / max(tracked[i], 1), 3),
-                 "still_point_drift_px": round(sums["still"][i] / max(stills, 1), 3)} for i in range(steps)]
+    per_step = [{"psnr": round(float(sums["psnr"][i]) / n, 3), "psnr_copy": round(float(sums["psnr_copy"][i]) / n, 3),
+                 "ssim": round(float(sums["ssim"][i]) / n, 4), "ssim_copy": round(float(sums["ssim_copy"][i]) / n, 4),
+                 "tracking_px": round(float(sums["track"][i]) / max(tracked[i], 1), 3),
+                 "tracking_px_copy": round(float(sums["track_copy"][i]) / max(tracked[i], 1), 3),
+                 "still_point_drift_px": round(float(sums["still"][i]) / max(stills, 1), 3)} for i in range(steps)]
     last = per_step[-1]
     return {"sequences": int(n), "tracked_sequences": int(tracked[0]), "still_sequences": stills, "per_step": per_step,
-            "tracking_ratio_last": round(last["tracking_px"] / max(last["tracking_px_copy"], 1e-9), 4),
-            "action_sensitivity": {"image": round(sens_image / max(n_sens, 1), 5), "point_px": round(sens_point / max(n_sens, 1), 4),
+            "tracking_ratio_last": round(float(last["tracking_px"]) / max(last["tracking_px_copy"], 1e-9), 4),
+            "action_sensitivity": {"image": round(float(sens_image) / max(n_sens, 1), 5), "point_px": round(float(sens_point) / max(n_sens, 1), 4),
                                    "sequences": n_sens}}
 
 
@@ -246,7 +246,9 @@ def learning_curve(run: Path, dataset: Path, png: Path, proposal: Path | None = 
     rows = []
     for ck in ckpts:
         model = load_predictor(ck / "pretrained_model").cpu()
-        ep, _ = held_out_episodes(run, dataset, model.config, max_episodes)
+        ep, which = held_out_episodes(run, dataset, model.config, max_episodes)
+        if ep is None:
+            raise ValueError(f"{dataset}: {which}")
         q = sequence_quality(model, ep, image_metrics=False)
         row = {"step": int(ck.name), "tracking_px": q["per_step"][-1]["tracking_px"], "tracking_px_copy": q["per_step"][-1]["tracking_px_copy"],
                "tracking_ratio": q["tracking_ratio_last"], "action_sensitivity_image": q["action_sensitivity"]["image"]}

@@ -77,7 +77,7 @@ ALL_METHODS = ("gvf", "vmpc", "imitation", "gvf-nodemo", "scripted", "oracle")  
 PRESETS: dict[str, PipelinePreset] = {
     # about 2 hours on 2 CPU cores (measured: README)
     "small": PipelinePreset("small", random_episodes=300, household_episodes=100, demo_episodes=300, onpolicy_episodes=100,
-                            proposal_steps=1500, predictor_preset="lean", predictor_steps=2400, eval_seeds=1, suite="all",
+                            proposal_steps=1500, predictor_preset="lean", predictor_steps=1500, eval_seeds=1, suite="all",
                             methods=ALL_METHODS, planner=("--replan-every", "6", "--oracle-samples", "20", "--oracle-iterations", "2"),
                             # pixels alone stayed in the copy trap at this budget (README, "Predictions that move")
                             predictor_args=("--track-weight", "1.0")),

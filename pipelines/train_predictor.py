@@ -53,6 +53,8 @@ class PredictorTrainConfig:
     """Steps with the copy candidates withheld; None: a quarter of the run."""
     track_weight: float = 0.0
     """Weight of the optional tracked-point supervision of the pixel maps (0: pixels only, the paper's setting)."""
+    track_points: int = 1
+    """Points supervised per sequence: the most-moving one, and track_points - 1 others at random (README)."""
     steps: int = 2000
     """Optimiser steps."""
     batch_size: int = 16
@@ -91,6 +93,8 @@ class PredictorTrainConfig:
             raise ValueError(f"--warmup must be in [0, --steps={self.steps}], got {self.warmup}")
         if self.track_weight < 0:
             raise ValueError(f"--track-weight must be >= 0, got {self.track_weight}")
+        if self.track_points < 1:
+            raise ValueError(f"--track-points must be >= 1, got {self.track_points}")
 
 
 def sequence_frames(starts: np.ndarray, ends: np.ndarray, cfg: PredictorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -151,8 +155,10 @@ def track_targets(ep: Episodes, frames: np.ndarray, cfg: PredictorConfig, camera
 def supervision_points(ep: Episodes, frames: np.ndarray, cfg: PredictorConfig, camera: Camera, rng: np.random.Generator,
                        count: int = 4) -> dict:
     """Object points to supervise per sequence: the most-moving one and up to count - 1 other present objects at
-    random, moving or not (supervising only points that move taught a model that everything moves: static points
-    were predicted 15 px off). maps / first_maps (B, count, H, W), truth (B, T - C, count, 2), weight (B, count)."""
+    random, moving or not, the most-moving one weighted as much as the others together. The most-moving point
+    alone (count 1, the default) teaches that whatever is near the hand moves (static points predicted 15 px off);
+    with others, weighted alike or so, 'nothing moves' was the cheapest answer at step 500 (README).
+    maps / first_maps (B, count, H, W), truth (B, T - C, count, 2), weight (B, count)."""
     h, w = cfg.image_shape[1:]
     c = cfg.context_frames
     pix, present = object_pixels(ep.env_state[frames], camera)  # (B, T, K, 2), (B, T, K)
@@ -163,6 +169,7 @@ def supervision_points(ep: Episodes, frames: np.ndarray, cfg: PredictorConfig, c
     for i in range(b):
         others = [j for j in rng.permutation(k) if present[i, c - 1, j] and j != pick[i]][:count - 1]
         chosen[i, 1:1 + len(others)], weight[i, 1:1 + len(others)] = others, 1.0
+        weight[i, 0] = max(1, len(others))
     rows = np.arange(b)[:, None]
     return {"maps": point_maps(pix[rows, c - 1, chosen], h, w), "first_maps": point_maps(pix[rows, 0, chosen], h, w),
             "truth": pix[:, c:][rows[:, :, None], np.arange(pix.shape[1] - c)[None, :, None], chosen[:, None, :]], "weight": weight}
@@ -262,7 +269,7 @@ def train(cfg: PredictorTrainConfig, progress: Callable[[int, int, float], None]
             "device": device, "datasets": episodes.fingerprints, "weights": list(weights),
             "train_episodes": int(len(train_set.starts)), "val_episodes": int(len(val.starts)), "held_out": val.held_out(),
             "steps": cfg.steps, "batch_size": cfg.batch_size, "speed": speed, "transforms": list(mconf.transforms),
-            "schedule_k": mconf.schedule_k, "warmup_steps": warmup, "track_weight": cfg.track_weight,
+            "schedule_k": mconf.schedule_k, "warmup_steps": warmup, "track_weight": cfg.track_weight, "track_points": cfg.track_points,
             "supervision": "pixels + tracked points (privileged)" if cfg.track_weight > 0 else "pixels"}
     camera = Camera.for_scene(h, w)
 
@@ -271,7 +278,7 @@ def train(cfg: PredictorTrainConfig, progress: Callable[[int, int, float], None]
         batch = sample_sequences(train_set, rng, cfg.batch_size, mconf, device, weights)
         track = None
         if cfg.track_weight > 0:
-            t = supervision_points(train_set, batch["frames"], mconf, camera, rng)
+            t = supervision_points(train_set, batch["frames"], mconf, camera, rng, cfg.track_points)
             track = {"maps": t["maps"].to(device), "first_maps": t["first_maps"].to(device),
                      "truth": torch.as_tensor(t["truth"], dtype=torch.float32, device=device),
                      "weight": torch.as_tensor(t["weight"], device=device)}

@@ -282,7 +282,7 @@ class VideoPredictor(PreTrainedPolicy):
         self.transforms = nn.ModuleList([build_transform(
             name, channels=g, count=counts[name], summary=summary, kernel_size=cfg.kernel_size, image_hw=(h, w),
             camera=cfg.camera, max_delta=cfg.max_delta) for name in cfg.transforms])
-        # robot-aware input: where the hand is now, as an image channel of the last decoder level (the masks read it)
+        # robot-aware input: where the hand is and goes, as two image channels of the last decoder level (the masks read them)
         self.hand = next((t for t in self.transforms if hasattr(t, "proximity")), None)
         starts = [sum(t.count for t in self.transforms[:i]) for i in range(len(self.transforms))]
         self.hand_index = next((i0 for i0, t in zip(starts, self.transforms) if t is self.hand), None)  # its held-plane candidate

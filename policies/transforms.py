@@ -234,7 +234,11 @@ class HandMotion(Transformation):
         c, s = torch.cos(-yaw)[:, None, None], torch.sin(-yaw)[:, None, None]
         src = torch.stack([c * rel[..., 0] - s * rel[..., 1], s * rel[..., 0] + c * rel[..., 1], rel[..., 2]], -1) + tip[:, None, None]
         pix = pixel_grid(*self.hw, device=plane.device)  # (1, H, W, 2)
-        return (self.project(src) - pix).permute(0, 3, 1, 2)
+        # rays near the horizon meet a plane far away or behind the camera: their flows are huge or not finite; any
+        # flow beyond the image reads zeros anyway, so bound them (a NaN would poison the whole batch's gradient)
+        bound = 2.0 * max(self.hw)
+        flow = torch.nan_to_num(self.project(src) - pix, nan=bound, posinf=bound, neginf=-bound).clamp(-bound, bound)
+        return flow.permute(0, 3, 1, 2)
 
     def forward(self, f: StepFeatures) -> Tensor:
         a = torch.maximum(torch.minimum(f.actions, self.max_delta), -self.max_delta)  # the env clips each action so

@@ -102,13 +102,15 @@ def test_eval_cache_is_not_reused_for_other_settings(tiny_run, tmp_path):
 def test_eval_predictor_measures_what_planning_needs_and_draws_the_learning_curve(tiny_run, tmp_path):
     run, _, _ = tiny_run
     out = tmp_path / "quality.json"
-    report = json.loads(run_gvf("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", run / "data" / "demo",
+    held = json.loads((run / "models" / "predictor" / "train_info.json").read_text())["held_out"][0][0]  # a dataset with a held-out episode
+    report = json.loads(run_gvf("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", held,
                                 "--proposal", run / "models" / "proposal", "--suite", "choice", "--samples", 6, "--curve",
                                 "--out", out, "--json").stdout)
     assert report["transforms"] == ["cdna", "hand"] and report["supervision"] == "pixels"
     last = report["per_step"][-1]
     assert report["tracking_ratio_last"] == pytest.approx(last["tracking_px"] / last["tracking_px_copy"], rel=1e-3)
-    assert report["action_sensitivity"]["image"] > 0 and report["action_sensitivity"]["sequences"] >= 2
+    # shuffled actions need two sequences (the values themselves: test_predictor)
+    assert report["action_sensitivity"]["sequences"] == (report["sequences"] if report["sequences"] > 1 else 0) and report["sequences"] >= 1
     ranking = report["ranking"]
     assert sorted(ranking["tasks"]) == ["choice_one_object", "choice_two_objects"] and ranking["samples"] == 6
     assert all(-1 <= t["spearman"] <= 1 and t["oracle_cost_std"] >= 0 for t in ranking["tasks"].values())

@@ -231,3 +231,19 @@ def test_the_first_frame_candidate_carries_the_first_frames_map():
     for t in range(out.pixel_maps.shape[1]):  # the point is where it was in the first frame, as the image is
         assert divmod(int(out.pixel_maps[0, t, 0].argmax()), 64) == (5, 10)
     torch.testing.assert_close(out.images[:, -1], images[:, 0], rtol=0, atol=1e-6)
+
+
+def test_action_sensitivity_is_zero_for_a_copy_and_large_for_the_hand(random15):
+    """gvf eval predictor's action sensitivity: a model that copies the last frame ignores its actions; one that
+    moves everything with the commanded hand motion does not."""
+    from pipelines.eval_predictor import sequence_quality
+
+    ep = load_episodes((random15,), 7)
+    model = make()
+    model.set_normalization(ep.stats)
+    copy = sequence_quality(force(model, candidate=model.num_candidates), ep, image_metrics=False)
+    assert copy["action_sensitivity"]["image"] == 0 and copy["tracking_ratio_last"] == pytest.approx(1.0, abs=1e-3)
+    hand = model.config.transforms.index("hand")
+    index = sum(t.count for t in model.transforms[:hand])
+    moving = sequence_quality(force(model, candidate=index), ep, image_metrics=False)
+    assert moving["action_sensitivity"]["image"] > 0.01 and moving["action_sensitivity"]["point_px"] > 1.0
