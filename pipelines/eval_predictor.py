@@ -31,9 +31,9 @@ import torch.nn.functional as F
 
 from gvf_data.camera import Camera
 from gvf_data.dataset import open_dataset
-from pipelines.train_predictor import (all_sequences, expected_pixels, load_predictor, min_frames, sequence_batch,
-                                       track_targets)
+from pipelines.train_predictor import all_sequences, load_predictor, min_frames, sequence_batch, track_targets
 from pipelines.training import fingerprint, last_checkpoint, load_episodes
+from policies.warp import expected_pixels
 
 
 def psnr(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

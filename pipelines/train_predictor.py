@@ -34,7 +34,7 @@ from pipelines.training import (Episodes, check_output, fit, images_tensor, load
                                 save_final, split_episodes)
 from policies.predictor import PRESETS, PredictorConfig, VideoPredictor, ground_truth_probability, schedule_k_for, step_flops
 from policies.transforms import TRANSFORMS
-from policies.warp import pixel_grid, point_maps
+from policies.warp import point_maps
 
 
 @dataclass(frozen=True)
@@ -173,12 +173,6 @@ def supervision_points(ep: Episodes, frames: np.ndarray, cfg: PredictorConfig, c
     rows = np.arange(b)[:, None]
     return {"maps": point_maps(pix[rows, c - 1, chosen], h, w), "first_maps": point_maps(pix[rows, 0, chosen], h, w),
             "truth": pix[:, c:][rows[:, :, None], np.arange(pix.shape[1] - c)[None, :, None], chosen[:, None, :]], "weight": weight}
-
-
-def expected_pixels(maps: torch.Tensor) -> torch.Tensor:
-    """(..., H, W) distributions -> (..., 2) expected position in camera coordinates (pixel centres at +0.5)."""
-    grid = pixel_grid(*maps.shape[-2:], device=maps.device, dtype=maps.dtype)[0]  # (H, W, 2)
-    return (maps[..., None] * grid).sum(dim=(-3, -2)) + 0.5
 
 
 def span(cfg: PredictorConfig) -> int:

@@ -42,7 +42,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 
 from policies.normalize import Standardizer
 from policies.transforms import CDNA, StepFeatures, TRANSFORMS, build_transform
-from policies.warp import composite
+from policies.warp import composite, expected_pixels
 
 IMAGE_KEY = "observation.images.front"
 
@@ -436,10 +436,7 @@ class VideoPredictor(PreTrainedPolicy):
         loss = image_loss + cfg.tv_weight * out.regularizer + cfg.state_weight * state_loss
         parts = {"image_loss": image_loss.item(), "tv": out.regularizer.item(), "state_loss": state_loss.item()}
         if track is not None:
-            h, w = images.shape[-2:]
-            grid = torch.stack(torch.meshgrid(torch.arange(w, dtype=images.dtype, device=images.device),
-                                              torch.arange(h, dtype=images.dtype, device=images.device), indexing="xy"), -1)
-            expected = (out.pixel_maps[..., None] * grid).sum(dim=(-3, -2)) + 0.5  # (B, T - C, D, 2)
+            expected = expected_pixels(out.pixel_maps)  # (B, T - C, D, 2)
             huber = F.smooth_l1_loss(expected / 4.0, track["truth"] / 4.0, reduction="none").sum(-1)  # (B, T - C, D)
             w = track["weight"][:, None].expand_as(huber)
             parts["track_loss"] = (huber * w).sum() / w.sum().clamp_min(1.0)

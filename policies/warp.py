@@ -61,6 +61,12 @@ def point_maps(points, height: int, width: int) -> Tensor:
     return one_hot_maps(torch.as_tensor(pix), height, width)
 
 
+def expected_pixels(maps: Tensor) -> Tensor:
+    """(..., H, W) distributions -> (..., 2) expected position in camera coordinates (pixel centres at +0.5)."""
+    grid = pixel_grid(*maps.shape[-2:], device=maps.device, dtype=maps.dtype)[0]  # (H, W, 2)
+    return (maps[..., None] * grid).sum(dim=(-3, -2)) + 0.5
+
+
 def expected_distance(prob: Tensor, goal: Tensor) -> Tensor:
     """E_{p ~ prob} ||p - goal|| in pixels: prob (B, D, H, W), goal (B, D, 2) (x, y) -> (B, D)."""
     h, w = prob.shape[-2:]

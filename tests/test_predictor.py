@@ -136,7 +136,7 @@ def test_a_tiny_model_learns_a_moving_square_and_tracks_it(transforms, seed):
     centre = torch.tensor([[[20 + 3 * (c - 1) + 4, 16 + 4]], [[20 - 2 * (c - 1) + 4, 16 + 2 * (c - 1) + 4]]])
     with torch.no_grad():
         out = model.rollout(batch[IMAGE_KEY], batch["observation.state"][:, 0], batch["action"], pixel_maps=one_hot_maps(centre, 48, 64))
-    from pipelines.train_predictor import expected_pixels
+    from policies.warp import expected_pixels
 
     where = expected_pixels(out.pixel_maps[:, -1, 0]) - 0.5  # pixel indices
     truth = centre[:, 0].float() + torch.tensor([[3.0, 0.0], [-2.0, 2.0]]) * (5 - c)
