@@ -33,7 +33,7 @@ from gvf_data.env import env_slots
 from pipelines.training import (Episodes, check_output, fit, images_tensor, load_episodes, load_pretrained, resolve_device,
                                 save_final, split_episodes)
 from policies.predictor import PRESETS, PredictorConfig, VideoPredictor, ground_truth_probability, schedule_k_for, step_flops
-from policies.transforms import TRANSFORMS
+from policies.transforms import check_names
 from policies.warp import point_maps
 
 
@@ -86,9 +86,7 @@ class PredictorTrainConfig:
         if any(w <= 0 for _, w in self.datasets):
             raise ValueError("dataset weights must be positive")
         if self.transforms is not None:
-            unknown = [t for t in self.transforms if t not in TRANSFORMS]
-            if unknown or not self.transforms:
-                raise ValueError(f"unknown transformation {(unknown or [''])[0]!r}; valid transformations: {', '.join(TRANSFORMS)}")
+            check_names(self.transforms)
         if self.warmup is not None and not 0 <= self.warmup <= self.steps:
             raise ValueError(f"--warmup must be in [0, --steps={self.steps}], got {self.warmup}")
         if self.track_weight < 0:

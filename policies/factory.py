@@ -33,12 +33,6 @@ def model_folder(path: Path) -> Path:
     return path
 
 
-def model_type(path: Path) -> str:
-    import json
-
-    return json.loads((model_folder(path) / "config.json").read_text())["type"]
-
-
 def load_model(path: Path, expect: str | tuple[str, ...] | None = None, device: str | None = None):
     """The model in `path` (eval mode), on `device` (default cuda if available); `expect` names the allowed types."""
     import torch

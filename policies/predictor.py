@@ -41,7 +41,7 @@ from lerobot.optim.optimizers import AdamConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
 
 from policies.normalize import Standardizer
-from policies.transforms import CDNA, StepFeatures, TRANSFORMS, build_transform
+from policies.transforms import CDNA, StepFeatures, build_transform, check_kernel_size, check_names
 from policies.warp import composite, expected_pixels
 
 IMAGE_KEY = "observation.images.front"
@@ -121,13 +121,9 @@ class PredictorConfig(PreTrainedConfig):
         if self.action_repeat < 1 or self.context_frames < 1 or self.num_flows < 1 or self.num_kernels < 1 or self.ngf < 1:
             raise ValueError("action_repeat, context_frames, num_flows, num_kernels and ngf must be >= 1")
         self.transforms = tuple(self.transforms)
-        if not self.transforms or len(set(self.transforms)) != len(self.transforms):
-            raise ValueError(f"transforms must name each transformation once, got {self.transforms}")
-        unknown = [t for t in self.transforms if t not in TRANSFORMS]
-        if unknown:
-            raise ValueError(f"unknown transformation {unknown[0]!r}; valid transformations: {', '.join(TRANSFORMS)}")
-        if "cdna" in self.transforms and (self.kernel_size % 2 == 0 or self.kernel_size > min(h, w)):
-            raise ValueError(f"kernel_size must be odd and at most the image's smaller side ({min(h, w)}), got {self.kernel_size}")
+        check_names(self.transforms)
+        if "cdna" in self.transforms:
+            check_kernel_size(self.kernel_size, (h, w))
         if self.warmup_steps < 0:
             raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
         if self.sequence_length <= self.context_frames:

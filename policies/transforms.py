@@ -137,15 +137,19 @@ def fft_size(n: int) -> int:
         n += 1
 
 
+def check_kernel_size(kernel_size: int, image_hw: tuple[int, int]) -> None:
+    """A CDNA kernel is odd (centred) and fits in the image."""
+    if kernel_size % 2 == 0 or kernel_size > min(image_hw):
+        raise ValueError(f"kernel_size must be odd and at most the image's smaller side ({min(image_hw)}), got {kernel_size}")
+
+
 class CDNA(Transformation):
     """N normalised kernels of K x K shared over the image, from the step's summary vector; applied by FFT."""
 
     def __init__(self, channels: int, count: int, summary: int, kernel_size: int, image_hw: tuple[int, int], **_):
         super().__init__()
-        self.count, self.k, self._hw = count, kernel_size, tuple(image_hw)
-        h, w = image_hw
-        if kernel_size > min(h, w) or kernel_size % 2 == 0:
-            raise ValueError(f"cdna kernel_size must be odd and at most the image's smaller side ({min(h, w)}), got {kernel_size}")
+        self.count, self.k, self.hw = count, kernel_size, tuple(image_hw)
+        check_kernel_size(kernel_size, self.hw)
         self.net = nn.Sequential(nn.Linear(summary, 64), nn.ReLU(), nn.Linear(64, count * kernel_size**2))
         # kernel = softmax(log prior + 0.1 net(summary)): the prior is broad (a Gaussian of sigma K/4), since a
         # peaked start has almost no gradient towards a shift of a few pixels; the 0.1 slows the logits so that
@@ -178,11 +182,7 @@ class CDNA(Transformation):
 
     def motion(self, params: Tensor) -> Tensor:
         mean = (params[..., None] * self.offsets).sum(dim=(-3, -2))  # (B, N, 2) expected offset of the source pixel
-        return mean[..., None, None].expand(*mean.shape, *self.image_hw)
-
-    @property
-    def image_hw(self) -> tuple[int, int]:
-        return self._hw
+        return mean[..., None, None].expand(*mean.shape, *self.hw)
 
     def extra_repr(self) -> str:
         return f"count={self.count}, kernel_size={self.k}"
@@ -214,6 +214,15 @@ class HandMotion(Transformation):
         self.register_buffer("cam_rot", rot, persistent=False)
         self.register_buffer("max_delta", torch.tensor(max_delta, dtype=torch.float32), persistent=False)
         self.focal, self.plane_z, self.hw = focal, plane_z, (h, w)
+        # what does not change from step to step: the pixel grid and where every ray meets the table plane
+        self.register_buffer("pix", pixel_grid(h, w), persistent=False)  # (1, H, W, 2)
+        self.register_buffer("table", self.on_plane(torch.tensor([plane_z])), persistent=False)  # (1, H, W, 3)
+
+    def commanded(self, actions: Tensor) -> tuple[Tensor, Tensor]:
+        """(B, k, A) actions (data units) -> the displacement (B, 3) and yaw (B,) over the k steps, each step clipped
+        as the env clips it."""
+        a = torch.maximum(torch.minimum(actions, self.max_delta), -self.max_delta)
+        return a[..., :3].sum(1), a[..., 3].sum(1)
 
     def on_plane(self, z: Tensor) -> Tensor:
         """(B,) plane heights -> (B, H, W, 3) where each pixel's ray meets the plane z."""
@@ -233,21 +242,19 @@ class HandMotion(Transformation):
         rel = plane - (tip + d)[:, None, None]  # relative to the moved fingertips
         c, s = torch.cos(-yaw)[:, None, None], torch.sin(-yaw)[:, None, None]
         src = torch.stack([c * rel[..., 0] - s * rel[..., 1], s * rel[..., 0] + c * rel[..., 1], rel[..., 2]], -1) + tip[:, None, None]
-        pix = pixel_grid(*self.hw, device=plane.device)  # (1, H, W, 2)
         # rays near the horizon meet a plane far away or behind the camera: their flows are huge or not finite; any
         # flow beyond the image reads zeros anyway, so bound them (a NaN would poison the whole batch's gradient)
         bound = 2.0 * max(self.hw)
-        flow = torch.nan_to_num(self.project(src) - pix, nan=bound, posinf=bound, neginf=-bound).clamp(-bound, bound)
+        flow = torch.nan_to_num(self.project(src) - self.pix, nan=bound, posinf=bound, neginf=-bound).clamp(-bound, bound)
         return flow.permute(0, 3, 1, 2)
 
     def forward(self, f: StepFeatures) -> Tensor:
-        a = torch.maximum(torch.minimum(f.actions, self.max_delta), -self.max_delta)  # the env clips each action so
-        d, yaw = a[..., :3].sum(1), a[..., 3].sum(1)  # (B, 3), (B,) over the k control steps
+        d, yaw = self.commanded(f.actions)  # (B, 3), (B,)
         tip = f.state[:, :3]
         held = self._flow(self.on_plane(tip[:, 2] + d[:, 2]), tip, d, yaw)  # the fingertips' plane, full motion
-        flat = d * torch.tensor([1.0, 1.0, 0.0], device=d.device)
-        table = self._flow(self.on_plane(torch.full_like(yaw, self.plane_z)), tip * torch.tensor([1.0, 1.0, 0.0], device=d.device)
-                           + torch.tensor([0.0, 0.0, self.plane_z], device=d.device), flat, yaw)
+        on_table = torch.cat([tip[:, :2], torch.full_like(tip[:, 2:], self.plane_z)], 1)  # the point of the table below them
+        flat = torch.cat([d[:, :2], torch.zeros_like(d[:, 2:])], 1)  # a pushed piece does not move vertically
+        table = self._flow(self.table.expand(len(tip), -1, -1, -1), on_table, flat, yaw)
         return torch.stack([held, table], 1)  # (B, 2, 2, H, W)
 
     def apply(self, params: Tensor, x: Tensor) -> Tensor:
@@ -260,11 +267,9 @@ class HandMotion(Transformation):
         """(B, S) state and (B, k, A) actions (data units) -> (B, 2, H, W): where the hand is, from proprioception
         and the camera (the robot-aware input of Hu et al.): a Gaussian (sigma_px) around the fingertips' pixel
         now and one around where the commanded motion takes them."""
-        a = torch.maximum(torch.minimum(actions, self.max_delta), -self.max_delta)
         tip = state[:, :3]
-        pix = pixel_grid(*self.hw, device=state.device)[0]  # (H, W, 2)
-        maps = [torch.exp(-(pix[None] - self.project(p)[:, None, None]).square().sum(-1) / (2 * sigma_px**2))
-                for p in (tip, tip + a[..., :3].sum(1))]
+        maps = [torch.exp(-(self.pix - self.project(p)[:, None, None]).square().sum(-1) / (2 * sigma_px**2))
+                for p in (tip, tip + self.commanded(actions)[0])]
         return torch.stack(maps, 1)
 
     @staticmethod
@@ -277,6 +282,15 @@ class HandMotion(Transformation):
 
 
 TRANSFORMS: dict[str, type[Transformation]] = {"flow": DenseFlow, "flow_coarse": CoarseFlow, "cdna": CDNA, "hand": HandMotion}
+
+
+def check_names(names: tuple[str, ...]) -> None:
+    """A non-empty combination of registered transformations, each named once; the error lists the valid ones."""
+    unknown = [t for t in names if t not in TRANSFORMS]
+    if unknown:
+        raise ValueError(f"unknown transformation {unknown[0]!r}; valid transformations: {', '.join(TRANSFORMS)}")
+    if not names or len(set(names)) != len(names):
+        raise ValueError(f"transforms must name each transformation once, got {tuple(names)}")
 
 
 def build_transform(name: str, **kwargs) -> Transformation:
