@@ -243,12 +243,12 @@ def learning_curve(run: Path, dataset: Path, png: Path, proposal: Path | None = 
         from gvf_data.tasks import suite
 
         cases = ranking_samples(proposal, suite(suite_name), samples, 21)
+    models = [load_predictor(ck / "pretrained_model").cpu() for ck in ckpts]
+    ep, which = held_out_episodes(run, dataset, models[0].config, max_episodes)  # one run: one config, decoded once
+    if ep is None:
+        raise ValueError(f"{dataset}: {which}")
     rows = []
-    for ck in ckpts:
-        model = load_predictor(ck / "pretrained_model").cpu()
-        ep, which = held_out_episodes(run, dataset, model.config, max_episodes)
-        if ep is None:
-            raise ValueError(f"{dataset}: {which}")
+    for ck, model in zip(ckpts, models):
         q = sequence_quality(model, ep, image_metrics=False)
         row = {"step": int(ck.name), "tracking_px": q["per_step"][-1]["tracking_px"], "tracking_px_copy": q["per_step"][-1]["tracking_px_copy"],
                "tracking_ratio": q["tracking_ratio_last"], "action_sensitivity_image": q["action_sensitivity"]["image"]}

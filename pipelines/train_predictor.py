@@ -10,8 +10,8 @@ probability k / (k + exp(step / k)), per sequence and step (SAVP), with k scaled
 half trains mostly on the model's own predictions. The recipe against the copy trap: for `warmup` steps the
 previous- and first-frame candidates are withheld, so the masks learn to use the transformations first.
 Optional and reported apart (`track_weight`): supervision of the designated-pixel maps with tracked object
-points, the most-moving one and up to three others, moving or not (from the privileged state here, as a
-point tracker would give on a robot); the model's inputs stay pixels, state and actions. Adam, clipping, atomic checkpoints and --resume come from the shared loop.
+points, the most-moving one (and `track_points - 1` others at random, moving or not) (from the privileged
+state here, as a point tracker would give on a robot); the model's inputs stay pixels, state and actions. Adam, clipping, atomic checkpoints and --resume come from the shared loop.
 """
 
 from __future__ import annotations
@@ -30,8 +30,9 @@ from gvf_data.camera import Camera
 from gvf_data.card import package_versions
 from gvf_data.dataset import IMAGE_KEY, open_dataset
 from gvf_data.env import env_slots
-from pipelines.training import (Episodes, check_output, fit, images_tensor, load_episodes, load_pretrained, resolve_device,
+from pipelines.training import (Episodes, check_output, fit, images_tensor, load_episodes, resolve_device,
                                 save_final, split_episodes)
+from policies.factory import load_model
 from policies.predictor import PRESETS, PredictorConfig, VideoPredictor, ground_truth_probability, schedule_k_for, step_flops
 from policies.transforms import check_names
 from policies.warp import point_maps
@@ -121,11 +122,17 @@ def object_pixels(env_state: np.ndarray, camera: Camera) -> tuple[np.ndarray, np
     return pix, slots[..., 0] > 0.5
 
 
-def tracked_point(pix: np.ndarray, present: np.ndarray, context: int) -> tuple[np.ndarray, np.ndarray]:
+def travel(pix: np.ndarray, context: int) -> np.ndarray:
+    """pix (B, T, K, 2) -> (B, K) how far (px) each object gets from where it was at the last context frame."""
+    return np.linalg.norm(pix[:, context:] - pix[:, context - 1:context], axis=-1).max(1)
+
+
+def tracked_point(pix: np.ndarray, present: np.ndarray, context: int, moved: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The object point to track in each sequence: the present one that moves most after the context.
 
-    pix (B, T, K, 2), present (B, T, K) -> (index (B,), its largest image displacement (B,) in px)."""
-    moved = np.linalg.norm(pix[:, context:] - pix[:, context - 1:context], axis=-1).max(1)  # (B, K)
+    pix (B, T, K, 2), present (B, T, K) (and their `travel`, if known) -> (index (B,), its largest image
+    displacement (B,) in px)."""
+    moved = travel(pix, context) if moved is None else moved  # (B, K)
     pick = np.argmax(np.where(present[:, context - 1], moved, -1), axis=1)
     return pick, moved[np.arange(len(pick)), pick]
 
@@ -138,9 +145,9 @@ def track_targets(ep: Episodes, frames: np.ndarray, cfg: PredictorConfig, camera
     h, w = cfg.image_shape[1:]
     c = cfg.context_frames
     pix, present = object_pixels(ep.env_state[frames], camera)  # (B, T, K, 2), (B, T, K)
-    pick, moved = tracked_point(pix, present, c)
-    travel = np.linalg.norm(pix[:, c:] - pix[:, c - 1:c], axis=-1).max(1)  # (B, K)
-    calm = present[:, c - 1] & (travel < 0.5)
+    distance = travel(pix, c)  # (B, K)
+    pick, moved = tracked_point(pix, present, c, distance)
+    calm = present[:, c - 1] & (distance < 0.5)
     still = calm.any(1)
     other = np.where(still, np.argmax(calm, axis=1), pick)
     rows = np.arange(len(pick))
@@ -288,4 +295,4 @@ def train(cfg: PredictorTrainConfig, progress: Callable[[int, int, float], None]
 
 def load_predictor(path: Path) -> VideoPredictor:
     """A trained video predictor from a pretrained_model folder (or a training output dir)."""
-    return load_pretrained(path, "gvf_predictor")
+    return load_model(path, "gvf_predictor")

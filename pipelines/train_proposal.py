@@ -25,8 +25,9 @@ import torch
 
 from gvf_data.card import package_versions
 from gvf_data.dataset import IMAGE_KEY, open_dataset
-from pipelines.training import (Episodes, check_output, fit, images_tensor, load_episodes, load_pretrained, resolve_device,
+from pipelines.training import (Episodes, check_output, fit, images_tensor, load_episodes, resolve_device,
                                 save_final, split_episodes)
+from policies.factory import load_model
 
 
 @dataclass(frozen=True)
@@ -160,4 +161,4 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
 
 def load_policy(path: Path):
     """A trained proposal or imitation model from a pretrained_model folder (or a training output dir)."""
-    return load_pretrained(path, ("gvf_proposal", "gvf_imitation"))
+    return load_model(path, ("gvf_proposal", "gvf_imitation"))

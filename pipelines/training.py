@@ -244,9 +244,3 @@ def fit(policy, out: Path, steps: int, save_every: int, rng: np.random.Generator
             save_checkpoint(Path(out), step, policy, optimizer, rng, info, loss_value)
     return loss_value
 
-
-def load_pretrained(path: Path, types: str | tuple[str, ...]):
-    """A model of one of `types` from a pretrained_model folder or a training output dir (policies/factory.py)."""
-    from policies.factory import load_model
-
-    return load_model(path, types)

@@ -332,7 +332,6 @@ class VideoPredictor(PreTrainedPolicy):
             if i < 2:
                 d = d + self.cond[3 + i](cond)[:, :, None, None]
             levels.append(d)
-        b = image.shape[0]
         feats = StepFeatures(decoded=d, coarse=levels[0], summary=torch.cat([x.mean(dim=(-2, -1)), x.amax(dim=(-2, -1)), cond], dim=1),
                              state=raw_state, actions=step_actions)
         # -- transform the image and the maps together: one set of operators for both

@@ -1,10 +1,9 @@
 """Warping, compositing and the expected-distance cost (propagation by every transformation: test_transforms.py)."""
 
-import numpy as np
 import pytest
 import torch
 
-from policies.warp import composite, expected_distance, flow_warp, one_hot_maps
+from policies.warp import composite, expected_distance, flow_warp
 
 
 def test_zero_flow_with_masks_on_the_previous_frame_reproduces_it():
