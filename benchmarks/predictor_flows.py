@@ -7,6 +7,12 @@
         the spread of predicted costs over the first replan's proposal samples in that task
     .venv/bin/python benchmarks/predictor_flows.py --train STEPS --dataset DIR [--dataset DIR] [--action-repeat K] [--transforms flow]
         a lean model trained from scratch (batch 16, scheduled sampling, seed 0), motion magnitude every 150 steps
+    .venv/bin/python benchmarks/predictor_flows.py --hand-candidates --dataset DIR
+        how good the robot-aware hand candidates are on real frame pairs one lean step apart: their L1 next to
+        the identity's, on the pixels that change and near the hand
+    .venv/bin/python benchmarks/predictor_flows.py --square
+        the moving-square test's model (tiny, cdna,hand) trained 300 steps from seeds 0-3, without and with the
+        copy candidates withheld for the first 100 steps: the final image loss next to copying's
 
 The README's diagnosis of the flow-only predictor (flows ~0.003 px) was made with this script at commit a5532e1,
 when the model had one flow head (its --flow-scale option scaled it); today it reports every transformation.
@@ -16,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -94,6 +101,48 @@ def train_from_scratch(datasets: list[Path], steps: int, action_repeat: int, tra
             print(f"step {step}: image loss {parts['image_loss']:.4f}; {flow_stats(model, probe)} ({time.time() - t0:.0f} s)", flush=True)
 
 
+def hand_candidates(datasets: list[Path]) -> None:
+    from pipelines.training import images_tensor
+    from policies.transforms import StepFeatures
+
+    cfg = PredictorConfig.preset("lean", device="cpu", push_to_hub=False)
+    hand = VideoPredictor(cfg).hand
+    k = cfg.action_repeat
+    ep = load_episodes(tuple(datasets), k + 1)
+    rows = np.concatenate([np.arange(s, e - k, 2) for s, e in zip(ep.starts, ep.ends)])  # frame pairs k steps apart
+    before, after = images_tensor(ep.images[rows], "cpu"), images_tensor(ep.images[rows + k], "cpu")
+    state, actions = torch.as_tensor(ep.state[rows]), torch.as_tensor(ep.action[rows[:, None] + np.arange(k)])
+    with torch.no_grad():
+        moved = hand.apply(hand(StepFeatures(None, None, None, state, actions)), before)  # (B, 2, 3, H, W)
+        near = (hand.proximity(state, actions).amax(1) > 0.3).float()[:, None]  # (B, 1, H, W)
+    changed = ((after - before).abs().amax(1, keepdim=True) > 0.1).float()
+    for name, cand in (("identity", before), ("hand, fingertip plane", moved[:, 0]), ("hand, table plane", moved[:, 1])):
+        err = (cand - after).abs().mean(1, keepdim=True)
+        print(f"{name:22s} L1 on changing pixels {float((err * changed).sum() / changed.sum()):.3f}, "
+              f"near the hand {float((err * near).sum() / near.sum()):.3f}, everywhere {float(err.mean()):.3f}")
+    print(f"{len(rows)} pairs; {100 * float(changed.mean()):.1f} % of pixels change, "
+          f"{100 * float((changed * near).sum() / changed.sum()):.0f} % of those near the hand")
+
+
+def square(steps: int = 300, warmup: int = 100) -> None:
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from test_predictor import moving_square_batch  # the test's data: one definition
+
+    batch = moving_square_batch()
+    copy = (batch[IMAGE_KEY][:, 1:] - batch[IMAGE_KEY][:, 1:2]).abs().mean().item()
+    for withheld in (0, warmup):
+        for seed in range(4):
+            torch.manual_seed(seed)
+            model = VideoPredictor(PredictorConfig.preset("tiny", ngf=8, transforms=("cdna", "hand"), device="cpu", push_to_hub=False))
+            opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+            for step in range(steps):
+                loss, parts = model(batch, p_true=0.0, withhold_copies=step < withheld)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+            print(f"copies withheld for {withheld:3d} steps, seed {seed}: image loss {parts['image_loss']:.4f} (copying {copy:.4f})")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--checkpoint", type=Path)
@@ -103,8 +152,16 @@ def main() -> None:
     parser.add_argument("--train", type=int, default=0, help="train a lean model from scratch for this many steps")
     parser.add_argument("--action-repeat", type=int, default=3)
     parser.add_argument("--transforms", default="flow", help="comma-separated (policies/transforms.TRANSFORMS)")
+    parser.add_argument("--hand-candidates", action="store_true", help="score the hand candidates on --dataset frame pairs")
+    parser.add_argument("--square", action="store_true", help="the moving square, without and with the warm-up")
     args = parser.parse_args()
-    if args.train:
+    if args.square:
+        square()
+    elif args.hand_candidates:
+        if not args.dataset:
+            parser.error("--hand-candidates needs --dataset")
+        hand_candidates(args.dataset)
+    elif args.train:
         if not args.dataset:
             parser.error("--train needs --dataset")
         train_from_scratch(args.dataset, args.train, args.action_repeat, tuple(args.transforms.split(",")))

@@ -111,8 +111,8 @@ def moving_square_batch(n=2, t=5, k=3):
     return {IMAGE_KEY: images, "observation.state": state, "action": actions}
 
 
-# The default transformations reach a zero loss from 2 of 4 initialisations here (seeds 1 and 2; 0 and 3 put every
-# mask on one kernel within 50 steps and stay there): the softmax over masks saturates, as README says.
+# With the warm-up the default transformations get near zero from 2 of 4 initialisations (seeds 1 and 3; 0 and 2
+# end at 0.0101): the softmaxes saturate, as README says (benchmarks/predictor_flows.py --square).
 @pytest.mark.parametrize("transforms,seed", [(("cdna", "hand"), 1), (("flow_coarse",), 0)])
 def test_a_tiny_model_learns_a_moving_square_and_tracks_it(transforms, seed):
     model = make(ngf=8, transforms=transforms, seed=seed)
@@ -122,8 +122,8 @@ def test_a_tiny_model_learns_a_moving_square_and_tracks_it(transforms, seed):
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     first = None
     for step in range(300):
-        # the training recipe: the copy candidates withheld for the first third (without it the masks settle on the
-        # previous frame within 50 steps and never leave it: loss 0.0149, above copying's 0.0125)
+        # the training recipe: the copy candidates withheld for the first third (without it no seed of 0-3 gets below
+        # 0.0075, and seed 2 ends at 0.0149, above copying's 0.0125: benchmarks/predictor_flows.py --square)
         loss, parts = model(batch, p_true=0.0, withhold_copies=step < 100)
         opt.zero_grad()
         loss.backward()
