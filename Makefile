@@ -16,11 +16,17 @@ PYTHON312 := $(shell for p in $$HOME/.pyenv/versions/3.12*/bin/python3.12 /usr/l
 
 install: $(STAMP)
 
-# EGL (Mesa) renders MuJoCo offscreen without a display; install it where the image lacks it.
+# EGL (Mesa) renders MuJoCo offscreen without a display; FFmpeg's shared libraries let torchcodec (LeRobot's
+# default video decoder) load. Install them where the image lacks them (Debian bookworm ships FFmpeg 5.1).
+FFMPEG_LIBS := libavutil57 libavcodec59 libavformat59 libavdevice59 libavfilter8 libswscale6 libswresample4
 system-deps:
 	@if ! ldconfig -p | grep -q 'libEGL.so.1'; then \
 		echo "installing Mesa EGL for offscreen rendering"; \
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libgl1-mesa-dri libegl-mesa0; \
+	fi
+	@if ! ldconfig -p | grep -q 'libavformat.so'; then \
+		echo "installing FFmpeg's libraries for torchcodec"; \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(FFMPEG_LIBS); \
 	fi
 
 $(STAMP): requirements.lock pyproject.toml | system-deps

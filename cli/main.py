@@ -398,6 +398,8 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
                                                  "(privileged; 0 = pixels only)."),
               track_points: int = typer.Option(1, help="predictor: points supervised per sequence (the most-moving one, "
                                                "then others at random, weighted as much as it together)."),
+              track_tools: bool = typer.Option(False, help="predictor: supervise tool points too (default: items only, "
+                                               "the points a task designates)."),
               resume: bool = typer.Option(False, help="Continue from the last checkpoint in --out."),
               init_from: Optional[Path] = typer.Option(None, help="proposal/imitation: local VGG-16 state dict for the first conv layer."),
               save_every: int = typer.Option(500, help="Checkpoint period (steps)."),
@@ -415,7 +417,8 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
             cfg = PredictorTrainConfig(datasets=pairs, out=out, preset=preset, steps=steps or 2000, batch_size=batch_size or 16,
                                        seed=seed, device=device, loss=loss, resume=resume, save_every=save_every,
                                        transforms=tuple(t.strip() for t in transforms.split(",")) if transforms else None,
-                                       warmup=warmup, track_weight=track_weight, track_points=track_points)
+                                       warmup=warmup, track_weight=track_weight, track_points=track_points,
+                                       track_tools=track_tools)
             label = "loss"
         else:
             from pipelines.train_proposal import TrainConfig, train

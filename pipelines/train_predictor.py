@@ -10,7 +10,8 @@ probability k / (k + exp(step / k)), per sequence and step (SAVP), with k scaled
 half trains mostly on the model's own predictions. The recipe against the copy trap: for `warmup` steps the
 previous- and first-frame candidates are withheld, so the masks learn to use the transformations first.
 Optional and reported apart (`track_weight`): supervision of the designated-pixel maps with tracked object
-points, the most-moving one (and `track_points - 1` others at random, moving or not) (from the privileged
+points of items (not tools, unless --track-tools): the most-moving one (and `track_points - 1` others at random,
+moving or not) (from the privileged
 state here, as a point tracker would give on a robot); the model's inputs stay pixels, state and actions. Adam, clipping, atomic checkpoints and --resume come from the shared loop.
 """
 
@@ -29,7 +30,7 @@ import torch
 from gvf_data.camera import Camera
 from gvf_data.card import package_versions
 from gvf_data.dataset import IMAGE_KEY, open_dataset
-from gvf_data.env import env_slots
+from gvf_data.env import EnvConfig, env_slots
 from pipelines.training import (Episodes, check_output, fit, images_tensor, load_episodes, resolve_device,
                                 save_final, split_episodes)
 from policies.factory import load_model
@@ -56,6 +57,8 @@ class PredictorTrainConfig:
     """Weight of the optional tracked-point supervision of the pixel maps (0: pixels only, the paper's setting)."""
     track_points: int = 1
     """Points supervised per sequence: the most-moving one, and track_points - 1 others at random (README)."""
+    track_tools: bool = False
+    """Supervise tool points too (False: items only, the points a task designates)."""
     steps: int = 2000
     """Optimiser steps."""
     batch_size: int = 16
@@ -115,11 +118,17 @@ def sequence_batch(ep: Episodes, starts: np.ndarray, cfg: PredictorConfig, devic
             "action": torch.as_tensor(ep.action[acts] * real[..., None], device=device), "frames": frames}
 
 
-def object_pixels(env_state: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
-    """(..., E) environment states -> (..., K, 2) projected object positions and (..., K) presence."""
+def object_pixels(env_state: np.ndarray, camera: Camera, items_only: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """(..., E) environment states -> (..., K, 2) projected object positions and (..., K) presence.
+
+    items_only: the tool slots count as absent. Designated pixels are items (a task's pieces), never the tool:
+    the tool moves with the hand, so tracking it rewards 'what is near the hand moves' (README)."""
     slots = env_slots(env_state)
     pix = camera.project(slots[..., 1:4].reshape(-1, 3)).reshape(*slots.shape[:-1], 2)
-    return pix, slots[..., 0] > 0.5
+    present = slots[..., 0] > 0.5
+    if items_only:
+        present = present & (np.arange(slots.shape[-2]) >= EnvConfig().max_tools)
+    return pix, present
 
 
 def travel(pix: np.ndarray, context: int) -> np.ndarray:
@@ -131,10 +140,11 @@ def tracked_point(pix: np.ndarray, present: np.ndarray, context: int, moved: np.
     """The object point to track in each sequence: the present one that moves most after the context.
 
     pix (B, T, K, 2), present (B, T, K) (and their `travel`, if known) -> (index (B,), its largest image
-    displacement (B,) in px)."""
+    displacement (B,) in px, 0 where no object is present)."""
     moved = travel(pix, context) if moved is None else moved  # (B, K)
     pick = np.argmax(np.where(present[:, context - 1], moved, -1), axis=1)
-    return pick, moved[np.arange(len(pick)), pick]
+    rows = np.arange(len(pick))
+    return pick, np.where(present[rows, context - 1, pick], moved[rows, pick], 0.0)  # nothing in view: it moved 0
 
 
 def track_targets(ep: Episodes, frames: np.ndarray, cfg: PredictorConfig, camera: Camera) -> dict:
@@ -158,7 +168,7 @@ def track_targets(ep: Episodes, frames: np.ndarray, cfg: PredictorConfig, camera
 
 
 def supervision_points(ep: Episodes, frames: np.ndarray, cfg: PredictorConfig, camera: Camera, rng: np.random.Generator,
-                       count: int = 4) -> dict:
+                       count: int = 4, items_only: bool = True) -> dict:
     """Object points to supervise per sequence: the most-moving one and up to count - 1 other present objects at
     random, moving or not, the most-moving one weighted as much as the others together. The most-moving point
     alone (count 1, the default) teaches that whatever is near the hand moves (static points predicted 15 px off);
@@ -166,7 +176,7 @@ def supervision_points(ep: Episodes, frames: np.ndarray, cfg: PredictorConfig, c
     maps / first_maps (B, count, H, W), truth (B, T - C, count, 2), weight (B, count)."""
     h, w = cfg.image_shape[1:]
     c = cfg.context_frames
-    pix, present = object_pixels(ep.env_state[frames], camera)  # (B, T, K, 2), (B, T, K)
+    pix, present = object_pixels(ep.env_state[frames], camera, items_only)  # (B, T, K, 2), (B, T, K)
     pick, _ = tracked_point(pix, present, c)
     b, k = present.shape[0], present.shape[2]
     chosen, weight = np.repeat(pick[:, None], count, 1), np.zeros((b, count), np.float32)
@@ -174,7 +184,7 @@ def supervision_points(ep: Episodes, frames: np.ndarray, cfg: PredictorConfig, c
     for i in range(b):
         others = [j for j in rng.permutation(k) if present[i, c - 1, j] and j != pick[i]][:count - 1]
         chosen[i, 1:1 + len(others)], weight[i, 1:1 + len(others)] = others, 1.0
-        weight[i, 0] = max(1, len(others))
+        weight[i, 0] = max(1, len(others)) if present[i, c - 1, pick[i]] else 0.0  # no item in view: nothing to track
     rows = np.arange(b)[:, None]
     return {"maps": point_maps(pix[rows, c - 1, chosen], h, w), "first_maps": point_maps(pix[rows, 0, chosen], h, w),
             "truth": pix[:, c:][rows[:, :, None], np.arange(pix.shape[1] - c)[None, :, None], chosen[:, None, :]], "weight": weight}
@@ -269,6 +279,7 @@ def train(cfg: PredictorTrainConfig, progress: Callable[[int, int, float], None]
             "train_episodes": int(len(train_set.starts)), "val_episodes": int(len(val.starts)), "held_out": val.held_out(),
             "steps": cfg.steps, "batch_size": cfg.batch_size, "speed": speed, "transforms": list(mconf.transforms),
             "schedule_k": mconf.schedule_k, "warmup_steps": warmup, "track_weight": cfg.track_weight, "track_points": cfg.track_points,
+            "track_tools": cfg.track_tools,
             "supervision": "pixels + tracked points (privileged)" if cfg.track_weight > 0 else "pixels"}
     camera = Camera.for_scene(h, w)
 
@@ -277,7 +288,7 @@ def train(cfg: PredictorTrainConfig, progress: Callable[[int, int, float], None]
         batch = sample_sequences(train_set, rng, cfg.batch_size, mconf, device, weights)
         track = None
         if cfg.track_weight > 0:
-            t = supervision_points(train_set, batch["frames"], mconf, camera, rng, cfg.track_points)
+            t = supervision_points(train_set, batch["frames"], mconf, camera, rng, cfg.track_points, not cfg.track_tools)
             track = {"maps": t["maps"].to(device), "first_maps": t["first_maps"].to(device),
                      "truth": torch.as_tensor(t["truth"], dtype=torch.float32, device=device),
                      "weight": torch.as_tensor(t["weight"], device=device)}

@@ -247,3 +247,36 @@ def test_action_sensitivity_is_zero_for_a_copy_and_large_for_the_hand(random15):
     index = sum(t.count for t in model.transforms[:hand])
     moving = sequence_quality(force(model, candidate=index), ep, image_metrics=False)
     assert moving["action_sensitivity"]["image"] > 0.01 and moving["action_sensitivity"]["point_px"] > 1.0
+
+
+def test_supervised_points_are_items_never_the_tool_unless_asked():
+    """The tool moves with the hand; a task designates items. Tracking the tool taught 'what is near the hand moves'."""
+    from gvf_data.camera import Camera
+    from gvf_data.env import N_FLAGS, SLOT_FIELDS, EnvConfig
+    from pipelines.train_predictor import supervision_points, track_targets
+    from pipelines.training import Episodes
+
+    cfg = PredictorConfig.preset("tiny")
+    env, camera = EnvConfig(), Camera.for_scene(*cfg.image_shape[1:])
+    n_slots, t = env.max_tools + env.max_objects, cfg.sequence_length
+    state = np.zeros((2, t, N_FLAGS + n_slots * len(SLOT_FIELDS)), np.float32)  # two sequences, frames spaced 1 apart
+    slots = state[..., N_FLAGS:].reshape(2, t, n_slots, len(SLOT_FIELDS))
+    steps = np.arange(t) - cfg.context_frames + 1
+    slots[0, :, 0, :4] = np.column_stack([np.ones(t), 0.01 * np.clip(steps, 0, None), np.zeros(t), np.full(t, 0.02)])  # the tool: fast
+    slots[0, :, env.max_tools + 1, :4] = np.column_stack([np.ones(t), 0.1 + 0.004 * np.clip(steps, 0, None), np.zeros(t), np.full(t, 0.01)])
+    slots[0, :, env.max_tools, :4] = [1.0, -0.1, 0.05, 0.01]  # an item that stays put
+    slots[1, :, 0, :4] = np.column_stack([np.ones(t), 0.01 * np.clip(steps, 0, None), np.zeros(t), np.full(t, 0.02)])  # a tool, no item
+    images = np.zeros((2 * t, *cfg.image_shape[1:], 3), np.uint8)
+    ep = Episodes(images, np.zeros((2 * t, 5), np.float32), np.zeros((2 * t, 4), np.float32), state.reshape(2 * t, -1),
+                  np.array([0, t]), np.array([t, 2 * t]), np.zeros(2, int), np.arange(2), {}, [])
+    frames = np.stack([np.arange(t), t + np.arange(t)])
+    items = supervision_points(ep, frames, cfg, camera, np.random.default_rng(0), count=2)
+    moving_item = camera.project(slots[0, -1, env.max_tools + 1, 1:4][None])[0]
+    assert np.allclose(items["truth"][0, -1, 0], moving_item, atol=1e-4), "the most-moving item, not the faster tool"
+    assert np.allclose(items["truth"][0, -1, 1], camera.project(slots[0, -1, env.max_tools, 1:4][None])[0], atol=1e-4)
+    assert items["weight"][0].tolist() == [1.0, 1.0] and items["weight"][1].tolist() == [0.0, 0.0], "no item: nothing supervised"
+    tools = supervision_points(ep, frames, cfg, camera, np.random.default_rng(0), count=1, items_only=False)
+    assert np.allclose(tools["truth"][0, -1, 0], camera.project(slots[0, -1, 0, 1:4][None])[0], atol=1e-4)
+    evaluated = track_targets(ep, frames, cfg, camera)  # evaluation tracks items too: the planner's currency
+    assert np.allclose(evaluated["truth"][0, -1], moving_item, atol=1e-4) and evaluated["moved"][1] <= 0
+    assert evaluated["still"].tolist() == [True, False]

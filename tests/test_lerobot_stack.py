@@ -1,0 +1,63 @@
+"""LeRobot's own stack on gvf datasets: `lerobot-train` with a stock policy, and its default video decoder."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file
+
+from conftest import collect_json
+
+LEROBOT_TRAIN = str(Path(sys.executable).parent / "lerobot-train")
+
+
+def test_lerobot_train_runs_a_stock_policy_on_a_gvf_dataset_and_its_checkpoint_reloads(small_random_dataset, tmp_path):
+    out = tmp_path / "act"
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([LEROBOT_TRAIN, "--policy.type=act", "--policy.pretrained_backbone_weights=null", "--policy.push_to_hub=false",
+                           "--policy.device=cpu", "--policy.chunk_size=5", "--policy.n_action_steps=5", "--policy.dim_model=64",
+                           "--policy.dim_feedforward=128", "--policy.n_encoder_layers=1", "--policy.n_decoder_layers=1",
+                           "--dataset.repo_id=gvf/random", f"--dataset.root={small_random_dataset}", "--wandb.enable=false",
+                           "--steps=2", "--batch_size=2", "--save_freq=2", "--num_workers=0", f"--output_dir={out}"],
+                          capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    saved = out / "checkpoints" / "000002" / "pretrained_model"
+    assert (saved / "model.safetensors").exists() and (out / "checkpoints" / "000002" / "training_state").is_dir()
+
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+    from gvf_data.dataset import open_dataset
+
+    policy = get_policy_class("act").from_pretrained(saved)
+    weights = load_file(saved / "model.safetensors")
+    name, param = next(iter(policy.state_dict().items()))
+    assert torch.equal(param, weights[name]), "the reloaded policy holds the saved weights"
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(saved))
+    frame = open_dataset(small_random_dataset)[0]
+    batch = {k: v.unsqueeze(0) if isinstance(v, torch.Tensor) else v for k, v in frame.items()}
+    policy.eval()
+    with torch.no_grad():
+        action = post(policy.select_action(pre(batch)))
+    assert action.shape == (1, 4) and torch.isfinite(action).all()
+    # The unnormaliser maps back to the dataset's action units: gvf's actions are bounded by max_delta.
+    assert action[0, :3].abs().max() < 0.5
+
+
+def test_video_datasets_decode_with_lerobots_default_backend(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.datasets.video_utils import get_safe_default_video_backend
+
+    assert get_safe_default_video_backend() == "torchcodec", "torchcodec loads (it needs FFmpeg's shared libraries: Makefile)"
+    imported = subprocess.run([sys.executable, "-c", "import lerobot.datasets.lerobot_dataset"], capture_output=True, text=True, timeout=120)
+    assert imported.returncode == 0 and "Traceback" not in imported.stderr, imported.stderr[-2000:]
+    root = tmp_path / "vid"
+    collect_json("--source", "random", "--episodes", 1, "--steps", 6, "--root", root, "--seed", 1, "--video")
+    default = LeRobotDataset("gvf/vid", root=root)
+    pyav = LeRobotDataset("gvf/vid", root=root, video_backend="pyav")
+    a, b = default[3]["observation.images.front"], pyav[3]["observation.images.front"]
+    assert a.shape == (3, 48, 64)
+    assert float((a - b).abs().mean()) < 0.02, "both decoders give the same picture"
+    assert float(a.std()) > 0.02, "a real picture, not a blank frame"
+    assert np.isclose(float(default[3]["timestamp"]), 3 / default.fps)
