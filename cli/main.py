@@ -52,23 +52,28 @@ def collect(
     video: bool = typer.Option(False, "--video/--images", help="Store frames as MP4 (lossy) or PNG images (exact)."),
     keep_failures: bool = typer.Option(False, help="demo: keep failed demonstrations (marked) instead of retrying."),
     policy: Optional[Path] = typer.Option(None, help="proposal: the trained model (gvf train proposal --out DIR)."),
+    workers: int = typer.Option(1, help="Processes simulating episodes in parallel (the same data whatever the number)."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as one JSON object."),
 ):
     """Collect episodes into a crash-safe LeRobot dataset."""
-    from pipelines.collect import Collection, CollectConfig
+    from pipelines.collect import Collection, CollectConfig, WorkerError
 
     try:
         pool = tools if tools is not None else ("custom" if tool_spec else "train")
         cfg = CollectConfig(source=source, episodes=episodes, root=root, seed=seed, objects=objects, tools=pool,
                             tool_specs=tuple(tool_spec), steps=steps, height=height, width=width, use_videos=video,
-                            keep_failures=keep_failures, policy=policy)
+                            keep_failures=keep_failures, policy=policy, workers=workers)
         collection = Collection(cfg)
     except _user_errors() as e:
         _fail(_message(e))
     with Progress(TextColumn("collect [bold]{task.fields[source]}"), BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), TimeRemainingColumn(), console=err, transient=as_json) as bar:
         task = bar.add_task("collect", total=episodes, source=source, completed=len(collection.journal.committed()))
-        summary = collection.run(progress=lambda done, total: bar.update(task, completed=done))
+        try:
+            summary = collection.run(progress=lambda done, total: bar.update(task, completed=done))
+        except WorkerError as e:
+            bar.stop()
+            _fail(str(e))
     if as_json:
         print(json.dumps(summary.__dict__))
     else:

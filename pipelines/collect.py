@@ -2,13 +2,20 @@
 
 A source (pipelines/sources.py, registered by name) draws each episode's setting and acts in it.
 Everything is validated before the root is touched; then episodes missing from the journal are simulated
-and committed one by one, and the journal is written out as a LeRobot dataset with its card.
+and committed one by one, and the journal is written out as a LeRobot dataset with its card. With
+`workers` > 1, that many processes simulate disjoint episodes (every workers-th missing one) and commit them
+to the same journal; since episode i depends only on (seed, i), the dataset is the one a single process
+writes. A worker dies with its parent (PR_SET_PDEATHSIG); a dead worker stops the run with an error, and the
+same command resumes from what was committed.
 """
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
+import multiprocessing as mp
 import shlex
+import signal
 import sys
 import time
 from dataclasses import dataclass, field
@@ -28,6 +35,10 @@ from gvf_data.tools import ObjectSpec, load_tool_spec, resolve_tools, tool_to_di
 from pipelines.sources import Setting, get_source
 
 MAX_ATTEMPTS = 10  # fresh draws per episode for sources that keep only successes
+
+
+class WorkerError(RuntimeError):
+    """A collection worker died; what it committed is kept, and the same command resumes."""
 
 
 @dataclass(frozen=True)
@@ -62,6 +73,8 @@ class CollectConfig:
     """Keep failed attempts of task sources (marked success = false) instead of retrying them."""
     policy: Path | None = None
     """Trained proposal model (gvf train proposal --out DIR) for --source proposal."""
+    workers: int = 1
+    """Processes simulating episodes in parallel (the data does not depend on it)."""
     command: str = field(default_factory=lambda: shlex.join(["gvf", *sys.argv[1:]]))
     """The command line recorded with the dataset."""
 
@@ -75,6 +88,8 @@ class CollectConfig:
             raise ValueError(f"--steps must be between 1 and 1000 frames per episode, got {self.steps}")
         if self.seed < 0:
             raise ValueError(f"--seed must be a non-negative integer, got {self.seed}")
+        if not 1 <= self.workers <= 64:
+            raise ValueError(f"--workers must be between 1 and 64 processes, got {self.workers}")
         if get_source(self.source).needs_model != (self.policy is not None):
             raise ValueError(f"--policy CKPT is {'required' if get_source(self.source).needs_model else 'only for --source proposal'}"
                              f" (got --source {self.source}{' --policy ' + str(self.policy) if self.policy else ''})")
@@ -145,14 +160,11 @@ class Collection:
         self.journal.start()
         done = set(self.journal.committed())  # one directory listing, not one per episode
         todo = [i for i in range(cfg.episodes) if i not in done]
-        env = TabletopEnv(self.env_config)
-        try:
-            for k, index in enumerate(todo):
-                self.journal.commit(index, self.episode(env, index))
-                if progress:
-                    progress(cfg.episodes - len(todo) + k + 1, cfg.episodes)
-        finally:
-            env.close()
+        report = (lambda k: progress(cfg.episodes - len(todo) + k, cfg.episodes)) if progress else (lambda k: None)
+        if cfg.workers > 1 and len(todo) > 1:
+            self.simulate_in_workers(todo, report)
+        else:
+            self.simulate(todo, report)
         infos = self.journal.infos(cfg.episodes)
         frames = sum(i["frames"] for i in infos)
         if todo or not self.journal.is_complete(cfg.episodes):
@@ -167,6 +179,47 @@ class Collection:
             summary.success_rate = round(sum(i["task"]["success"] for i in infos) / sum(i["attempts"] for i in infos), 4)
             summary.mean_distance_cm = round(float(np.mean([i["task"]["mean_distance_cm"] for i in infos])), 2)
         return summary
+
+    def simulate(self, indices: list[int], committed: Callable[[int], None]) -> None:
+        """Simulate and commit `indices` in this process; `committed(k)` after the k-th."""
+        env = TabletopEnv(self.env_config)
+        try:
+            for k, index in enumerate(indices, 1):
+                self.journal.commit(index, self.episode(env, index))
+                committed(k)
+        finally:
+            env.close()
+
+    def simulate_in_workers(self, todo: list[int], committed: Callable[[int], None]) -> None:
+        """Simulate `todo` in cfg.workers processes (spawned: no forked MuJoCo or EGL state), each every n-th index.
+
+        Progress is read off the journal (no queue a killed worker could leave locked); a worker that dies does
+        not stop the others: their episodes are committed, then the run fails naming the dead worker."""
+        n = min(self.cfg.workers, len(todo))
+        ctx = mp.get_context("spawn")
+        procs = [ctx.Process(target=_worker, args=(self.cfg, todo[w::n]), name=f"worker {w}", daemon=True) for w in range(n)]
+        for p in procs:
+            p.start()
+        wanted, k = set(todo), 0
+        try:
+            while True:
+                finished = all(p.exitcode is not None for p in procs)
+                now = len(wanted.intersection(self.journal.committed()))
+                if now > k:
+                    k = now
+                    committed(k)
+                if finished:
+                    break
+                time.sleep(0.25)
+        finally:
+            for p in procs:  # on an exception here (Ctrl-C), stop the workers
+                if p.is_alive():
+                    p.kill()
+                p.join()
+        if k < len(todo):
+            dead = ", ".join(f"{p.name} {_exit_reason(p.exitcode)}" for p in procs if p.exitcode != 0)
+            raise WorkerError(f"a collection worker died ({dead}); {len(self.journal.committed())} of {self.cfg.episodes} "
+                               "episodes are committed: run the same command again to resume")
 
     def episode(self, env: TabletopEnv, index: int) -> EpisodeRecord:
         """Simulate episode `index`; it depends only on (seed, index) and the collection's settings.
@@ -221,3 +274,21 @@ def task_info(env: TabletopEnv, task) -> dict:
             "designated_pixels": cam.project(start).round(2).tolist(), "goal_pixels": cam.project(goal).round(2).tolist(),
             "allowed_region": list(task.allowed_region) if task.allowed_region else None,
             **evaluate(env.object_positions(), task)}
+
+
+def _worker(cfg: CollectConfig, indices: list[int]) -> None:
+    """A collection worker: simulate and commit `indices`."""
+    if sys.platform.startswith("linux"):  # die with the parent, even when it is SIGKILLed
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    if get_source(cfg.source).needs_model:
+        import torch
+
+        torch.set_num_threads(1)  # one core each: side-by-side torch processes oversubscribe otherwise
+    collection = Collection(cfg)
+    collection.simulate(indices, lambda k: None)
+
+
+def _exit_reason(code: int | None) -> str:
+    if code is None:
+        return "still running"
+    return f"killed by {signal.Signals(-code).name}" if code < 0 else f"exit code {code}"

@@ -4,6 +4,7 @@ import os
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,20 +22,28 @@ def reference(tmp_path_factory):
     return frames(root)
 
 
-def kill_when(root, ready, timeout=300):
-    """Start the collection, SIGKILL it as soon as `ready(root)` holds; return how many episodes were committed."""
-    proc = subprocess.Popen([GVF, "collect", *ARGS, "--root", str(root)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+def kill_when(root, ready, extra=(), victim=lambda proc: proc.pid, timeout=300):
+    """Start the collection, SIGKILL `victim(proc)` (the collection itself by default) as soon as `ready(root)`
+    holds; return the finished process, its stderr in `stderr_text`."""
+    log = Path(root).parent / "stderr.txt"
+    proc = subprocess.Popen([GVF, "collect", *ARGS, *extra, "--root", str(root)], stdout=subprocess.DEVNULL, stderr=log.open("w"))
     t0 = time.time()
     try:
         while not ready(root):
             assert proc.poll() is None, "the collection ended before the moment to kill it"
             assert time.time() - t0 < timeout
             time.sleep(0.002)
-        os.kill(proc.pid, signal.SIGKILL)
+        os.kill(victim(proc), signal.SIGKILL)
     finally:
-        proc.wait()
-    assert proc.returncode == -signal.SIGKILL
-    return len(list((root / ".gvf" / "episodes").glob("episode_*.npz")))
+        proc.wait(timeout=timeout)
+        proc.stderr_text = log.read_text()
+    return proc
+
+
+def workers_of(proc) -> list[int]:
+    """PIDs of a collection's worker processes (multiprocessing spawn children; not its resource tracker)."""
+    kids = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
+    return [int(k) for k in kids if b"spawn_main" in Path(f"/proc/{k}/cmdline").read_bytes()]
 
 
 def committed(root):
@@ -46,11 +55,13 @@ def committed(root):
 def test_sigkill_then_rerun_gives_the_uninterrupted_dataset(tmp_path, reference, moment):
     root = tmp_path / "ds"
     if moment == "mid-collection":
-        done = kill_when(root, lambda r: committed(r) >= 3)
+        assert kill_when(root, lambda r: committed(r) >= 3).returncode == -signal.SIGKILL
+        done = committed(root)
         assert 3 <= done < 6
         assert not (root / "meta" / "info.json").exists()
     else:
-        done = kill_when(root, lambda r: (r / ".gvf" / "build").exists())
+        assert kill_when(root, lambda r: (r / ".gvf" / "build").exists()).returncode == -signal.SIGKILL
+        done = committed(root)
         assert done == 6
         assert not (root / ".gvf" / "complete.json").exists()
     summary = collect_json(*ARGS, "--root", root)
@@ -58,3 +69,34 @@ def test_sigkill_then_rerun_gives_the_uninterrupted_dataset(tmp_path, reference,
     got = frames(root)
     assert all(np.array_equal(a, b) for a, b in zip(got, reference)), "resumed content equals the uninterrupted run"
     assert not list((root / ".gvf").rglob("*.tmp")) and not (root / ".gvf" / "build").exists()
+
+
+def test_two_workers_write_the_dataset_one_process_writes(tmp_path, reference):
+    root = tmp_path / "ds"
+    summary = collect_json(*ARGS, "--root", root, "--workers", 2)
+    assert summary["episodes"] == 6 and summary["new_episodes"] == 6
+    assert all(np.array_equal(a, b) for a, b in zip(frames(root), reference)), "bit-identical to --workers 1"
+
+
+def test_sigkill_of_the_parent_stops_its_workers_and_the_rerun_resumes(tmp_path, reference):
+    root = tmp_path / "ds"
+    assert kill_when(root, lambda r: committed(r) >= 2, extra=("--workers", "2")).returncode == -signal.SIGKILL
+    done = committed(root)
+    time.sleep(3)  # orphaned workers would go on committing episodes
+    assert committed(root) == done < 6, "the workers died with their parent"
+    summary = collect_json(*ARGS, "--root", root, "--workers", 2)
+    assert summary["new_episodes"] == 6 - done
+    assert all(np.array_equal(a, b) for a, b in zip(frames(root), reference))
+
+
+def test_a_killed_worker_fails_the_run_keeps_the_others_episodes_and_the_rerun_resumes(tmp_path, reference):
+    root = tmp_path / "ds"
+    proc = kill_when(root, lambda r: committed(r) >= 1, extra=("--workers", "2"), victim=lambda p: workers_of(p)[0])
+    message = " ".join(proc.stderr_text.split())
+    assert proc.returncode == 2 and "worker" in message and "SIGKILL" in message and "run the same command again" in message, message
+    done = committed(root)
+    assert 3 <= done < 6, "the other worker finished its share"
+    assert not (root / "meta" / "info.json").exists()
+    summary = collect_json(*ARGS, "--root", root, "--workers", 2)
+    assert summary["new_episodes"] == 6 - done
+    assert all(np.array_equal(a, b) for a, b in zip(frames(root), reference))
