@@ -1,12 +1,15 @@
 """Tool-use tasks: scenes with designated objects and goal points, the suite, and the one metric.
 
 A task instance is drawn from (family, tool, rng):
-- sweep:  push a pile of 2-3 clutter pieces into a dustpan-like goal area;
-- scrape: push pieces off a cutting board (a flat region) to a goal beside it;
-- wipe:   push crumbs off a plate to a goal beside it;
+- sweep:  push a pile of 1 cm crumbs (up to 5, in one or two rows as wide as the tool's head) into a
+          dustpan-like goal area;
+- scrape: push a pile of crumbs off a cutting board (a flat region) to a goal beside it;
+- wipe:   push a pile of crumbs off a plate to a goal beside it;
 - hook:   the robot may not leave its allowed region (y <= y_max); one piece lies beyond it and must be
           pulled back into reach (rakes and hooks pull with the back of their head);
-- push:   one piece, a short push: no tool needed (the hand does it).
+- push:   one crumb, a short push: no tool needed (the hand does it).
+Crumbs are why the tool pays off: the fingers reach a 1 cm crumb only below the grasp reflex's height, so
+they push closed, 2 cm wide, where a tool's head is 6-28 cm; a hook's piece lies beyond the hand's region.
 Each designated object has its own goal point (the paper's goal interface: click an object, click where
 it should go); a pile's goals keep each piece's offset across the push direction, so one straight sweep
 can reach all of them. The metric is computed from privileged state: distance in cm from each designated
@@ -26,7 +29,8 @@ from gvf_data.tools import ObjectSpec, Part, faces, get_object, names
 
 FAMILIES = ("sweep", "scrape", "wipe", "hook", "push")
 SUCCESS_CM = 5.0
-PIECE_HALF = 0.016  # m: half-size of a clutter piece
+PIECE_HALF = 0.016  # m: half-size of a clutter piece (the largest: cubes and cylinders; crumbs are 1.3 cm)
+PILE_PITCH = 0.03  # m: centre spacing of crumbs in a pile, across and between rows
 
 
 @dataclass(frozen=True)
@@ -101,9 +105,25 @@ def _inside(points: np.ndarray, margin: float = 0.0, region=PLACE_REGION) -> boo
     return bool(np.all((p[:, 0] >= x0 + margin) & (p[:, 0] <= x1 - margin) & (p[:, 1] >= y0 + margin) & (p[:, 1] <= y1 - margin)))
 
 
-def _pieces(rng, n: int) -> list[ObjectSpec]:
-    clutter = names("clutter")
-    return [get_object(clutter[i]) for i in rng.choice(len(clutter), n, replace=False)]
+def _pieces(rng, n: int, family: str = "cube") -> list[ObjectSpec]:
+    """n different clutter pieces of one family: crumb (a pile to sweep), or the taller cube and cylinder."""
+    pool = [c for c in names("clutter") if (get_object(c).family == "crumb") == (family == "crumb")]
+    return [get_object(pool[i]) for i in rng.choice(len(pool), n, replace=False)]
+
+
+def _pile(rng, n_objects: int | None, width: float) -> tuple[np.ndarray, np.ndarray]:
+    """Lateral and depth offsets (n,) of a pile of crumbs as wide as a tool face of `width` allows, in rows."""
+    half_spread = max(0.0, min(0.06, width / 2 - 0.025))
+    per_row = 1 + int(2 * half_spread // PILE_PITCH)
+    n = n_objects if n_objects is not None else min(int(rng.integers(4, 6)), 2 * per_row)
+    rows = -(-n // per_row)
+    lateral, depth = [], []
+    for r in range(rows):
+        count = min(per_row, n - r * per_row) if r < rows - 1 else n - r * per_row
+        across = np.linspace(-half_spread, half_spread, count) if count > 1 else rng.uniform(-half_spread, half_spread, 1)
+        lateral += list(across + rng.uniform(-0.004, 0.004, count))
+        depth += [(r - (rows - 1) / 2) * PILE_PITCH + rng.uniform(-0.003, 0.003) for _ in range(count)]
+    return np.array(lateral), np.array(depth)
 
 
 def _marker(family: str, centre: np.ndarray, direction: np.ndarray, size: float) -> tuple[Part, ...]:
@@ -134,26 +154,26 @@ def draw_task(family: str, tool: ObjectSpec | None, rng: np.random.Generator, n_
 def _try_draw(family, tool, rng, n_objects) -> TaskInstance | None:
     if family == "hook":
         return _try_hook(tool, rng)
-    n = n_objects if n_objects is not None else (1 if family == "push" else int(rng.integers(2, 4)))
     d = _unit(rng.uniform(-math.pi, math.pi))
     normal = np.array([-d[1], d[0]])
-    width = 0.07 if tool is None or family == "push" else max(f.width for k, f in faces(tool).items() if k != "inner")
-    half_spread = max(0.0, min(0.05, width / 2 - 0.03)) if n > 1 else 0.0
+    if family == "push" or tool is None:  # one crumb (or n), pushed by the closed fingers
+        n = n_objects if n_objects is not None else 1
+        lateral, depth = np.linspace(-0.015 * (n - 1), 0.015 * (n - 1), n), np.zeros(n)
+    else:  # a pile across the tool's widest pushing face
+        lateral, depth = _pile(rng, n_objects, max(f.width for k, f in faces(tool).items() if k != "inner"))
+        n = len(lateral)
+    half_spread = float(np.abs(lateral).max())
     centre = np.array([rng.uniform(-0.12, 0.12), rng.uniform(-0.09, 0.09)])
-    lateral = np.sort(rng.uniform(-half_spread, half_spread, n)) if n > 1 else np.zeros(1)
-    if n > 1:  # keep pieces apart across the push so they do not start stacked
-        lateral = np.linspace(-half_spread, half_spread, n) + rng.uniform(-0.004, 0.004, n)
-    depth = rng.uniform(-0.02, 0.02, n)
     pos = centre + lateral[:, None] * normal + depth[:, None] * d
     distance = rng.uniform(0.07, 0.12) if family == "push" else rng.uniform(0.08, 0.14)
     goal_centre = centre + d * distance
-    goals = goal_centre + lateral[:, None] * normal
+    goals = pos + d * distance  # the pile moved as it is: each crumb's goal keeps its place in the pile
     if not (_inside(pos, 0.02) and _inside(goals, 0.02)):
         return None
     # The tool needs room behind the pile to be put down: keep that strip on the table too.
     if tool is not None and family != "push" and not _inside(centre - d * 0.06, 0.0, ((-0.26, 0.26), (-0.2, 0.2))):
         return None
-    pieces = _pieces(rng, n)
+    pieces = _pieces(rng, n, "crumb")
     placed = [Placement(p, (float(x), float(y)), float(rng.uniform(-math.pi, math.pi))) for p, (x, y) in zip(pieces, pos)]
     rects = [footprint(p.spec, p.xy, p.yaw, margin=0.005) for p in placed]
     # The swept corridor (pile to goal, plus the strip behind) stays free of the tool.
@@ -265,28 +285,28 @@ def _register(*specs: TaskSpec) -> None:
 
 _register(
     TaskSpec("seen_sweep_t_rake", "seen", "sweep", "t_rake_14", 101),
-    TaskSpec("seen_sweep_brush", "seen", "sweep", "brush_12_2row", 103),
+    TaskSpec("seen_sweep_brush", "seen", "sweep", "brush_12_2row", 105),
     TaskSpec("seen_sweep_garden_rake", "seen", "sweep", "garden_rake_20", 103),
-    TaskSpec("seen_sweep_stick", "seen", "sweep", "stick_28_11", 105, n_objects=2),
+    TaskSpec("seen_sweep_stick", "seen", "sweep", "stick_28_11", 105),
     TaskSpec("seen_scrape_spatula", "seen", "scrape", "spatula_10", 105),
     TaskSpec("seen_scrape_scraper", "seen", "scrape", "scraper_14", 106),
     TaskSpec("seen_wipe_brush", "seen", "wipe", "brush_16_3row", 108),
     TaskSpec("seen_wipe_t_rake", "seen", "wipe", "t_rake_22", 108),
     TaskSpec("seen_hook_l_hook", "seen", "hook", "l_hook_24_left", 109),
     TaskSpec("seen_hook_t_rake", "seen", "hook", "t_rake_18", 111),
-    TaskSpec("novel_sweep_bottle", "novel", "sweep", "bottle", 202, n_objects=2),
-    TaskSpec("novel_scrape_knife", "novel", "scrape", "knife", 202, n_objects=2),
-    TaskSpec("novel_wipe_sponge", "novel", "wipe", "sponge", 204, n_objects=2),
-    TaskSpec("novel_sweep_frying_pan", "novel", "sweep", "frying_pan", 204, n_objects=2),
+    TaskSpec("novel_sweep_bottle", "novel", "sweep", "bottle", 202),
+    TaskSpec("novel_scrape_knife", "novel", "scrape", "knife", 202),
+    TaskSpec("novel_wipe_sponge", "novel", "wipe", "sponge", 210),
+    TaskSpec("novel_sweep_frying_pan", "novel", "sweep", "frying_pan", 209),
     TaskSpec("novel_hook_y_stick", "novel", "hook", "y_stick", 222),
-    TaskSpec("novel_sweep_cross", "novel", "sweep", "plus_cross", 234),
-    TaskSpec("novel_scrape_zigzag", "novel", "scrape", "zigzag", 212, n_objects=2),
+    TaskSpec("novel_hook_cross", "novel", "hook", "plus_cross", 234),
+    TaskSpec("novel_scrape_zigzag", "novel", "scrape", "zigzag", 213),
     TaskSpec("novel_wipe_square_frame", "novel", "wipe", "square_frame", 208),
     TaskSpec("novel_hook_hammer", "novel", "hook", "hammer", 209),
     TaskSpec("novel_hook_ladle", "novel", "hook", "ladle", 272),
     # The tool-or-no-tool pair: the same scene with two pieces (a tool pays off) and with one (it does not).
-    TaskSpec("choice_two_objects", "choice", "sweep", "t_rake_18", 302, n_objects=2),
-    TaskSpec("choice_one_object", "choice", "sweep", "t_rake_18", 302, n_objects=2, drop_last=True),
+    TaskSpec("choice_two_objects", "choice", "sweep", "t_rake_18", 305, n_objects=2),
+    TaskSpec("choice_one_object", "choice", "sweep", "t_rake_18", 305, n_objects=2, drop_last=True),
 )
 
 SUITES = {"seen": ["seen"], "novel": ["novel"], "choice": ["choice"], "all": ["seen", "novel", "choice"]}

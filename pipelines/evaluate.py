@@ -30,6 +30,7 @@ from gvf_data.dataset import DatasetError, write_atomic
 from gvf_data.env import EnvConfig, TabletopEnv
 from gvf_data.tasks import TaskInstance, TaskSpec, evaluate, without_tools
 from pipelines.demonstrator import ScriptedDemonstrator
+from pipelines.sources import chunk_agent
 from policies.cem import CEMConfig
 from policies.factory import ModelError, model_folder
 from policies.mpc import LearnedPredictor, MPCConfig, VisualMPC
@@ -79,28 +80,6 @@ class Models:
                     raise DatasetError(f"--{name} {path} holds a {model.config.type} model, not {want}")
                 self.cache[name] = model
         return self.cache[name]
-
-
-class ImitationAgent:
-    """The imitation baseline: condition on the current and the goal image, sample a sequence, play it, repeat."""
-
-    def __init__(self, task: TaskInstance, env: TabletopEnv, rng: np.random.Generator, model):
-        import torch
-
-        self.model, self.queue = model, []
-        self.device = next(model.parameters()).device
-        self.goal = env.render_arrangement({i: g for i, g in zip(task.designated, task.goals)})
-        self.generator = torch.Generator(self.device).manual_seed(int(rng.integers(2**62)))
-
-    def act(self, obs) -> np.ndarray:
-        from pipelines.training import images_tensor
-        from policies.proposal import observation_batch
-
-        if not self.queue:
-            batch = {**observation_batch(obs.image, obs.state), "observation.images.goal": images_tensor(self.goal[None], "cpu")}
-            batch = {k: v.to(self.device) for k, v in batch.items()}
-            self.queue = list(self.model.sample(batch, 1, generator=self.generator)[0, 0].cpu().numpy())
-        return self.queue.pop(0)
 
 
 def _mpc(predictor: str | None, guided: bool) -> Callable:
@@ -153,7 +132,8 @@ METHODS: dict[str, Method] = {m.name: m for m in [
            ("proposal", "predictor")),
     Method("vmpc", "visual MPC: Gaussian CEM with the learned video predictor", _mpc("predictor", False), ("predictor",)),
     Method("imitation", "goal-conditioned imitation: the proposal network given the goal image, sampled and executed",
-           lambda task, env, rng, models, record=False: ImitationAgent(task, env, rng, models.get("imitation")), ("imitation",)),
+           lambda task, env, rng, models, record=False: chunk_agent(models.get("imitation"), rng, env.render_arrangement(
+               {i: g for i, g in zip(task.designated, task.goals)})), ("imitation",)),
     Method("gvf-nodemo", "proposal-guided CEM with a predictor trained on random data only", _mpc("predictor_nodemo", True),
            ("proposal", "predictor_nodemo")),
     Method("oracle", "proposal-guided CEM with the sim-oracle predictor (perfect predictions)", _mpc(None, True), ("proposal",)),

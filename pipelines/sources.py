@@ -128,29 +128,18 @@ SOURCES: dict[str, Source] = {
         "kept, successful or not, so the video predictor sees what really happens when the proposed grasps "
         "miss (the paper's fix for over-optimistic predictions).",
         _demo_setup,
-        lambda rng, env, setting, model: ProposalRollout(model, rng),
+        lambda rng, env, setting, model: chunk_agent(model, rng),
         lambda setting, objects: "on-policy rollout of the action proposal model",
         needs_model=True,
     ),
 }
 
 
-class ProposalRollout:
-    """Acts with a proposal model: sample `horizon` actions from the current frame, play them, repeat."""
+def chunk_agent(model, rng: np.random.Generator, goal_image: np.ndarray | None = None):
+    """The proposal model acting through its action queue (imported here: torch only when a model acts)."""
+    from policies.proposal import ChunkAgent
 
-    def __init__(self, model, rng: np.random.Generator):
-        import torch
-
-        self.model, self.queue = model, []
-        self.generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
-
-    def act(self, obs) -> np.ndarray:
-        from policies.proposal import observation_batch
-
-        if not self.queue:
-            batch = observation_batch(obs.image, obs.state)
-            self.queue = list(self.model.sample(batch, 1, generator=self.generator)[0, 0].numpy())
-        return self.queue.pop(0)
+    return ChunkAgent(model, rng, goal_image)
 
 
 def get_source(name: str) -> Source:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -118,6 +119,25 @@ def observation_batch(image, state) -> dict[str, Tensor]:
     """One env observation, (H, W, 3) uint8 image and (S,) state, as a batch of one for the model."""
     return {IMAGE_KEY: torch.as_tensor(image).permute(2, 0, 1)[None].float() / 255.0,
             "observation.state": torch.as_tensor(state, dtype=torch.float32)[None]}
+
+
+class ChunkAgent:
+    """Acts in the env with a proposal or imitation model through its `select_action` (ACT's action queue:
+    sample a chunk from the current frame, and the goal image if the model takes one, play it out, repeat),
+    seeded from `rng` so a run depends only on its seed."""
+
+    def __init__(self, model: "ProposalPolicy", rng: np.random.Generator, goal_image: np.ndarray | None = None):
+        model.reset()  # a model serves many episodes: no chunk carries over
+        self.model, self.goal = model, goal_image
+        self.device = next(model.parameters()).device
+        self.generator = torch.Generator(self.device).manual_seed(int(rng.integers(2**62)))
+
+    def act(self, obs) -> np.ndarray:
+        batch = observation_batch(obs.image, obs.state)
+        if self.goal is not None:
+            batch["observation.images.goal"] = observation_batch(self.goal, obs.state)[IMAGE_KEY]
+        batch = {k: v.to(self.device) for k, v in batch.items()}
+        return self.model.select_action(batch, generator=self.generator)[0].cpu().numpy()
 
 
 class SpatialSoftArgmax(nn.Module):

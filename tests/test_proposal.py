@@ -75,7 +75,6 @@ def test_overfits_a_tiny_demo_set(tiny_demo_dataset):
     policy.train()
     before = validation_nll(policy, ep, 10, False, "cpu")
     opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
-    rng = np.random.default_rng(0)
     for _ in range(150):
         loss, _ = policy(sample_windows(ep, rng, 8, 10, False, "cpu"))
         opt.zero_grad()
@@ -167,3 +166,22 @@ def test_init_from_a_vgg16_state_dict_loads_the_first_conv(tmp_path):
     torch.save({"other": torch.zeros(1)}, tmp_path / "bad.pth")
     with pytest.raises(ValueError, match="features.0.weight"):
         _init_first_conv(policy, tmp_path / "bad.pth")
+
+
+def test_chunk_agent_plays_a_sampled_chunk_then_samples_again_from_the_new_frame():
+    from types import SimpleNamespace
+
+    from policies.proposal import ChunkAgent, observation_batch
+
+    model = make_policy(horizon=4)
+    frames = [np.random.default_rng(k).integers(0, 255, (48, 64, 3), dtype=np.uint8) for k in range(2)]
+    state = np.zeros(5, np.float32)
+    agent = ChunkAgent(model, np.random.default_rng(7))
+    played = [agent.act(SimpleNamespace(image=frames[0 if t < 4 else 1], state=state)) for t in range(8)]
+    gen = torch.Generator().manual_seed(int(np.random.default_rng(7).integers(2**62)))
+    first = model.sample(observation_batch(frames[0], state), 1, generator=gen)[0, 0].numpy()
+    second = model.sample(observation_batch(frames[1], state), 1, generator=gen)[0, 0].numpy()
+    assert np.array_equal(np.stack(played[:4]), first), "the chunk is played out as sampled"
+    assert np.array_equal(np.stack(played[4:]), second), "then a new chunk from the frame of that step"
+    again = ChunkAgent(model, np.random.default_rng(7))  # a new episode: no chunk left over, same seed same actions
+    assert np.array_equal(again.act(SimpleNamespace(image=frames[0], state=state)), played[0])

@@ -182,3 +182,30 @@ def test_without_tools_keeps_the_pieces_and_their_goals():
     assert task.layout.tools and not bare.layout.tools and len(bare.layout.objects) == len(task.layout.objects) - len(task.layout.tools)
     assert [bare.layout.objects[i].spec.name for i in bare.designated] == [task.layout.objects[i].spec.name for i in task.designated]
     assert bare.goals == task.goals and [bare.layout.objects[i].xy for i in bare.designated] == [task.layout.objects[i].xy for i in task.designated]
+
+
+def test_a_crumb_is_reached_only_by_closed_fingers_so_piles_need_a_tool():
+    """The lever that makes sweeping need a tool: a 1 cm crumb is lower than the grasp reflex's height, so the
+    fingers that touch it have closed (2 cm wide); every pile of the suite is wider than that."""
+    crumb = tools.get_object("crumb_red")
+    top = crumb.bounds()[1][2]
+    assert top < EnvConfig().reflex_close_height
+    env = TabletopEnv()
+    start = (0.1, 0.0, 0.05, 0.0)
+    obs = env.reset(Layout((Placement(crumb, (0.1, 0.06), 0.0),), hand_start=start))
+    open_gap = obs.state[4]
+    for _ in range(6):  # fingertips down to crumb height, beside it
+        obs = env.step(np.array([0.0, 0.0, -0.05, 0.0]))
+        if obs.state[2] < top:
+            break
+    for _ in range(3):
+        obs = env.step(np.zeros(4))
+    assert obs.state[2] < top and env.reflex_closed and obs.state[4] < 0.25 * open_gap, "low enough to touch a crumb: closed"
+    env.close()
+    for spec in suite("all"):
+        task = spec.instance()
+        if task.family in ("sweep", "scrape", "wipe"):
+            pieces = [task.layout.objects[i] for i in task.designated]
+            assert all(p.spec.family == "crumb" for p in pieces), spec.name
+            across = np.array([p.xy for p in pieces]) @ np.array([-task.direction[1], task.direction[0]])
+            assert len(pieces) >= 2 and np.ptp(across) > 0.03, f"{spec.name}: a pile wider than the closed fingers"
