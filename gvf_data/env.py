@@ -43,8 +43,9 @@ class EnvConfig:
     """Control (and recording) rate; the paper records at 5 Hz."""
     max_delta: tuple[float, float, float, float] = (0.05, 0.05, 0.05, 0.4)
     """Largest |dx|, |dy|, |dz| (m) and |dyaw| (rad) per control step; larger actions are clipped."""
-    workspace: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] = ((-0.28, 0.28), (-0.22, 0.22), (0.002, 0.20))
-    """Box the fingertip target stays in: x, y, z ranges (m); z = 0 is the table top."""
+    workspace: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] = ((-0.28, 0.28), (-0.22, 0.22), (0.006, 0.20))
+    """Box the fingertip target stays in: x, y, z ranges (m); z = 0 is the table top. The fingertips keep 6 mm
+    above the table (as a real gripper keeps a margin): a 5 mm crumb is out of their reach, not of a tool's."""
     reflex_close_height: float = 0.014
     """The reflex closes the fingers when the fingertips are below this height (m)."""
     reflex_open_height: float = 0.05

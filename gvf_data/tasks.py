@@ -1,15 +1,15 @@
 """Tool-use tasks: scenes with designated objects and goal points, the suite, and the one metric.
 
 A task instance is drawn from (family, tool, rng):
-- sweep:  push a pile of 1 cm crumbs (up to 5, in one or two rows as wide as the tool's head) into a
+- sweep:  push a pile of 5 mm crumbs (up to 5, in one or two rows as wide as the tool's head) into a
           dustpan-like goal area;
 - scrape: push a pile of crumbs off a cutting board (a flat region) to a goal beside it;
 - wipe:   push a pile of crumbs off a plate to a goal beside it;
 - hook:   the robot may not leave its allowed region (y <= y_max); one piece lies beyond it and must be
           pulled back into reach (rakes and hooks pull with the back of their head);
-- push:   one crumb, a short push: no tool needed (the hand does it).
-Crumbs are why the tool pays off: the fingers reach a 1 cm crumb only below the grasp reflex's height, so
-they push closed, 2 cm wide, where a tool's head is 6-28 cm; a hook's piece lies beyond the hand's region.
+- push:   one cube, a short push: no tool needed (the hand does it).
+Crumbs are why the tool is needed: a crumb is 5 mm tall and the fingertips keep 6 mm above the table
+(EnvConfig.workspace), so only something held reaches it; a hook's piece lies beyond the hand's region.
 Each designated object has its own goal point (the paper's goal interface: click an object, click where
 it should go); a pile's goals keep each piece's offset across the push direction, so one straight sweep
 can reach all of them. The metric is computed from privileged state: distance in cm from each designated
@@ -30,7 +30,7 @@ from gvf_data.tools import ObjectSpec, Part, faces, get_object, names
 FAMILIES = ("sweep", "scrape", "wipe", "hook", "push")
 SUCCESS_CM = 5.0
 PIECE_HALF = 0.016  # m: half-size of a clutter piece (the largest: cubes and cylinders; crumbs are 1.3 cm)
-PILE_PITCH = 0.03  # m: centre spacing of crumbs in a pile, across and between rows
+PILE_PITCH = 0.032  # m: least centre spacing of the pieces of a pile (crumbs are 2.6 cm), across and between rows
 
 
 @dataclass(frozen=True)
@@ -114,15 +114,15 @@ def _pieces(rng, n: int, family: str = "cube") -> list[ObjectSpec]:
 def _pile(rng, n_objects: int | None, width: float) -> tuple[np.ndarray, np.ndarray]:
     """Lateral and depth offsets (n,) of a pile of crumbs as wide as a tool face of `width` allows, in rows."""
     half_spread = max(0.0, min(0.06, width / 2 - 0.025))
-    per_row = 1 + int(2 * half_spread // PILE_PITCH)
+    per_row = 1 + int(2 * half_spread // (PILE_PITCH + 0.004))  # + the jitter of two neighbours
     n = n_objects if n_objects is not None else min(int(rng.integers(4, 6)), 2 * per_row)
     rows = -(-n // per_row)
     lateral, depth = [], []
     for r in range(rows):
         count = min(per_row, n - r * per_row) if r < rows - 1 else n - r * per_row
         across = np.linspace(-half_spread, half_spread, count) if count > 1 else rng.uniform(-half_spread, half_spread, 1)
-        lateral += list(across + rng.uniform(-0.004, 0.004, count))
-        depth += [(r - (rows - 1) / 2) * PILE_PITCH + rng.uniform(-0.003, 0.003) for _ in range(count)]
+        lateral += list(across + rng.uniform(-0.002, 0.002, count))
+        depth += [(r - (rows - 1) / 2) * PILE_PITCH + rng.uniform(-0.001, 0.001) for _ in range(count)]
     return np.array(lateral), np.array(depth)
 
 
@@ -140,25 +140,28 @@ def _marker(family: str, centre: np.ndarray, direction: np.ndarray, size: float)
 
 
 def draw_task(family: str, tool: ObjectSpec | None, rng: np.random.Generator, n_objects: int | None = None,
-              tries: int = 200) -> TaskInstance:
-    """A random instance of `family` with `tool` (None: no tool in the scene); deterministic given rng."""
+              tries: int = 200, hand_pieces: int = 0) -> TaskInstance:
+    """A random instance of `family` with `tool` (None: no tool in the scene); deterministic given rng.
+
+    hand_pieces: the first that many pieces of a pile are cubes the hand can push, the rest crumbs."""
     if family not in FAMILIES:
         raise KeyError(f"unknown task family {family!r}; valid: {', '.join(FAMILIES)}")
     for _ in range(tries):
-        inst = _try_draw(family, tool, rng, n_objects)
+        inst = _try_draw(family, tool, rng, n_objects, hand_pieces)
         if inst is not None:
             return inst
     raise RuntimeError(f"could not draw a feasible {family} task with {tool.name if tool else 'no tool'}")
 
 
-def _try_draw(family, tool, rng, n_objects) -> TaskInstance | None:
+def _try_draw(family, tool, rng, n_objects, hand_pieces=0) -> TaskInstance | None:
     if family == "hook":
         return _try_hook(tool, rng)
     d = _unit(rng.uniform(-math.pi, math.pi))
     normal = np.array([-d[1], d[0]])
-    if family == "push" or tool is None:  # one crumb (or n), pushed by the closed fingers
+    if family == "push" or tool is None:  # one cube (or n), pushed by the fingers
         n = n_objects if n_objects is not None else 1
-        lateral, depth = np.linspace(-0.015 * (n - 1), 0.015 * (n - 1), n), np.zeros(n)
+        lateral, depth = np.linspace(-0.02 * (n - 1), 0.02 * (n - 1), n), np.zeros(n)
+        hand_pieces = n
     else:  # a pile across the tool's widest pushing face
         lateral, depth = _pile(rng, n_objects, max(f.width for k, f in faces(tool).items() if k != "inner"))
         n = len(lateral)
@@ -173,7 +176,8 @@ def _try_draw(family, tool, rng, n_objects) -> TaskInstance | None:
     # The tool needs room behind the pile to be put down: keep that strip on the table too.
     if tool is not None and family != "push" and not _inside(centre - d * 0.06, 0.0, ((-0.26, 0.26), (-0.2, 0.2))):
         return None
-    pieces = _pieces(rng, n, "crumb")
+    hand_pieces = min(hand_pieces, n)
+    pieces = _pieces(rng, hand_pieces, "cube") + _pieces(rng, n - hand_pieces, "crumb")
     placed = [Placement(p, (float(x), float(y)), float(rng.uniform(-math.pi, math.pi))) for p, (x, y) in zip(pieces, pos)]
     rects = [footprint(p.spec, p.xy, p.yaw, margin=0.005) for p in placed]
     # The swept corridor (pile to goal, plus the strip behind) stays free of the tool.
@@ -259,6 +263,8 @@ class TaskSpec:
     """Scene seed."""
     n_objects: int | None = None
     """Designated pieces (None: the family's default range)."""
+    hand_pieces: int = 0
+    """The first that many pieces are cubes the hand can push (the rest are crumbs, which need a tool)."""
     drop_last: bool = False
     """Remove the last piece (the tool-or-no-tool pair: same scene, one object fewer)."""
     steps: int = 30
@@ -266,7 +272,7 @@ class TaskSpec:
 
     def instance(self) -> TaskInstance:
         rng = np.random.default_rng([self.seed, 7])
-        inst = draw_task(self.family, get_object(self.tool) if self.tool else None, rng, self.n_objects)
+        inst = draw_task(self.family, get_object(self.tool) if self.tool else None, rng, self.n_objects, hand_pieces=self.hand_pieces)
         if self.drop_last:  # same scene with one object fewer: a short push by hand is enough
             inst = replace(inst, family="push", layout=replace(inst.layout, objects=inst.layout.objects[:-1]),
                            designated=inst.designated[:-1], goals=inst.goals[:-1], use_tool=False)
@@ -285,28 +291,29 @@ def _register(*specs: TaskSpec) -> None:
 
 _register(
     TaskSpec("seen_sweep_t_rake", "seen", "sweep", "t_rake_14", 101),
-    TaskSpec("seen_sweep_brush", "seen", "sweep", "brush_12_2row", 105),
+    TaskSpec("seen_sweep_brush", "seen", "sweep", "brush_12_2row", 112),
     TaskSpec("seen_sweep_garden_rake", "seen", "sweep", "garden_rake_20", 103),
     TaskSpec("seen_sweep_stick", "seen", "sweep", "stick_28_11", 105),
     TaskSpec("seen_scrape_spatula", "seen", "scrape", "spatula_10", 105),
-    TaskSpec("seen_scrape_scraper", "seen", "scrape", "scraper_14", 106),
+    TaskSpec("seen_scrape_scraper", "seen", "scrape", "scraper_14", 107),
     TaskSpec("seen_wipe_brush", "seen", "wipe", "brush_16_3row", 108),
-    TaskSpec("seen_wipe_t_rake", "seen", "wipe", "t_rake_22", 108),
+    TaskSpec("seen_wipe_t_rake", "seen", "wipe", "t_rake_22", 110),
     TaskSpec("seen_hook_l_hook", "seen", "hook", "l_hook_24_left", 109),
     TaskSpec("seen_hook_t_rake", "seen", "hook", "t_rake_18", 111),
-    TaskSpec("novel_sweep_bottle", "novel", "sweep", "bottle", 202),
+    TaskSpec("novel_sweep_bottle", "novel", "sweep", "bottle", 203),
     TaskSpec("novel_scrape_knife", "novel", "scrape", "knife", 202),
     TaskSpec("novel_wipe_sponge", "novel", "wipe", "sponge", 210),
-    TaskSpec("novel_sweep_frying_pan", "novel", "sweep", "frying_pan", 209),
-    TaskSpec("novel_hook_y_stick", "novel", "hook", "y_stick", 222),
+    TaskSpec("novel_sweep_frying_pan", "novel", "sweep", "frying_pan", 211),
+    TaskSpec("novel_hook_y_stick", "novel", "hook", "y_stick", 223),
     TaskSpec("novel_hook_cross", "novel", "hook", "plus_cross", 234),
-    TaskSpec("novel_scrape_zigzag", "novel", "scrape", "zigzag", 213),
-    TaskSpec("novel_wipe_square_frame", "novel", "wipe", "square_frame", 208),
-    TaskSpec("novel_hook_hammer", "novel", "hook", "hammer", 209),
-    TaskSpec("novel_hook_ladle", "novel", "hook", "ladle", 272),
-    # The tool-or-no-tool pair: the same scene with two pieces (a tool pays off) and with one (it does not).
-    TaskSpec("choice_two_objects", "choice", "sweep", "t_rake_18", 305, n_objects=2),
-    TaskSpec("choice_one_object", "choice", "sweep", "t_rake_18", 305, n_objects=2, drop_last=True),
+    TaskSpec("novel_scrape_zigzag", "novel", "scrape", "zigzag", 219),
+    TaskSpec("novel_wipe_square_frame", "novel", "wipe", "square_frame", 214),
+    TaskSpec("novel_hook_hammer", "novel", "hook", "hammer", 210),
+    TaskSpec("novel_sweep_ladle", "novel", "sweep", "ladle", 276),
+    # The tool-or-no-tool pair: the same scene with a cube and a crumb (the tool is needed) and with the cube
+    # alone (the hand pushes it; fetching the tool only costs steps).
+    TaskSpec("choice_two_objects", "choice", "sweep", "t_rake_18", 304, n_objects=2, hand_pieces=1),
+    TaskSpec("choice_one_object", "choice", "sweep", "t_rake_18", 304, n_objects=2, hand_pieces=1, drop_last=True),
 )
 
 SUITES = {"seen": ["seen"], "novel": ["novel"], "choice": ["choice"], "all": ["seen", "novel", "choice"]}

@@ -278,13 +278,13 @@ COLOUR_NAMES = ["red", "green", "blue", "yellow", "orange", "purple"]
 
 
 def _clutter() -> list[ObjectSpec]:
-    """3.2 cm cubes and cylinders, and 1 cm flat crumbs: the fingers push crumbs only below the grasp reflex's
-    height, so closed (2 cm wide, where a tool's head is 6-28 cm): a pile of crumbs needs a tool."""
+    """3.2 cm cubes and cylinders, and 5 mm flat crumbs: lower than the fingertips can go (EnvConfig.workspace),
+    so only something held, a tool, moves a crumb."""
     out = []
     for rgba, colour in zip(CLUTTER_COLOURS, COLOUR_NAMES):
         out.append(ObjectSpec(f"cube_{colour}", "clutter", "cube", "none", (_box(0, 0, 0.016, 0.016, 0.016, rgba),), 0.03, friction=0.5))
         out.append(ObjectSpec(f"cylinder_{colour}", "clutter", "cylinder", "none", (Part("cylinder", (0.016, 0.016), (0, 0, 0.016), rgba=rgba),), 0.03, friction=0.5))
-        out.append(ObjectSpec(f"crumb_{colour}", "clutter", "crumb", "none", (_box(0, 0, 0.013, 0.013, 0.005, rgba),), 0.01, friction=0.5))
+        out.append(ObjectSpec(f"crumb_{colour}", "clutter", "crumb", "none", (_box(0, 0, 0.013, 0.013, 0.0025, rgba),), 0.01, friction=0.5))
     return out
 
 

@@ -235,14 +235,15 @@ def evaluate_suite(specs: list[TaskSpec], method: str, seeds: int = 1, progress:
             except json.JSONDecodeError:  # a line cut short by a kill: that task simply runs again
                 continue
             if row.get("setup") == key:  # results of other models or planner settings are not reused
-                done_rows[(row["task"], row["seeds"])] = row
+                done_rows[(row["task"], row["seeds"], row.get("scene"))] = row
     env = TabletopEnv(EnvConfig())
     t0, rows = time.time(), []
     try:
         for i, spec in enumerate(specs):
-            row = done_rows.get((spec.name, seeds)) if overrides is None else None
+            task = spec.instance()
+            scene = hashlib.sha256(repr(task).encode()).hexdigest()[:12]  # a task drawn anew (other code) runs anew
+            row = done_rows.get((spec.name, seeds, scene)) if overrides is None else None
             if row is None:
-                task = spec.instance()
                 if overrides is not None:
                     env.reset(task.layout, task.allowed_region)
                     task = overrides(task, env)
@@ -252,7 +253,7 @@ def evaluate_suite(specs: list[TaskSpec], method: str, seeds: int = 1, progress:
                        "mean_distance_cm": round(float(np.mean([r["mean_distance_cm"] for r in runs])), 2),
                        "success_rate": round(float(np.mean([r["success"] for r in runs])), 3),
                        "tool_grasped": round(float(np.mean([r["tool_grasped"] for r in runs])), 3), "runs": runs,
-                       "seconds": round(time.time() - started, 1), "setup": key}
+                       "seconds": round(time.time() - started, 1), "setup": key, "scene": scene}
                 if cache is not None and overrides is None:
                     cache.parent.mkdir(parents=True, exist_ok=True)
                     cut = cache.exists() and cache.stat().st_size and not cache.read_bytes().endswith(b"\n")

@@ -172,6 +172,10 @@ def test_eval_cache_survives_a_line_cut_short_by_a_kill(tmp_path):
     assert again["tasks"][0] == first["tasks"][0], "the complete line is reused"
     lines = cache.read_text().splitlines()
     assert len(lines) == 3 and json.loads(lines[2])["task"] == "novel_hook_hammer", "the cut line is ended, not extended"
+    stale = json.loads(lines[0])
+    cache.write_text(json.dumps({**stale, "scene": "drawn-before", "mean_distance_cm": 99.0}) + "\n")  # a task drawn by older code
+    fresh = evaluate_suite(specs, "scripted", cache=cache)
+    assert fresh["tasks"][0]["mean_distance_cm"] == first["tasks"][0]["mean_distance_cm"] != 99.0, "a changed scene runs again"
 
 
 def test_without_tools_keeps_the_pieces_and_their_goals():
@@ -184,28 +188,25 @@ def test_without_tools_keeps_the_pieces_and_their_goals():
     assert bare.goals == task.goals and [bare.layout.objects[i].xy for i in bare.designated] == [task.layout.objects[i].xy for i in task.designated]
 
 
-def test_a_crumb_is_reached_only_by_closed_fingers_so_piles_need_a_tool():
-    """The lever that makes sweeping need a tool: a 1 cm crumb is lower than the grasp reflex's height, so the
-    fingers that touch it have closed (2 cm wide); every pile of the suite is wider than that."""
+def test_the_fingers_cannot_move_a_crumb_so_piles_need_a_tool():
+    """The lever that makes sweeping need a tool: a crumb is lower than the fingertips may go, so a hand that
+    sweeps through a pile at its lowest leaves every crumb where it was (the demonstrator's tool moves them:
+    test_every_suite_task_resets_deterministically_and_is_solved)."""
     crumb = tools.get_object("crumb_red")
-    top = crumb.bounds()[1][2]
-    assert top < EnvConfig().reflex_close_height
+    assert crumb.bounds()[1][2] < EnvConfig().workspace[2][0]
     env = TabletopEnv()
-    start = (0.1, 0.0, 0.05, 0.0)
-    obs = env.reset(Layout((Placement(crumb, (0.1, 0.06), 0.0),), hand_start=start))
-    open_gap = obs.state[4]
-    for _ in range(6):  # fingertips down to crumb height, beside it
-        obs = env.step(np.array([0.0, 0.0, -0.05, 0.0]))
-        if obs.state[2] < top:
-            break
-    for _ in range(3):
-        obs = env.step(np.zeros(4))
-    assert obs.state[2] < top and env.reflex_closed and obs.state[4] < 0.25 * open_gap, "low enough to touch a crumb: closed"
+    pile = [Placement(tools.get_object(f"crumb_{c}"), (0.0, y), 0.3) for c, y in (("red", -0.04), ("green", 0.0), ("blue", 0.04))]
+    cube = Placement(tools.get_object("cube_red"), (0.1, 0.07), 0.0)  # on the way of the third move
+    env.reset(Layout((*pile, cube), hand_start=(-0.1, 0.0, 0.05, 0.0)))
+    before = env.object_positions()
+    for action in [[0, 0, -0.05, 0]] * 2 + [[0.04, 0, -0.02, 0]] * 5 + [[0, 0.05, 0, 0]] * 3 + [[-0.04, 0, 0, 0.3]] * 5:
+        obs = env.step(np.array(action, dtype=np.float32))
+        assert obs.state[2] < 0.012 or action[2] < 0, "the sweep runs at the fingertips' lowest"
+    moved = np.linalg.norm(env.object_positions() - before, axis=1)
     env.close()
+    assert np.all(moved[:3] < 0.002), f"crumbs moved {moved[:3]}"
+    assert moved[3] > 0.02, "the same sweep pushes a cube"
     for spec in suite("all"):
         task = spec.instance()
-        if task.family in ("sweep", "scrape", "wipe"):
-            pieces = [task.layout.objects[i] for i in task.designated]
-            assert all(p.spec.family == "crumb" for p in pieces), spec.name
-            across = np.array([p.xy for p in pieces]) @ np.array([-task.direction[1], task.direction[0]])
-            assert len(pieces) >= 2 and np.ptp(across) > 0.03, f"{spec.name}: a pile wider than the closed fingers"
+        if task.family in ("sweep", "scrape", "wipe") and spec.hand_pieces == 0:
+            assert all(task.layout.objects[i].spec.family == "crumb" for i in task.designated), spec.name
