@@ -153,22 +153,27 @@ def _goal_overrides(designated: list[str], goal: list[str]):
 @tasks_app.callback()
 def tasks_list(ctx: typer.Context, suite: str = typer.Option("all", help="seen, novel, choice or all."),
                as_json: bool = typer.Option(False, "--json")):
-    """List the tasks of a suite (name, split, family, tool)."""
+    """List the tasks of a suite (name, split, family, tool) with the scripted demonstrator's and the hand-only
+    oracle's measured success (gvf_data/suite_figures.json; '-' where the scene changed since)."""
     if ctx.invoked_subcommand is not None:
         return
-    from gvf_data.tasks import suite as get_suite
+    from gvf_data.tasks import suite as get_suite, suite_figures
 
     try:
         specs = get_suite(suite)
     except _user_errors() as e:
         _fail(_message(e))
+    figures = suite_figures()
     if as_json:
         print(json.dumps([{"name": t.name, "split": t.split, "family": t.family, "tool": t.tool, "seed": t.seed,
-                           "steps": t.steps} for t in specs]))
+                           "steps": t.steps, "scripted": figures.get(t.name, {}).get("scripted"),
+                           "hand_only": figures.get(t.name, {}).get("hand_only")} for t in specs]))
         return
-    table = Table("name", "split", "family", "tool", "steps")
+    rate = lambda t, who: (lambda f: f"{f['success_rate']:.0%} of {f['seeds']}" if f else "-")(figures.get(t.name, {}).get(who))
+    table = Table("name", "split", "family", "tool", "steps", "scripted solves", "hand alone solves")
     for t in specs:
-        table.add_row(t.name, t.split, "push (one object)" if t.drop_last else t.family, t.tool or "-", str(t.steps))
+        table.add_row(t.name, t.split, "push (one object)" if t.drop_last else t.family, t.tool or "-", str(t.steps),
+                      rate(t, "scripted"), rate(t, "hand_only"))
     Console().print(table)
 
 
@@ -446,7 +451,7 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
                       TimeElapsedColumn(), TimeRemainingColumn(), console=err, transient=as_json) as bar:
             job = bar.add_task("train", total=cfg.steps, loss=float("nan"))
             info = train(cfg, progress=lambda s, n, v: bar.update(job, completed=s, loss=v), **kwargs)
-    except _user_errors() as e:
+    except (*_user_errors(), FloatingPointError) as e:
         _fail(_message(e))
     if as_json:
         print(json.dumps(info))

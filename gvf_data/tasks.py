@@ -18,8 +18,11 @@ object to its goal, averaged; success when every one is within 5 cm.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -317,6 +320,23 @@ _register(
 )
 
 SUITES = {"seen": ["seen"], "novel": ["novel"], "choice": ["choice"], "all": ["seen", "novel", "choice"]}
+
+
+def scene_hash(task: TaskInstance) -> str:
+    """A short hash of a drawn task (scene, goals, rules): results measured on another drawing do not apply."""
+    return hashlib.sha256(repr(task).encode()).hexdigest()[:12]
+
+
+FIGURES_FILE = Path(__file__).with_name("suite_figures.json")
+
+
+def suite_figures() -> dict[str, dict]:
+    """Measured per-task figures (the scripted demonstrator's and the hand-only oracle's success), keyed by task
+    name, for the tasks whose scene is still the one measured (benchmarks/suite_figures.py writes the file)."""
+    if not FIGURES_FILE.exists():
+        return {}
+    data = json.loads(FIGURES_FILE.read_text())
+    return {name: f for name, f in data["tasks"].items() if name in SUITE and f.get("scene") == scene_hash(SUITE[name].instance())}
 
 
 def get_task(name: str) -> TaskSpec:

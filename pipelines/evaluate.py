@@ -28,7 +28,7 @@ import numpy as np
 
 from gvf_data.dataset import DatasetError, write_atomic
 from gvf_data.env import EnvConfig, TabletopEnv
-from gvf_data.tasks import TaskInstance, TaskSpec, evaluate, without_tools
+from gvf_data.tasks import TaskInstance, TaskSpec, evaluate, scene_hash, without_tools
 from pipelines.demonstrator import ScriptedDemonstrator
 from pipelines.sources import chunk_agent
 from policies.cem import CEMConfig
@@ -241,7 +241,7 @@ def evaluate_suite(specs: list[TaskSpec], method: str, seeds: int = 1, progress:
     try:
         for i, spec in enumerate(specs):
             task = spec.instance()
-            scene = hashlib.sha256(repr(task).encode()).hexdigest()[:12]  # a task drawn anew (other code) runs anew
+            scene = scene_hash(task)  # a task drawn anew (other code) runs anew
             row = done_rows.get((spec.name, seeds, scene)) if overrides is None else None
             if row is None:
                 if overrides is not None:

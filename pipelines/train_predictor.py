@@ -119,13 +119,15 @@ def sequence_batch(ep: Episodes, starts: np.ndarray, cfg: PredictorConfig, devic
 
 
 def object_pixels(env_state: np.ndarray, camera: Camera, items_only: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """(..., E) environment states -> (..., K, 2) projected object positions and (..., K) presence.
+    """(..., E) environment states -> (..., K, 2) projected object positions and (..., K) presence: in the scene
+    and in view (an object pushed off the table falls and projects thousands of pixels away).
 
     items_only: the tool slots count as absent. Designated pixels are items (a task's pieces), never the tool:
     the tool moves with the hand, so tracking it rewards 'what is near the hand moves' (README)."""
     slots = env_slots(env_state)
     pix = camera.project(slots[..., 1:4].reshape(-1, 3)).reshape(*slots.shape[:-1], 2)
-    present = slots[..., 0] > 0.5
+    in_view = (pix >= 0).all(-1) & (pix[..., 0] <= camera.width) & (pix[..., 1] <= camera.height)
+    present = (slots[..., 0] > 0.5) & in_view
     if items_only:
         present = present & (np.arange(slots.shape[-2]) >= EnvConfig().max_tools)
     return pix, present
@@ -142,9 +144,10 @@ def tracked_point(pix: np.ndarray, present: np.ndarray, context: int, moved: np.
     pix (B, T, K, 2), present (B, T, K) (and their `travel`, if known) -> (index (B,), its largest image
     displacement (B,) in px, 0 where no object is present)."""
     moved = travel(pix, context) if moved is None else moved  # (B, K)
-    pick = np.argmax(np.where(present[:, context - 1], moved, -1), axis=1)
+    visible = present.all(1)  # (B, K) in view at every frame: its whole path can be supervised
+    pick = np.argmax(np.where(visible, moved, -1), axis=1)
     rows = np.arange(len(pick))
-    return pick, np.where(present[rows, context - 1, pick], moved[rows, pick], 0.0)  # nothing in view: it moved 0
+    return pick, np.where(visible[rows, pick], moved[rows, pick], 0.0)  # nothing in view: it moved 0
 
 
 def track_targets(ep: Episodes, frames: np.ndarray, cfg: PredictorConfig, camera: Camera) -> dict:
@@ -157,7 +160,7 @@ def track_targets(ep: Episodes, frames: np.ndarray, cfg: PredictorConfig, camera
     pix, present = object_pixels(ep.env_state[frames], camera)  # (B, T, K, 2), (B, T, K)
     distance = travel(pix, c)  # (B, K)
     pick, moved = tracked_point(pix, present, c, distance)
-    calm = present[:, c - 1] & (distance < 0.5)
+    calm = present.all(1) & (distance < 0.5)
     still = calm.any(1)
     other = np.where(still, np.argmax(calm, axis=1), pick)
     rows = np.arange(len(pick))
@@ -182,9 +185,9 @@ def supervision_points(ep: Episodes, frames: np.ndarray, cfg: PredictorConfig, c
     chosen, weight = np.repeat(pick[:, None], count, 1), np.zeros((b, count), np.float32)
     weight[:, 0] = 1.0
     for i in range(b):
-        others = [j for j in rng.permutation(k) if present[i, c - 1, j] and j != pick[i]][:count - 1]
+        others = [j for j in rng.permutation(k) if present[i].all(0)[j] and j != pick[i]][:count - 1]
         chosen[i, 1:1 + len(others)], weight[i, 1:1 + len(others)] = others, 1.0
-        weight[i, 0] = max(1, len(others)) if present[i, c - 1, pick[i]] else 0.0  # no item in view: nothing to track
+        weight[i, 0] = max(1, len(others)) if present[i].all(0)[pick[i]] else 0.0  # no item in view: nothing to track
     rows = np.arange(b)[:, None]
     return {"maps": point_maps(pix[rows, c - 1, chosen], h, w), "first_maps": point_maps(pix[rows, 0, chosen], h, w),
             "truth": pix[:, c:][rows[:, :, None], np.arange(pix.shape[1] - c)[None, :, None], chosen[:, None, :]], "weight": weight}

@@ -232,9 +232,15 @@ def fit(policy, out: Path, steps: int, save_every: int, rng: np.random.Generator
     policy.train()
     for step in range(start + 1, steps + 1):
         loss, _ = loss_fn(step)
+        if not torch.isfinite(loss):  # stop before a non-finite step reaches the weights or a checkpoint
+            raise FloatingPointError(f"the loss became {loss.item()} at step {step}; the last good checkpoint is "
+                                     f"{last_checkpoint(out) or 'none'} (lower the learning rate or check the data)")
         optimizer.zero_grad()
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), preset.grad_clip_norm)
+        norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), preset.grad_clip_norm)
+        if not torch.isfinite(norm):
+            raise FloatingPointError(f"the gradient became {norm.item()} at step {step} (loss {loss.item():.4g}); "
+                                     f"the last good checkpoint is {last_checkpoint(out) or 'none'}")
         optimizer.step()
         loss_value = loss.item()
         if progress:

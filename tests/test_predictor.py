@@ -265,6 +265,7 @@ def test_supervised_points_are_items_never_the_tool_unless_asked():
     slots[0, :, 0, :4] = np.column_stack([np.ones(t), 0.01 * np.clip(steps, 0, None), np.zeros(t), np.full(t, 0.02)])  # the tool: fast
     slots[0, :, env.max_tools + 1, :4] = np.column_stack([np.ones(t), 0.1 + 0.004 * np.clip(steps, 0, None), np.zeros(t), np.full(t, 0.01)])
     slots[0, :, env.max_tools, :4] = [1.0, -0.1, 0.05, 0.01]  # an item that stays put
+    slots[0, :, env.max_tools + 2, :4] = np.column_stack([np.ones(t), 0.2 + 0.3 * np.clip(steps, 0, None), np.zeros(t), np.full(t, 0.01)])  # leaves the view
     slots[1, :, 0, :4] = np.column_stack([np.ones(t), 0.01 * np.clip(steps, 0, None), np.zeros(t), np.full(t, 0.02)])  # a tool, no item
     images = np.zeros((2 * t, *cfg.image_shape[1:], 3), np.uint8)
     ep = Episodes(images, np.zeros((2 * t, 5), np.float32), np.zeros((2 * t, 4), np.float32), state.reshape(2 * t, -1),
@@ -272,7 +273,7 @@ def test_supervised_points_are_items_never_the_tool_unless_asked():
     frames = np.stack([np.arange(t), t + np.arange(t)])
     items = supervision_points(ep, frames, cfg, camera, np.random.default_rng(0), count=2)
     moving_item = camera.project(slots[0, -1, env.max_tools + 1, 1:4][None])[0]
-    assert np.allclose(items["truth"][0, -1, 0], moving_item, atol=1e-4), "the most-moving item, not the faster tool"
+    assert np.allclose(items["truth"][0, -1, 0], moving_item, atol=1e-4), "the most-moving item in view: not the tool, not the falling one"
     assert np.allclose(items["truth"][0, -1, 1], camera.project(slots[0, -1, env.max_tools, 1:4][None])[0], atol=1e-4)
     assert items["weight"][0].tolist() == [1.0, 1.0] and items["weight"][1].tolist() == [0.0, 0.0], "no item: nothing supervised"
     tools = supervision_points(ep, frames, cfg, camera, np.random.default_rng(0), count=1, items_only=False)

@@ -185,3 +185,18 @@ def test_chunk_agent_plays_a_sampled_chunk_then_samples_again_from_the_new_frame
     assert np.array_equal(np.stack(played[4:]), second), "then a new chunk from the frame of that step"
     again = ChunkAgent(model, np.random.default_rng(7))  # a new episode: no chunk left over, same seed same actions
     assert np.array_equal(again.act(SimpleNamespace(image=frames[0], state=state)), played[0])
+
+
+def test_a_non_finite_loss_stops_training_before_it_reaches_the_weights_or_a_checkpoint(tmp_path):
+    from pipelines.training import fit, last_checkpoint
+
+    policy, b = make_policy(), batch()
+
+    def loss_fn(step):
+        loss, parts = policy(b)
+        return (loss * float("nan") if step == 3 else loss), parts
+
+    with pytest.raises(FloatingPointError, match="at step 3"):
+        fit(policy, tmp_path, steps=6, save_every=2, rng=np.random.default_rng(0), info={"datasets": []}, loss_fn=loss_fn)
+    assert last_checkpoint(tmp_path).name.endswith("2"), "the step-2 checkpoint is the last"
+    assert all(torch.isfinite(p).all() for p in policy.parameters()), "the NaN step never reached the weights"

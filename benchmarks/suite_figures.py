@@ -1,0 +1,56 @@
+"""Per-task figures of the suite, written to gvf_data/suite_figures.json for `gvf tasks` and README.
+
+    .venv/bin/python benchmarks/suite_figures.py --scripted DIR --hand DIR
+
+DIR is the --out of `gvf eval` (its runs/<method>.jsonl cache): the scripted demonstrator's and the hand-only
+oracle's (`gvf eval --method oracle-hand`: Gaussian CEM with perfect predictions and the tools taken out).
+Each task records the hash of the scene it was measured on; `gvf tasks` shows only figures whose scene is
+still the one the suite draws, and a test fails when the suite changes under them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from gvf_data.dataset import write_atomic
+from gvf_data.tasks import FIGURES_FILE, SUITE
+
+
+def rows(out: Path, method: str) -> dict[str, dict]:
+    """The cached per-task rows of one `gvf eval --out OUT --method METHOD` run, the last one per task."""
+    found = {}
+    for line in (out / "runs" / f"{method}.jsonl").read_text().splitlines():
+        if line.strip():
+            row = json.loads(line)
+            found[row["task"]] = row
+    return found
+
+
+def figure(row: dict) -> dict:
+    return {"success_rate": row["success_rate"], "mean_distance_cm": row["mean_distance_cm"], "seeds": row["seeds"],
+            "tool_grasped": row["tool_grasped"]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scripted", type=Path, required=True, help="gvf eval --method scripted --out DIR")
+    parser.add_argument("--hand", type=Path, required=True, help="gvf eval --method oracle-hand --out DIR")
+    parser.add_argument("--command", default="", help="the commands that made DIRs, recorded in the file")
+    args = parser.parse_args()
+    scripted, hand = rows(args.scripted, "scripted"), rows(args.hand, "oracle-hand")
+    tasks = {}
+    for name in SUITE:
+        s, h = scripted.get(name), hand.get(name)
+        if s is None or h is None or s.get("scene") != h.get("scene"):
+            print(f"skipping {name}: not measured by both, or on different scenes")
+            continue
+        tasks[name] = {"scene": s["scene"], "scripted": figure(s), "hand_only": figure(h),
+                       "hand_only_settings": h.get("settings", "M=100, 3 iterations, H=21, replan every 3 (gvf eval defaults)")}
+    write_atomic(FIGURES_FILE, (json.dumps({"made_by": args.command, "tasks": tasks}, indent=1) + "\n").encode())
+    print(f"wrote {FIGURES_FILE}: {len(tasks)} tasks")
+
+
+if __name__ == "__main__":
+    main()
