@@ -5,7 +5,11 @@ Timeline `step` (control steps). Entities:
     prediction/image, prediction/pixel_map         the best sequence's predicted video and designated-pixel map
                                                    from the latest replan, at the step each frame predicts
     plan/iteration_<i>/costs                       every CEM iteration's sample costs (sorted), per replan
-    plan/iteration_<i>/paths                       the samples' planned fingertip paths (cm, top view), best first
+    plan/iteration_<i>/paths                       the samples' planned fingertip paths (cm, top view, from the
+                                                   fingertips at the replan), coloured by cost rank: green best
+    plan/iteration_<i>/elites                      the k lowest-cost paths the next Gaussian is fitted to (thick)
+    plan/iteration_<i>/closes                      where a path brings the fingertips below the grasp reflex's
+                                                   height (the fingers close: a grasp try), one point per path
     metrics/...                                    distance to goal per designated object, best predicted cost
 """
 
@@ -68,14 +72,20 @@ def plan_task(task_name: str, method: str, setup: EvalSetup, seed: int = 0, save
         rr.set_time("step", sequence=step)
         rr.log("camera/designated", rr.Points2D(designated, radii=1.2, colors=[[0, 255, 0]]))
         rr.log("metrics/best_predicted_cost", rr.Scalars(float(result.best_cost)))
+        fingertips = played.observations[step].state[:3]
         for i, (samples, costs) in enumerate(zip(result.samples, result.costs)):
             order = np.argsort(costs)
             rr.log(f"plan/iteration_{i}/costs", rr.BarChart(costs[order]))
-            paths = 100 * np.cumsum(samples[order, :, :2], axis=1)  # (M, H, 2) planned fingertip displacement, cm
-            paths = np.concatenate([np.zeros_like(paths[:, :1]), paths], axis=1) * [1, -1]  # image-like: +y up
+            paths, closes = planned_paths(samples[order], fingertips, env.config)
+            view = lambda xy: 100 * xy * [1, -1]  # cm, image-like: +y up
             shade = np.linspace(0, 1, len(order))[:, None]
             colours = (np.array([[40, 220, 60]]) * (1 - shade) + np.array([[200, 60, 60]]) * shade).astype(np.uint8)
-            rr.log(f"plan/iteration_{i}/paths", rr.LineStrips2D(list(paths), colors=colours, radii=0.05))
+            rr.log(f"plan/iteration_{i}/paths", rr.LineStrips2D(list(view(paths)), colors=colours, radii=0.05))
+            k = min(setup.mpc.cem.elites, len(order))
+            rr.log(f"plan/iteration_{i}/elites", rr.LineStrips2D(list(view(paths[:k])), colors=[[255, 255, 255]], radii=0.15))
+            tried = np.flatnonzero(closes >= 0)
+            rr.log(f"plan/iteration_{i}/closes", rr.Points2D(view(paths[tried, closes[tried]]), radii=0.4, colors=colours[tried],
+                                                              labels=[f"rank {r}" for r in tried]))
         frames_per_step = max(1, prediction.pixel_maps.shape[1])
         stride = max(1, len(result.best) // frames_per_step)  # control steps per predicted frame
         for j in range(prediction.images.shape[1]):
@@ -87,6 +97,17 @@ def plan_task(task_name: str, method: str, setup: EvalSetup, seed: int = 0, save
                                 f"tool grasped {played.result['tool_grasped']}"))
     serve_until_interrupted(web and save is None, web_port)
     return played.result
+
+
+def planned_paths(samples: np.ndarray, fingertips: np.ndarray, config: EnvConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Where (M, H, A) action sequences take the fingertips from `fingertips` (x, y, z), targets kept in the
+    workspace as the env keeps them: (M, H + 1, 2) top-view paths (m) and (M,) the first step whose target is
+    below the grasp reflex's height (the fingers close there), -1 where none is."""
+    lo, hi = np.array(config.workspace).T
+    targets = np.clip(fingertips[None, None, :3] + np.cumsum(samples[..., :3], axis=1), lo, hi)  # (M, H, 3)
+    paths = np.concatenate([np.broadcast_to(fingertips[:2], (len(samples), 1, 2)), targets[..., :2]], axis=1)
+    low = targets[..., 2] < config.reflex_close_height  # (M, H)
+    return paths, np.where(low.any(1), low.argmax(1) + 1, -1)
 
 
 def _object_positions(slots: np.ndarray, task, config: EnvConfig) -> np.ndarray:

@@ -78,8 +78,8 @@ def test_gvf_plan_logs_the_cem_iterations_and_the_best_prediction(tiny_run, tmp_
     verify = subprocess.run([str(Path(GVF).with_name("rerun")), "rrd", "verify", str(rrd)], capture_output=True, text=True)
     assert verify.returncode == 0, verify.stderr
     printed = subprocess.run([str(Path(GVF).with_name("rerun")), "rrd", "print", "--verbose", str(rrd)], capture_output=True, text=True).stdout
-    for entity in ("/camera/image", "/camera/goal", "/plan/iteration_0/costs", "/plan/iteration_1/paths", "/prediction/image",
-                   "/prediction/pixel_map", "/metrics/distance_cm/object_0"):
+    for entity in ("/camera/image", "/camera/goal", "/plan/iteration_0/costs", "/plan/iteration_1/paths", "/plan/iteration_0/elites",
+                   "/plan/iteration_1/closes", "/prediction/image", "/prediction/pixel_map", "/metrics/distance_cm/object_0"):
         assert entity in printed, entity
     bad = run_gvf("plan", "--task", "choice_one_object", "--method", "gvf", "--save", tmp_path / "x.rrd", check=False)
     assert bad.returncode == 2 and "needs --proposal" in bad.stderr and not (tmp_path / "x.rrd").exists()
@@ -144,3 +144,14 @@ def test_gvf_view_predictor_shows_each_transformation(tiny_run, tmp_path):
     for entity in ("/truth/image", "/prediction/image", "/pixel_map/image", "/transform/cdna_0/kernel", "/transform/cdna_1/motion",
                    "/transform/hand_0/motion", "/transform/hand_1/mask", "/transform/previous/mask", "/transform/first/mask"):
         assert entity in printed, entity
+
+
+def test_planned_paths_follow_the_commanded_fingertips_and_mark_where_the_reflex_closes():
+    from gvf_data.env import EnvConfig
+    from pipelines.plan import planned_paths
+
+    down = np.tile([0.01, 0.0, -0.05, 0.0], (4, 1))  # 1 cm right and 5 cm down a step: the floor stops it
+    level = np.tile([0.0, 0.02, 0.0, 0.0], (4, 1))
+    paths, closes = planned_paths(np.stack([down, level]), np.array([0.0, 0.0, 0.12]), EnvConfig())
+    assert paths.shape == (2, 5, 2) and np.allclose(paths[0, :, 0], [0, 0.01, 0.02, 0.03, 0.04]) and np.allclose(paths[1, -1], [0, 0.08])
+    assert closes.tolist() == [3, -1], "z 0.07, 0.02, then 0.006 (the floor): below the reflex at the third step"
