@@ -421,12 +421,12 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
         if model not in TRAINABLE:
             raise KeyError(f"unknown model {model!r}; valid: {', '.join(TRAINABLE)}")
         pairs = tuple(parse_dataset_arg(d) for d in dataset)
+        given = {k: v for k, v in (("steps", steps), ("batch_size", batch_size)) if v is not None}  # else the config's defaults
         if model == "predictor":
             from pipelines.train_predictor import PredictorTrainConfig, train
 
-            cfg = PredictorTrainConfig(datasets=pairs, out=out, preset=preset, steps=steps or 2000, batch_size=batch_size or 16,
-                                       seed=seed, device=device, loss=loss, resume=resume, save_every=save_every,
-                                       transforms=tuple(t.strip() for t in transforms.split(",")) if transforms else None,
+            cfg = PredictorTrainConfig(datasets=pairs, out=out, preset=preset, **given, seed=seed, device=device, loss=loss,
+                                       resume=resume, save_every=save_every, transforms=tuple(t.strip() for t in transforms.split(",")) if transforms else None,
                                        warmup=warmup, track_weight=track_weight, track_points=track_points,
                                        track_tools=track_tools)
             label = "loss"
@@ -437,9 +437,8 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
                 raise ValueError("dataset weights (DIR:WEIGHT) are for the predictor; proposal and imitation sample episodes uniformly")
             if init_from is not None and not init_from.exists():
                 raise ValueError(f"--init-from {init_from} does not exist")
-            cfg = TrainConfig(datasets=tuple(p for p, _ in pairs), out=out, kind=model, steps=steps or 1500,
-                              batch_size=batch_size or 32, seed=seed, device=device, num_components=components, resume=resume,
-                              init_from=init_from, save_every=save_every)
+            cfg = TrainConfig(datasets=tuple(p for p, _ in pairs), out=out, kind=model, **given, seed=seed, device=device,
+                              num_components=components, resume=resume, init_from=init_from, save_every=save_every)
             label = "nll"
         kwargs = {}
         if model == "predictor":

@@ -31,6 +31,7 @@ import torch.nn.functional as F
 
 from gvf_data.camera import Camera
 from gvf_data.dataset import open_dataset
+from gvf_data.dataset import IMAGE_KEY
 from pipelines.train_predictor import all_sequences, load_predictor, min_frames, sequence_batch, track_targets
 from pipelines.training import fingerprint, last_checkpoint, load_episodes
 from policies.warp import expected_pixels
@@ -99,7 +100,7 @@ def sequence_quality(model, ep, batch: int = 32, image_metrics: bool = True) -> 
     for k in range(0, len(starts), batch):
         b = sequence_batch(ep, starts[k:k + batch], cfg, "cpu", ends[k:k + batch])
         t = track_targets(ep, b["frames"], cfg, camera)
-        images = b["observation.images.front"]
+        images = b[IMAGE_KEY]
         run = lambda acts: model.rollout(images, b["observation.state"][:, 0], acts, pixel_maps=t["maps"], first_maps=t["first_maps"])
         out = run(b["action"])
         pred, true = out.images[:, c - 1:].clamp(0, 1), images[:, c:]  # (B, steps, 3, H, W)

@@ -9,13 +9,14 @@ proposal samples this is plain visual MPC. The cost of a batch of sequences come
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from gvf_data.env import EnvConfig
 from policies.warp import expected_distance
 
 
@@ -35,8 +36,8 @@ class CEMConfig:
     """Per-dimension std of Gaussian samples in iteration 0 (and the floor added to later covariances, squared x 1e-2)."""
     proposal_share: float = 1.0
     """Share of iteration-0 samples drawn from the proposal model (0: plain visual MPC; 0.5: the paper's mix)."""
-    action_limit: tuple[float, float, float, float] = (0.05, 0.05, 0.05, 0.4)
-    """Samples are clipped to the env's action limits."""
+    action_limit: tuple[float, float, float, float] = field(default_factory=lambda: EnvConfig().max_delta)
+    """Samples are clipped to the env's action limits (EnvConfig.max_delta)."""
     action_repeat: int = 1
     """Gaussian samples hold each action for this many steps (visual_foresight uses 3); proposal samples are free."""
 

@@ -43,8 +43,8 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from policies.normalize import Standardizer
 from policies.transforms import CDNA, StepFeatures, build_transform, check_kernel_size, check_names
 from policies.warp import composite, expected_pixels
+from gvf_data.dataset import IMAGE_KEY
 
-IMAGE_KEY = "observation.images.front"
 
 DEFAULT_TRANSFORMS = ("cdna", "hand")  # measured best here (README, "Predictions that move")
 

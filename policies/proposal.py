@@ -31,8 +31,8 @@ from lerobot.optim.optimizers import AdamConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
 
 from policies.normalize import Standardizer
+from gvf_data.dataset import IMAGE_KEY
 
-IMAGE_KEY = "observation.images.front"
 
 
 @PreTrainedConfig.register_subclass("gvf_proposal")
