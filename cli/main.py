@@ -410,6 +410,8 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
                                                "then others at random, weighted as much as it together)."),
               track_tools: bool = typer.Option(False, help="predictor: supervise tool points too (default: items only, "
                                                "the points a task designates)."),
+              track_balance: bool = typer.Option(False, help="predictor: equal total weight for supervised points that "
+                                                 "move and that stay put."),
               resume: bool = typer.Option(False, help="Continue from the last checkpoint in --out."),
               init_from: Optional[Path] = typer.Option(None, help="proposal/imitation: local VGG-16 state dict for the first conv layer."),
               save_every: int = typer.Option(500, help="Checkpoint period (steps)."),
@@ -428,7 +430,7 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
             cfg = PredictorTrainConfig(datasets=pairs, out=out, preset=preset, **given, seed=seed, device=device, loss=loss,
                                        resume=resume, save_every=save_every, transforms=tuple(t.strip() for t in transforms.split(",")) if transforms else None,
                                        warmup=warmup, track_weight=track_weight, track_points=track_points,
-                                       track_tools=track_tools)
+                                       track_tools=track_tools, track_balance=track_balance)
             label = "loss"
         else:
             from pipelines.train_proposal import TrainConfig, train

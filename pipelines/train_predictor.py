@@ -59,6 +59,8 @@ class PredictorTrainConfig:
     """Points supervised per sequence: the most-moving one, and track_points - 1 others at random (README)."""
     track_tools: bool = False
     """Supervise tool points too (False: items only, the points a task designates)."""
+    track_balance: bool = False
+    """Give the supervised points that move and those that stay put equal total weight in each batch."""
     steps: int = 2000
     """Optimiser steps."""
     batch_size: int = 16
@@ -171,11 +173,13 @@ def track_targets(ep: Episodes, frames: np.ndarray, cfg: PredictorConfig, camera
 
 
 def supervision_points(ep: Episodes, frames: np.ndarray, cfg: PredictorConfig, camera: Camera, rng: np.random.Generator,
-                       count: int = 4, items_only: bool = True) -> dict:
+                       count: int = 4, items_only: bool = True, balance: bool = False) -> dict:
     """Object points to supervise per sequence: the most-moving one and up to count - 1 other present objects at
     random, moving or not, the most-moving one weighted as much as the others together. The most-moving point
     alone (count 1, the default) teaches that whatever is near the hand moves (static points predicted 15 px off);
     with others, weighted alike or so, 'nothing moves' was the cheapest answer at step 500 (README).
+    balance: the points that move (> 1 px after the context) and those that stay put get equal total weight in
+    the batch, however rare moving ones are.
     maps / first_maps (B, count, H, W), truth (B, T - C, count, 2), weight (B, count)."""
     h, w = cfg.image_shape[1:]
     c = cfg.context_frames
@@ -189,6 +193,11 @@ def supervision_points(ep: Episodes, frames: np.ndarray, cfg: PredictorConfig, c
         chosen[i, 1:1 + len(others)], weight[i, 1:1 + len(others)] = others, 1.0
         weight[i, 0] = max(1, len(others)) if present[i].all(0)[pick[i]] else 0.0  # no item in view: nothing to track
     rows = np.arange(b)[:, None]
+    if balance:
+        moving = travel(pix, c)[rows, chosen] > 1.0  # (B, count)
+        w_move, w_still = weight[moving].sum(), weight[~moving].sum()
+        if w_move > 0 and w_still > 0:
+            weight = np.where(moving, weight * (w_still / w_move), weight).astype(np.float32)
     return {"maps": point_maps(pix[rows, c - 1, chosen], h, w), "first_maps": point_maps(pix[rows, 0, chosen], h, w),
             "truth": pix[:, c:][rows[:, :, None], np.arange(pix.shape[1] - c)[None, :, None], chosen[:, None, :]], "weight": weight}
 
@@ -282,7 +291,7 @@ def train(cfg: PredictorTrainConfig, progress: Callable[[int, int, float], None]
             "train_episodes": int(len(train_set.starts)), "val_episodes": int(len(val.starts)), "held_out": val.held_out(),
             "steps": cfg.steps, "batch_size": cfg.batch_size, "speed": speed, "transforms": list(mconf.transforms),
             "schedule_k": mconf.schedule_k, "warmup_steps": warmup, "track_weight": cfg.track_weight, "track_points": cfg.track_points,
-            "track_tools": cfg.track_tools,
+            "track_tools": cfg.track_tools, "track_balance": cfg.track_balance,
             "supervision": "pixels + tracked points (privileged)" if cfg.track_weight > 0 else "pixels"}
     camera = Camera.for_scene(h, w)
 
@@ -291,7 +300,8 @@ def train(cfg: PredictorTrainConfig, progress: Callable[[int, int, float], None]
         batch = sample_sequences(train_set, rng, cfg.batch_size, mconf, device, weights)
         track = None
         if cfg.track_weight > 0:
-            t = supervision_points(train_set, batch["frames"], mconf, camera, rng, cfg.track_points, not cfg.track_tools)
+            t = supervision_points(train_set, batch["frames"], mconf, camera, rng, cfg.track_points, not cfg.track_tools,
+                                   cfg.track_balance)
             track = {"maps": t["maps"].to(device), "first_maps": t["first_maps"].to(device),
                      "truth": torch.as_tensor(t["truth"], dtype=torch.float32, device=device),
                      "weight": torch.as_tensor(t["weight"], device=device)}

@@ -276,6 +276,9 @@ def test_supervised_points_are_items_never_the_tool_unless_asked():
     assert np.allclose(items["truth"][0, -1, 0], moving_item, atol=1e-4), "the most-moving item in view: not the tool, not the falling one"
     assert np.allclose(items["truth"][0, -1, 1], camera.project(slots[0, -1, env.max_tools, 1:4][None])[0], atol=1e-4)
     assert items["weight"][0].tolist() == [1.0, 1.0] and items["weight"][1].tolist() == [0.0, 0.0], "no item: nothing supervised"
+    frozen = np.concatenate([frames, frames[:1, :1].repeat(t, 1)])  # a third sequence: the first frame held, nothing moves
+    balanced = supervision_points(ep, frozen, cfg, camera, np.random.default_rng(0), count=2, balance=True)
+    assert balanced["weight"].tolist() == [[3.0, 1.0], [0.0, 0.0], [1.0, 1.0]], "1 moving vs 3 still points: moving weighted 3x"
     tools = supervision_points(ep, frames, cfg, camera, np.random.default_rng(0), count=1, items_only=False)
     assert np.allclose(tools["truth"][0, -1, 0], camera.project(slots[0, -1, 0, 1:4][None])[0], atol=1e-4)
     evaluated = track_targets(ep, frames, cfg, camera)  # evaluation tracks items too: the planner's currency
