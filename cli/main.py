@@ -210,7 +210,7 @@ app.add_typer(eval_app, name="eval")
 
 
 def _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
-           proposal_share, oracle_samples, oracle_iterations):
+           proposal_share, oracle_samples, oracle_iterations, lerobot_policy=None):
     from pipelines.evaluate import EvalSetup
     from policies.cem import CEMConfig
     from policies.mpc import MPCConfig
@@ -223,7 +223,7 @@ def _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations
             raise ValueError(f"{flag} must be at least 1, got {value}")
     cem = CEMConfig(samples=samples, horizon=horizon, iterations=iterations, elites=min(elites, samples), proposal_share=proposal_share,
                     action_repeat=3 if horizon % 3 == 0 else 1)
-    return EvalSetup(proposal, imitation, predictor, predictor_nodemo, MPCConfig(cem, replan_every=replan_every),
+    return EvalSetup(proposal, imitation, predictor, predictor_nodemo, lerobot_policy, MPCConfig(cem, replan_every=replan_every),
                      oracle_samples, oracle_iterations)
 
 
@@ -233,6 +233,7 @@ PROPOSAL = typer.Option(None, help=MODEL_HELP.format("proposal"))
 IMITATION = typer.Option(None, help=MODEL_HELP.format("imitation"))
 PREDICTOR = typer.Option(None, help=MODEL_HELP.format("predictor") + " (demo + on-policy data)")
 PREDICTOR_NODEMO = typer.Option(None, help=MODEL_HELP.format("predictor") + " on random data only")
+LEROBOT_POLICY = typer.Option(None, "--policy", help="lerobot: a policy trained by lerobot-train (its --output_dir or a pretrained_model/).")
 SAMPLES = typer.Option(100, help="CEM: sequences per iteration (M).")
 ITERATIONS = typer.Option(3, help="CEM iterations.")
 HORIZON = typer.Option(21, help="CEM: actions per sequence (H).")
@@ -245,14 +246,15 @@ ORACLE_ITERATIONS = typer.Option(None, help="oracle: CEM iterations (default --i
 
 @eval_app.callback()
 def eval_cmd(ctx: typer.Context,
-             method: list[str] = typer.Option([], help="Method (repeatable): gvf, vmpc, imitation, gvf-nodemo, oracle, oracle-vmpc, oracle-hand, scripted."),
+             method: list[str] = typer.Option([], help="Method (repeatable): gvf, vmpc, imitation, gvf-nodemo, oracle, oracle-vmpc, oracle-hand, lerobot, scripted."),
              suite: str = typer.Option("all", help="seen, novel, choice or all."),
              task: list[str] = typer.Option([], help="Run only these tasks (repeatable)."),
              seeds: int = typer.Option(1, help="Runs per task."),
              designated: list[str] = typer.Option([], help=DESIGNATED_HELP),
              goal: list[str] = typer.Option([], help=GOAL_HELP),
              proposal: Optional[Path] = PROPOSAL, imitation: Optional[Path] = IMITATION, predictor: Optional[Path] = PREDICTOR,
-             predictor_nodemo: Optional[Path] = PREDICTOR_NODEMO, samples: int = SAMPLES, iterations: int = ITERATIONS,
+             predictor_nodemo: Optional[Path] = PREDICTOR_NODEMO, lerobot_policy: Optional[Path] = LEROBOT_POLICY,
+             samples: int = SAMPLES, iterations: int = ITERATIONS,
              horizon: int = HORIZON, elites: int = ELITES, replan_every: int = REPLAN_EVERY, proposal_share: float = PROPOSAL_SHARE,
              oracle_samples: Optional[int] = ORACLE_SAMPLES, oracle_iterations: Optional[int] = ORACLE_ITERATIONS,
              out: Optional[Path] = typer.Option(None, help="Directory for report.json, table.md, chart.png and the per-task cache runs/."),
@@ -277,7 +279,7 @@ def eval_cmd(ctx: typer.Context,
         if seeds <= 0:
             raise ValueError(f"--seeds must be a positive number of runs per task, got {seeds}")
         setup = _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
-                       proposal_share, oracle_samples, oracle_iterations)
+                       proposal_share, oracle_samples, oracle_iterations, lerobot_policy)
         check_setup(methods, setup)
         reports = []
         for m in methods:
@@ -316,7 +318,8 @@ def plan_cmd(task: str = typer.Option(..., help="Task name (gvf tasks lists them
              web: bool = typer.Option(False, help="Serve Rerun's web viewer locally instead."),
              web_port: int = typer.Option(9090),
              proposal: Optional[Path] = PROPOSAL, imitation: Optional[Path] = IMITATION, predictor: Optional[Path] = PREDICTOR,
-             predictor_nodemo: Optional[Path] = PREDICTOR_NODEMO, samples: int = SAMPLES, iterations: int = ITERATIONS,
+             predictor_nodemo: Optional[Path] = PREDICTOR_NODEMO, lerobot_policy: Optional[Path] = LEROBOT_POLICY,
+             samples: int = SAMPLES, iterations: int = ITERATIONS,
              horizon: int = HORIZON, elites: int = ELITES, replan_every: int = REPLAN_EVERY, proposal_share: float = PROPOSAL_SHARE,
              oracle_samples: Optional[int] = ORACLE_SAMPLES, oracle_iterations: Optional[int] = ORACLE_ITERATIONS,
              as_json: bool = typer.Option(False, "--json")):
@@ -327,7 +330,7 @@ def plan_cmd(task: str = typer.Option(..., help="Task name (gvf tasks lists them
         _fail("give --save FILE.rrd to write a recording, or --web to serve the viewer")
     try:
         setup = _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
-                       proposal_share, oracle_samples, oracle_iterations)
+                       proposal_share, oracle_samples, oracle_iterations, lerobot_policy)
         result = plan_task(task, method, setup, seed, save, web, web_port)
     except _user_errors() as e:
         _fail(_message(e))

@@ -48,6 +48,8 @@ class EvalSetup:
     """Video predictor trained with demo and on-policy data (gvf train predictor --out)."""
     predictor_nodemo: Path | None = None
     """Video predictor trained on random data only (for gvf-nodemo)."""
+    lerobot_policy: Path | None = None
+    """A LeRobot policy trained by lerobot-train on gvf demos (its --output_dir or a pretrained_model folder)."""
     mpc: MPCConfig = field(default_factory=lambda: MPCConfig(CEMConfig(action_repeat=3)))
     """CEM and replanning settings (the paper's M = 100, H = 21, 3 iterations by default)."""
     oracle_samples: int | None = None
@@ -71,6 +73,10 @@ class Models:
                 from pipelines.train_predictor import load_predictor
 
                 self.cache[name] = load_predictor(path)
+            elif name == "lerobot_policy":
+                from policies.lerobot_agent import load_lerobot_policy
+
+                self.cache[name] = load_lerobot_policy(path)
             else:
                 from pipelines.train_proposal import load_policy
 
@@ -140,9 +146,17 @@ METHODS: dict[str, Method] = {m.name: m for m in [
     Method("oracle-vmpc", "Gaussian CEM with the sim-oracle predictor (plain visual MPC with perfect predictions)", _mpc(None, False)),
     Method("oracle-hand", "Gaussian CEM with the sim oracle and the tools taken out of the scene (what the hand alone does)",
            _mpc(None, False), hand_only=True),
+    Method("lerobot", "a LeRobot policy (ACT, Diffusion, ...) trained by lerobot-train on gvf data, acting on the camera and state",
+           lambda task, env, rng, models, record=False: _lerobot_agent(models.get("lerobot_policy"), rng), ("lerobot_policy",)),
     Method("scripted", "the privileged scripted demonstrator (upper reference)",
            lambda task, env, rng, models, record=False: ScriptedDemonstrator(task, env, rng)),
 ]}
+
+
+def _lerobot_agent(loaded, rng: np.random.Generator):
+    from policies.lerobot_agent import LeRobotAgent
+
+    return LeRobotAgent(loaded, rng)
 
 
 def get_method(name: str) -> Method:
@@ -156,9 +170,9 @@ def check_setup(methods: list[str], setup: EvalSetup) -> None:
     for name in methods:
         for need in get_method(name).needs:
             path = getattr(setup, need)
-            flag = "--" + need.replace("_", "-")
+            flag = "--policy" if need == "lerobot_policy" else "--" + need.replace("_", "-")
             if path is None:
-                raise ValueError(f"method {name} needs {flag} DIR (the --out of gvf train)")
+                raise ValueError(f"method {name} needs {flag} DIR (the --out of {'lerobot-train' if need == 'lerobot_policy' else 'gvf train'})")
             try:
                 model_folder(path)
             except ModelError as e:

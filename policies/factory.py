@@ -24,12 +24,16 @@ def model_classes() -> dict:
 
 
 def model_folder(path: Path) -> Path:
-    """The pretrained_model folder of `path` (itself, or its pretrained_model/ subfolder)."""
+    """The pretrained_model folder of `path`: itself, its pretrained_model/ subfolder (gvf train's --out, a
+    checkpoint), or checkpoints/last/pretrained_model/ (lerobot-train's --output_dir)."""
     path = Path(path)
-    if (path / "pretrained_model").is_dir():
-        path = path / "pretrained_model"
+    for candidate in (path / "pretrained_model", path / "checkpoints" / "last" / "pretrained_model"):
+        if candidate.is_dir():
+            path = candidate
+            break
     if not (path / "config.json").exists():
-        raise ModelError(f"{path} holds no trained model (no config.json); give the --out of gvf train or its pretrained_model/")
+        raise ModelError(f"{path} holds no trained model (no config.json); give the --out of gvf train (or lerobot-train's "
+                         "--output_dir) or its pretrained_model/")
     return path
 
 

@@ -1,6 +1,7 @@
 """LeRobot's own stack on gvf datasets: `lerobot-train` with a stock policy, and its default video decoder."""
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -9,7 +10,8 @@ import numpy as np
 import torch
 from safetensors.torch import load_file
 
-from conftest import collect_json
+from conftest import collect_json, run_gvf
+from policies.lerobot_agent import INPUT_FEATURES
 
 LEROBOT_TRAIN = str(Path(sys.executable).parent / "lerobot-train")
 
@@ -21,7 +23,8 @@ def test_lerobot_train_runs_a_stock_policy_on_a_gvf_dataset_and_its_checkpoint_r
                            "--policy.device=cpu", "--policy.chunk_size=5", "--policy.n_action_steps=5", "--policy.dim_model=64",
                            "--policy.dim_feedforward=128", "--policy.n_encoder_layers=1", "--policy.n_decoder_layers=1",
                            "--dataset.repo_id=gvf/random", f"--dataset.root={small_random_dataset}", "--wandb.enable=false",
-                           "--steps=2", "--batch_size=2", "--save_freq=2", "--num_workers=0", f"--output_dir={out}"],
+                           "--steps=2", "--batch_size=2", "--save_freq=2", "--num_workers=0", f"--output_dir={out}",
+                           "--policy.input_features=" + INPUT_FEATURES.replace("H, W", "48, 64")],
                           capture_output=True, text=True, timeout=600, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     saved = out / "checkpoints" / "000002" / "pretrained_model"
@@ -43,6 +46,27 @@ def test_lerobot_train_runs_a_stock_policy_on_a_gvf_dataset_and_its_checkpoint_r
     assert action.shape == (1, 4) and torch.isfinite(action).all()
     # The unnormaliser maps back to the dataset's action units: gvf's actions are bounded by max_delta.
     assert action[0, :3].abs().max() < 0.5
+
+    # gvf eval runs it on a task through LeRobot's factory (lerobot-train's --output_dir is enough).
+    import json
+
+    last_line = lambda proc: json.loads(proc.stdout.strip().splitlines()[-1])
+    report = last_line(run_gvf("eval", "--method", "lerobot", "--policy", out, "--task", "choice_one_object", "--json"))
+    run = report["tasks"][0]["runs"][0]
+    assert run["steps"] == 30 and np.isfinite(run["mean_distance_cm"]) and report["method"] == "lerobot"
+    again = last_line(run_gvf("eval", "--method", "lerobot", "--policy", out, "--task", "choice_one_object", "--json"))
+    assert again["tasks"][0]["runs"] == report["tasks"][0]["runs"], "the same seed, the same run"
+    bad = run_gvf("eval", "--method", "lerobot", "--task", "choice_one_object", check=False)
+    assert bad.returncode == 2 and "needs --policy" in bad.stderr
+    bad = run_gvf("eval", "--method", "lerobot", "--policy", tmp_path, "--task", "choice_one_object", check=False)
+    assert bad.returncode == 2 and "holds no trained model" in bad.stderr
+    privileged = tmp_path / "privileged"  # the same policy as if trained with LeRobot's default inputs
+    shutil.copytree(saved, privileged)
+    config = json.loads((privileged / "config.json").read_text())
+    config["input_features"]["observation.environment_state"] = {"type": "ENV", "shape": [66]}
+    (privileged / "config.json").write_text(json.dumps(config))
+    bad = run_gvf("eval", "--method", "lerobot", "--policy", privileged, "--task", "choice_one_object", check=False)
+    assert bad.returncode == 2 and "observation.environment_state is privileged" in " ".join(bad.stderr.split())
 
 
 def test_video_datasets_decode_with_lerobots_default_backend(tmp_path):

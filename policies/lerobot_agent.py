@@ -1,0 +1,58 @@
+"""Acting in the tabletop with any LeRobot policy (ACT, Diffusion, ...) trained by `lerobot-train` on gvf data.
+
+LeRobot's own factory loads it (`get_policy_class(config.type).from_pretrained`) with the pre/post-processors
+saved beside it (normalisation from the dataset's stats); each step the camera image and the robot state go in
+under the dataset's feature names and one action comes out (the policy queues its own chunks). LeRobot makes every
+observation.* feature of a dataset an input, the privileged observation.environment_state included, so a policy
+must be trained with `--policy.input_features` naming the camera and the state only (README); one that is not is
+refused. A goal-blind policy (no goal image in the data) can only imitate the demos' habits.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from gvf_data.dataset import IMAGE_KEY
+from policies.factory import ModelError, model_folder
+
+INPUTS = (IMAGE_KEY, "observation.state")  # what the robot observes; observation.environment_state is privileged
+INPUT_FEATURES = ('{"observation.images.front": {"type": "VISUAL", "shape": [3, H, W]}, '
+                  '"observation.state": {"type": "STATE", "shape": [5]}}')
+
+
+def load_lerobot_policy(path: Path, device: str = "cpu"):
+    """(policy, preprocessor, postprocessor) from a folder lerobot-train wrote."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    folder = model_folder(path)
+    config = PreTrainedConfig.from_pretrained(folder)
+    extra = sorted(set(config.input_features) - set(INPUTS))
+    if extra:  # LeRobot makes every observation.* feature an input unless told otherwise
+        raise ModelError(f"{folder} was trained with inputs the robot does not observe here ({', '.join(extra)}; "
+                         f"observation.environment_state is privileged): retrain with lerobot-train "
+                         f"'--policy.input_features={INPUT_FEATURES}' (H, W: the image size)")
+    config.device = device
+    policy = get_policy_class(config.type).from_pretrained(folder, config=config).eval()
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(folder),
+                                         preprocessor_overrides={"device_processor": {"device": device}})
+    return policy, pre, post
+
+
+class LeRobotAgent:
+    """`act(obs)`: one action of a LeRobot policy for the current frame and state, in the env's units."""
+
+    def __init__(self, loaded, rng: np.random.Generator):
+        self.policy, self.pre, self.post = loaded
+        self.policy.reset()  # no chunk left from another episode
+        torch.manual_seed(int(rng.integers(2**62)))  # policies that sample (Diffusion's noise) depend on the run's seed
+
+    @torch.no_grad()
+    def act(self, obs) -> np.ndarray:
+        batch = {IMAGE_KEY: torch.as_tensor(obs.image).permute(2, 0, 1)[None].float() / 255.0,  # (1, 3, H, W) in [0, 1]
+                 "observation.state": torch.as_tensor(obs.state, dtype=torch.float32)[None]}
+        action = self.post(self.policy.select_action(self.pre(batch)))  # (1, A)
+        return action[0].cpu().numpy().astype(np.float32)
