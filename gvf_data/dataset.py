@@ -34,6 +34,7 @@ from gvf_data.env import ACTION_NAMES, STATE_NAMES, EnvConfig
 
 CAMERA = "front"
 IMAGE_KEY = f"observation.images.{CAMERA}"
+GOAL_KEY = "observation.images.goal"  # demos: the scene with the designated objects at their goals, every frame
 INFO_FILE = "meta/gvf_episodes.jsonl"
 
 
@@ -57,6 +58,8 @@ class EpisodeRecord:
     """Task string of the episode (LeRobot's per-frame 'task')."""
     info: dict
     """Per-episode facts (JSON-serialisable): tools, families, split, seed, source, grasped, ..."""
+    goal: np.ndarray | None = None
+    """(H, W, 3) uint8 goal image of a task episode (stored once, written as the goal camera of every frame)."""
 
     def __post_init__(self):
         t = len(self.images)
@@ -64,12 +67,14 @@ class EpisodeRecord:
             raise ValueError("an episode needs T >= 1 frames and the same T for images, state, action and env_state")
 
 
-def features(env_config: EnvConfig, use_videos: bool) -> dict:
-    """LeRobot feature spec of a gvf dataset."""
+def features(env_config: EnvConfig, use_videos: bool, goal_camera: bool = False) -> dict:
+    """LeRobot feature spec of a gvf dataset (with the goal as a second camera for task sources)."""
     scene = env_config.scene
+    camera = {"dtype": "video" if use_videos else "image", "shape": (scene.height, scene.width, 3),
+              "names": ["height", "width", "channels"]}
     return {
-        IMAGE_KEY: {"dtype": "video" if use_videos else "image", "shape": (scene.height, scene.width, 3),
-                    "names": ["height", "width", "channels"]},
+        IMAGE_KEY: camera,
+        **({GOAL_KEY: dict(camera)} if goal_camera else {}),
         "observation.state": {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": list(STATE_NAMES)},
         "action": {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": list(ACTION_NAMES)},
         "observation.environment_state": {"dtype": "float32", "shape": (len(env_config.env_state_names),),
@@ -153,15 +158,17 @@ class EpisodeJournal:
 
     def commit(self, index: int, record: EpisodeRecord) -> None:
         buf = io.BytesIO()
+        goal = {} if record.goal is None else {"goal": record.goal}
         np.savez_compressed(buf, images=record.images, state=record.state, action=record.action,
                             env_state=record.env_state, task=np.array(record.task),
-                            info=np.array(json.dumps(_jsonable(record.info))))
+                            info=np.array(json.dumps(_jsonable(record.info))), **goal)
         write_atomic(self.episodes_dir / f"episode_{index:06d}.npz", buf.getvalue())
         (self.dir / "complete.json").unlink(missing_ok=True)  # the LeRobot files no longer cover the journal
 
     def load(self, index: int) -> EpisodeRecord:
         with np.load(self.episodes_dir / f"episode_{index:06d}.npz") as z:
-            return EpisodeRecord(z["images"], z["state"], z["action"], z["env_state"], str(z["task"]), json.loads(str(z["info"])))
+            return EpisodeRecord(z["images"], z["state"], z["action"], z["env_state"], str(z["task"]), json.loads(str(z["info"])),
+                                 z["goal"] if "goal" in z.files else None)
 
     def infos(self, n: int) -> list[dict]:
         """Per-episode facts of episodes 0..n-1 (reads only the small 'info' member of each file)."""
@@ -190,9 +197,10 @@ class EpisodeJournal:
         infos = []
         for i in range(n):
             ep = self.load(i)
+            goal = {GOAL_KEY: ep.goal} if GOAL_KEY in feature_spec else {}
             for t in range(len(ep.images)):
                 ds.add_frame({IMAGE_KEY: ep.images[t], "observation.state": ep.state[t], "action": ep.action[t],
-                              "observation.environment_state": ep.env_state[t], "task": ep.task})
+                              "observation.environment_state": ep.env_state[t], "task": ep.task, **goal})
             ds.save_episode()
             infos.append({"episode_index": i, **ep.info})
         ds.finalize()

@@ -370,6 +370,12 @@ def task_points(task: TaskInstance) -> tuple[np.ndarray, np.ndarray]:
     return start, goal
 
 
+def goal_image(task: TaskInstance, env) -> np.ndarray:
+    """The scene in `env` (a TabletopEnv reset to the task) with the designated objects at their goals: the demos'
+    goal camera and the imitation baseline's input."""
+    return env.render_arrangement({i: g for i, g in zip(task.designated, task.goals)})
+
+
 def task_pixels(task: TaskInstance, camera) -> tuple[np.ndarray, np.ndarray]:
     """(K, 2) designated pixels and (K, 2) goal pixels of a task, seen by `camera`."""
     start, goal = task_points(task)

@@ -30,7 +30,7 @@ from gvf_data.dataset import DatasetError, EpisodeJournal, EpisodeRecord, featur
 from gvf_data.env import EnvConfig, TabletopEnv
 from gvf_data.layouts import OBJECT_SETS, episode_rng
 from gvf_data.scene import SceneConfig
-from gvf_data.tasks import evaluate, task_points
+from gvf_data.tasks import evaluate, goal_image, task_points
 from gvf_data.tools import ObjectSpec, load_tool_spec, resolve_tools, tool_to_dict
 from pipelines.sources import Setting, get_source
 
@@ -128,12 +128,12 @@ class Collection:
         custom: list[ObjectSpec] = [load_tool_spec(p) for p in cfg.tool_specs]
         self.tool_pool = resolve_tools(cfg.tools, custom)
         self.env_config = EnvConfig(scene=SceneConfig(height=cfg.height, width=cfg.width))
-        self.features = features(self.env_config, cfg.use_videos)
+        self.features = features(self.env_config, cfg.use_videos, self.source.goal_camera)
         self.fps = round(self.env_config.control_hz)
         self.repo_id = cfg.repo_id or f"local/{Path(cfg.root).resolve().name}"
         # Everything that shapes the episodes: a root made with other values is refused.
         self.identity = {
-            "format": 1, "source": cfg.source, "seed": cfg.seed, "objects": cfg.objects, "steps": cfg.steps,
+            "format": 2, "source": cfg.source,  # 2: task sources record the goal camera "seed": cfg.seed, "objects": cfg.objects, "steps": cfg.steps,
             "keep_failures": cfg.keep_failures,
             "tools": [t.name for t in self.tool_pool], "tool_specs": [tool_to_dict(t) for t in custom],
             "height": cfg.height, "width": cfg.width, "fps": self.fps, "use_videos": cfg.use_videos,
@@ -240,6 +240,7 @@ class Collection:
         cfg, source = self.cfg, self.source
         setting: Setting = source.setup(rng, tuple(self.tool_pool), cfg.objects)
         obs = env.reset(setting.layout, setting.allowed_region)
+        goal = goal_image(setting.task, env) if source.goal_camera else None  # the goal a stock policy can read
         policy = source.policy(rng, env, setting, self.model)
         frames = {"images": [], "state": [], "action": [], "env_state": []}
         for t in range(cfg.steps):
@@ -262,7 +263,7 @@ class Collection:
             info["task"] = task_info(env, setting.task)
             info["choices"] = {k: v for k, v in getattr(policy, "choices", {}).items() if isinstance(v, (int, float, str))}
         return EpisodeRecord(np.stack(frames["images"]), np.stack(frames["state"]), np.stack(frames["action"]),
-                             np.stack(frames["env_state"]), source.task_string(setting, cfg.objects), info)
+                             np.stack(frames["env_state"]), source.task_string(setting, cfg.objects), info, goal)
 
 
 def task_info(env: TabletopEnv, task) -> dict:

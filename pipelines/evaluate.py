@@ -28,7 +28,7 @@ import numpy as np
 
 from gvf_data.dataset import DatasetError, write_atomic
 from gvf_data.env import EnvConfig, TabletopEnv
-from gvf_data.tasks import TaskInstance, TaskSpec, evaluate, scene_hash, without_tools
+from gvf_data.tasks import TaskInstance, TaskSpec, evaluate, goal_image, scene_hash, without_tools
 from pipelines.demonstrator import ScriptedDemonstrator
 from pipelines.sources import chunk_agent
 from policies.cem import CEMConfig
@@ -138,8 +138,7 @@ METHODS: dict[str, Method] = {m.name: m for m in [
            ("proposal", "predictor")),
     Method("vmpc", "visual MPC: Gaussian CEM with the learned video predictor", _mpc("predictor", False), ("predictor",)),
     Method("imitation", "goal-conditioned imitation: the proposal network given the goal image, sampled and executed",
-           lambda task, env, rng, models, record=False: chunk_agent(models.get("imitation"), rng, env.render_arrangement(
-               {i: g for i, g in zip(task.designated, task.goals)})), ("imitation",)),
+           lambda task, env, rng, models, record=False: chunk_agent(models.get("imitation"), rng, goal_image(task, env)), ("imitation",)),
     Method("gvf-nodemo", "proposal-guided CEM with a predictor trained on random data only", _mpc("predictor_nodemo", True),
            ("proposal", "predictor_nodemo")),
     Method("oracle", "proposal-guided CEM with the sim-oracle predictor (perfect predictions)", _mpc(None, True), ("proposal",)),
@@ -147,16 +146,17 @@ METHODS: dict[str, Method] = {m.name: m for m in [
     Method("oracle-hand", "Gaussian CEM with the sim oracle and the tools taken out of the scene (what the hand alone does)",
            _mpc(None, False), hand_only=True),
     Method("lerobot", "a LeRobot policy (ACT, Diffusion, ...) trained by lerobot-train on gvf data, acting on the camera and state",
-           lambda task, env, rng, models, record=False: _lerobot_agent(models.get("lerobot_policy"), rng), ("lerobot_policy",)),
+           lambda task, env, rng, models, record=False: _lerobot_agent(models.get("lerobot_policy"), rng, goal_image(task, env)),
+           ("lerobot_policy",)),
     Method("scripted", "the privileged scripted demonstrator (upper reference)",
            lambda task, env, rng, models, record=False: ScriptedDemonstrator(task, env, rng)),
 ]}
 
 
-def _lerobot_agent(loaded, rng: np.random.Generator):
+def _lerobot_agent(loaded, rng: np.random.Generator, goal: np.ndarray):
     from policies.lerobot_agent import LeRobotAgent
 
-    return LeRobotAgent(loaded, rng)
+    return LeRobotAgent(loaded, rng, goal)
 
 
 def get_method(name: str) -> Method:

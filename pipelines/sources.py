@@ -51,6 +51,8 @@ class Source:
     """Attempts that fail are retried with a new draw (unless --keep-failures)."""
     needs_model: bool = False
     """Acts with a trained model given by --policy CKPT."""
+    goal_camera: bool = False
+    """Episodes have a task: record its goal image as the camera observation.images.goal."""
 
 
 def _random_setup(rng, pool, objects) -> Setting:
@@ -119,6 +121,7 @@ SOURCES: dict[str, Source] = {
         _demo_task_string,
         min_steps=DemoConfig().min_steps,
         keep_only_successes=True,
+        goal_camera=True,
     ),
     "proposal": Source(
         "proposal",
@@ -131,6 +134,7 @@ SOURCES: dict[str, Source] = {
         lambda rng, env, setting, model: chunk_agent(model, rng),
         lambda setting, objects: "on-policy rollout of the action proposal model",
         needs_model=True,
+        goal_camera=True,
     ),
 }
 

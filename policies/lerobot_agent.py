@@ -15,11 +15,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from gvf_data.dataset import IMAGE_KEY
+from gvf_data.dataset import GOAL_KEY, IMAGE_KEY
 from policies.factory import ModelError, model_folder
 
-INPUTS = (IMAGE_KEY, "observation.state")  # what the robot observes; observation.environment_state is privileged
+INPUTS = (IMAGE_KEY, GOAL_KEY, "observation.state")  # what the robot observes; observation.environment_state is privileged
 INPUT_FEATURES = ('{"observation.images.front": {"type": "VISUAL", "shape": [3, H, W]}, '
+                  '"observation.images.goal": {"type": "VISUAL", "shape": [3, H, W]}, '
                   '"observation.state": {"type": "STATE", "shape": [5]}}')
 
 
@@ -42,17 +43,24 @@ def load_lerobot_policy(path: Path, device: str = "cpu"):
     return policy, pre, post
 
 
-class LeRobotAgent:
-    """`act(obs)`: one action of a LeRobot policy for the current frame and state, in the env's units."""
+def _image(frame: np.ndarray) -> torch.Tensor:
+    return torch.as_tensor(frame).permute(2, 0, 1)[None].float() / 255.0  # (1, 3, H, W) in [0, 1]
 
-    def __init__(self, loaded, rng: np.random.Generator):
+
+class LeRobotAgent:
+    """`act(obs)`: one action of a LeRobot policy for the current frame and state (and the task's goal image, if
+    the policy was trained with the goal camera), in the env's units."""
+
+    def __init__(self, loaded, rng: np.random.Generator, goal: np.ndarray | None = None):
         self.policy, self.pre, self.post = loaded
         self.policy.reset()  # no chunk left from another episode
+        self.goal = _image(goal) if GOAL_KEY in self.policy.config.input_features else None
         torch.manual_seed(int(rng.integers(2**62)))  # policies that sample (Diffusion's noise) depend on the run's seed
 
     @torch.no_grad()
     def act(self, obs) -> np.ndarray:
-        batch = {IMAGE_KEY: torch.as_tensor(obs.image).permute(2, 0, 1)[None].float() / 255.0,  # (1, 3, H, W) in [0, 1]
-                 "observation.state": torch.as_tensor(obs.state, dtype=torch.float32)[None]}
+        batch = {IMAGE_KEY: _image(obs.image), "observation.state": torch.as_tensor(obs.state, dtype=torch.float32)[None]}
+        if self.goal is not None:
+            batch[GOAL_KEY] = self.goal
         action = self.post(self.policy.select_action(self.pre(batch)))  # (1, A)
         return action[0].cpu().numpy().astype(np.float32)

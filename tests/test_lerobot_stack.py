@@ -16,13 +16,13 @@ from policies.lerobot_agent import INPUT_FEATURES
 LEROBOT_TRAIN = str(Path(sys.executable).parent / "lerobot-train")
 
 
-def test_lerobot_train_runs_a_stock_policy_on_a_gvf_dataset_and_its_checkpoint_reloads(small_random_dataset, tmp_path):
+def test_lerobot_train_runs_a_stock_policy_on_gvf_demos_with_their_goal_camera_and_gvf_eval_runs_it(tiny_demo_dataset, tmp_path):
     out = tmp_path / "act"
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
     proc = subprocess.run([LEROBOT_TRAIN, "--policy.type=act", "--policy.pretrained_backbone_weights=null", "--policy.push_to_hub=false",
                            "--policy.device=cpu", "--policy.chunk_size=5", "--policy.n_action_steps=5", "--policy.dim_model=64",
                            "--policy.dim_feedforward=128", "--policy.n_encoder_layers=1", "--policy.n_decoder_layers=1",
-                           "--dataset.repo_id=gvf/random", f"--dataset.root={small_random_dataset}", "--wandb.enable=false",
+                           "--dataset.repo_id=gvf/demo", f"--dataset.root={tiny_demo_dataset}", "--wandb.enable=false",
                            "--steps=2", "--batch_size=2", "--save_freq=2", "--num_workers=0", f"--output_dir={out}",
                            "--policy.input_features=" + INPUT_FEATURES.replace("H, W", "48, 64")],
                           capture_output=True, text=True, timeout=600, env=env)
@@ -38,7 +38,8 @@ def test_lerobot_train_runs_a_stock_policy_on_a_gvf_dataset_and_its_checkpoint_r
     name, param = next(iter(policy.state_dict().items()))
     assert torch.equal(param, weights[name]), "the reloaded policy holds the saved weights"
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(saved))
-    frame = open_dataset(small_random_dataset)[0]
+    assert set(policy.config.input_features) == {"observation.images.front", "observation.images.goal", "observation.state"}
+    frame = open_dataset(tiny_demo_dataset)[0]
     batch = {k: v.unsqueeze(0) if isinstance(v, torch.Tensor) else v for k, v in frame.items()}
     policy.eval()
     with torch.no_grad():
@@ -63,7 +64,7 @@ def test_lerobot_train_runs_a_stock_policy_on_a_gvf_dataset_and_its_checkpoint_r
     privileged = tmp_path / "privileged"  # the same policy as if trained with LeRobot's default inputs
     shutil.copytree(saved, privileged)
     config = json.loads((privileged / "config.json").read_text())
-    config["input_features"]["observation.environment_state"] = {"type": "ENV", "shape": [66]}
+    config["input_features"]["observation.environment_state"] = {"type": "ENV", "shape": [82]}
     (privileged / "config.json").write_text(json.dumps(config))
     bad = run_gvf("eval", "--method", "lerobot", "--policy", privileged, "--task", "choice_one_object", check=False)
     assert bad.returncode == 2 and "observation.environment_state is privileged" in " ".join(bad.stderr.split())

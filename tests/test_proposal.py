@@ -75,6 +75,7 @@ def test_overfits_a_tiny_demo_set(tiny_demo_dataset):
     policy.train()
     before = validation_nll(policy, ep, 10, False, "cpu")
     opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    rng = np.random.default_rng(0)
     for _ in range(150):
         loss, _ = policy(sample_windows(ep, rng, 8, 10, False, "cpu"))
         opt.zero_grad()

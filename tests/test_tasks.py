@@ -210,3 +210,18 @@ def test_the_fingers_cannot_move_a_crumb_so_piles_need_a_tool():
         task = spec.instance()
         if task.family in ("sweep", "scrape", "wipe") and spec.hand_pieces == 0:
             assert all(task.layout.objects[i].spec.family == "crumb" for i in task.designated), spec.name
+
+
+def test_demos_carry_their_goal_as_a_second_camera(tiny_demo_dataset, small_random_dataset):
+    from gvf_data.dataset import GOAL_KEY
+
+    ds = open_dataset(tiny_demo_dataset)
+    assert ds.meta.camera_keys == ["observation.images.front", GOAL_KEY]
+    bounds = list(zip(ds.meta.episodes["dataset_from_index"], ds.meta.episodes["dataset_to_index"]))
+    goals = [(ds[int(a)][GOAL_KEY], ds[int(b) - 1][GOAL_KEY]) for a, b in bounds]
+    assert all(np.array_equal(first, last) for first, last in goals), "constant over an episode"
+    assert not np.array_equal(goals[0][0], goals[1][0]), "each demo its own goal"
+    first_frame = ds[int(bounds[0][0])]["observation.images.front"]
+    changed = (goals[0][0] - first_frame).abs().sum(0) > 0.1  # (H, W): the pixels the goal arrangement changes
+    assert 0 < changed.float().mean() < 0.2, "the same scene with the designated objects moved"
+    assert GOAL_KEY not in open_dataset(small_random_dataset).meta.camera_keys, "random data has no task, no goal camera"
