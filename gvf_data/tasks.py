@@ -23,6 +23,7 @@ import json
 import math
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -129,17 +130,57 @@ def _pile(rng, n_objects: int | None, width: float) -> tuple[np.ndarray, np.ndar
     return np.array(lateral), np.array(depth)
 
 
-def _marker(family: str, centre: np.ndarray, direction: np.ndarray, size: float) -> tuple[Part, ...]:
-    """Visual-only decor: a dustpan at the goal, a board or a plate under the pile."""
-    yaw = math.degrees(math.atan2(direction[1], direction[0]))
-    x, y = float(centre[0]), float(centre[1])
-    if family == "sweep":
-        return (Part("box", (0.035, size, 0.0008), (x, y, 0.0008), (0, 0, yaw), (0.15, 0.15, 0.18, 1.0)),)
-    if family == "scrape":
-        return (Part("box", (size, size, 0.0008), (x, y, 0.0008), (0, 0, yaw), (0.55, 0.35, 0.2, 1.0)),)
-    if family == "wipe":
-        return (Part("cylinder", (size, 0.0008), (x, y, 0.0008), (0, 0, 0), (0.93, 0.93, 0.95, 1.0)),)
-    return ()
+def _dustpan(centre: np.ndarray, yaw: float, size: float) -> tuple[Part, ...]:
+    return (Part("box", (0.035, size, 0.0008), (float(centre[0]), float(centre[1]), 0.0008), (0, 0, yaw), (0.15, 0.15, 0.18, 1.0)),)
+
+
+def _board(centre: np.ndarray, yaw: float, size: float) -> tuple[Part, ...]:
+    return (Part("box", (size, size, 0.0008), (float(centre[0]), float(centre[1]), 0.0008), (0, 0, yaw), (0.55, 0.35, 0.2, 1.0)),)
+
+
+def _plate(centre: np.ndarray, yaw: float, size: float) -> tuple[Part, ...]:
+    return (Part("cylinder", (size, 0.0008), (float(centre[0]), float(centre[1]), 0.0008), (0, 0, 0), (0.93, 0.93, 0.95, 1.0)),)
+
+
+@dataclass(frozen=True)
+class Family:
+    """A kind of task: how an instance is drawn and described (one registry line each, FAMILIES)."""
+
+    name: str
+    """Registry name."""
+    verb: str
+    """What the tool does to the pieces (for the demos' task strings)."""
+    where: str
+    """Where the pieces go (for the task strings)."""
+    demo_share: float
+    """How often demonstrations draw this family."""
+    marker: Callable[[np.ndarray, float, float], tuple[Part, ...]] | None = None
+    """Visual-only decor (centre, yaw in degrees, size) -> parts: a dustpan at the goal, a board or plate under the pile."""
+    marker_at_goal: bool = False
+    """The marker sits at the goal (a dustpan), else under the pile."""
+    pulls: bool = False
+    """The piece lies beyond the hand's region and is pulled back with the tool's inner face (hooks)."""
+    by_hand: bool = False
+    """One piece moved by the fingers: no tool pays off."""
+
+    def usable(self, tool: ObjectSpec) -> bool:
+        """Whether `tool` can do this family's task."""
+        return can_hook(tool) if self.pulls else True
+
+
+FAMILIES: dict[str, Family] = {f.name: f for f in [
+    Family("sweep", "sweep", "into the dustpan", 0.30, _dustpan, marker_at_goal=True),
+    Family("scrape", "scrape", "off the board", 0.15, _board),
+    Family("wipe", "wipe", "off the plate", 0.15, _plate),
+    Family("hook", "hook", "back into reach", 0.25, pulls=True),
+    Family("push", "push", "to the goal by hand", 0.15, by_hand=True),
+]}
+
+
+def get_family(name: str) -> Family:
+    if name not in FAMILIES:
+        raise KeyError(f"unknown task family {name!r}; valid: {', '.join(FAMILIES)}")
+    return FAMILIES[name]
 
 
 def draw_task(family: str, tool: ObjectSpec | None, rng: np.random.Generator, n_objects: int | None = None,
@@ -147,8 +188,7 @@ def draw_task(family: str, tool: ObjectSpec | None, rng: np.random.Generator, n_
     """A random instance of `family` with `tool` (None: no tool in the scene); deterministic given rng.
 
     hand_pieces: the first that many pieces of a pile are cubes the hand can push, the rest crumbs."""
-    if family not in FAMILIES:
-        raise KeyError(f"unknown task family {family!r}; valid: {', '.join(FAMILIES)}")
+    get_family(family)
     for _ in range(tries):
         inst = _try_draw(family, tool, rng, n_objects, hand_pieces)
         if inst is not None:
@@ -156,12 +196,13 @@ def draw_task(family: str, tool: ObjectSpec | None, rng: np.random.Generator, n_
     raise RuntimeError(f"could not draw a feasible {family} task with {tool.name if tool else 'no tool'}")
 
 
-def _try_draw(family, tool, rng, n_objects, hand_pieces=0) -> TaskInstance | None:
-    if family == "hook":
+def _try_draw(name, tool, rng, n_objects, hand_pieces=0) -> TaskInstance | None:
+    family = get_family(name)
+    if family.pulls:
         return _try_hook(tool, rng)
     d = _unit(rng.uniform(-math.pi, math.pi))
     normal = np.array([-d[1], d[0]])
-    if family == "push" or tool is None:  # one cube (or n), pushed by the fingers
+    if family.by_hand or tool is None:  # one cube (or n), pushed by the fingers
         n = n_objects if n_objects is not None else 1
         lateral, depth = np.linspace(-0.02 * (n - 1), 0.02 * (n - 1), n), np.zeros(n)
         hand_pieces = n
@@ -171,13 +212,13 @@ def _try_draw(family, tool, rng, n_objects, hand_pieces=0) -> TaskInstance | Non
     half_spread = float(np.abs(lateral).max())
     centre = np.array([rng.uniform(-0.12, 0.12), rng.uniform(-0.09, 0.09)])
     pos = centre + lateral[:, None] * normal + depth[:, None] * d
-    distance = rng.uniform(0.07, 0.12) if family == "push" else rng.uniform(0.08, 0.14)
+    distance = rng.uniform(0.07, 0.12) if family.by_hand else rng.uniform(0.08, 0.14)
     goal_centre = centre + d * distance
     goals = pos + d * distance  # the pile moved as it is: each crumb's goal keeps its place in the pile
     if not (_inside(pos, 0.02) and _inside(goals, 0.02)):
         return None
     # The tool needs room behind the pile to be put down: keep that strip on the table too.
-    if tool is not None and family != "push" and not _inside(centre - d * 0.06, 0.0, ((-0.26, 0.26), (-0.2, 0.2))):
+    if tool is not None and not family.by_hand and not _inside(centre - d * 0.06, 0.0, ((-0.26, 0.26), (-0.2, 0.2))):
         return None
     hand_pieces = min(hand_pieces, n)
     pieces = _pieces(rng, hand_pieces, "cube") + _pieces(rng, n - hand_pieces, "crumb")
@@ -192,12 +233,12 @@ def _try_draw(family, tool, rng, n_objects, hand_pieces=0) -> TaskInstance | Non
             return None
         objects.append(spot)
     objects += placed
-    marker_centre = goal_centre if family == "sweep" else centre
-    markers = _marker(family, marker_centre, d, half_spread + 0.035)
+    yaw = math.degrees(math.atan2(d[1], d[0]))
+    markers = family.marker(goal_centre if family.marker_at_goal else centre, yaw, half_spread + 0.035) if family.marker else ()
     layout = Layout(tuple(objects), hand_start=_hand_start(rng, objects[0] if tool is not None else None), markers=markers)
     first = 1 if tool is not None else 0
-    return TaskInstance(family, layout, tuple(range(first, first + n)), tuple(map(tuple, goals.round(4))),
-                        tuple(d.round(6)), None, 30, family != "push" and tool is not None)
+    return TaskInstance(family.name, layout, tuple(range(first, first + n)), tuple(map(tuple, goals.round(4))),
+                        tuple(d.round(6)), None, 30, not family.by_hand and tool is not None)
 
 
 def _try_hook(tool, rng) -> TaskInstance | None:
@@ -417,6 +458,6 @@ def with_pixel_goals(task: TaskInstance, camera, designated: list[tuple[float, f
     points = np.array(points)
     shift = points.mean(axis=0) - centres[chosen, :2].mean(axis=0)
     direction = shift / max(np.linalg.norm(shift), 1e-9)
-    use_tool = task.use_tool and len(chosen) > 1 or task.family == "hook"
+    use_tool = task.use_tool and len(chosen) > 1 or get_family(task.family).pulls
     return replace(task, designated=tuple(chosen), goals=tuple(map(tuple, points.round(4))), direction=tuple(direction),
                    use_tool=bool(use_tool and task.tool is not None))

@@ -23,7 +23,7 @@ import numpy as np
 
 from gvf_data.env import Observation, TabletopEnv
 from gvf_data.layouts import footprint, rects_overlap
-from gvf_data.tasks import PIECE_HALF, TaskInstance
+from gvf_data.tasks import PIECE_HALF, TaskInstance, get_family
 from gvf_data.tools import Face, ObjectSpec, faces
 
 
@@ -141,7 +141,7 @@ class ScriptedDemonstrator:
 
     def _tool_script(self) -> Iterator[Waypoint]:
         cfg, tool = self.cfg, self.task.tool
-        pulling = self.task.family == "hook"
+        pulling = get_family(self.task.family).pulls
         for attempt in range(2):
             grasp_xy, grasp_yaw = self._choose_grasp(tool, pulling)
             yield Waypoint(np.array([*grasp_xy, cfg.carry_height, grasp_yaw]), self.speed, tol=0.006, max_steps=10)

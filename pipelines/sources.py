@@ -16,7 +16,7 @@ import numpy as np
 from gvf_data.env import TabletopEnv
 from gvf_data.layouts import LayoutSampler
 from gvf_data.scene import Layout
-from gvf_data.tasks import TaskInstance, can_hook, draw_task
+from gvf_data.tasks import FAMILIES, TaskInstance, draw_task, get_family
 from gvf_data.tools import ObjectSpec
 from pipelines.demonstrator import DemoConfig, ScriptedDemonstrator
 from pipelines.random_source import RandomPolicy, RandomPolicyConfig
@@ -59,21 +59,15 @@ def _random_setup(rng, pool, objects) -> Setting:
     return Setting(LayoutSampler(objects, tuple(pool)).sample(rng))
 
 
-# Task families of the demonstrations and how often each is drawn.
-DEMO_FAMILIES = {"sweep": 0.3, "scrape": 0.15, "wipe": 0.15, "hook": 0.25, "push": 0.15}
-
-
 def _demo_setup(rng, pool, objects) -> Setting:
-    families = list(DEMO_FAMILIES)
-    p = np.array([DEMO_FAMILIES[f] for f in families])
-    hookers = [t for t in pool if can_hook(t)]
-    if not hookers:  # a pool without any hook-capable tool simply has no hook demos
-        p[families.index("hook")] = 0.0
+    families = list(FAMILIES.values())
+    p = np.array([f.demo_share for f in families])
+    usable = [[t for t in pool if f.usable(t)] for f in families]
+    p[[not tools for tools in usable]] = 0.0  # a pool without any hook-capable tool simply has no hook demos
     for _ in range(20):  # a tool too big for the drawn family's scene: draw family and tool again
-        family = families[rng.choice(len(families), p=p / p.sum())]
-        candidates = hookers if family == "hook" else list(pool)
+        k = rng.choice(len(families), p=p / p.sum())
         try:
-            task = draw_task(family, candidates[rng.integers(len(candidates))], rng)
+            task = draw_task(families[k].name, usable[k][rng.integers(len(usable[k]))], rng)
         except RuntimeError:
             continue
         return Setting(task.layout, task.allowed_region, task)
@@ -86,9 +80,8 @@ def _demo_task_string(setting: Setting, objects: str) -> str:
         return "push the piece to the goal by hand"
     n = len(task.designated)
     what = "the piece" if n == 1 else f"the {n} pieces"
-    verb = {"sweep": "sweep", "scrape": "scrape", "wipe": "wipe", "hook": "hook"}[task.family]
-    where = {"sweep": "into the dustpan", "scrape": "off the board", "wipe": "off the plate", "hook": "back into reach"}[task.family]
-    return f"{verb} {what} {where} with the {task.tool.name.replace('_', ' ')}"
+    family = get_family(task.family)
+    return f"{family.verb} {what} {family.where} with the {task.tool.name.replace('_', ' ')}"
 
 
 SOURCES: dict[str, Source] = {

@@ -225,3 +225,23 @@ def test_demos_carry_their_goal_as_a_second_camera(tiny_demo_dataset, small_rand
     changed = (goals[0][0] - first_frame).abs().sum(0) > 0.1  # (H, W): the pixels the goal arrangement changes
     assert 0 < changed.float().mean() < 0.2, "the same scene with the designated objects moved"
     assert GOAL_KEY not in open_dataset(small_random_dataset).meta.camera_keys, "random data has no task, no goal camera"
+
+
+def test_a_new_task_family_is_one_registry_line(monkeypatch):
+    """A family is one typed object in gvf_data.tasks.FAMILIES: drawing, decor, task strings and the
+    demonstrator read it from there (mujoco_playground's one-file-one-registry-line rule)."""
+    from gvf_data.tasks import FAMILIES, Family, _board
+    from pipelines.sources import _demo_task_string, Setting
+
+    monkeypatch.setitem(FAMILIES, "clear", Family("clear", "clear", "off the tray", 0.0, _board))
+    env = TabletopEnv()
+    solved = []
+    for k in range(3):
+        task = draw_task("clear", tools.get_object("t_rake_18"), np.random.default_rng([21, k]))
+        assert task.family == "clear" and task.use_tool and len(task.layout.markers) == 1
+        solved.append(run_task(task, get_method("scripted"), seed=k, env=env)["success"])
+    env.close()
+    assert sum(solved) >= 2, "the demonstrator pushes a new pile family like the others"
+    assert _demo_task_string(Setting(task.layout, task.allowed_region, task), "tools").startswith("clear the ")
+    with pytest.raises(KeyError, match="valid: sweep, scrape, wipe, hook, push, clear"):
+        draw_task("polish", None, np.random.default_rng(0))
