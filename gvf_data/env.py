@@ -202,16 +202,19 @@ class TabletopEnv:
     def observe(self) -> Observation:
         return Observation(self.render(), self.robot_state(), self.env_state())
 
+    def hand_pose(self) -> np.ndarray:
+        """(4,) float64 x, y, z, yaw of the fingertips (the hand's joint positions)."""
+        return np.array(self.data.qpos[self._hand_q])
+
     def robot_state(self) -> np.ndarray:
         """(5,) the fingertips' x, y, z, yaw and the opening: what observation.state holds."""
-        d = self.data
-        opening = 2.0 * float(np.mean(d.qpos[self._finger_q]))
-        return np.array([*d.qpos[self._hand_q], opening], dtype=np.float32)
+        opening = 2.0 * float(np.mean(self.data.qpos[self._finger_q]))
+        return np.array([*self.hand_pose(), opening], dtype=np.float32)
 
-    def body_pose(self, index: int) -> tuple[np.ndarray, np.ndarray]:
-        """World position (3,) and rotation (3, 3) of the layout's object `index`."""
+    def body_pose(self, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """World position (3,), rotation (3, 3) and quaternion (4,) of the layout's object `index` (privileged)."""
         body = self._obj_bodies[index]
-        return self.data.xpos[body].copy(), self.data.xmat[body].reshape(3, 3).copy()
+        return self.data.xpos[body].copy(), self.data.xmat[body].reshape(3, 3).copy(), self.data.xquat[body].copy()
 
     def render(self) -> np.ndarray:
         self._renderer.update_scene(self.data, camera="front")

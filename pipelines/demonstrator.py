@@ -94,12 +94,12 @@ class ScriptedDemonstrator:
     # ---- privileged views -----------------------------------------------------------------------------
 
     def _hand(self) -> np.ndarray:
-        return np.array(self.env.data.qpos[self.env._hand_q])  # x, y, z, yaw of the fingertips
+        return self.env.hand_pose()  # x, y, z, yaw of the fingertips
 
     def _pose(self, index: int) -> tuple[np.ndarray, float, float]:
-        body = self.env._obj_bodies[index]
-        q = self.env.data.xquat[body]
-        return self.env.data.xpos[body][:2].copy(), 2 * math.atan2(q[3], q[0]), float(self.env.data.xpos[body][2])
+        """Top-view position, yaw and height of the layout's object `index`."""
+        pos, _, q = self.env.body_pose(index)
+        return pos[:2], 2 * math.atan2(q[3], q[0]), float(pos[2])
 
     def _pieces(self) -> np.ndarray:
         return np.array([self._pose(i)[0] for i in self.task.designated])

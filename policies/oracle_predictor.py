@@ -55,14 +55,14 @@ class SimOraclePredictor:
         self.tracked = []
         for pix in np.asarray(designated, dtype=float).reshape(-1, 2):
             k = int(np.argmin(np.linalg.norm(seen - pix, axis=1)))  # the object under (nearest to) the pixel
-            pos, rot = sim.body_pose(k)
+            pos, rot, _ = sim.body_pose(k)
             self.tracked.append((k, rot.T @ (centres[k] - pos)))  # the point in the object's frame
 
     def _points(self, sim: TabletopEnv) -> np.ndarray:
         """(D, 3) world positions of the tracked points now."""
         out = []
         for k, local in self.tracked:
-            pos, rot = sim.body_pose(k)
+            pos, rot, _ = sim.body_pose(k)
             out.append(pos + rot @ local)
         return np.array(out).reshape(-1, 3)
 
