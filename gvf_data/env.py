@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from gvf_data.scene import MAX_HALF_OPENING, Layout, SceneConfig, body_name, build_model
+from gvf_data.scene import FINGER_HALF_LENGTH, FINGER_OUTER, MAX_HALF_OPENING, Layout, SceneConfig, body_name, build_model
 
 SLOT_FIELDS = ("present", "x", "y", "z", "qw", "qx", "qy", "qz")
 STATE_NAMES = ("x", "y", "z", "yaw", "opening")
@@ -115,10 +115,10 @@ class TabletopEnv:
         self.data = mujoco.MjData(self.model)
         self._renderer = mujoco.Renderer(self.model, cfg.scene.height, cfg.scene.width)
         self._ids()
+        self.reflex_closed = False
+        self.data.qpos[self._finger_q] = MAX_HALF_OPENING
         self.target = self._clip_target(np.asarray(layout.hand_start, dtype=np.float64))
         self.data.qpos[self._hand_q] = self.target
-        self.data.qpos[self._finger_q] = MAX_HALF_OPENING
-        self.reflex_closed = False
         self._apply_controls()
         mujoco.mj_forward(self.model, self.data)  # without it the first render is black
         self.rest_z = self.data.xpos[self._obj_bodies, 2].copy()
@@ -167,8 +167,14 @@ class TabletopEnv:
     def _clip_target(self, target: np.ndarray) -> np.ndarray:
         (x0, x1), (y0, y1), (z0, z1) = self.config.workspace
         if self.allowed_region is not None:
+            # The whole hand stays in the region, not only the point between the fingertips: open fingers
+            # reach 5.7 cm to each side, so the region shrinks by the fingers' footprint at the target's yaw.
+            half_open = float(np.mean(self.data.qpos[self._finger_q])) if self.reflex_closed else MAX_HALF_OPENING
+            c, s = abs(np.cos(target[3])), abs(np.sin(target[3]))
+            across, along = half_open + FINGER_OUTER, FINGER_HALF_LENGTH  # along the hand's y and x axes
+            hx, hy = s * across + c * along, c * across + s * along
             ax0, ax1, ay0, ay1 = self.allowed_region
-            x0, x1, y0, y1 = max(x0, ax0), min(x1, ax1), max(y0, ay0), min(y1, ay1)
+            x0, x1, y0, y1 = max(x0, ax0 + hx), min(x1, ax1 - hx), max(y0, ay0 + hy), min(y1, ay1 - hy)
         out = target.copy()
         out[:3] = np.clip(target[:3], [x0, y0, z0], [x1, y1, z1])
         out[3] = np.clip(target[3], -np.pi, np.pi)

@@ -18,6 +18,8 @@ from gvf_data.tools import ObjectSpec, Part
 
 FINGER_LENGTH = 0.07  # m: from the fingertips (the hand frame origin) to the palm
 MAX_HALF_OPENING = 0.045  # m: each finger slides this far out; the gap opens to 9 cm
+FINGER_OUTER = 0.012  # m: from a finger's joint position to its outer face (across the gap)
+FINGER_HALF_LENGTH = 0.011  # m: half the fingers' (and pads') extent along the hand's x axis
 TABLE_HALF = (0.40, 0.32)  # m: the table top is 80 x 64 cm, top surface at z = 0
 
 
@@ -161,10 +163,10 @@ def _gripper(spec: mujoco.MjSpec, config: SceneConfig) -> None:
         finger.add_joint(name=f"finger_{name}", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, sign, 0],
                          range=[0, MAX_HALF_OPENING], armature=0.01, damping=2)
         finger.add_geom(name=f"finger_{name}", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.01, 0.004, FINGER_LENGTH / 2],
-                        pos=[0, sign * 0.008, FINGER_LENGTH / 2], rgba=[0.3, 0.3, 0.35, 1])
+                        pos=[0, sign * (FINGER_OUTER - 0.004), FINGER_LENGTH / 2], rgba=[0.3, 0.3, 0.35, 1])
         # Pads: stiff, soft-contact-free, condim 4 (torsional friction) and priority over the tool's
         # contact parameters; these took the slip of a grasped rake from 13 mm to 3.5 mm (measured).
-        finger.add_geom(name=f"pad_{name}", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.011, 0.002, 0.014],
+        finger.add_geom(name=f"pad_{name}", type=mujoco.mjtGeom.mjGEOM_BOX, size=[FINGER_HALF_LENGTH, 0.002, 0.014],
                         pos=[0, sign * 0.002, 0.014], rgba=[0.1, 0.1, 0.1, 1], condim=4, friction=[1.5, 0.02, 0.001],
                         solref=[0.004, 1], solimp=[0.95, 0.99, 0.001, 0.5, 2], priority=1)
         spec.add_exclude(bodyname1="hand", bodyname2=f"finger_{name}")

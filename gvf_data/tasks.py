@@ -348,11 +348,11 @@ _register(
     TaskSpec("novel_scrape_knife", "novel", "scrape", "knife", 202),
     TaskSpec("novel_wipe_sponge", "novel", "wipe", "sponge", 210),
     TaskSpec("novel_sweep_frying_pan", "novel", "sweep", "frying_pan", 211),
-    TaskSpec("novel_hook_y_stick", "novel", "hook", "y_stick", 223),
-    TaskSpec("novel_hook_cross", "novel", "hook", "plus_cross", 234),
+    TaskSpec("novel_hook_y_stick", "novel", "hook", "y_stick", 225),
+    TaskSpec("novel_hook_cross", "novel", "hook", "plus_cross", 236),
     TaskSpec("novel_scrape_zigzag", "novel", "scrape", "zigzag", 219),
     TaskSpec("novel_wipe_square_frame", "novel", "wipe", "square_frame", 214),
-    TaskSpec("novel_hook_hammer", "novel", "hook", "hammer", 210),
+    TaskSpec("novel_hook_hammer", "novel", "hook", "hammer", 211),
     TaskSpec("novel_sweep_ladle", "novel", "sweep", "ladle", 276),
     # The tool-or-no-tool pair: the same scene with a cube and a crumb (the tool is needed) and with the cube
     # alone (the hand pushes it; fetching the tool only costs steps).

@@ -87,8 +87,11 @@ def test_actions_are_clipped_and_the_hand_stays_in_its_region():
     assert obs.state[0] == pytest.approx(0.05, abs=0.004)
     for _ in range(6):
         obs = env.step([0.05, -0.05, 0.05, 0.4])
-    assert obs.state[0] == pytest.approx(0.1, abs=0.004)  # allowed region's x edge
-    assert obs.state[1] == pytest.approx(-0.05, abs=0.004)  # allowed region's y edge
+    # the region's edges, less the open fingers' footprint at this yaw (the whole hand stays inside)
+    c, s = abs(np.cos(obs.state[3])), abs(np.sin(obs.state[3]))
+    hx, hy = s * 0.057 + c * 0.011, c * 0.057 + s * 0.011
+    assert obs.state[0] == pytest.approx(0.1 - hx, abs=0.004)  # allowed region's x edge
+    assert obs.state[1] == pytest.approx(-0.05 + hy, abs=0.004)  # allowed region's y edge
     assert obs.state[2] == pytest.approx(0.20, abs=0.004)  # workspace top
     env.close()
 
@@ -142,4 +145,23 @@ def test_grasped_rake_keeps_its_pose_while_raking_six_objects():
     assert slip < 0.008, f"rake slipped {slip * 1000:.1f} mm in the hand"
     assert abs(np.degrees(yaw1 - yaw0)) < 5
     assert env.ever_lifted == 0
+    env.close()
+
+
+def test_the_whole_hand_stays_in_the_allowed_region_open_fingers_included():
+    """An allowed region binds the fingers, not only the point between the fingertips: open fingers reach
+    5.7 cm to each side, enough to hook a piece beyond the line without a tool."""
+    from gvf_data.scene import FINGER_OUTER, MAX_HALF_OPENING
+
+    env = TabletopEnv()
+    y_max = 0.05
+    env.reset(Layout((Placement(tools.get_object("cube_red"), (0.2, -0.1), 0.0),), hand_start=(0.0, 0.0, 0.08, 0.0)),
+              allowed_region=(-0.28, 0.28, -0.22, y_max))
+    for yaw in (0.0, np.pi / 2):  # fingers across y, then along it
+        for _ in range(8):
+            obs = env.step(np.array([0.0, 0.05, 0.0, np.clip(yaw - env.target[3], -0.4, 0.4)]))
+        reach = np.abs(np.cos(obs.state[3])) * (MAX_HALF_OPENING + FINGER_OUTER)
+        finger_y = max(env.data.geom_xpos[env.model.geom(f"finger_{n}").id][1] for n in ("left", "right")) + 0.004
+        assert finger_y <= y_max + 0.003, f"yaw {yaw:.2f}: a finger reaches y = {finger_y:.3f}"
+        assert obs.state[1] <= y_max - reach + 0.012 + 0.003, "the fingertip point keeps the fingers' footprint away"
     env.close()
