@@ -245,3 +245,20 @@ def test_a_new_task_family_is_one_registry_line(monkeypatch):
     assert _demo_task_string(Setting(task.layout, task.allowed_region, task), "tools").startswith("clear the ")
     with pytest.raises(KeyError, match="valid: sweep, scrape, wipe, hook, push, clear"):
         draw_task("polish", None, np.random.default_rng(0))
+
+
+def test_the_measured_figures_cover_the_suite_as_it_is_and_say_it_needs_tools():
+    """gvf_data/suite_figures.json (benchmarks/suite_figures.py, from real gvf eval runs) is what `gvf tasks` and
+    README quote: every task's figures must have been measured on the scene the suite draws today."""
+    from gvf_data.tasks import suite_figures
+
+    figures = suite_figures()
+    stale = sorted({t.name for t in suite("all")} - set(figures))
+    assert not stale, f"re-measure (README, 'Tasks'): {stale}"
+    for name, f in figures.items():
+        assert f["scripted"]["success_rate"] == 1.0 and f["scripted"]["seeds"] >= 3, name
+        if SUITE[name].drop_last:  # the hand's task of the pair
+            continue
+        assert f["hand_only"]["success_rate"] <= 0.2, f"{name}: the hand alone solves it"
+    out = json.loads(run_gvf("tasks", "--suite", "choice", "--json").stdout)
+    assert [t["hand_only"]["success_rate"] for t in out] == [figures[t["name"]]["hand_only"]["success_rate"] for t in out]
