@@ -266,7 +266,7 @@ def eval_cmd(ctx: typer.Context,
 
     from gvf_data.dataset import write_atomic
     from gvf_data.tasks import get_task, suite as get_suite
-    from pipelines.evaluate import check_setup, evaluate_suite, get_method, write_reports
+    from pipelines.evaluate import check_setup, complete_marker, evaluate_suite, get_method, write_reports
 
     methods = method or ["scripted"]
     try:
@@ -290,7 +290,7 @@ def eval_cmd(ctx: typer.Context,
                 reports.append(evaluate_suite(specs, m, seeds, progress=lambda d, n: bar.update(job, completed=d),
                                               overrides=override, setup=setup, cache=cache))
             if cache is not None and override is None and not task:
-                write_atomic(out / "runs" / f"{m}.complete", json.dumps(reports[-1]["splits"]).encode())
+                write_atomic(complete_marker(out, m), json.dumps(reports[-1]["splits"]).encode())
     except _user_errors() as e:
         _fail(_message(e))
     if out is not None:

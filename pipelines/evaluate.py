@@ -281,6 +281,11 @@ def evaluate_suite(specs: list[TaskSpec], method: str, seeds: int = 1, progress:
     return summarize(method, seeds, rows, time.time() - t0)
 
 
+def complete_marker(out: Path, method: str) -> Path:
+    """The file `gvf eval --out OUT` writes once a method has run on the whole suite (the pipeline's stage check)."""
+    return Path(out) / "runs" / f"{method}.complete"
+
+
 def weights_hash(path: Path) -> str:
     """The model's identity: a hash of its weights (a model retrained into the same directory is another model)."""
     folder = model_folder(path)

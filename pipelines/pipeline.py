@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Callable
 
 from gvf_data.dataset import write_atomic
+from pipelines.evaluate import complete_marker
 
 
 @dataclass(frozen=True)
@@ -142,7 +143,7 @@ def stages(preset: PipelinePreset, run: Path) -> list[Stage]:
     models = ("--proposal", str(m / "proposal"), "--imitation", str(m / "imitation"), "--predictor", str(m / "predictor"),
               "--predictor-nodemo", str(m / "predictor_nodemo"))
     evals = [Stage(f"eval_{meth}", ("eval", "--method", meth, "--suite", p.suite, "--seeds", str(p.eval_seeds), *models,
-                                    *p.planner, "--out", str(ev)), lambda meth=meth: (ev / "runs" / f"{meth}.complete").exists())
+                                    *p.planner, "--out", str(ev)), lambda meth=meth: complete_marker(ev, meth).exists())
              for meth in p.methods]
     quality = [Stage(f"quality_{model}_{data}", ("eval", "predictor", "--checkpoint", str(m / model), "--dataset", str(d / data),
                                                    "--out", str(ev / f"predictor_quality_{model}_{data}.json")),
