@@ -16,6 +16,7 @@ from pathlib import Path
 
 from gvf_data.dataset import write_atomic
 from gvf_data.tasks import FIGURES_FILE, SUITE
+from pipelines.evaluate import start_distance
 
 
 def rows(out: Path, method: str) -> dict[str, dict]:
@@ -49,7 +50,19 @@ def main() -> None:
         tasks[name] = {"scene": s["scene"], "scripted": figure(s), "hand_only": figure(h),
                        "hand_only_settings": h.get("settings", "M=100, 3 iterations, H=21, replan every 3 (gvf eval defaults)")}
     write_atomic(FIGURES_FILE, (json.dumps({"made_by": args.command, "tasks": tasks}, indent=1) + "\n").encode())
-    print(f"wrote {FIGURES_FILE}: {len(tasks)} tasks")
+    print(f"wrote {FIGURES_FILE}: {len(tasks)} tasks\n")
+    print(markdown(tasks))
+
+
+def markdown(tasks: dict[str, dict]) -> str:
+    """The per-task table README quotes."""
+    lines = ["| task | tool | start (cm) | scripted: solved, final cm | hand alone: solved, final cm |", "|---|---|---|---|---|"]
+    for name, f in tasks.items():
+        spec, s, h = SUITE[name], f["scripted"], f["hand_only"]
+        start = start_distance(name)
+        lines.append(f"| {name} | {spec.tool} | {start:.1f} | {s['success_rate']:.0%} of {s['seeds']}, {s['mean_distance_cm']:.1f} | "
+                     f"{h['success_rate']:.0%} of {h['seeds']}, {h['mean_distance_cm']:.1f} |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
