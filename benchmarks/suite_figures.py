@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/suite_figures.py --scripted DIR --hand DIR
 
-DIR is the --out of `gvf eval` (its runs/<method>.jsonl cache): the scripted demonstrator's and the hand-only
+DIR is the --out of `gvf eval` (its runs/<method>.jsonl cache; --hand may be repeated): the scripted demonstrator's and the hand-only
 oracle's (`gvf eval --method oracle-hand`: Gaussian CEM with perfect predictions and the tools taken out).
 Each task records the hash of the scene it was measured on; `gvf tasks` shows only figures whose scene is
 still the one the suite draws, and a test fails when the suite changes under them.
@@ -37,10 +37,13 @@ def figure(row: dict) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scripted", type=Path, required=True, help="gvf eval --method scripted --out DIR")
-    parser.add_argument("--hand", type=Path, required=True, help="gvf eval --method oracle-hand --out DIR")
+    parser.add_argument("--hand", type=Path, required=True, action="append",
+                        help="gvf eval --method oracle-hand --out DIR (repeatable: a later DIR's rows win, e.g. more seeds)")
     parser.add_argument("--command", default="", help="the commands that made DIRs, recorded in the file")
     args = parser.parse_args()
-    scripted, hand = rows(args.scripted, "scripted"), rows(args.hand, "oracle-hand")
+    scripted, hand = rows(args.scripted, "scripted"), {}
+    for out in args.hand:
+        hand.update(rows(out, "oracle-hand"))
     tasks = {}
     for name in SUITE:
         s, h = scripted.get(name), hand.get(name)
