@@ -133,7 +133,8 @@ class Collection:
         self.repo_id = cfg.repo_id or f"local/{Path(cfg.root).resolve().name}"
         # Everything that shapes the episodes: a root made with other values is refused.
         self.identity = {
-            "format": 2, "source": cfg.source,  # 2: task sources record the goal camera "seed": cfg.seed, "objects": cfg.objects, "steps": cfg.steps,
+            "format": 2,  # 2: task sources record the goal camera
+            "source": cfg.source, "seed": cfg.seed, "objects": cfg.objects, "steps": cfg.steps,
             "keep_failures": cfg.keep_failures,
             "tools": [t.name for t in self.tool_pool], "tool_specs": [tool_to_dict(t) for t in custom],
             "height": cfg.height, "width": cfg.width, "fps": self.fps, "use_videos": cfg.use_videos,
