@@ -169,11 +169,14 @@ def tasks_list(ctx: typer.Context, suite: str = typer.Option("all", help="seen, 
                            "steps": t.steps, "scripted": figures.get(t.name, {}).get("scripted"),
                            "hand_only": figures.get(t.name, {}).get("hand_only")} for t in specs]))
         return
-    rate = lambda t, who: (lambda f: f"{f['success_rate']:.0%} of {f['seeds']}" if f else "-")(figures.get(t.name, {}).get(who))
+    def rate(name: str, who: str) -> str:
+        f = figures.get(name, {}).get(who)
+        return f"{f['success_rate']:.0%} of {f['seeds']}" if f else "-"
+
     table = Table("name", "split", "family", "tool", "steps", "scripted solves", "hand alone solves")
     for t in specs:
         table.add_row(t.name, t.split, "push (one object)" if t.drop_last else t.family, t.tool or "-", str(t.steps),
-                      rate(t, "scripted"), rate(t, "hand_only"))
+                      rate(t.name, "scripted"), rate(t.name, "hand_only"))
     Console().print(table)
 
 

@@ -31,7 +31,6 @@ from gvf_data.layouts import PLACE_REGION, footprint, rects_overlap
 from gvf_data.scene import Layout, Placement
 from gvf_data.tools import ObjectSpec, Part, faces, get_object, names
 
-FAMILIES = ("sweep", "scrape", "wipe", "hook", "push")
 SUCCESS_CM = 5.0
 PIECE_HALF = 0.016  # m: half-size of a clutter piece (the largest: cubes and cylinders; crumbs are 1.3 cm)
 PILE_PITCH = 0.032  # m: least centre spacing of the pieces of a pile (crumbs are 2.6 cm), across and between rows

@@ -5,8 +5,8 @@ Everything is validated before the root is touched; then episodes missing from t
 and committed one by one, and the journal is written out as a LeRobot dataset with its card. With
 `workers` > 1, that many processes simulate disjoint episodes (every workers-th missing one) and commit them
 to the same journal; since episode i depends only on (seed, i), the dataset is the one a single process
-writes. A worker dies with its parent (PR_SET_PDEATHSIG); a dead worker stops the run with an error, and the
-same command resumes from what was committed.
+writes. A worker dies with its parent (PR_SET_PDEATHSIG); a worker that dies lets the others finish their
+share, then the run fails naming it, and the same command resumes from what was committed.
 """
 
 from __future__ import annotations

@@ -10,9 +10,9 @@ probability k / (k + exp(step / k)), per sequence and step (SAVP), with k scaled
 half trains mostly on the model's own predictions. The recipe against the copy trap: for `warmup` steps the
 previous- and first-frame candidates are withheld, so the masks learn to use the transformations first.
 Optional and reported apart (`track_weight`): supervision of the designated-pixel maps with tracked object
-points of items (not tools, unless --track-tools): the most-moving one (and `track_points - 1` others at random,
-moving or not) (from the privileged
-state here, as a point tracker would give on a robot); the model's inputs stay pixels, state and actions. Adam, clipping, atomic checkpoints and --resume come from the shared loop.
+points of items (not tools, unless --track-tools): the most-moving one and `track_points - 1` others at random,
+moving or not, from the privileged state here, as a point tracker would give on a robot; the model's inputs
+stay pixels, state and actions. Adam, clipping, atomic checkpoints and --resume come from the shared loop.
 """
 
 from __future__ import annotations
@@ -184,17 +184,18 @@ def supervision_points(ep: Episodes, frames: np.ndarray, cfg: PredictorConfig, c
     h, w = cfg.image_shape[1:]
     c = cfg.context_frames
     pix, present = object_pixels(ep.env_state[frames], camera, items_only)  # (B, T, K, 2), (B, T, K)
-    pick, _ = tracked_point(pix, present, c)
+    distance, visible = travel(pix, c), present.all(1)  # (B, K) each
+    pick, _ = tracked_point(pix, present, c, distance)
     b, k = present.shape[0], present.shape[2]
     chosen, weight = np.repeat(pick[:, None], count, 1), np.zeros((b, count), np.float32)
     weight[:, 0] = 1.0
     for i in range(b):
-        others = [j for j in rng.permutation(k) if present[i].all(0)[j] and j != pick[i]][:count - 1]
+        others = [j for j in rng.permutation(k) if visible[i, j] and j != pick[i]][:count - 1]
         chosen[i, 1:1 + len(others)], weight[i, 1:1 + len(others)] = others, 1.0
-        weight[i, 0] = max(1, len(others)) if present[i].all(0)[pick[i]] else 0.0  # no item in view: nothing to track
+        weight[i, 0] = max(1, len(others)) if visible[i, pick[i]] else 0.0  # no item in view: nothing to track
     rows = np.arange(b)[:, None]
     if balance:
-        moving = travel(pix, c)[rows, chosen] > 1.0  # (B, count)
+        moving = distance[rows, chosen] > 1.0  # (B, count)
         w_move, w_still = weight[moving].sum(), weight[~moving].sum()
         if w_move > 0 and w_still > 0:
             weight = np.where(moving, weight * (w_still / w_move), weight).astype(np.float32)

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from gvf_data.card import package_versions
-from gvf_data.dataset import IMAGE_KEY, open_dataset
+from gvf_data.dataset import GOAL_KEY, IMAGE_KEY, open_dataset
 from pipelines.training import (Episodes, check_output, fit, images_tensor, load_episodes, resolve_device,
                                 save_final, split_episodes)
 from policies.factory import load_model
@@ -82,7 +82,7 @@ def window_batch(ep: Episodes, t0: np.ndarray, last: np.ndarray, horizon: int, g
     out = {IMAGE_KEY: images_tensor(ep.images[t0], device), "observation.state": torch.as_tensor(ep.state[t0], device=device),
            "action": torch.as_tensor(ep.action[idx], device=device)}
     if goal:
-        out["observation.images.goal"] = images_tensor(ep.images[last], device)
+        out[GOAL_KEY] = images_tensor(ep.images[last], device)
     return out
 
 

@@ -4,8 +4,8 @@ LeRobot's own factory loads it (`get_policy_class(config.type).from_pretrained`)
 saved beside it (normalisation from the dataset's stats); each step the camera image and the robot state go in
 under the dataset's feature names and one action comes out (the policy queues its own chunks). LeRobot makes every
 observation.* feature of a dataset an input, the privileged observation.environment_state included, so a policy
-must be trained with `--policy.input_features` naming the camera and the state only (README); one that is not is
-refused. A goal-blind policy (no goal image in the data) can only imitate the demos' habits.
+must be trained with `--policy.input_features` naming the cameras and the state only (README); one that is not is
+refused. The goal camera (demos since manifest format 2) is fed the task's goal image when the policy takes it.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ import torch
 
 from gvf_data.dataset import GOAL_KEY, IMAGE_KEY
 from policies.factory import ModelError, model_folder
+from policies.proposal import image_batch, observation_batch
 
 INPUTS = (IMAGE_KEY, GOAL_KEY, "observation.state")  # what the robot observes; observation.environment_state is privileged
 INPUT_FEATURES = ('{"observation.images.front": {"type": "VISUAL", "shape": [3, H, W]}, '
@@ -43,10 +44,6 @@ def load_lerobot_policy(path: Path, device: str = "cpu"):
     return policy, pre, post
 
 
-def _image(frame: np.ndarray) -> torch.Tensor:
-    return torch.as_tensor(frame).permute(2, 0, 1)[None].float() / 255.0  # (1, 3, H, W) in [0, 1]
-
-
 class LeRobotAgent:
     """`act(obs)`: one action of a LeRobot policy for the current frame and state (and the task's goal image, if
     the policy was trained with the goal camera), in the env's units."""
@@ -54,13 +51,10 @@ class LeRobotAgent:
     def __init__(self, loaded, rng: np.random.Generator, goal: np.ndarray | None = None):
         self.policy, self.pre, self.post = loaded
         self.policy.reset()  # no chunk left from another episode
-        self.goal = _image(goal) if GOAL_KEY in self.policy.config.input_features else None
+        self.goal = image_batch(goal) if GOAL_KEY in self.policy.config.input_features else None  # converted once
         torch.manual_seed(int(rng.integers(2**62)))  # policies that sample (Diffusion's noise) depend on the run's seed
 
     @torch.no_grad()
     def act(self, obs) -> np.ndarray:
-        batch = {IMAGE_KEY: _image(obs.image), "observation.state": torch.as_tensor(obs.state, dtype=torch.float32)[None]}
-        if self.goal is not None:
-            batch[GOAL_KEY] = self.goal
-        action = self.post(self.policy.select_action(self.pre(batch)))  # (1, A)
+        action = self.post(self.policy.select_action(self.pre(observation_batch(obs.image, obs.state, self.goal))))  # (1, A)
         return action[0].cpu().numpy().astype(np.float32)

@@ -40,10 +40,10 @@ from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
 from lerobot.optim.optimizers import AdamConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
 
+from gvf_data.dataset import IMAGE_KEY
 from policies.normalize import Standardizer
 from policies.transforms import CDNA, StepFeatures, build_transform, check_kernel_size, check_names
 from policies.warp import composite, expected_pixels
-from gvf_data.dataset import IMAGE_KEY
 
 
 DEFAULT_TRANSFORMS = ("cdna", "hand")  # measured best here (README, "Predictions that move")

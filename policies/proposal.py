@@ -30,9 +30,8 @@ from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
 from lerobot.optim.optimizers import AdamConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
 
+from gvf_data.dataset import GOAL_KEY, IMAGE_KEY
 from policies.normalize import Standardizer
-from gvf_data.dataset import IMAGE_KEY
-
 
 
 @PreTrainedConfig.register_subclass("gvf_proposal")
@@ -115,10 +114,17 @@ class ImitationConfig(ProposalConfig):
     goal_conditioned: bool = True
 
 
-def observation_batch(image, state) -> dict[str, Tensor]:
-    """One env observation, (H, W, 3) uint8 image and (S,) state, as a batch of one for the model."""
-    return {IMAGE_KEY: torch.as_tensor(image).permute(2, 0, 1)[None].float() / 255.0,
-            "observation.state": torch.as_tensor(state, dtype=torch.float32)[None]}
+def image_batch(image) -> Tensor:
+    """(H, W, 3) uint8 image -> (1, 3, H, W) float in [0, 1]."""
+    return torch.as_tensor(image).permute(2, 0, 1)[None].float() / 255.0
+
+
+def observation_batch(image, state, goal: Tensor | None = None) -> dict[str, Tensor]:
+    """One env observation, (H, W, 3) uint8 image and (S,) state (and a goal image_batch), as a batch of one."""
+    batch = {IMAGE_KEY: image_batch(image), "observation.state": torch.as_tensor(state, dtype=torch.float32)[None]}
+    if goal is not None:
+        batch[GOAL_KEY] = goal
+    return batch
 
 
 class ChunkAgent:
@@ -128,15 +134,13 @@ class ChunkAgent:
 
     def __init__(self, model: "ProposalPolicy", rng: np.random.Generator, goal_image: np.ndarray | None = None):
         model.reset()  # a model serves many episodes: no chunk carries over
-        self.model, self.goal = model, goal_image
+        self.model = model
+        self.goal = None if goal_image is None else image_batch(goal_image)  # converted once, fed every step
         self.device = next(model.parameters()).device
         self.generator = torch.Generator(self.device).manual_seed(int(rng.integers(2**62)))
 
     def act(self, obs) -> np.ndarray:
-        batch = observation_batch(obs.image, obs.state)
-        if self.goal is not None:
-            batch["observation.images.goal"] = observation_batch(self.goal, obs.state)[IMAGE_KEY]
-        batch = {k: v.to(self.device) for k, v in batch.items()}
+        batch = {k: v.to(self.device) for k, v in observation_batch(obs.image, obs.state, self.goal).items()}
         return self.model.select_action(batch, generator=self.generator)[0].cpu().numpy()
 
 
@@ -231,7 +235,7 @@ class ProposalPolicy(PreTrainedPolicy):
         image = batch[IMAGE_KEY]
         points = [self.encoder(image)]
         if self.config.goal_conditioned:
-            points.append(self.encoder(batch["observation.images.goal"]))
+            points.append(self.encoder(batch[GOAL_KEY]))
         state = self.norm.state(batch["observation.state"])
         embed = F.relu(self.g_e(torch.cat([*points, state], dim=-1)))  # (B, embed)
         return self.lstm(embed)
