@@ -133,7 +133,7 @@ def square(steps: int = 300, warmup: int = 100) -> None:
     for withheld in (0, warmup):
         for seed in range(4):
             torch.manual_seed(seed)
-            model = VideoPredictor(PredictorConfig.preset("tiny", ngf=8, transforms=("cdna", "hand"), device="cpu", push_to_hub=False))
+            model = VideoPredictor(PredictorConfig.preset("tiny", ngf=8, transforms=("cdna", "hand"), push=False, device="cpu", push_to_hub=False))
             opt = torch.optim.Adam(model.parameters(), lr=3e-3)
             for step in range(steps):
                 loss, parts = model(batch, p_true=0.0, withhold_copies=step < withheld)

@@ -408,8 +408,10 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
               preset: str = typer.Option("lean", help="predictor: size preset, paper, lean or tiny."),
               loss: str = typer.Option("l1", help="predictor: image loss, l1 or l2."),
               transforms: Optional[str] = typer.Option(None, help="predictor: transformations, comma-separated (flow, flow_coarse, "
-                                                       "cdna, hand; default cdna,hand)."),
-              warmup: Optional[int] = typer.Option(None, help="predictor: steps with the copy candidates withheld (default a quarter)."),
+                                                       "cdna, hand; default hand, with the contact prior)."),
+              push: Optional[bool] = typer.Option(None, "--push/--no-push", help="predictor: contact prior, the table-plane "
+                                                  "candidate where the held footprint swept (needs hand; default: the model's)."),
+              warmup: Optional[int] = typer.Option(None, help="predictor: steps with the copy candidates withheld (default a quarter; 0 with --push)."),
               track_weight: float = typer.Option(0.0, help="predictor: weight of the optional tracked-point supervision "
                                                  "(privileged; 0 = pixels only)."),
               track_points: int = typer.Option(1, help="predictor: points supervised per sequence (the most-moving one, "
@@ -435,7 +437,7 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
 
             cfg = PredictorTrainConfig(datasets=pairs, out=out, preset=preset, **given, seed=seed, device=device, loss=loss,
                                        resume=resume, save_every=save_every, transforms=tuple(t.strip() for t in transforms.split(",")) if transforms else None,
-                                       warmup=warmup, track_weight=track_weight, track_points=track_points,
+                                       push=push, warmup=warmup, track_weight=track_weight, track_points=track_points,
                                        track_tools=track_tools, track_balance=track_balance)
             label = "loss"
         else:

@@ -219,7 +219,7 @@ def evaluate_predictor(checkpoint: Path, dataset: Path, max_episodes: int = 20, 
     cfg = model.config
     open_dataset(dataset)
     ep, which = held_out_episodes(checkpoint, dataset, cfg, max_episodes)
-    report = {"checkpoint": str(checkpoint), "dataset": str(dataset), "which": which, "transforms": list(cfg.transforms),
+    report = {"checkpoint": str(checkpoint), "dataset": str(dataset), "which": which, "transforms": list(cfg.transforms), "push": bool(cfg.push),
               "supervision": train_info(checkpoint).get("supervision", "pixels"), "context_frames": cfg.context_frames,
               "action_repeat": cfg.action_repeat}
     if ep is None:

@@ -8,7 +8,8 @@ last frame is held with zero actions after it. The loss is the config's l1/l2 im
 total-variation and state terms; scheduled sampling feeds the true frame with the inverse-sigmoid
 probability k / (k + exp(step / k)), per sequence and step (SAVP), with k scaled to the run so the second
 half trains mostly on the model's own predictions. The recipe against the copy trap: for `warmup` steps the
-previous- and first-frame candidates are withheld, so the masks learn to use the transformations first.
+previous- and first-frame candidates are withheld, so the masks learn to use the transformations first (a quarter
+of the run by default; none for a model with the contact prior, whose analytic candidates need no warm-up).
 Optional and reported apart (`track_weight`): supervision of the designated-pixel maps with tracked object
 points of items (not tools, unless --track-tools): the most-moving one and `track_points - 1` others at random,
 moving or not, from the privileged state here, as a point tracker would give on a robot; the model's inputs
@@ -51,8 +52,10 @@ class PredictorTrainConfig:
     """Model size preset: paper, lean or tiny (policies/predictor.PRESETS)."""
     transforms: tuple[str, ...] | None = None
     """Transformations (policies/transforms.TRANSFORMS); None: the model's default."""
+    push: bool | None = None
+    """Contact prior of the table candidate (PredictorConfig.push; needs the hand transformation); None: the model's default."""
     warmup: int | None = None
-    """Steps with the copy candidates withheld; None: a quarter of the run."""
+    """Steps with the copy candidates withheld; None: a quarter of the run (0 with the contact prior)."""
     track_weight: float = 0.0
     """Weight of the optional tracked-point supervision of the pixel maps (0: pixels only, the paper's setting)."""
     track_points: int = 1
@@ -277,10 +280,15 @@ def train(cfg: PredictorTrainConfig, progress: Callable[[int, int, float], None]
     train_set, val = split_episodes(episodes, cfg.val_fraction, cfg.seed)
     h, w = episodes.images.shape[1:3]
     extra = {"transforms": tuple(cfg.transforms)} if cfg.transforms else {}
-    warmup = cfg.steps // 4 if cfg.warmup is None else cfg.warmup
+    if cfg.push is not None:
+        extra["push"] = cfg.push
     mconf = PredictorConfig.preset(cfg.preset, device=device, image_shape=(3, h, w), state_dim=episodes.state.shape[1],
                                    action_dim=episodes.action.shape[1], loss=cfg.loss, push_to_hub=False,
-                                   schedule_k=schedule_k_for(cfg.steps), warmup_steps=warmup, **extra)
+                                   schedule_k=schedule_k_for(cfg.steps), **extra)
+    # the warm-up keeps learned transformations from losing their gradient to the copies; with the contact prior the
+    # copies are right on the static background and withholding them made the model copy (README)
+    warmup = (0 if mconf.push else cfg.steps // 4) if cfg.warmup is None else cfg.warmup
+    mconf.warmup_steps = warmup
     speed = planning_speed(mconf)
     if announce:
         announce(speed)
@@ -290,7 +298,7 @@ def train(cfg: PredictorTrainConfig, progress: Callable[[int, int, float], None]
     info = {"kind": "predictor", "preset": cfg.preset, "command": cfg.command, "seed": cfg.seed, "versions": package_versions(),
             "device": device, "datasets": episodes.fingerprints, "weights": list(weights),
             "train_episodes": int(len(train_set.starts)), "val_episodes": int(len(val.starts)), "held_out": val.held_out(),
-            "steps": cfg.steps, "batch_size": cfg.batch_size, "speed": speed, "transforms": list(mconf.transforms),
+            "steps": cfg.steps, "batch_size": cfg.batch_size, "speed": speed, "transforms": list(mconf.transforms), "push": mconf.push,
             "schedule_k": mconf.schedule_k, "warmup_steps": warmup, "track_weight": cfg.track_weight, "track_points": cfg.track_points,
             "track_tools": cfg.track_tools, "track_balance": cfg.track_balance,
             "supervision": "pixels + tracked points (privileged)" if cfg.track_weight > 0 else "pixels"}

@@ -46,7 +46,7 @@ from policies.transforms import CDNA, StepFeatures, build_transform, check_kerne
 from policies.warp import composite, expected_pixels
 
 
-DEFAULT_TRANSFORMS = ("cdna", "hand")  # measured best here (README, "Predictions that move")
+DEFAULT_TRANSFORMS = ("hand",)  # with the contact prior: measured best here (README, "Predictions that move")
 
 PRESETS = {
     # close to the reference (SAVP 'appflow' at 48x64): 5x5 conv-LSTMs, ngf 32, one frame per action
@@ -88,6 +88,10 @@ class PredictorConfig(PreTrainedConfig):
             None: the trainer scales it to the run, so p_true falls to 1/2 halfway (schedule_k_for).
         warmup_steps: training steps in which the copy candidates (previous and first frame) are withheld, so the
             masks learn to use the transformations before copying becomes an easy way out (0: none).
+        push: contact (needs the hand transformation): the table-plane candidate is preferred only where the held
+            footprint swept during the step (HandMotion.pushed), scaled by a learned gate of the actions and state (a
+            tool lifted over the pieces pushes nothing); elsewhere it starts 4 logits down, like the held prior.
+            None: on whenever the transformations include hand.
     """
 
     image_shape: tuple[int, int, int] = (3, 48, 64)
@@ -110,6 +114,7 @@ class PredictorConfig(PreTrainedConfig):
     loss: str = "l1"
     schedule_k: float | None = None
     warmup_steps: int = 0
+    push: bool | None = None
     normalization_mapping: dict[str, NormalizationMode] = field(default_factory=lambda: {
         "VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.MEAN_STD, "ACTION": NormalizationMode.MEAN_STD})
 
@@ -124,6 +129,10 @@ class PredictorConfig(PreTrainedConfig):
         check_names(self.transforms)
         if "cdna" in self.transforms:
             check_kernel_size(self.kernel_size, (h, w))
+        if self.push is None:
+            self.push = "hand" in self.transforms
+        if self.push and "hand" not in self.transforms:
+            raise ValueError(f"push needs the hand transformation (it reads the held footprint), got transforms {self.transforms}")
         if self.warmup_steps < 0:
             raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
         if self.sequence_length <= self.context_frames:
@@ -287,6 +296,12 @@ class VideoPredictor(PreTrainedPolicy):
                                   nn.Conv2d(g + 3 + extra, g, 3, padding=1)])
         self.num_candidates = sum(t.count for t in self.transforms)
         self.mask_head = nn.Conv2d(g, self.num_candidates + COPY_CANDIDATES, 3, padding=1)
+        # contact: how much the swept region counts, per sequence and step (a tool held low pushes, one lifted does not);
+        # it starts at 0.88 so that pushes are tried from the first step
+        self.push_gate = nn.Linear(cond, 1) if cfg.push else None
+        if self.push_gate is not None:
+            nn.init.zeros_(self.push_gate.weight)
+            nn.init.constant_(self.push_gate.bias, 2.0)
         self.state_head = nn.Sequential(nn.Linear(4 * g + cond, 64), nn.ReLU(), nn.Linear(64, cfg.state_dim))
 
     # ---- LeRobot's policy interface ----------------------------------------------------------------
@@ -344,13 +359,23 @@ class VideoPredictor(PreTrainedPolicy):
         if prox is not None:  # the robot-aware prior: the held-plane candidate where the hand is
             i = self.hand_index
             logits = torch.cat([logits[:, :i], logits[:, i:i + 1] + self.hand.mask_prior(prox)[:, None], logits[:, i + 1:]], dim=1)
+            if self.push_gate is not None:  # contact: the table candidate (i + 1) where the held footprint swept
+                others = torch.cat([logits[:, :i + 1], logits[:, i + 2:]], dim=1)
+                held = torch.softmax(others, dim=1)[:, i].detach()  # (B, H, W) the hand's weight without the table candidate
+                swept = self.hand.pushed(held, params[list(self.transforms).index(self.hand)])  # (B, H, W)
+                gate = torch.sigmoid(self.push_gate(cond))[:, :, None]  # (B, 1, 1)
+                prior = self.hand.PUSH_DEPTH * (gate * swept - 1.0)
+                logits = torch.cat([logits[:, :i + 1], logits[:, i + 1:i + 2] + prior[:, None], logits[:, i + 2:]], dim=1)
         if withhold_copies:
             logits = torch.cat([logits[:, :-COPY_CANDIDATES], torch.full_like(logits[:, -COPY_CANDIDATES:], -1e4)], dim=1)
         blend, masks = composite(candidates, logits)  # (B, 3 + D, H, W); masks sum to 1 over the candidates
         next_maps = None
         if maps is not None:
             next_maps = blend[:, 3:]
-            next_maps = next_maps / next_maps.sum(dim=(-2, -1), keepdim=True).clamp_min(1e-12)  # mass leaving the image
+            # renormalised (mass leaves the image); a sliver of uniform mass keeps a map whose every candidate read from
+            # outside the image a distribution, and its gradient finite (1 / mass overflowed to NaN with the copies withheld)
+            eps = 1e-6
+            next_maps = (next_maps + eps / next_maps[0, 0].numel()) / (next_maps.sum(dim=(-2, -1), keepdim=True) + eps)
         motion = torch.cat([t.motion(p) for t, p in zip(self.transforms, params)], dim=1) if details else None  # (B, N, 2, H, W)
         next_state = state + self.state_head(torch.cat([x.mean(dim=(-2, -1)), cond], dim=-1))
         return StepOutput(blend[:, :3], next_state, next_maps, motion, masks, params), new_hidden

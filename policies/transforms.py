@@ -15,7 +15,8 @@ Registry (`TRANSFORMS`; `PredictorConfig.transforms` names any combination):
     hand         robot-aware (Hu et al. 2022, "Know Thyself"): the rigid motion of the commanded fingertip
                  displacement (dx, dy, dz, dyaw) seen through the known camera, for points at the fingertips'
                  height (the fingers, a held tool) and on the table (a pushed piece): two candidates with no
-                 learned parameters, right from step 0 where they apply; the masks learn where that is
+                 learned parameters, right from step 0 where they apply; the masks learn where that is, and
+                 (PredictorConfig.push) the table candidate is preferred where the held footprint swept (contact)
 
 Every transformation also reports `motion(params)`: the displacement (px) it gives each pixel, for
 diagnostics and the viewer (a CDNA kernel's is its mean offset, the same everywhere).
@@ -233,8 +234,12 @@ class HandMotion(Transformation):
         """(..., 3) world points -> (..., 2) pixel indices (x = column, y = row)."""
         q = (p - self.cam_pos) @ self.cam_rot  # camera frame, looking along -z
         h, w = self.hw
-        u = w / 2 + self.focal * q[..., 0] / -q[..., 2]
-        v = h / 2 - self.focal * q[..., 1] / -q[..., 2]
+        # a point at or behind the camera plane (a ray near the horizon met the plane far behind) has depth <= 0: its
+        # pixel is meaningless and x / 0 would make the gradient NaN even where the value is bounded later (it did:
+        # training a hand-only model with the copies withheld went NaN at step 1), so the depth is kept positive
+        depth = (-q[..., 2]).clamp_min(1e-3)
+        u = w / 2 + self.focal * q[..., 0] / depth
+        v = h / 2 - self.focal * q[..., 1] / depth
         return torch.stack([u, v], -1) - 0.5  # camera coordinates -> pixel indices
 
     def _flow(self, plane: Tensor, tip: Tensor, d: Tensor, yaw: Tensor) -> Tensor:
@@ -271,6 +276,22 @@ class HandMotion(Transformation):
         maps = [torch.exp(-(self.pix - self.project(p)[:, None, None]).square().sum(-1) / (2 * sigma_px**2))
                 for p in (tip, tip + self.commanded(actions)[0])]
         return torch.stack(maps, 1)
+
+    PUSH_DEPTH = 4.0
+    """Logits the table candidate starts down where nothing was swept (as the held prior's depth)."""
+
+    def pushed(self, held: Tensor, params: Tensor, fractions: int = 4) -> Tensor:
+        """Contact: where a piece ends up that the hand (or what it holds) swept over during the step.
+
+        held (B, H, W) in [0, 1]: where the hand and what moves with it are after the step (its compositing weight);
+        params (B, 2, 2, H, W) from forward -> (B, H, W) in [0, 1], in the output frame. A pixel x of the held
+        footprint was at x + f(x) before the step (f the held-plane flow) and at x + (1 - a) f(x) a fraction a of the
+        way, so backward-warping `held` by -(1 - a) f gives the footprint at a; their maximum over a is the region
+        swept. A piece there is pushed along: the table-plane candidate reads from the swept region."""
+        held_flow, table_flow = params[:, 0], params[:, 1]  # (B, 2, H, W) each
+        back = torch.stack([-(1.0 - a) * held_flow for a in torch.linspace(0, 1, fractions).tolist()], 1)  # (B, n, 2, H, W)
+        swept = warp_all(held[:, None], back).amax(1)  # (B, 1, H, W) swept region, before the step
+        return flow_warp(swept, table_flow)[:, 0].clamp(0.0, 1.0)  # moved like a pushed piece
 
     @staticmethod
     def mask_prior(proximity: Tensor, depth: float = 4.0) -> Tensor:

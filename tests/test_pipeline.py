@@ -106,7 +106,7 @@ def test_eval_predictor_measures_what_planning_needs_and_draws_the_learning_curv
     report = json.loads(run_gvf("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", held,
                                 "--proposal", run / "models" / "proposal", "--suite", "choice", "--samples", 6, "--curve",
                                 "--out", out, "--json").stdout)
-    assert report["transforms"] == ["cdna", "hand"] and report["supervision"] == "pixels"
+    assert report["transforms"] == ["hand"] and report["push"] is True and report["supervision"] == "pixels"
     last = report["per_step"][-1]
     assert report["tracking_ratio_last"] == pytest.approx(last["tracking_px"] / last["tracking_px_copy"], rel=1e-3)
     # shuffled actions need two sequences (the values themselves: test_predictor)

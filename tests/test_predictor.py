@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from conftest import collect_json, run_gvf
+from gvf_data.camera import Camera
 from pipelines.eval_predictor import psnr, ssim
 from pipelines.train_predictor import load_predictor
 from pipelines.training import load_episodes, parse_dataset_arg
@@ -113,9 +114,9 @@ def moving_square_batch(n=2, t=5, k=3):
 
 # With the warm-up the default transformations get near zero from 2 of 4 initialisations (seeds 1 and 3; 0 and 2
 # end at 0.0101): the softmaxes saturate, as README says (benchmarks/predictor_flows.py --square).
-@pytest.mark.parametrize("transforms,seed", [(("cdna", "hand"), 1), (("flow_coarse",), 0)])
+@pytest.mark.parametrize("transforms,seed", [(("cdna", "hand"), 1), (("flow_coarse",), 0)])  # the contact prior off: its own test below
 def test_a_tiny_model_learns_a_moving_square_and_tracks_it(transforms, seed):
-    model = make(ngf=8, transforms=transforms, seed=seed)
+    model = make(ngf=8, transforms=transforms, push=False, seed=seed)
     model.train()
     batch = moving_square_batch()
     copy_loss = (batch[IMAGE_KEY][:, 1:] - batch[IMAGE_KEY][:, 1:2].expand(-1, 4, -1, -1, -1)).abs().mean().item()
@@ -142,6 +143,59 @@ def test_a_tiny_model_learns_a_moving_square_and_tracks_it(transforms, seed):
     truth = centre[:, 0].float() + torch.tensor([[3.0, 0.0], [-2.0, 2.0]]) * (5 - c)
     error, stay = (where - truth).norm(dim=-1), (centre[:, 0].float() - truth).norm(dim=-1)
     assert (error < 0.5 * stay).all(), (where, truth)
+
+
+def push_batch(t=5, k=3, speed=0.02):
+    """A bar held at the fingertips sweeps along +x (the camera's true geometry); a square on the table ahead of it
+    is pushed along (sequence 0), one beside its path stays (sequence 1). Returns the batch and the squares'
+    pixel centres (n, t, 2)."""
+    cam = Camera.for_scene(48, 64)
+
+    def fill(img, corners, colour):
+        uv = cam.project(np.array(corners))
+        (u0, v0), (u1, v1) = np.floor(uv.min(0)).astype(int), np.ceil(uv.max(0)).astype(int)
+        img[:, v0:v1, u0:u1] = torch.tensor(colour)[:, None, None]
+
+    images, actions = torch.full((2, t, 3, 48, 64), 0.3), torch.zeros(2, (t - 1) * k, 4)
+    actions[..., 0] = speed
+    state, centres, tz, h = torch.zeros(2, t, 5), np.zeros((2, t, 2)), 0.03, 0.02
+    for i, side in enumerate((0.0, 0.12)):
+        square = np.array([-0.02, side])
+        for s in range(t):
+            tip = np.array([-0.12 + speed * k * s, 0.0])
+            state[i, s, :3], state[i, s, 4] = torch.tensor([*tip, tz]), 0.02
+            if abs(square[1] - tip[1]) < 0.07:  # in the bar's path: pushed ahead of it
+                square[0] = max(square[0], tip[0] + 0.025)
+            fill(images[i, s], [[square[0] - h, square[1] - h, 0.012], [square[0] + h, square[1] + h, 0.012]], (0.9, 0.6, 0.2))
+            fill(images[i, s], [[tip[0] - 0.005, -0.05, tz], [tip[0] + 0.005, 0.05, tz]], (0.1, 0.2, 0.9))
+            centres[i, s] = cam.project(np.array([[*square, 0.012]]))[0]
+    return {IMAGE_KEY: images, "observation.state": state, "action": actions}, centres
+
+
+def test_a_tiny_model_with_the_contact_prior_learns_that_the_held_bar_pushes_a_square():
+    """From pixels alone: the square in the bar's path moves with it, the one beside it stays. Without the contact
+    prior the same model and recipe leave both in place (README, "Predictions that move")."""
+    batch, centres = push_batch()
+    assert np.linalg.norm(centres[0, -1] - centres[0, 1]) > 10 and np.allclose(centres[1, -1], centres[1, 1])
+    model = make(ngf=8, transforms=("hand",), push=True, seed=0)
+    model.train()
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    for _ in range(200):
+        loss, parts = model(batch, p_true=0.0)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    model.eval()
+    c = model.config.context_frames
+    start = torch.tensor(np.floor(centres[:, c - 1])).long()[:, None]
+    with torch.no_grad():
+        out = model.rollout(batch[IMAGE_KEY], batch["observation.state"][:, 0], batch["action"], pixel_maps=one_hot_maps(start, 48, 64))
+    from policies.warp import expected_pixels
+
+    where = expected_pixels(out.pixel_maps[:, -1, 0]).numpy()
+    error = np.linalg.norm(where - centres[:, -1], axis=1)
+    stay = np.linalg.norm(centres[0, -1] - centres[0, c - 1])
+    assert error[0] < 0.3 * stay and error[1] < 1.0, (where, centres[:, -1])
 
 
 @torch.no_grad()

@@ -79,6 +79,45 @@ def test_the_hand_transformation_carries_points_with_the_commanded_motion():
     assert prox.shape == (2, H, W) and prox[0, int(v), int(u)] > 0.9 and prox[0].amax() <= 1.0
 
 
+def test_the_push_region_is_what_the_held_footprint_swept_moved_like_a_pushed_piece():
+    """A held bar at columns 20-23 after a step of 6 px to the right was at 14-17 before it: it swept 14-23, and a
+    piece there ends 6 px further on (20-29); nothing behind it or beside it is pushed."""
+    t = build_transform("hand", channels=4, count=1, summary=8, kernel_size=11, image_hw=(H, W), camera=camera_dict(),
+                        max_delta=(0.05, 0.05, 0.05, 0.4))
+    held = torch.zeros(1, H, W)
+    held[:, 10:30, 20:24] = 1.0
+    params = torch.zeros(1, 2, 2, H, W)
+    params[:, :, 0] = -6.0  # backward flows of both candidates: the output at x reads the input at x - 6
+    pushed = t.pushed(held, params)[0]
+    row = pushed[20]
+    assert row[20:30].min() > 0.99, row[14:32]
+    assert row[:19].max() < 1e-6 and row[31:].max() < 1e-6, row
+    assert pushed[:9].max() < 1e-6 and pushed[31:].max() < 1e-6, "nothing beside the swept band"
+    # a bar that does not move sweeps only its own footprint
+    still = t.pushed(held, torch.zeros(1, 2, 2, H, W))[0]
+    torch.testing.assert_close(still, held[0])
+
+
+def test_push_needs_the_hand_and_only_moves_the_table_candidate_where_swept():
+    with pytest.raises(ValueError, match="push needs the hand transformation"):
+        PredictorConfig.preset("tiny", transforms=("cdna",), push=True)
+    torch.manual_seed(0)
+    images, actions = torch.rand(1, 5, 3, H, W), torch.zeros(1, 12, 4)
+    actions[..., 0] = 0.03  # the hand moves along x
+    state = torch.tensor([[0.0, 0.0, 0.03, 0.0, 0.02]])  # low, in view
+    masks = {}
+    for push in (False, True):
+        torch.manual_seed(0)
+        model = VideoPredictor(PredictorConfig.preset("tiny", transforms=("hand",), push=push, device="cpu", push_to_hub=False)).eval()
+        with torch.no_grad():
+            model.mask_head.bias[0] += 4.0  # a trained model's held candidate: near 1 on the hand, small away from it
+        with torch.no_grad():
+            masks[push] = model.rollout(images, state, actions).masks[0, 0, 1]  # (H, W) the table candidate's weight, step 1
+    ratio = masks[True] / masks[False]
+    assert (ratio < 0.1).float().mean() > 0.8, "the prior pulls it down where nothing was swept ..."
+    assert ratio.max() > 0.5, "... and leaves it where the hand swept"
+
+
 def test_the_model_moves_images_and_maps_with_the_same_operators():
     """The predicted frame and the propagated map of a model with every transformation agree with a
     re-composition of the candidates by hand."""
