@@ -213,7 +213,7 @@ app.add_typer(eval_app, name="eval")
 
 
 def _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
-           proposal_share, oracle_samples, oracle_iterations, lerobot_policy=None):
+           proposal_share, oracle_samples, oracle_iterations, lerobot_policy=None, temperature=1.0):
     from pipelines.evaluate import EvalSetup
     from policies.cem import CEMConfig
     from policies.mpc import MPCConfig
@@ -226,7 +226,10 @@ def _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations
             raise ValueError(f"{flag} must be at least 1, got {value}")
     cem = CEMConfig(samples=samples, horizon=horizon, iterations=iterations, elites=min(elites, samples), proposal_share=proposal_share,
                     action_repeat=3 if horizon % 3 == 0 else 1)
-    return EvalSetup(proposal, imitation, predictor, predictor_nodemo, lerobot_policy, MPCConfig(cem, replan_every=replan_every),
+    if temperature <= 0:
+        raise ValueError(f"--temperature must be positive, got {temperature}")
+    return EvalSetup(proposal, imitation, predictor, predictor_nodemo, lerobot_policy,
+                     MPCConfig(cem, replan_every=replan_every, temperature=temperature),
                      oracle_samples, oracle_iterations)
 
 
@@ -243,6 +246,8 @@ HORIZON = typer.Option(21, help="CEM: actions per sequence (H).")
 ELITES = typer.Option(10, help="CEM: sequences the Gaussian is refit to.")
 REPLAN_EVERY = typer.Option(3, help="Control steps executed between replans.")
 PROPOSAL_SHARE = typer.Option(1.0, help="Share of iteration-0 samples from the proposal (0.5: the paper's mix).")
+TEMPERATURE = typer.Option(1.0, help="Sampling temperature of the proposal in iteration 0 (below 1: nearer its modes; "
+                           "0.5 doubled its grasps, README).")
 ORACLE_SAMPLES = typer.Option(None, help="oracle*: CEM samples (physics is slow; default --samples; elites follow, as for --samples).")
 ORACLE_ITERATIONS = typer.Option(None, help="oracle: CEM iterations (default --iterations).")
 
@@ -258,7 +263,7 @@ def eval_cmd(ctx: typer.Context,
              proposal: Optional[Path] = PROPOSAL, imitation: Optional[Path] = IMITATION, predictor: Optional[Path] = PREDICTOR,
              predictor_nodemo: Optional[Path] = PREDICTOR_NODEMO, lerobot_policy: Optional[Path] = LEROBOT_POLICY,
              samples: int = SAMPLES, iterations: int = ITERATIONS,
-             horizon: int = HORIZON, elites: int = ELITES, replan_every: int = REPLAN_EVERY, proposal_share: float = PROPOSAL_SHARE,
+             horizon: int = HORIZON, elites: int = ELITES, replan_every: int = REPLAN_EVERY, proposal_share: float = PROPOSAL_SHARE, temperature: float = TEMPERATURE,
              oracle_samples: Optional[int] = ORACLE_SAMPLES, oracle_iterations: Optional[int] = ORACLE_ITERATIONS,
              out: Optional[Path] = typer.Option(None, help="Directory for report.json, table.md, chart.png and the per-task cache runs/."),
              as_json: bool = typer.Option(False, "--json", help="Print the report as JSON.")):
@@ -282,7 +287,7 @@ def eval_cmd(ctx: typer.Context,
         if seeds <= 0:
             raise ValueError(f"--seeds must be a positive number of runs per task, got {seeds}")
         setup = _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
-                       proposal_share, oracle_samples, oracle_iterations, lerobot_policy)
+                       proposal_share, oracle_samples, oracle_iterations, lerobot_policy, temperature)
         check_setup(methods, setup)
         reports = []
         for m in methods:
@@ -323,7 +328,7 @@ def plan_cmd(task: str = typer.Option(..., help="Task name (gvf tasks lists them
              proposal: Optional[Path] = PROPOSAL, imitation: Optional[Path] = IMITATION, predictor: Optional[Path] = PREDICTOR,
              predictor_nodemo: Optional[Path] = PREDICTOR_NODEMO, lerobot_policy: Optional[Path] = LEROBOT_POLICY,
              samples: int = SAMPLES, iterations: int = ITERATIONS,
-             horizon: int = HORIZON, elites: int = ELITES, replan_every: int = REPLAN_EVERY, proposal_share: float = PROPOSAL_SHARE,
+             horizon: int = HORIZON, elites: int = ELITES, replan_every: int = REPLAN_EVERY, proposal_share: float = PROPOSAL_SHARE, temperature: float = TEMPERATURE,
              oracle_samples: Optional[int] = ORACLE_SAMPLES, oracle_iterations: Optional[int] = ORACLE_ITERATIONS,
              as_json: bool = typer.Option(False, "--json")):
     """Run one task and log frames, goal, every CEM iteration's samples and costs, and the best predicted video to Rerun."""
@@ -333,7 +338,7 @@ def plan_cmd(task: str = typer.Option(..., help="Task name (gvf tasks lists them
         _fail("give --save FILE.rrd to write a recording, or --web to serve the viewer")
     try:
         setup = _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
-                       proposal_share, oracle_samples, oracle_iterations, lerobot_policy)
+                       proposal_share, oracle_samples, oracle_iterations, lerobot_policy, temperature)
         result = plan_task(task, method, setup, seed, save, web, web_port)
     except _user_errors() as e:
         _fail(_message(e))
@@ -405,6 +410,7 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
               seed: int = typer.Option(0),
               device: str = typer.Option("auto", help="auto (cuda if available), cpu or cuda."),
               components: int = typer.Option(10, help="proposal/imitation: mixture components (1: the unimodal ablation)."),
+              window: int = typer.Option(10, help="proposal/imitation: actions per training window (the paper's 10; 30 covers a whole demo)."),
               preset: str = typer.Option("lean", help="predictor: size preset, paper, lean or tiny."),
               loss: str = typer.Option("l1", help="predictor: image loss, l1 or l2."),
               transforms: Optional[str] = typer.Option(None, help="predictor: transformations, comma-separated (flow, flow_coarse, "
@@ -448,7 +454,7 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
             if init_from is not None and not init_from.exists():
                 raise ValueError(f"--init-from {init_from} does not exist")
             cfg = TrainConfig(datasets=tuple(p for p, _ in pairs), out=out, kind=model, **given, seed=seed, device=device,
-                              num_components=components, resume=resume, init_from=init_from, save_every=save_every)
+                              num_components=components, horizon=window, resume=resume, init_from=init_from, save_every=save_every)
             label = "nll"
         kwargs = {}
         if model == "predictor":

@@ -385,7 +385,7 @@ def write_reports(reports: list[dict], out: Path, setup: EvalSetup, command: str
     """OUT/report.json, OUT/table.md and OUT/chart.png (each written atomically)."""
     out = Path(out)
     meta = {"command": command, "setup": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(setup).items() if k != "mpc"},
-            "mpc": {"replan_every": setup.mpc.replan_every, **vars(setup.mpc.cem)}}
+            "mpc": {"replan_every": setup.mpc.replan_every, "temperature": setup.mpc.temperature, **vars(setup.mpc.cem)}}
     write_atomic(out / "report.json", json.dumps({"meta": meta, "methods": reports}, indent=2, default=str).encode())
     write_atomic(out / "table.md", (f"Made by `{command}`\n\n" + table_markdown(reports)).encode())
     bar_chart(reports, out / "chart.png")

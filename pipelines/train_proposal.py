@@ -74,6 +74,8 @@ class TrainConfig:
             raise ValueError(f"--val-fraction must be in (0, 1), got {self.val_fraction}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"--device must be auto, cpu or cuda, got {self.device!r}")
+        if self.horizon < 1:
+            raise ValueError(f"--window must be a positive number of actions, got {self.horizon}")
 
 
 def window_batch(ep: Episodes, t0: np.ndarray, last: np.ndarray, horizon: int, goal: bool, device: str) -> dict:

@@ -134,16 +134,24 @@ def test_oracle_controls_run_with_a_small_sample_count(tiny_run, tmp_path):
     assert 0 <= gauss["tasks"][0]["mean_distance_cm"] < 60
     bad = run_gvf(*args[:-1], "--method", "oracle-vmpc", "--oracle-samples", 1, check=False)
     assert bad.returncode == 2 and "--oracle-samples must be at least 2" in bad.stderr
+    bad = run_gvf(*args[:-1], "--method", "oracle", "--temperature", 0, check=False)
+    assert bad.returncode == 2 and "--temperature must be positive" in bad.stderr
 
 
 def test_gvf_view_predictor_shows_each_transformation(tiny_run, tmp_path):
+    from policies.predictor import PredictorConfig, VideoPredictor
+
     run, _, _ = tiny_run
-    rrd = tmp_path / "pred.rrd"
-    run_gvf("view", "--root", run / "data" / "demo", "--episode", 0, "--predictor", run / "models" / "predictor", "--save", rrd)
-    printed = subprocess.run([str(Path(GVF).with_name("rerun")), "rrd", "print", "--verbose", str(rrd)], capture_output=True, text=True).stdout
-    for entity in ("/truth/image", "/prediction/image", "/pixel_map/image", "/transform/cdna_0/kernel", "/transform/cdna_1/motion",
-                   "/transform/hand_0/motion", "/transform/hand_1/mask", "/transform/previous/mask", "/transform/first/mask"):
-        assert entity in printed, entity
+    # the trained default (hand, contact prior) and an untrained cdna + hand model, for the kernels
+    cdna = tmp_path / "cdna"
+    VideoPredictor(PredictorConfig.preset("tiny", transforms=("cdna", "hand"), push=False, device="cpu", push_to_hub=False)).save_pretrained(cdna)
+    for model, entities in ((run / "models" / "predictor", ("/transform/hand_0/motion", "/transform/hand_1/mask")),
+                            (cdna, ("/transform/cdna_0/kernel", "/transform/cdna_1/motion", "/transform/hand_1/mask"))):
+        rrd = tmp_path / "pred.rrd"
+        run_gvf("view", "--root", run / "data" / "demo", "--episode", 0, "--predictor", model, "--save", rrd)
+        printed = subprocess.run([str(Path(GVF).with_name("rerun")), "rrd", "print", "--verbose", str(rrd)], capture_output=True, text=True).stdout
+        for entity in ("/truth/image", "/prediction/image", "/pixel_map/image", *entities, "/transform/previous/mask", "/transform/first/mask"):
+            assert entity in printed, (model, entity)
 
 
 def test_planned_paths_follow_the_commanded_fingertips_and_mark_where_the_reflex_closes():

@@ -117,6 +117,8 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     assert bad.returncode == 2 and "holds no LeRobot dataset" in bad.stderr and not (tmp_path / "x").exists()
     bad = run_gvf("train", "world_model", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", check=False)
     assert bad.returncode == 2 and "valid: proposal, imitation, predictor" in bad.stderr and not (tmp_path / "x").exists()
+    bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--window", 0, check=False)
+    assert bad.returncode == 2 and "--window must be a positive number of actions" in bad.stderr and not (tmp_path / "x").exists()
 
 
 def test_killed_training_resumes_from_its_last_checkpoint(tiny_demo_dataset, tmp_path):
