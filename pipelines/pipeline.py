@@ -65,6 +65,8 @@ class PipelinePreset:
     """Frames per collected episode."""
     predictor_args: tuple[str, ...] = ()
     """Extra gvf train predictor options (the small preset's optional tracked-point supervision)."""
+    proposal_args: tuple[str, ...] = ()
+    """Extra gvf train proposal / imitation options (the small preset's whole-demo window)."""
 
     def __post_init__(self):
         if min(self.random_episodes, self.household_episodes, self.demo_episodes, self.onpolicy_episodes) < 1:
@@ -79,9 +81,12 @@ PRESETS: dict[str, PipelinePreset] = {
     # about 2 hours on 2 CPU cores (measured: README)
     "small": PipelinePreset("small", random_episodes=300, household_episodes=100, demo_episodes=300, onpolicy_episodes=100,
                             proposal_steps=1500, predictor_preset="lean", predictor_steps=1500, eval_seeds=1, suite="all",
-                            methods=ALL_METHODS, planner=("--replan-every", "6", "--oracle-samples", "20", "--oracle-iterations", "2"),
+                            methods=ALL_METHODS, planner=("--replan-every", "6", "--oracle-samples", "20", "--oracle-iterations", "2",
+                                                          "--temperature", "0.5"),
                             # pixels alone stayed in the copy trap at this budget (README, "Predictions that move")
-                            predictor_args=("--track-weight", "1.0")),
+                            predictor_args=("--track-weight", "1.0"),
+                            # a window over the whole demo and sampling at 0.5 tripled the proposal's grasps (README)
+                            proposal_args=("--window", "24")),
     # the paper's scale (days on a CPU; a GPU is detected and used)
     "paper": PipelinePreset("paper", random_episodes=5000, household_episodes=2000, demo_episodes=1000, onpolicy_episodes=1000,
                             proposal_steps=20000, predictor_preset="paper", predictor_steps=100000, eval_seeds=3, suite="all",
@@ -155,8 +160,8 @@ def stages(preset: PipelinePreset, run: Path) -> list[Stage]:
         collect("random", "random", p.random_episodes, 0, "--objects", "tools"),
         collect("random_household", "random", p.household_episodes, 1, "--objects", "mixed"),
         collect("demo", "demo", p.demo_episodes, 2),
-        train("proposal", "proposal", [str(d / "demo")], p.proposal_steps),
-        train("imitation", "imitation", [str(d / "demo")], p.proposal_steps),
+        train("proposal", "proposal", [str(d / "demo")], p.proposal_steps, *p.proposal_args),
+        train("imitation", "imitation", [str(d / "demo")], p.proposal_steps, *p.proposal_args),
         collect("onpolicy", "proposal", p.onpolicy_episodes, 3, "--policy", str(m / "proposal")),
         train("predictor", "predictor", [f"{d / 'random'}:1", f"{d / 'random_household'}:0.5", f"{d / 'demo'}:1", f"{d / 'onpolicy'}:0.5"],
               p.predictor_steps, "--preset", p.predictor_preset, *p.predictor_args),
