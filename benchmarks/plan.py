@@ -1,6 +1,7 @@
 """Time of one CEM replan with each predictor preset, next to this machine's convolution throughput, in one run.
 
     .venv/bin/python benchmarks/plan.py [--samples 100] [--horizon 21] [--iterations 3] [--presets paper,lean,tiny]
+        (a preset may name transformations: --presets lean,lean:cdna+hand)
 
 For each preset: one full replan through the real code path (policies.cem.plan over LearnedPredictor with
 the equation-9 pixel cost; untrained weights cost the same as trained ones), the FLOPs it spends (counted
@@ -44,8 +45,15 @@ def conv_throughput(repeats: int = 10) -> float:
     return flops * repeats / (time.perf_counter() - t0) / 1e9
 
 
-def replan_seconds(preset: str, cem: CEMConfig) -> dict:
-    cfg = PredictorConfig.preset(preset, device="cpu", push_to_hub=False)
+def replan_seconds(spec: str, cem: CEMConfig) -> dict:
+    """spec: a preset name, optionally with transformations as the predictor benchmark names them (lean:cdna+hand,
+    lean:hand+push): without `push` the contact prior is off."""
+    preset, _, variant = spec.partition(":")
+    extra = {}
+    if variant:
+        parts = variant.split("+")
+        extra = {"transforms": tuple(p for p in parts if p != "push"), "push": "push" in parts}
+    cfg = PredictorConfig.preset(preset, device="cpu", push_to_hub=False, **extra)
     pred = LearnedPredictor(VideoPredictor(cfg))
     rng = np.random.default_rng(0)
     frames = (rng.random((cfg.context_frames, 48, 64, 3)) * 255).astype(np.uint8)
@@ -59,7 +67,7 @@ def replan_seconds(preset: str, cem: CEMConfig) -> dict:
     seconds = time.perf_counter() - t0
     steps = cfg.context_frames - 1 + -(-cem.horizon // cfg.action_repeat)  # model steps per sequence, context included
     flops = step_flops(cfg) * steps * cem.samples * cem.iterations
-    return {"preset": preset, "seconds_per_replan": round(seconds, 2), "mflop_per_frame": round(step_flops(cfg) / 1e6, 1),
+    return {"preset": spec, "transforms": list(cfg.transforms), "push": cfg.push, "seconds_per_replan": round(seconds, 2), "mflop_per_frame": round(step_flops(cfg) / 1e6, 1),
             "frames_per_replan": steps * cem.samples * cem.iterations, "gflop_per_replan": round(flops / 1e9, 1),
             "gflops_per_s": round(flops / seconds / 1e9, 1), "parameters": sum(p.numel() for p in pred.model.parameters())}
 
@@ -86,7 +94,7 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=100)
     parser.add_argument("--horizon", type=int, default=21)
     parser.add_argument("--iterations", type=int, default=3)
-    parser.add_argument("--presets", default="paper,lean,tiny")
+    parser.add_argument("--presets", default="paper,lean,tiny", help="presets, each optionally :TRANSFORMS[+push]")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/plan.json"))
     args = parser.parse_args()
     cem = CEMConfig(samples=args.samples, horizon=args.horizon, iterations=args.iterations, action_repeat=3)
@@ -96,7 +104,7 @@ def main() -> None:
         row = replan_seconds(preset, cem)
         row["share_of_conv_throughput"] = round(row["gflops_per_s"] / reference, 3)
         rows.append(row)
-        print(f"{preset:6s} {row['seconds_per_replan']:7.2f} s per replan  {row['mflop_per_frame']:7.1f} MFLOP/frame  "
+        print(f"{preset:16s} {row['seconds_per_replan']:7.2f} s per replan  {row['mflop_per_frame']:7.1f} MFLOP/frame  "
               f"{row['gflops_per_s']:6.1f} GFLOP/s ({row['share_of_conv_throughput']:.0%} of the conv reference)")
     per_replan = args.samples * args.horizon * args.iterations / 1e3
     oracle = oracle_ms_per_step()  # one simulator, rendering every step (the oracle before it was parallel)
