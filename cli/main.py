@@ -356,6 +356,8 @@ def eval_predictor(checkpoint: Path = typer.Option(..., help="The --out of gvf t
                                                            "proposal samples (the --out of gvf train proposal)."),
                    suite: str = typer.Option("seen", help="Tasks for the ranking agreement: seen, novel, choice or all."),
                    samples: int = typer.Option(100, help="Proposal samples per task for the ranking agreement."),
+                   ranking_after: int = typer.Option(12, help="Steps of the scripted demonstrator before the ranking's samples "
+                                                     "(12: the tool in hand, near the pieces; 0: the task's first frame)."),
                    curve: bool = typer.Option(False, help="Score every checkpoint of the run and draw the learning curve "
                                               "(PNG beside --out)."),
                    out: Optional[Path] = typer.Option(None, help="Also write the report as JSON to this file."),
@@ -369,7 +371,10 @@ def eval_predictor(checkpoint: Path = typer.Option(..., help="The --out of gvf t
         get_suite(suite)
         if samples < 2:
             raise ValueError(f"--samples must be at least 2 (a ranking needs two), got {samples}")
-        report = evaluate_predictor(checkpoint, dataset, episodes, proposal=proposal, suite_name=suite, samples=samples)
+        if ranking_after < 0:
+            raise ValueError(f"--ranking-after must be >= 0 demonstrator steps, got {ranking_after}")
+        report = evaluate_predictor(checkpoint, dataset, episodes, proposal=proposal, suite_name=suite, samples=samples,
+                                    ranking_after=ranking_after)
         if curve:
             png = (out.with_suffix(".png") if out is not None else Path(checkpoint) / "learning_curve.png")
             report["learning_curve"] = learning_curve(checkpoint, dataset, png, proposal, suite, min(samples, 32), episodes)

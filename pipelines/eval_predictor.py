@@ -214,7 +214,7 @@ def ranking_agreement(model, cases: list[dict]) -> dict:
 
 
 def evaluate_predictor(checkpoint: Path, dataset: Path, max_episodes: int = 20, batch: int = 32, proposal: Path | None = None,
-                       suite_name: str = "seen", samples: int = 100) -> dict:
+                       suite_name: str = "seen", samples: int = 100, ranking_after: int = 12) -> dict:
     model = load_predictor(checkpoint).cpu()  # small batches of small images: the CPU is fine, and inputs live there
     cfg = model.config
     open_dataset(dataset)
@@ -229,7 +229,8 @@ def evaluate_predictor(checkpoint: Path, dataset: Path, max_episodes: int = 20, 
     if proposal is not None:
         from gvf_data.tasks import suite
 
-        report["ranking"] = ranking_agreement(model, ranking_samples(proposal, suite(suite_name), samples, 21))
+        report["ranking"] = {**ranking_agreement(model, ranking_samples(proposal, suite(suite_name), samples, 21, after=ranking_after)),
+                             "after_demo_steps": ranking_after}
     return report
 
 

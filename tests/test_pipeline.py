@@ -113,6 +113,7 @@ def test_eval_predictor_measures_what_planning_needs_and_draws_the_learning_curv
     assert report["action_sensitivity"]["sequences"] == (report["sequences"] if report["sequences"] > 1 else 0) and report["sequences"] >= 1
     ranking = report["ranking"]
     assert sorted(ranking["tasks"]) == ["choice_one_object", "choice_two_objects"] and ranking["samples"] == 6
+    assert ranking["after_demo_steps"] == 12
     assert all(-1 <= t["spearman"] <= 1 and t["oracle_cost_std"] >= 0 for t in ranking["tasks"].values())
     assert ranking["mean_spearman"] == pytest.approx(np.mean([t["spearman"] for t in ranking["tasks"].values()]), abs=1e-3)
     curve = report["learning_curve"]
@@ -122,6 +123,12 @@ def test_eval_predictor_measures_what_planning_needs_and_draws_the_learning_curv
     bad = run_gvf("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", run / "data" / "demo",
                   "--samples", 1, check=False)
     assert bad.returncode == 2 and "--samples must be at least 2" in bad.stderr
+    start = json.loads(run_gvf("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", held,
+                               "--proposal", run / "models" / "proposal", "--suite", "choice", "--samples", 4, "--ranking-after", 0,
+                               "--json").stdout)["ranking"]
+    assert start["after_demo_steps"] == 0 and start["samples"] == 4 and all(-1 <= t["spearman"] <= 1 for t in start["tasks"].values())
+    bad = run_gvf("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", held, "--ranking-after", -1, check=False)
+    assert bad.returncode == 2 and "--ranking-after must be >= 0" in bad.stderr
 
 
 def test_oracle_controls_run_with_a_small_sample_count(tiny_run, tmp_path):
