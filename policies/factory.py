@@ -7,6 +7,7 @@ that holds one (`gvf train --out`); the config's registered type picks the class
 from __future__ import annotations
 
 import contextlib
+import json
 import sys
 from pathlib import Path
 
@@ -48,6 +49,8 @@ def load_model(path: Path, expect: str | tuple[str, ...] | None = None, device: 
     allowed = (expect,) if isinstance(expect, str) else (expect or tuple(classes))
     if config.type not in allowed:
         raise ModelError(f"{path} holds a {config.type!r} model; expected {' or '.join(allowed)}")
+    if config.type == "gvf_predictor" and "push" not in json.loads((folder / "config.json").read_text()):
+        config.push = False  # saved before the contact prior existed: the model has no push gate
     config.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     with contextlib.redirect_stdout(sys.stderr):  # LeRobot prints a progress line; stdout is for --json
         return classes[config.type].from_pretrained(folder, config=config).eval()

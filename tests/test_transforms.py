@@ -175,3 +175,19 @@ def test_cdna_by_fft_equals_a_direct_zero_padded_correlation():
             for n in range(2):
                 direct = torch.nn.functional.conv2d(x[b][:, None], kernels[b, n][None, None], padding=k // 2)[:, 0]  # correlation
                 torch.testing.assert_close(fast[b, n], direct, rtol=0, atol=2e-5)
+
+
+def test_a_predictor_saved_before_the_contact_prior_loads_without_it(tmp_path):
+    import json
+
+    from policies.factory import load_model
+
+    torch.manual_seed(0)
+    old = VideoPredictor(PredictorConfig.preset("tiny", transforms=("cdna", "hand"), push=False, device="cpu", push_to_hub=False))
+    old.save_pretrained(tmp_path)
+    cfg = json.loads((tmp_path / "config.json").read_text())
+    del cfg["push"]  # what a checkpoint from before the field holds
+    (tmp_path / "config.json").write_text(json.dumps(cfg))
+    loaded = load_model(tmp_path, "gvf_predictor", device="cpu")
+    assert loaded.config.push is False and loaded.push_gate is None
+    torch.testing.assert_close(loaded.mask_head.weight, old.mask_head.weight)
