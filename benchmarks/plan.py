@@ -48,11 +48,13 @@ def conv_throughput(repeats: int = 10) -> float:
 def replan_seconds(spec: str, cem: CEMConfig) -> dict:
     """spec: a preset name, optionally with transformations as the predictor benchmark names them (lean:cdna+hand,
     lean:hand+push): without `push` the contact prior is off."""
+    from predictor_transforms import parse_variant  # the benchmark beside this one: one grammar for both
+
     preset, _, variant = spec.partition(":")
     extra = {}
     if variant:
-        parts = variant.split("+")
-        extra = {"transforms": tuple(p for p in parts if p != "push"), "push": "push" in parts}
+        transforms, push, _ = parse_variant(variant)
+        extra = {"transforms": transforms, "push": push}
     cfg = PredictorConfig.preset(preset, device="cpu", push_to_hub=False, **extra)
     pred = LearnedPredictor(VideoPredictor(cfg))
     rng = np.random.default_rng(0)

@@ -30,15 +30,20 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 GVF = str(Path(sys.executable).with_name("gvf"))
 
 
+def parse_variant(variant: str) -> tuple[tuple[str, ...], bool, bool]:
+    """'cdna+hand+push+track' -> (transformations, contact prior, tracked-point supervision)."""
+    parts = variant.split("+")
+    return tuple(p for p in parts if p not in ("push", "track")), "push" in parts, "track" in parts
+
+
 def train(variant: str, datasets: list[str], out: Path, steps: int) -> Path:
     run = out / variant.replace("+", "_")
     if (run / "train_info.json").exists():
         return run
-    parts = variant.split("+")
-    transforms = [p for p in parts if p not in ("push", "track")]
+    transforms, push, track = parse_variant(variant)
     cmd = [GVF, "train", "predictor", *[a for d in datasets for a in ("--dataset", d)], "--out", str(run), "--steps", str(steps),
            "--save-every", str(max(steps // 4, 1)), "--transforms", ",".join(transforms),
-           "--push" if "push" in parts else "--no-push", "--track-weight", "1.0" if "track" in parts else "0", "--json"]
+           "--push" if push else "--no-push", "--track-weight", "1.0" if track else "0", "--json"]
     if (run / "checkpoints").exists():
         cmd.append("--resume")
     env = {**os.environ, "OMP_NUM_THREADS": "1"}  # two runs side by side: one thread each

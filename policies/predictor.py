@@ -291,6 +291,7 @@ class VideoPredictor(PreTrainedPolicy):
         self.hand = next((t for t in self.transforms if hasattr(t, "proximity")), None)
         starts = [sum(t.count for t in self.transforms[:i]) for i in range(len(self.transforms))]
         self.hand_index = next((i0 for i0, t in zip(starts, self.transforms) if t is self.hand), None)  # its held-plane candidate
+        self.hand_position = next((j for j, t in enumerate(self.transforms) if t is self.hand), None)  # its params in step()
         extra = 2 if self.hand is not None else 0
         self.dec = nn.ModuleList([nn.Conv2d(4 * g + 2 * g, 2 * g, 3, padding=1), nn.Conv2d(2 * g + g, g, 3, padding=1),
                                   nn.Conv2d(g + 3 + extra, g, 3, padding=1)])
@@ -362,7 +363,7 @@ class VideoPredictor(PreTrainedPolicy):
             if self.push_gate is not None:  # contact: the table candidate (i + 1) where the held footprint swept
                 others = torch.cat([logits[:, :i + 1], logits[:, i + 2:]], dim=1)
                 held = torch.softmax(others, dim=1)[:, i].detach()  # (B, H, W) the hand's weight without the table candidate
-                swept = self.hand.pushed(held, params[list(self.transforms).index(self.hand)])  # (B, H, W)
+                swept = self.hand.pushed(held, params[self.hand_position])  # (B, H, W)
                 gate = torch.sigmoid(self.push_gate(cond))[:, :, None]  # (B, 1, 1)
                 prior = self.hand.PUSH_DEPTH * (gate * swept - 1.0)
                 logits = torch.cat([logits[:, :i + 1], logits[:, i + 1:i + 2] + prior[:, None], logits[:, i + 2:]], dim=1)
