@@ -247,7 +247,7 @@ ELITES = typer.Option(10, help="CEM: sequences the Gaussian is refit to.")
 REPLAN_EVERY = typer.Option(3, help="Control steps executed between replans.")
 PROPOSAL_SHARE = typer.Option(1.0, help="Share of iteration-0 samples from the proposal (0.5: the paper's mix).")
 TEMPERATURE = typer.Option(1.0, help="Sampling temperature of the proposal in iteration 0 (below 1: nearer its modes; "
-                           "0.5 doubled its grasps, README).")
+                           "at 0.5 a window-24 proposal grasped in 20 % of samples against 11 % at 1, README).")
 ORACLE_SAMPLES = typer.Option(None, help="oracle*: CEM samples (physics is slow; default --samples; elites follow, as for --samples).")
 ORACLE_ITERATIONS = typer.Option(None, help="oracle: CEM iterations (default --iterations).")
 
