@@ -24,7 +24,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 import torch
 
-from gvf_data.env import TabletopEnv
+from gvf_data.env import EnvConfig, TabletopEnv
+from gvf_data.scene import SceneConfig
 from gvf_data.tasks import get_task, task_pixels
 from policies.cem import CEMConfig, plan
 from policies.prediction import PlanningContext
@@ -74,11 +75,12 @@ def replan_seconds(spec: str, cem: CEMConfig) -> dict:
             "gflops_per_s": round(flops / seconds / 1e9, 1), "parameters": sum(p.numel() for p in pred.model.parameters())}
 
 
-def oracle_ms_per_step(samples: int = 20, horizon: int = 21, workers: int = 1, images: bool = True) -> float:
+def oracle_ms_per_step(samples: int = 20, horizon: int = 21, workers: int = 1, images: bool = True, sleep: bool = True) -> float:
     """The sim oracle's cost per predicted control step: one worker rendering (as before), or `workers` threads
-    predicting only where the designated points go (what planning needs)."""
+    predicting only where the designated points go (what planning needs); `sleep`: MuJoCo's sleeping of bodies
+    at rest (SceneConfig.sleep, on by default)."""
     task = get_task("seen_sweep_t_rake").instance()
-    env = TabletopEnv()
+    env = TabletopEnv(EnvConfig(scene=SceneConfig(sleep=sleep)))
     env.reset(task.layout, task.allowed_region)
     oracle = SimOraclePredictor(env, workers=workers)
     oracle.set_context(task_pixels(task, oracle.camera)[0])
@@ -102,23 +104,27 @@ def main() -> None:
     cem = CEMConfig(samples=args.samples, horizon=args.horizon, iterations=args.iterations, action_repeat=3)
     reference = conv_throughput()
     rows = []
-    for preset in args.presets.split(","):
+    for preset in [p for p in args.presets.split(",") if p]:  # --presets "" times the oracle alone
         row = replan_seconds(preset, cem)
         row["share_of_conv_throughput"] = round(row["gflops_per_s"] / reference, 3)
         rows.append(row)
         print(f"{preset:16s} {row['seconds_per_replan']:7.2f} s per replan  {row['mflop_per_frame']:7.1f} MFLOP/frame  "
               f"{row['gflops_per_s']:6.1f} GFLOP/s ({row['share_of_conv_throughput']:.0%} of the conv reference)")
     per_replan = args.samples * args.horizon * args.iterations / 1e3
-    oracle = oracle_ms_per_step()  # one simulator, rendering every step (the oracle before it was parallel)
-    fast = oracle_ms_per_step(workers=os.cpu_count() or 1, images=False)
-    print(f"reference conv {reference:.1f} GFLOP/s; sim oracle {oracle:.2f} ms per predicted step rendering on one thread "
-          f"(= {oracle * per_replan:.0f} s per replan), {fast:.2f} ms cost-only on {os.cpu_count()} threads (= {fast * per_replan:.1f} s; "
-          f"{oracle / fast:.2f}x)")
+    threads = os.cpu_count() or 1
+    # The oracle side by side: as it was (one simulator rendering, no sleeping), cost-only on every core without
+    # sleeping, and cost-only with sleeping (the default): M = --samples rollouts of --horizon steps each.
+    oracle = {"rendering_one_thread_no_sleep": oracle_ms_per_step(args.samples, args.horizon, sleep=False),
+              "cost_only_no_sleep": oracle_ms_per_step(args.samples, args.horizon, workers=threads, images=False, sleep=False),
+              "cost_only": oracle_ms_per_step(args.samples, args.horizon, workers=threads, images=False)}
+    for name, ms in oracle.items():
+        print(f"sim oracle {name:30s} {ms:.2f} ms per predicted step = {ms * per_replan:5.1f} s per replan ({threads} threads)")
+    print(f"reference conv {reference:.1f} GFLOP/s")
     result = {"cem": {"samples": args.samples, "horizon": args.horizon, "iterations": args.iterations},
               "torch_threads": torch.get_num_threads(), "conv_reference_gflops_per_s": round(reference, 1), "presets": rows,
-              "oracle_ms_per_step_rendering_one_thread": round(oracle, 2), "oracle_ms_per_step_cost_only": round(fast, 2),
-              "oracle_threads": os.cpu_count(), "oracle_speedup": round(oracle / fast, 2),
-              "oracle_seconds_per_replan": round(fast * per_replan, 1)}
+              "oracle_threads": threads, "oracle_ms_per_step": {k: round(v, 3) for k, v in oracle.items()},
+              "oracle_seconds_per_replan": {k: round(v * per_replan, 1) for k, v in oracle.items()},
+              "oracle_speedup_over_before": round(oracle["rendering_one_thread_no_sleep"] / oracle["cost_only"], 2)}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))
     print(f"wrote {args.out}")

@@ -24,6 +24,7 @@ from gvf_data.scene import FINGER_HALF_LENGTH, FINGER_OUTER, MAX_HALF_OPENING, L
 SLOT_FIELDS = ("present", "x", "y", "z", "qw", "qx", "qy", "qz")
 STATE_NAMES = ("x", "y", "z", "yaw", "opening")
 ACTION_NAMES = ("dx", "dy", "dz", "dyaw")
+REFLEX_WATCH_MARGIN = 0.005  # m: a control step that stays this far above the reflex height is stepped in one call
 N_FLAGS = 2  # environment_state starts with reflex_closed and holding, then the object slots
 
 
@@ -153,12 +154,19 @@ class TabletopEnv:
         action = np.clip(np.asarray(action, dtype=np.float64), -np.asarray(cfg.max_delta), cfg.max_delta)
         self.target = self._clip_target(self.target + action)
         self._apply_controls()
-        for _ in range(cfg.substeps):
-            mujoco.mj_step(self.model, self.data)
-            # The reflex watches every physics step: a fast descent must not pass the threshold unseen.
-            if not self.reflex_closed and self.data.qpos[self._hand_q[2]] < cfg.reflex_close_height:
-                self.reflex_closed = True
-                self._apply_controls()
+        z = self.data.qpos[self._hand_q[2]]
+        if self.reflex_closed or min(z, self.target[2]) > cfg.reflex_close_height + REFLEX_WATCH_MARGIN:
+            # Nothing can trigger the reflex during this step: the servo never dips below the lower of where
+            # the hand is and where it goes (measured: 0.0 mm). One call for the step: 2-4x faster, and the
+            # GIL is released for the whole step, so the oracle's threads run side by side.
+            mujoco.mj_step(self.model, self.data, cfg.substeps)
+        else:
+            for _ in range(cfg.substeps):
+                mujoco.mj_step(self.model, self.data)
+                # The reflex watches every physics step: a fast descent must not pass the threshold unseen.
+                if not self.reflex_closed and self.data.qpos[self._hand_q[2]] < cfg.reflex_close_height:
+                    self.reflex_closed = True
+                    self._apply_controls()
         self._update_grasp()
         if self.reflex_closed and self.holding is None and self.data.qpos[self._hand_q[2]] > cfg.reflex_open_height:
             self.reflex_closed = False
@@ -187,13 +195,10 @@ class TabletopEnv:
     def _update_grasp(self) -> None:
         """Which object (if any) is pinched by both fingers and raised above its resting height."""
         m, d = self.model, self.data
-        touching = {self._finger_bodies[0]: set(), self._finger_bodies[1]: set()}
-        for c in d.contact[: d.ncon]:
-            b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
-            for finger, other in ((b1, b2), (b2, b1)):
-                if finger in touching:
-                    touching[finger].add(other)
-        pinched = touching[self._finger_bodies[0]] & touching[self._finger_bodies[1]]
+        pairs = m.geom_bodyid[d.contact.geom[: d.ncon]].reshape(-1, 2)  # (ncon, 2) bodies in contact
+        pairs = np.concatenate([pairs, pairs[:, ::-1]])  # both orders: (finger?, other)
+        left, right = self._finger_bodies
+        pinched = set(pairs[pairs[:, 0] == left, 1].tolist()) & set(pairs[pairs[:, 0] == right, 1].tolist())
         self.holding = None
         if self.reflex_closed:
             for i, body in enumerate(self._obj_bodies):
@@ -268,16 +273,17 @@ class TabletopEnv:
     # ---- exact save / restore (a planner's oracle branches from the current state) -------------------
 
     def snapshot(self) -> dict:
-        """Everything that determines the future: MuJoCo's integration state and the controller's own."""
-        spec = mujoco.mjtState.mjSTATE_INTEGRATION
-        physics = np.empty(mujoco.mj_stateSize(self.model, spec))
-        mujoco.mj_getState(self.model, self.data, physics, spec)  # copying only qpos/qvel drifts
+        """Everything that determines the future: MuJoCo's whole data and the controller's own state."""
+        # The whole MjData, not mj_getState's integration state: which bodies sleep (and how soon the awake
+        # ones may) is not part of that state, yet decides the future; a branch restored from it drifts.
+        physics = mujoco.MjData(self.model)
+        mujoco.mj_copyData(physics, self.model, self.data)
         return {"physics": physics, "target": self.target.copy(), "reflex_closed": self.reflex_closed,
                 "holding": self.holding, "ever_lifted": self.ever_lifted, "rest_z": self.rest_z.copy()}
 
     def restore(self, snap: dict) -> None:
         """Return to a snapshot taken in this env or in another env reset with the same layout."""
-        mujoco.mj_setState(self.model, self.data, snap["physics"], mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_copyData(self.data, self.model, snap["physics"])
         self.target, self.reflex_closed = snap["target"].copy(), snap["reflex_closed"]
         self.holding, self.ever_lifted, self.rest_z = snap["holding"], snap["ever_lifted"], snap["rest_z"].copy()
         self._apply_controls()

@@ -45,6 +45,10 @@ class SceneConfig:
     """Damping of the x/y/z servos (N s/m)."""
     grip_force: float = 20.0
     """Finger force limit (N); fingers are commanded fully closed so the grip equals this limit."""
+    sleep: bool = True
+    """MuJoCo's sleeping: a body at rest stops being simulated until something touches it. A pile of crumbs
+    nobody touches then costs nothing: a control step of a pile scene is several times faster, which is
+    what makes the sim oracle's M = 100 replans affordable."""
 
     def __post_init__(self):
         if not (8 <= self.height <= 1024 and 8 <= self.width <= 1024):
@@ -114,6 +118,8 @@ def _physics(spec: mujoco.MjSpec, config: SceneConfig) -> None:
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC  # pyramidal cones let a thin tool slip 66 mm (measured)
     spec.option.impratio = 10
+    if config.sleep:
+        spec.option.enableflags |= int(mujoco.mjtEnableBit.mjENBL_SLEEP)
     # CPU rendering: shadows and multisampling cost 40x in frame rate (measured); neither helps a 48x64 image.
     spec.visual.quality.shadowsize = 0
     spec.visual.quality.offsamples = 0

@@ -363,8 +363,11 @@ SUITES = {"seen": ["seen"], "novel": ["novel"], "choice": ["choice"], "all": ["s
 
 
 def scene_hash(task: TaskInstance) -> str:
-    """A short hash of a drawn task (scene, goals, rules): results measured on another drawing do not apply."""
-    return hashlib.sha256(repr(task).encode()).hexdigest()[:12]
+    """A short hash of a drawn task (scene, goals, rules) and the physics it runs in (the default EnvConfig,
+    what every method is evaluated in): results measured on another drawing or other physics do not apply."""
+    from gvf_data.env import EnvConfig  # env imports the scene module this one does: imported late
+
+    return hashlib.sha256((repr(task) + repr(EnvConfig())).encode()).hexdigest()[:12]
 
 
 FIGURES_FILE = Path(__file__).with_name("suite_figures.json")

@@ -60,6 +60,9 @@ class TrainConfig:
     """Continue from the last checkpoint in `out`."""
     init_from: Path | None = None
     """A local VGG-16 state dict: its first conv layer initialises the encoder's first layer."""
+    shift: int = 0
+    """Random-shift augmentation (DrQ): each training image padded by this many pixels (edge copied) and cropped
+    back at a random offset; 0 = none. The actions are not shifted: they move the hand relative to what it sees."""
     command: str = field(default_factory=lambda: shlex.join(["gvf", *sys.argv[1:]]))
     """Recorded with the checkpoint."""
 
@@ -76,6 +79,8 @@ class TrainConfig:
             raise ValueError(f"--device must be auto, cpu or cuda, got {self.device!r}")
         if self.horizon < 1:
             raise ValueError(f"--window must be a positive number of actions, got {self.horizon}")
+        if not 0 <= self.shift <= 16:
+            raise ValueError(f"--shift must be 0 (none) to 16 pixels, got {self.shift}")
 
 
 def window_batch(ep: Episodes, t0: np.ndarray, last: np.ndarray, horizon: int, goal: bool, device: str) -> dict:
@@ -86,6 +91,15 @@ def window_batch(ep: Episodes, t0: np.ndarray, last: np.ndarray, horizon: int, g
     if goal:
         out[GOAL_KEY] = images_tensor(ep.images[last], device)
     return out
+
+
+def random_shift(images: torch.Tensor, pad: int, rng: np.random.Generator) -> torch.Tensor:
+    """DrQ's augmentation: (B, C, H, W) images padded by `pad` pixels (edges replicated), each cropped back to
+    (H, W) at its own random offset in [0, 2 * pad]."""
+    b, _, h, w = images.shape
+    padded = torch.nn.functional.pad(images, (pad, pad, pad, pad), mode="replicate")  # (B, C, H + 2p, W + 2p)
+    dx, dy = rng.integers(0, 2 * pad + 1, size=(2, b))
+    return torch.stack([padded[i, :, dy[i]:dy[i] + h, dx[i]:dx[i] + w] for i in range(b)])
 
 
 def sample_windows(ep: Episodes, rng: np.random.Generator, batch: int, horizon: int, goal: bool, device: str) -> dict:
@@ -149,10 +163,16 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
         _init_first_conv(policy, cfg.init_from)
     info = {"kind": cfg.kind, "command": cfg.command, "seed": cfg.seed, "versions": package_versions(), "device": device,
             "datasets": episodes.fingerprints, "train_episodes": int(len(train_set.starts)), "val_episodes": int(len(val.starts)),
-            "steps": cfg.steps, "batch_size": cfg.batch_size, "num_components": cfg.num_components, "horizon": cfg.horizon}
+            "steps": cfg.steps, "batch_size": cfg.batch_size, "num_components": cfg.num_components, "horizon": cfg.horizon,
+            "shift": cfg.shift}
 
     def loss_fn(step: int):
-        return policy(sample_windows(train_set, rng, cfg.batch_size, cfg.horizon, pconf.goal_conditioned, device))
+        batch = sample_windows(train_set, rng, cfg.batch_size, cfg.horizon, pconf.goal_conditioned, device)
+        if cfg.shift:
+            for key in (IMAGE_KEY, GOAL_KEY):
+                if key in batch:
+                    batch[key] = random_shift(batch[key], cfg.shift, rng)
+        return policy(batch)
 
     last = fit(policy, Path(cfg.out), cfg.steps, cfg.save_every, rng, info, loss_fn, cfg.resume, progress)
     info["train_nll"] = round(last, 4)

@@ -165,3 +165,61 @@ def test_the_whole_hand_stays_in_the_allowed_region_open_fingers_included():
         assert finger_y <= y_max + 0.003, f"yaw {yaw:.2f}: a finger reaches y = {finger_y:.3f}"
         assert obs.state[1] <= y_max - reach + 0.012 + 0.003, "the fingertip point keeps the fingers' footprint away"
     env.close()
+
+
+def demo_run(task_name: str, steps: int, seed: int = 0):
+    """The scripted demonstrator's actions on a suite task, and the env it played them in (left open)."""
+    from gvf_data.tasks import get_task
+    from pipelines.demonstrator import ScriptedDemonstrator
+
+    task = get_task(task_name).instance()
+    env = TabletopEnv()
+    obs = env.reset(task.layout, task.allowed_region)
+    demo = ScriptedDemonstrator(task, env, np.random.default_rng(seed))
+    actions = []
+    for _ in range(steps):
+        actions.append(np.asarray(demo.act(obs)))
+        obs = env.step(actions[-1])
+    return task, env, actions
+
+
+def test_a_snapshot_taken_while_bodies_sleep_replays_bit_for_bit_in_another_env():
+    """Bodies at rest sleep (SceneConfig.sleep), and which ones sleep is not in MuJoCo's state vector: restoring
+    only mj_setState's state here leaves the sleep flags as the other env's history left them and the branch
+    drifts (0.3 mm at this step, measured); a snapshot copies them too."""
+    task, env, actions = demo_run("choice_one_object", 30)  # the hand pushes the cube
+    truth = env.data.qpos.copy()
+    env.close()
+    task, env, _ = demo_run("choice_one_object", 0)
+    for a in actions[:20]:
+        env.advance(a)
+    snap = env.snapshot()
+    other = TabletopEnv()
+    other.reset(task.layout, task.allowed_region)
+    rng = np.random.default_rng(2)
+    for _ in range(25):  # another history first: other bodies asleep and awake than at the snapshot
+        other.advance(rng.normal(0, 0.03, 4))
+    assert not np.array_equal(other.data.tree_asleep, env.data.tree_asleep), "the histories differ in what sleeps"
+    other.restore(snap)
+    assert np.array_equal(other.data.tree_asleep, env.data.tree_asleep)
+    for a in actions[20:]:
+        other.advance(a)
+    assert np.array_equal(other.data.qpos, truth)
+    other.close()
+    env.close()
+
+
+def test_stepping_a_control_step_in_one_call_changes_nothing(monkeypatch):
+    """advance() steps a control step in one mj_step call when the reflex cannot fire in it; forcing the
+    per-physics-step watch everywhere must give the same episode bit for bit, grasp and all."""
+    import gvf_data.env as env_module
+
+    _, fast, actions = demo_run("seen_sweep_t_rake", 24)
+    assert fast.ever_lifted is not None, "the demo grasped and lifted its tool: descents are covered"
+    monkeypatch.setattr(env_module, "REFLEX_WATCH_MARGIN", np.inf)  # never one call: watch every physics step
+    task, slow, _ = demo_run("seen_sweep_t_rake", 0)
+    for a in actions:
+        slow.advance(a)
+    assert np.array_equal(slow.data.qpos, fast.data.qpos) and slow.ever_lifted == fast.ever_lifted
+    fast.close()
+    slow.close()

@@ -35,7 +35,9 @@ def test_oracle_predicts_exactly_what_then_happens_and_tracks_the_objects():
     actions = np.stack([pushing, rng.normal(0, 0.03, pushing.shape).astype(np.float32)])  # (M=2, T=20, 4)
     before = env.snapshot()
     pred = oracle.predict(actions)
-    assert np.array_equal(before["physics"], env.snapshot()["physics"]), "predicting leaves the real env untouched"
+    after = env.snapshot()["physics"]
+    for field in ("qpos", "qvel", "tree_asleep"):
+        assert np.array_equal(getattr(before["physics"], field), getattr(after, field)), f"predicting leaves the real env's {field} untouched"
     assert pred.images.shape == (2, 20, 48, 64, 3) and pred.pixel_maps.shape == (2, 20, 1, 48, 64)
     np.testing.assert_allclose(pred.pixel_maps.sum(axis=(-2, -1)), 1.0)
     piece = task.designated[0]

@@ -119,6 +119,29 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     assert bad.returncode == 2 and "valid: proposal, imitation, predictor" in bad.stderr and not (tmp_path / "x").exists()
     bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--window", 0, check=False)
     assert bad.returncode == 2 and "--window must be a positive number of actions" in bad.stderr and not (tmp_path / "x").exists()
+    bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--shift", 40, check=False)
+    assert bad.returncode == 2 and "--shift must be 0 (none) to 16 pixels" in bad.stderr and not (tmp_path / "x").exists()
+    info = json.loads(run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "shifted", "--steps", 3,
+                              "--batch-size", 4, "--shift", 4, "--json").stdout)
+    assert info["shift"] == 4 and np.isfinite(info["val_nll"])
+
+
+def test_random_shift_translates_each_image_by_its_own_offset_and_copies_the_edges():
+    from pipelines.train_proposal import random_shift
+
+    images = torch.zeros(8, 3, 48, 64)
+    images[:, :, 20, 30] = 1.0  # one lit pixel, well inside
+    shifted = random_shift(images, 4, np.random.default_rng(0))
+    assert shifted.shape == images.shape
+    moves = []
+    for img in shifted:
+        (c, y, x), = torch.nonzero(img[:1]).tolist() if img[0].sum() == 1 else [(None, None, None)]
+        assert c == 0 and abs(y - 20) <= 4 and abs(x - 30) <= 4 and img[1:, y, x].eq(1).all(), "the pixel moved by at most pad, all channels alike"
+        moves.append((y - 20, x - 30))
+    assert len(set(moves)) > 4, "each image draws its own offset"
+    edge = torch.arange(64.0).expand(1, 3, 48, 64)  # a horizontal ramp: shifting in x copies the border column
+    out = random_shift(edge, 4, np.random.default_rng(1))[0, 0]
+    assert out[:, 0].eq(out[0, 0]).all() and 0 <= out[0, 0] <= 4 and (out[0, 1:] - out[0, :-1]).ge(0).all()
 
 
 def test_killed_training_resumes_from_its_last_checkpoint(tiny_demo_dataset, tmp_path):
