@@ -118,7 +118,8 @@ def main() -> None:
               "cost_only_no_sleep": oracle_ms_per_step(args.samples, args.horizon, workers=threads, images=False, sleep=False),
               "cost_only": oracle_ms_per_step(args.samples, args.horizon, workers=threads, images=False)}
     for name, ms in oracle.items():
-        print(f"sim oracle {name:30s} {ms:.2f} ms per predicted step = {ms * per_replan:5.1f} s per replan ({threads} threads)")
+        where = "1 thread" if name.startswith("rendering") else f"{threads} threads"
+        print(f"sim oracle {name:30s} {ms:.2f} ms per predicted step = {ms * per_replan:5.1f} s per replan ({where})")
     print(f"reference conv {reference:.1f} GFLOP/s")
     result = {"cem": {"samples": args.samples, "horizon": args.horizon, "iterations": args.iterations},
               "torch_threads": torch.get_num_threads(), "conv_reference_gflops_per_s": round(reference, 1), "presets": rows,

@@ -198,6 +198,8 @@ def play(task: TaskInstance, method: Method, seed: int, env: TabletopEnv, models
     task = without_tools(task) if method.hand_only else task
     obs = env.reset(task.layout, task.allowed_region)
     policy = method.build(task, env, np.random.default_rng([seed, 1234]), models, record=record)
+    tools = [i for i, o in enumerate(task.layout.objects) if o.spec.kind == "tool"]
+    tools_start = env.object_positions()[tools, :2]  # (n_tools, 2): a tool pushed along the table is used, not grasped
     observations, steps, grasp_step = [obs], 0, None
     try:
         for steps in range(1, task.steps + 1):
@@ -211,8 +213,9 @@ def play(task: TaskInstance, method: Method, seed: int, env: TabletopEnv, models
         if hasattr(getattr(policy, "predictor", None), "close"):  # the oracle owns a second simulator
             policy.predictor.close()
     tool_grasped = env.ever_lifted is not None and task.layout.objects[env.ever_lifted].spec.kind == "tool"
+    moved = np.linalg.norm(env.object_positions()[tools, :2] - tools_start, axis=1)  # (n_tools,) m
     result = {**evaluate(env.object_positions(), task), "steps": steps, "tool_grasped": bool(tool_grasped),
-              "tool_grasp_step": grasp_step}
+              "tool_grasp_step": grasp_step, "tool_moved_cm": round(100 * float(moved.max()), 2) if tools else 0.0}
     return Played(result, policy, observations)
 
 

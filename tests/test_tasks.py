@@ -89,6 +89,8 @@ def test_every_suite_task_resets_deterministically_and_is_solved():
     assert report["success_rate"] == 1.0, [(r["task"], r["mean_distance_cm"]) for r in report["tasks"] if r["success_rate"] < 1]
     by_name = {r["task"]: r for r in report["tasks"]}
     assert by_name["choice_two_objects"]["tool_grasped"] == 1.0 and by_name["choice_one_object"]["tool_grasped"] == 0.0
+    # How far the tool travelled (its use even when pushed, not lifted): carried to the pile, or left where it lay.
+    assert by_name["choice_two_objects"]["runs"][0]["tool_moved_cm"] > 5 and by_name["choice_one_object"]["runs"][0]["tool_moved_cm"] < 0.5
 
 
 def test_pixel_goals_pick_the_clicked_object():
