@@ -16,17 +16,7 @@ from pathlib import Path
 
 from gvf_data.dataset import write_atomic
 from gvf_data.tasks import FIGURES_FILE, SUITE
-from pipelines.evaluate import start_distance
-
-
-def rows(out: Path, method: str) -> dict[str, dict]:
-    """The cached per-task rows of one `gvf eval --out OUT --method METHOD` run, the last one per task."""
-    found = {}
-    for line in (out / "runs" / f"{method}.jsonl").read_text().splitlines():
-        if line.strip():
-            row = json.loads(line)
-            found[row["task"]] = row
-    return found
+from pipelines.evaluate import method_rows, start_distance
 
 
 def figure(row: dict) -> dict:
@@ -41,9 +31,9 @@ def main() -> None:
                         help="gvf eval --method oracle-hand --out DIR (repeatable: a later DIR's rows win, e.g. more seeds)")
     parser.add_argument("--command", default="", help="the commands that made DIRs, recorded in the file")
     args = parser.parse_args()
-    scripted, hand = rows(args.scripted, "scripted"), {}
+    scripted, hand = method_rows(args.scripted, "scripted"), {}
     for out in args.hand:
-        hand.update(rows(out, "oracle-hand"))
+        hand.update(method_rows(out, "oracle-hand"))
     tasks = {}
     for name in SUITE:
         s, h = scripted.get(name), hand.get(name)

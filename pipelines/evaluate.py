@@ -245,14 +245,9 @@ def evaluate_suite(specs: list[TaskSpec], method: str, seeds: int = 1, progress:
     models = Models(setup)
     key = setup_key(method, setup)
     done_rows = {}
-    if cache is not None and cache.exists():
-        for line in cache.read_text().splitlines():
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError:  # a line cut short by a kill: that task simply runs again
-                continue
-            if row.get("setup") == key:  # results of other models or planner settings are not reused
-                done_rows[(row["task"], row["seeds"], row.get("scene"))] = row
+    for row in read_cache(cache) if cache is not None else []:
+        if row.get("setup") == key:  # results of other models or planner settings are not reused
+            done_rows[(row["task"], row["seeds"], row.get("scene"))] = row
     env = TabletopEnv(EnvConfig())
     t0, rows = time.time(), []
     try:
@@ -282,6 +277,23 @@ def evaluate_suite(specs: list[TaskSpec], method: str, seeds: int = 1, progress:
     finally:
         env.close()
     return summarize(method, seeds, rows, time.time() - t0)
+
+
+def read_cache(path: Path) -> list[dict]:
+    """The rows of a `gvf eval` cache (OUT/runs/METHOD.jsonl), oldest first; a line cut short by a kill is skipped
+    (that task simply runs again)."""
+    rows = []
+    for line in (path.read_text().splitlines() if path.exists() else []):
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return rows
+
+
+def method_rows(out: Path, method: str) -> dict[str, dict]:
+    """The last cached row per task of `gvf eval --out OUT --method METHOD`, by task name."""
+    return {row["task"]: row for row in read_cache(Path(out) / "runs" / f"{method}.jsonl")}
 
 
 def complete_marker(out: Path, method: str) -> Path:
