@@ -1,0 +1,61 @@
+"""One evaluation run traced step by step, for diagnosis (privileged): where each designated piece is, how fast it
+moves, what touches it, and what the hand holds.
+
+    .venv/bin/python benchmarks/trace_run.py --task seen_hook_l_hook --method oracle --seed 0 \
+        --proposal runs/new/models/proposal_w24 --temperature 0.5 --replan-every 6
+
+The run is the one `gvf eval --method METHOD --seeds N` plays as its run SEED (the same seed stream), so a
+row of an evaluation that ended worse than it started can be watched again here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+
+from gvf_data.env import TabletopEnv
+from gvf_data.tasks import get_task, goal_distances, without_tools
+from pipelines.evaluate import EvalSetup, Models, get_method, run_seed
+from policies.cem import CEMConfig
+from policies.mpc import MPCConfig
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--task", required=True)
+    parser.add_argument("--method", required=True)
+    parser.add_argument("--seed", type=int, default=0, help="the run index, as gvf eval's --seeds counts them")
+    parser.add_argument("--proposal", type=Path, default=None)
+    parser.add_argument("--temperature", type=float, default=1.0)
+    parser.add_argument("--replan-every", type=int, default=3)
+    args = parser.parse_args()
+    spec, method = get_task(args.task), get_method(args.method)
+    task = spec.instance()
+    task = without_tools(task) if method.hand_only else task
+    setup = EvalSetup(proposal=args.proposal, mpc=MPCConfig(CEMConfig(action_repeat=3), replan_every=args.replan_every,
+                                                             temperature=args.temperature))
+    env = TabletopEnv()
+    obs = env.reset(task.layout, task.allowed_region)
+    policy = method.build(task, env, np.random.default_rng([run_seed(spec, args.seed), 1234]), Models(setup))
+    m, d = env.model, env.data
+    bodies = env._obj_bodies[list(task.designated)]
+    print("step | distance to goal per piece (cm) | speed per piece (cm/s) | touching each piece | holding")
+    for t in range(task.steps):
+        obs = env.step(policy.act(obs))
+        pairs = m.geom_bodyid[d.contact.geom[: d.ncon]].reshape(-1, 2)
+        touching = [sorted({int(o) for a, o in np.concatenate([pairs, pairs[:, ::-1]]) if a == b}) for b in bodies]
+        speed = [100 * float(np.linalg.norm(d.cvel[b][3:5])) for b in bodies]
+        print(t + 1, np.round(goal_distances(env.object_positions(), task), 2).tolist(), np.round(speed, 1).tolist(),
+              touching, env.holding, sep=" | ")
+    if hasattr(getattr(policy, "predictor", None), "close"):
+        policy.predictor.close()
+    env.close()
+
+
+if __name__ == "__main__":
+    main()
