@@ -24,13 +24,14 @@ from pipelines.evaluate import method_rows, start_distance
 def split_summary(rows: list[dict]) -> dict:
     seeds = min(len(r["runs"]) for r in rows)
     per_seed = [float(np.mean([r["runs"][s]["mean_distance_cm"] for r in rows])) for s in range(seeds)]
+    start = {r["task"]: start_distance(r["task"]) for r in rows}  # each task drawn once
     runs = [(run, r["task"]) for r in rows for run in r["runs"]]
     return {"tasks": len(rows), "seeds": seeds, "mean_distance_cm": round(float(np.mean(per_seed)), 2),
             "spread_cm": [round(min(per_seed), 2), round(max(per_seed), 2)],
-            "start_cm": round(float(np.mean([start_distance(r["task"]) for r in rows])), 2),
+            "start_cm": round(float(np.mean(list(start.values()))), 2),
             "success_rate": round(float(np.mean([run["success"] for run, _ in runs])), 3),
             "tool_grasped": round(float(np.mean([run["tool_grasped"] for run, _ in runs])), 3),
-            "worse_than_start": sum(run["mean_distance_cm"] > start_distance(task) + 0.05 for run, task in runs),
+            "worse_than_start": sum(run["mean_distance_cm"] > start[task] + 0.05 for run, task in runs),
             "runs": len(runs)}
 
 

@@ -37,7 +37,8 @@ def handle_frame(env: TabletopEnv, task) -> tuple[int, np.ndarray, np.ndarray, f
     k = next(i for i, o in enumerate(task.layout.objects) if o.spec.kind == "tool")
     tool = task.layout.objects[k].spec
     handle = tool.parts[tool.handle]
-    axis = tool.handle_axis()[:2] / np.linalg.norm(tool.handle_axis()[:2])
+    axis = tool.handle_axis()[:2]
+    axis = axis / np.linalg.norm(axis)
     half = float(handle.half_extent()[:2] @ np.abs(axis))
     pos, rot, _ = env.body_pose(k)
     return k, pos[:2] + rot[:2, :2] @ np.asarray(handle.pos[:2]), rot[:2, :2] @ axis, half
@@ -61,8 +62,7 @@ def play(env: TabletopEnv, task, act) -> dict:
         obs = env.step(act(obs, t))
         if descent is None and env.reflex_closed:
             descent = {"step": t, **descent_errors(env, task, obs.state)}
-    grasped = env.ever_lifted is not None and task.layout.objects[env.ever_lifted].spec.kind == "tool"
-    return {**evaluate(env.object_positions(), task), "tool_grasped": grasped, "descent": descent}
+    return {**evaluate(env.object_positions(), task), "tool_grasped": env.tool_lifted, "descent": descent}
 
 
 def descent_summary(results: list[dict]) -> dict:
@@ -79,8 +79,7 @@ def demo_reference(task, env: TabletopEnv, demos: int, seed: int) -> dict:
     from pipelines.demonstrator import ScriptedDemonstrator
 
     results = []
-    for j in range(demos):
-        env.reset(task.layout, task.allowed_region)
+    for j in range(demos):  # the demonstrator reads the env only when it acts: play's reset comes first
         demo = ScriptedDemonstrator(task, env, np.random.default_rng(seed * 1000 + j))
         results.append(play(env, task, lambda obs, t: demo.act(obs)))
     return {"grasp_rate": float(np.mean([r["tool_grasped"] for r in results])), **descent_summary(results)}

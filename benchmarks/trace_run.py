@@ -42,14 +42,12 @@ def main() -> None:
     env = TabletopEnv()
     obs = env.reset(task.layout, task.allowed_region)
     policy = method.build(task, env, np.random.default_rng([run_seed(spec, args.seed), 1234]), Models(setup))
-    m, d = env.model, env.data
     bodies = env._obj_bodies[list(task.designated)]
     print("step | distance to goal per piece (cm) | speed per piece (cm/s) | touching each piece | holding")
     for t in range(task.steps):
         obs = env.step(policy.act(obs))
-        pairs = m.geom_bodyid[d.contact.geom[: d.ncon]].reshape(-1, 2)
-        touching = [sorted({int(o) for a, o in np.concatenate([pairs, pairs[:, ::-1]]) if a == b}) for b in bodies]
-        speed = [100 * float(np.linalg.norm(d.cvel[b][3:5])) for b in bodies]
+        touching = [sorted(env.touching(b)) for b in bodies]
+        speed = [100 * float(np.linalg.norm(env.data.cvel[b][3:5])) for b in bodies]
         print(t + 1, np.round(goal_distances(env.object_positions(), task), 2).tolist(), np.round(speed, 1).tolist(),
               touching, env.holding, sep=" | ")
     if hasattr(getattr(policy, "predictor", None), "close"):

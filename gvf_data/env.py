@@ -194,11 +194,8 @@ class TabletopEnv:
 
     def _update_grasp(self) -> None:
         """Which object (if any) is pinched by both fingers and raised above its resting height."""
-        m, d = self.model, self.data
-        pairs = m.geom_bodyid[d.contact.geom[: d.ncon]].reshape(-1, 2)  # (ncon, 2) bodies in contact
-        pairs = np.concatenate([pairs, pairs[:, ::-1]])  # both orders: (finger?, other)
-        left, right = self._finger_bodies
-        pinched = set(pairs[pairs[:, 0] == left, 1].tolist()) & set(pairs[pairs[:, 0] == right, 1].tolist())
+        d = self.data
+        pinched = self.touching(self._finger_bodies[0]) & self.touching(self._finger_bodies[1])
         self.holding = None
         if self.reflex_closed:
             for i, body in enumerate(self._obj_bodies):
@@ -207,6 +204,16 @@ class TabletopEnv:
                     if self.ever_lifted is None:
                         self.ever_lifted = i
                     break
+
+    def touching(self, body: int) -> set[int]:
+        """Ids of the MuJoCo bodies in contact with `body` now."""
+        pairs = self.model.geom_bodyid[self.data.contact.geom[: self.data.ncon]].reshape(-1, 2)  # (ncon, 2) bodies in contact
+        return set(pairs[pairs[:, 0] == body, 1].tolist()) | set(pairs[pairs[:, 1] == body, 0].tolist())
+
+    @property
+    def tool_lifted(self) -> bool:
+        """Whether the first object lifted this episode is a tool (what 'the tool was grasped' means everywhere)."""
+        return self.ever_lifted is not None and self.layout.objects[self.ever_lifted].spec.kind == "tool"
 
     # ---- observation --------------------------------------------------------------------------------
 

@@ -205,16 +205,15 @@ def play(task: TaskInstance, method: Method, seed: int, env: TabletopEnv, models
         for steps in range(1, task.steps + 1):
             obs = env.step(policy.act(obs))
             observations.append(obs)
-            if grasp_step is None and env.ever_lifted is not None and task.layout.objects[env.ever_lifted].spec.kind == "tool":
+            if grasp_step is None and env.tool_lifted:
                 grasp_step = steps  # when the executed plan first lifted the tool
             if getattr(policy, "done", False):
                 break
     finally:
         if hasattr(getattr(policy, "predictor", None), "close"):  # the oracle owns a second simulator
             policy.predictor.close()
-    tool_grasped = env.ever_lifted is not None and task.layout.objects[env.ever_lifted].spec.kind == "tool"
     moved = np.linalg.norm(env.object_positions()[tools, :2] - tools_start, axis=1)  # (n_tools,) m
-    result = {**evaluate(env.object_positions(), task), "steps": steps, "tool_grasped": bool(tool_grasped),
+    result = {**evaluate(env.object_positions(), task), "steps": steps, "tool_grasped": env.tool_lifted,
               "tool_grasp_step": grasp_step, "tool_moved_cm": round(100 * float(moved.max()), 2) if tools else 0.0}
     return Played(result, policy, observations)
 
