@@ -417,6 +417,8 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
               components: int = typer.Option(10, help="proposal/imitation: mixture components (1: the unimodal ablation)."),
               window: int = typer.Option(10, help="proposal/imitation: actions per training window (the paper's 10; 30 covers a whole demo)."),
               shift: int = typer.Option(0, help="proposal/imitation: random-shift augmentation (DrQ), pixels of padding; 0 = none."),
+              grasp_weight: float = typer.Option(0.0, help="proposal/imitation: weight of the auxiliary loss that reads the "
+                                                 "demo's grasp point from the first frame (0 = the paper's model)."),
               preset: str = typer.Option("lean", help="predictor: size preset, paper, lean or tiny."),
               loss: str = typer.Option("l1", help="predictor: image loss, l1 or l2."),
               transforms: Optional[str] = typer.Option(None, help="predictor: transformations, comma-separated (flow, flow_coarse, "
@@ -461,7 +463,7 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
                 raise ValueError(f"--init-from {init_from} does not exist")
             cfg = TrainConfig(datasets=tuple(p for p, _ in pairs), out=out, kind=model, **given, seed=seed, device=device,
                               num_components=components, horizon=window, resume=resume, init_from=init_from, save_every=save_every,
-                              shift=shift)
+                              shift=shift, grasp_weight=grasp_weight)
             label = "nll"
         kwargs = {}
         if model == "predictor":

@@ -28,6 +28,7 @@ from gvf_data.dataset import GOAL_KEY, IMAGE_KEY, open_dataset
 from pipelines.training import (Episodes, check_output, fit, images_tensor, load_episodes, resolve_device,
                                 save_final, split_episodes)
 from policies.factory import load_model
+from policies.proposal import GRASP_KEY
 
 
 @dataclass(frozen=True)
@@ -60,6 +61,9 @@ class TrainConfig:
     """Continue from the last checkpoint in `out`."""
     init_from: Path | None = None
     """A local VGG-16 state dict: its first conv layer initialises the encoder's first layer."""
+    grasp_weight: float = 0.0
+    """Weight of the auxiliary grasp-point loss (policies/proposal.py): the first frame's feature points predict where
+    the demo's fingertips first close; 0 = the paper's model."""
     shift: int = 0
     """Random-shift augmentation (DrQ): each training image padded by this many pixels (edge copied) and cropped
     back at a random offset; 0 = none. The actions are not shifted: they move the hand relative to what it sees."""
@@ -81,15 +85,35 @@ class TrainConfig:
             raise ValueError(f"--window must be a positive number of actions, got {self.horizon}")
         if not 0 <= self.shift <= 16:
             raise ValueError(f"--shift must be 0 (none) to 16 pixels, got {self.shift}")
+        if not self.grasp_weight >= 0:
+            raise ValueError(f"--grasp-weight must be >= 0 (0 = none), got {self.grasp_weight}")
 
 
-def window_batch(ep: Episodes, t0: np.ndarray, last: np.ndarray, horizon: int, goal: bool, device: str) -> dict:
-    """Windows starting at frames t0 (B,): first frame and state, `horizon` actions, and frame `last` as the goal."""
+def grasp_labels(ep: Episodes, drop: float = 0.01) -> np.ndarray:
+    """(N, 3) per frame: the fingertips' x, y, yaw at the episode's first grasp (the first frame whose opening
+    is `drop` below the episode's first), for the frames up to it; NaN after it (the tool has moved with the
+    hand) and in episodes that never close. Read from observation.state only: proprioception, not privileged."""
+    labels = np.full((len(ep.state), 3), np.nan, dtype=np.float32)
+    for s, e in zip(ep.starts, ep.ends):
+        opening = ep.state[s:e, 4]
+        closed = np.flatnonzero(opening < opening[0] - drop)
+        if len(closed):
+            g = s + closed[0]
+            labels[s:g + 1] = ep.state[g, [0, 1, 3]]
+    return labels
+
+
+def window_batch(ep: Episodes, t0: np.ndarray, last: np.ndarray, horizon: int, goal: bool, device: str,
+                 grasp: np.ndarray | None = None) -> dict:
+    """Windows starting at frames t0 (B,): first frame and state, `horizon` actions, and frame `last` as the goal
+    (and the grasp_labels row of each first frame, if given)."""
     idx = t0[:, None] + np.arange(horizon)[None]  # (B, T)
     out = {IMAGE_KEY: images_tensor(ep.images[t0], device), "observation.state": torch.as_tensor(ep.state[t0], device=device),
            "action": torch.as_tensor(ep.action[idx], device=device)}
     if goal:
         out[GOAL_KEY] = images_tensor(ep.images[last], device)
+    if grasp is not None:
+        out[GRASP_KEY] = torch.as_tensor(grasp[t0], device=device)
     return out
 
 
@@ -102,11 +126,35 @@ def random_shift(images: torch.Tensor, pad: int, rng: np.random.Generator) -> to
     return torch.stack([padded[i, :, dy[i]:dy[i] + h, dx[i]:dx[i] + w] for i in range(b)])
 
 
-def sample_windows(ep: Episodes, rng: np.random.Generator, batch: int, horizon: int, goal: bool, device: str) -> dict:
+def sample_windows(ep: Episodes, rng: np.random.Generator, batch: int, horizon: int, goal: bool, device: str,
+                   grasp: np.ndarray | None = None) -> dict:
     """A batch of random windows; the goal image is the last frame of the window's episode."""
     e = rng.integers(len(ep.starts), size=batch)
     t0 = ep.starts[e] + (rng.random(batch) * (ep.ends[e] - ep.starts[e] - horizon + 1)).astype(int)
-    return window_batch(ep, t0, ep.ends[e] - 1, horizon, goal, device)
+    return window_batch(ep, t0, ep.ends[e] - 1, horizon, goal, device, grasp)
+
+
+@torch.no_grad()
+def grasp_point_errors(policy, ep: Episodes, grasp: np.ndarray, device: str) -> dict:
+    """The auxiliary head on each held-out episode's first frame against its demo's grasp: median distance (cm)
+    and yaw error (degrees, mod 180)."""
+    t0 = ep.starts[~np.isnan(grasp[ep.starts, 0])]
+    if not len(t0):
+        return {}
+    policy.eval()
+    pred = policy.predict_grasp({IMAGE_KEY: images_tensor(ep.images[t0], device)}).cpu().numpy()  # (E, 3)
+    policy.train()
+    def errors(guess: np.ndarray) -> tuple[float, float]:  # median cm, median degrees (mod 180)
+        yaw = (guess[:, 2] - grasp[t0, 2]) % np.pi
+        return (round(float(np.median(100 * np.linalg.norm(guess[:, :2] - grasp[t0, :2], axis=-1))), 2),
+                round(float(np.degrees(np.median(np.minimum(yaw, np.pi - yaw)))), 1))
+
+    # Reference: one guess for every episode, the mean point and the circular mean of the doubled yaw.
+    labelled = grasp[~np.isnan(grasp[:, 0])]
+    mean_yaw = 0.5 * np.arctan2(np.sin(2 * labelled[:, 2]).mean(), np.cos(2 * labelled[:, 2]).mean())
+    constant = np.broadcast_to(np.r_[labelled[:, :2].mean(0), mean_yaw], pred.shape)
+    (cm, deg), (cm0, deg0) = errors(pred), errors(constant)
+    return {"grasp_point_cm": cm, "grasp_yaw_deg": deg, "grasp_point_cm_constant": cm0, "grasp_yaw_deg_constant": deg0}
 
 
 @torch.no_grad()
@@ -156,7 +204,8 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
     h, w = episodes.images.shape[1:3]
     config_cls, policy_cls = (ImitationConfig, ImitationPolicy) if cfg.kind == "imitation" else (ProposalConfig, ProposalPolicy)
     pconf = config_cls(device=device, image_shape=(3, h, w), state_dim=episodes.state.shape[1], action_dim=episodes.action.shape[1],
-                       horizon=cfg.horizon, num_components=cfg.num_components, push_to_hub=False)
+                       horizon=cfg.horizon, num_components=cfg.num_components, grasp_weight=cfg.grasp_weight, push_to_hub=False)
+    grasp = grasp_labels(episodes) if cfg.grasp_weight > 0 else None
     policy = policy_cls(pconf).to(device)
     policy.set_normalization(episodes.stats)
     if cfg.init_from is not None:
@@ -164,19 +213,25 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
     info = {"kind": cfg.kind, "command": cfg.command, "seed": cfg.seed, "versions": package_versions(), "device": device,
             "datasets": episodes.fingerprints, "train_episodes": int(len(train_set.starts)), "val_episodes": int(len(val.starts)),
             "steps": cfg.steps, "batch_size": cfg.batch_size, "num_components": cfg.num_components, "horizon": cfg.horizon,
-            "shift": cfg.shift}
+            "shift": cfg.shift, "grasp_weight": cfg.grasp_weight}
+
+    parts: dict = {}  # the last step's loss terms: the NLL apart from the auxiliary loss
 
     def loss_fn(step: int):
-        batch = sample_windows(train_set, rng, cfg.batch_size, cfg.horizon, pconf.goal_conditioned, device)
+        batch = sample_windows(train_set, rng, cfg.batch_size, cfg.horizon, pconf.goal_conditioned, device, grasp)
         if cfg.shift:
             for key in (IMAGE_KEY, GOAL_KEY):
                 if key in batch:
                     batch[key] = random_shift(batch[key], cfg.shift, rng)
-        return policy(batch)
+        loss, out = policy(batch)
+        parts.update(out)
+        return loss, out
 
     last = fit(policy, Path(cfg.out), cfg.steps, cfg.save_every, rng, info, loss_fn, cfg.resume, progress)
-    info["train_nll"] = round(last, 4)
+    info["train_nll"] = round(parts.get("nll", last), 4)
     info["val_nll"] = round(validation_nll(policy, val, cfg.horizon, pconf.goal_conditioned, device), 4)
+    if grasp is not None:
+        info.update(grasp_point_errors(policy, val, grasp, device))
     save_final(Path(cfg.out), policy, info)
     return info
 

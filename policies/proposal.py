@@ -10,6 +10,12 @@ concatenated with s_1, a 50-unit fully connected layer. g_a: a 50-unit fully con
 previous action. The imitation baseline is the same network that also sees the goal image: the feature
 points of both images and s_1 go through the 50-unit layer.
 
+Optional, not in the paper (`grasp_weight` > 0): a linear head on the first frame's feature points predicts
+where the fingertips will close in the demonstration (x, y and the yaw doubled, as cos/sin, since a two-finger
+grasp is the same turned by 180 degrees), trained beside the NLL. The label is the demo's own proprioception at
+its first grasp, nothing privileged; it is Levine et al. (2016)'s pose pretraining of spatial soft-argmax
+points, made a running auxiliary loss, and it asks the feature points to say where the handle lies.
+
 Everything runs in normalised units (state and action standardised with the dataset's statistics, kept
 as buffers so a checkpoint is self-contained). The head returns a torch.distributions object.
 """
@@ -33,6 +39,9 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from gvf_data.dataset import GOAL_KEY, IMAGE_KEY
 from policies.normalize import Standardizer
 
+GRASP_KEY = "grasp_target"  # (B, 3) training label: fingertips' x, y, yaw at the demo's first grasp (NaN: none)
+GRASP_DIM = 4  # the head's output: standardised x, y, cos 2 yaw, sin 2 yaw
+
 
 @PreTrainedConfig.register_subclass("gvf_proposal")
 @dataclass
@@ -50,6 +59,7 @@ class ProposalConfig(PreTrainedConfig):
         num_components: Gaussians in the mixture (10 in the paper; 1 gives the unimodal ablation).
         min_std: floor on each component's standard deviation (normalised units).
         goal_conditioned: also encode the goal image (the imitation baseline).
+        grasp_weight: weight of the auxiliary grasp-point loss (module docstring); 0 = the paper's model.
         lr: Adam learning rate.
     """
 
@@ -63,6 +73,7 @@ class ProposalConfig(PreTrainedConfig):
     num_components: int = 10
     min_std: float = 0.01
     goal_conditioned: bool = False
+    grasp_weight: float = 0.0
     lr: float = 1e-3
     normalization_mapping: dict[str, NormalizationMode] = field(default_factory=lambda: {
         "VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.MEAN_STD, "ACTION": NormalizationMode.MEAN_STD})
@@ -77,6 +88,8 @@ class ProposalConfig(PreTrainedConfig):
             raise ValueError(f"image_shape must be (3, H, W), got {self.image_shape}")
         if min(self.conv_channels, self.embed_dim, self.hidden_dim) < 1 or self.min_std <= 0:
             raise ValueError("conv_channels, embed_dim, hidden_dim and min_std must be positive")
+        if not self.grasp_weight >= 0:
+            raise ValueError(f"grasp_weight must be >= 0 (0 = no auxiliary grasp-point loss), got {self.grasp_weight}")
         if not self.input_features:
             self.input_features = {IMAGE_KEY: PolicyFeature(FeatureType.VISUAL, tuple(self.image_shape)),
                                    "observation.state": PolicyFeature(FeatureType.STATE, (self.state_dim,))}
@@ -190,6 +203,8 @@ class ProposalPolicy(PreTrainedPolicy):
         self.lstm = nn.LSTMCell(cfg.embed_dim, cfg.hidden_dim)
         k, a = cfg.num_components, cfg.action_dim
         self.head = nn.Linear(cfg.hidden_dim, k + 2 * k * a)  # logits, means, log-stds
+        if cfg.grasp_weight > 0:  # only then: checkpoints of the paper's model keep their exact parameters
+            self.grasp_head = nn.Linear(2 * cfg.conv_channels, GRASP_DIM)
         self.norm = Standardizer(cfg.state_dim, cfg.action_dim)  # set from the dataset by the trainer
         self.reset()
 
@@ -207,14 +222,40 @@ class ProposalPolicy(PreTrainedPolicy):
         self.norm.set(stats)
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
-        """Mean negative log-likelihood per action step of batch["action"] (B, T, A) given the first frame."""
-        dists = self.distributions(batch)
+        """Mean negative log-likelihood per action step of batch["action"] (B, T, A) given the first frame,
+        plus grasp_weight x the grasp-point error where the batch carries GRASP_KEY labels."""
+        points, hc = self.encode(batch)
+        dists = self.unroll(batch, hc)
         actions = self.norm.action(batch["action"])  # (B, T, A)
         nll = -torch.stack([d.log_prob(actions[:, t]) for t, d in enumerate(dists)], dim=1)  # (B, T)
         # log|det| of the standardisation: NLL in the units of the data, comparable across models.
         nll = nll + torch.log(self.norm.action_std).sum()
         loss = nll.mean()
-        return loss, {"nll": loss.item()}
+        out = {"nll": loss.item()}
+        if self.config.grasp_weight > 0 and GRASP_KEY in batch:
+            target = batch[GRASP_KEY]
+            labelled = ~target.isnan().any(-1)  # (B,) NaN rows must not enter the graph: 0 * NaN is NaN in backward
+            if labelled.any():
+                grasp = self.grasp_error(points[labelled, : self.grasp_head.in_features], target[labelled]).mean()
+                loss = loss + self.config.grasp_weight * grasp
+                out["grasp"] = grasp.item()
+        return loss, out
+
+    def grasp_error(self, points: Tensor, target: Tensor) -> Tensor:
+        """Squared error (B,) of the predicted grasp point from the first frame's feature points (B, 2C) against
+        target (B, 3) = the fingertips' x, y, yaw at the demo's first grasp (data units).
+        x, y are standardised like the state, the yaw compared as (cos 2 yaw, sin 2 yaw)."""
+        xy = (target[:, :2] - self.norm.state_mean[:2]) / self.norm.state_std[:2]
+        yaw = 2 * target[:, 2:3]
+        truth = torch.cat([xy, yaw.cos(), yaw.sin()], dim=-1)  # (B, GRASP_DIM)
+        return (self.grasp_head(points) - truth).pow(2).sum(-1)
+
+    @torch.no_grad()
+    def predict_grasp(self, batch: dict[str, Tensor]) -> Tensor:
+        """(B, 3) the grasp point the auxiliary head reads from the first frame: x, y (data units), yaw in [-pi/2, pi/2)."""
+        pred = self.grasp_head(self.encoder(batch[IMAGE_KEY]))  # (B, GRASP_DIM)
+        xy = pred[:, :2] * self.norm.state_std[:2] + self.norm.state_mean[:2]
+        return torch.cat([xy, 0.5 * torch.atan2(pred[:, 3:4], pred[:, 2:3])], dim=-1)
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
@@ -230,15 +271,19 @@ class ProposalPolicy(PreTrainedPolicy):
 
     # ---- the model ---------------------------------------------------------------------------------
 
-    def initial_state(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
-        """h_0, c_0 = LSTM(g_e(I_1, s_1), 0); images (B, 3, H, W) in [0, 1], state (B, S)."""
-        image = batch[IMAGE_KEY]
-        points = [self.encoder(image)]
+    def encode(self, batch: dict[str, Tensor]) -> tuple[Tensor, tuple[Tensor, Tensor]]:
+        """(feature points (B, 2C, or 4C with the goal's), (h_0, c_0) = LSTM(g_e(I_1, s_1), 0));
+        images (B, 3, H, W) in [0, 1], state (B, S)."""
+        points = [self.encoder(batch[IMAGE_KEY])]
         if self.config.goal_conditioned:
             points.append(self.encoder(batch[GOAL_KEY]))
+        points = torch.cat(points, dim=-1)
         state = self.norm.state(batch["observation.state"])
-        embed = F.relu(self.g_e(torch.cat([*points, state], dim=-1)))  # (B, embed)
-        return self.lstm(embed)
+        embed = F.relu(self.g_e(torch.cat([points, state], dim=-1)))  # (B, embed)
+        return points, self.lstm(embed)
+
+    def initial_state(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        return self.encode(batch)[1]
 
     def step(self, prev_action: Tensor, hc: tuple[Tensor, Tensor], temperature: float = 1.0):
         """One LSTM step on g_a(a_{t-1}) (normalised units) -> (mixture over a_t, new state)."""
@@ -257,8 +302,11 @@ class ProposalPolicy(PreTrainedPolicy):
 
     def distributions(self, batch: dict[str, Tensor]) -> list[MixtureSameFamily]:
         """Teacher-forced p(a_t | a_<t, I_1, s_1) for t = 1..T of batch["action"] (B, T, A)."""
+        return self.unroll(batch, self.initial_state(batch))
+
+    def unroll(self, batch: dict[str, Tensor], hc: tuple[Tensor, Tensor]) -> list[MixtureSameFamily]:
+        """The teacher-forced mixtures from the LSTM state after the first frame."""
         actions = self.norm.action(batch["action"])
-        hc = self.initial_state(batch)
         prev = torch.zeros_like(actions[:, 0])  # a_0 = 0 marks the start
         dists = []
         for t in range(actions.shape[1]):

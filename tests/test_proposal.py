@@ -121,9 +121,12 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     assert bad.returncode == 2 and "--window must be a positive number of actions" in bad.stderr and not (tmp_path / "x").exists()
     bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--shift", 40, check=False)
     assert bad.returncode == 2 and "--shift must be 0 (none) to 16 pixels" in bad.stderr and not (tmp_path / "x").exists()
+    bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--grasp-weight", -1, check=False)
+    assert bad.returncode == 2 and "--grasp-weight must be >= 0" in bad.stderr and not (tmp_path / "x").exists()
     info = json.loads(run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "shifted", "--steps", 3,
-                              "--batch-size", 4, "--shift", 4, "--json").stdout)
-    assert info["shift"] == 4 and np.isfinite(info["val_nll"])
+                              "--batch-size", 4, "--shift", 4, "--grasp-weight", 1, "--json").stdout)
+    assert info["shift"] == 4 and info["grasp_weight"] == 1 and np.isfinite(info["val_nll"])
+    assert info["grasp_point_cm"] > 0 and info["grasp_point_cm_constant"] > 0, "the held-out demo's grasp point, read and guessed"
 
 
 def test_random_shift_translates_each_image_by_its_own_offset_and_copies_the_edges():
@@ -226,3 +229,58 @@ def test_a_non_finite_loss_stops_training_before_it_reaches_the_weights_or_a_che
         fit(policy, tmp_path, steps=6, save_every=2, rng=np.random.default_rng(0), info={"datasets": []}, loss_fn=loss_fn)
     assert last_checkpoint(tmp_path).name.endswith("2"), "the step-2 checkpoint is the last"
     assert all(torch.isfinite(p).all() for p in policy.parameters()), "the NaN step never reached the weights"
+
+
+def test_grasp_labels_are_the_state_at_the_first_close_up_to_it_and_none_after():
+    from pipelines.train_proposal import grasp_labels
+    from pipelines.training import Episodes
+
+    state = np.zeros((9, 5), np.float32)
+    state[:, 4] = 0.09  # open
+    state[:, 0] = np.arange(9)  # x tells the frames apart
+    state[:, 3] = -np.arange(9)
+    state[3:5, 4] = 0.022  # episode 0 (frames 0-4) closes at frame 3; episode 1 (frames 5-8) never closes
+    ep = Episodes(np.zeros((9, 2, 2, 3), np.uint8), state, np.zeros((9, 4), np.float32), np.zeros((9, 1)), np.array([0, 5]),
+                  np.array([5, 9]), np.zeros(2, int), np.arange(2), {}, [])
+    labels = grasp_labels(ep)
+    np.testing.assert_array_equal(labels[:4], np.tile([3, 0, -3], (4, 1)))
+    assert np.isnan(labels[4:]).all(), "after the grasp the tool has moved, and an episode that never closes has no label"
+
+
+def test_the_grasp_head_learns_where_a_square_lies_and_nan_labels_never_reach_the_weights(tmp_path):
+    """The auxiliary head reads an object's place from the feature points; the yaw comes back modulo 180 degrees."""
+    policy = make_policy(grasp_weight=10.0, image_shape=(3, 24, 32), conv_channels=16, horizon=2).train()
+    rng = np.random.default_rng(0)
+
+    def squares(n):
+        images, target = torch.zeros(n, 3, 24, 32), torch.zeros(n, 3)
+        for i in range(n):
+            y, x = rng.integers(2, 20), rng.integers(2, 28)
+            images[i, :, y:y + 3, x:x + 3] = 1.0
+            target[i] = torch.tensor([0.1 * (x - 15) / 13, 0.1 * (y - 11) / 9, 2.0])  # x, y in metres; yaw 2.0 rad
+        return {**batch(n, t=2), IMAGE_KEY: images, "grasp_target": target}
+
+    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    for step in range(250):
+        b = squares(16)
+        if step % 2:
+            b["grasp_target"][::2] = float("nan")  # unlabelled rows
+        loss, parts = policy(b)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        assert all(torch.isfinite(p.grad).all() for p in policy.parameters() if p.grad is not None)
+    test = squares(64)
+    policy.eval()
+    pred = policy.predict_grasp(test)
+    err = (pred[:, :2] - test["grasp_target"][:, :2]).norm(dim=-1).median()
+    spread = (test["grasp_target"][:, :2] - test["grasp_target"][:, :2].mean(0)).norm(dim=-1).median()
+    assert err < 0.25 * spread, (err, spread)
+    assert torch.allclose(pred[:, 2], torch.full((64,), 2.0 - np.pi), atol=0.1), "2.0 rad is -1.14 modulo pi"
+    assert "grasp" in parts and parts["nll"] != loss.item()
+    policy.save_pretrained(tmp_path / "pm")
+    loaded = load_policy(tmp_path / "pm")
+    assert torch.equal(loaded.predict_grasp(test), pred), "the head is saved with the model"
+    assert not hasattr(make_policy(), "grasp_head"), "without the loss the model is the paper's, parameter for parameter"
+    with pytest.raises(ValueError, match="grasp_weight must be >= 0"):
+        make_policy(grasp_weight=-1.0)
