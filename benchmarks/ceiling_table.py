@@ -1,9 +1,10 @@
 """The planner's ceiling per split, over seeds: mean distance with its spread, success, tool use, worse than start.
 
-    .venv/bin/python benchmarks/ceiling_table.py --run oracle=DIR --run oracle-vmpc=DIR [--run oracle-hand=DIR ...]
+    .venv/bin/python benchmarks/ceiling_table.py --run oracle=DIR[,DIR...] --run oracle-vmpc=DIR [--run oracle-hand=DIR ...]
         [--out benchmarks/results/ceiling_suite/ceiling.json]
 
-Each DIR is the --out of `gvf eval --method METHOD --seeds N` (its runs/METHOD.jsonl cache). Per split the
+Each DIR is the --out of `gvf eval --method METHOD --seeds N` (its runs/METHOD.jsonl cache); several DIRs of one
+method (e.g. the seen and the novel split evaluated apart) are read together. Per split the
 mean distance is averaged over the split's tasks for each seed, and the table gives the mean and the spread
 (min-max) of those per-seed means; success and tool grasped are over every run of the split; "worse" counts
 runs that ended farther from the goal than the start (doing nothing).
@@ -42,8 +43,8 @@ def main() -> None:
     args = parser.parse_args()
     summary = {}
     for item in args.run:
-        method, _, out = item.partition("=")
-        rows = list(method_rows(Path(out), method).values())
+        method, _, outs = item.partition("=")
+        rows = [row for out in outs.split(",") for row in method_rows(Path(out), method).values()]
         summary[method] = {split: split_summary([r for r in rows if r["split"] == split])
                            for split in ("seen", "novel", "choice") if any(r["split"] == split for r in rows)}
     print("| method | split | start | mean distance (spread over seeds) | solved | tool grasped | worse than start |")
