@@ -196,6 +196,19 @@ def ranking_samples(proposal_path: Path, tasks: list, samples: int, horizon: int
     return out
 
 
+def elite_gain(learned: np.ndarray, truth: np.ndarray, elites: int = 10) -> float:
+    """What picking the elites by the learned cost is worth, in the truth's cost: (mean of all - mean of the learned
+    elites) / (mean of all - mean of the true elites). 1 = the planner's refit starts from the samples the truth
+    would pick, 0 = from a random draw, below 0 = worse than random; 0 when every sample costs the same.
+    `elites` is capped at a quarter of the samples, so that some are left to be wrong about."""
+    truth = np.asarray(truth, float)
+    k = max(1, min(elites, len(truth) // 4))
+    mean, best = truth.mean(), np.sort(truth)[:k].mean()
+    if mean - best <= 1e-9:
+        return 0.0
+    return float((mean - truth[np.argsort(learned, kind="stable")[:k]].mean()) / (mean - best))
+
+
 @torch.no_grad()
 def ranking_agreement(model, cases: list[dict]) -> dict:
     """Spearman correlation between the learned predictor's and the oracle's cost of the same samples, per task."""
@@ -208,9 +221,11 @@ def ranking_agreement(model, cases: list[dict]) -> dict:
         pred.set_context(context_from_history(*case["history"], pred.action_repeat, pred.context_frames, model.config.action_dim))
         learned = pred.predict(case["samples"], images=False).cost(case["goals"])
         per_task[case["task"]] = {"spearman": round(spearman(learned, case["oracle_cost"]), 4),
+                                  "elite_gain": round(elite_gain(learned, case["oracle_cost"]), 4),
                                   "learned_cost_std": round(float(np.std(learned)), 4), "oracle_cost_std": round(float(np.std(case["oracle_cost"])), 4)}
-    mean = float(np.mean([v["spearman"] for v in per_task.values()])) if per_task else float("nan")
-    return {"mean_spearman": round(mean, 4), "tasks": per_task, "samples": int(len(cases[0]["samples"])) if cases else 0}
+    mean = {k: round(float(np.mean([v[k] for v in per_task.values()])), 4) if per_task else float("nan") for k in ("spearman", "elite_gain")}
+    return {"mean_spearman": mean["spearman"], "mean_elite_gain": mean["elite_gain"], "tasks": per_task,
+            "samples": int(len(cases[0]["samples"])) if cases else 0}
 
 
 def evaluate_predictor(checkpoint: Path, dataset: Path, max_episodes: int = 20, batch: int = 32, proposal: Path | None = None,

@@ -116,6 +116,8 @@ def test_eval_predictor_measures_what_planning_needs_and_draws_the_learning_curv
     assert ranking["after_demo_steps"] == 12
     assert all(-1 <= t["spearman"] <= 1 and t["oracle_cost_std"] >= 0 for t in ranking["tasks"].values())
     assert ranking["mean_spearman"] == pytest.approx(np.mean([t["spearman"] for t in ranking["tasks"].values()]), abs=1e-3)
+    assert all(t["elite_gain"] <= 1 for t in ranking["tasks"].values())
+    assert ranking["mean_elite_gain"] == pytest.approx(np.mean([t["elite_gain"] for t in ranking["tasks"].values()]), abs=1e-3)
     curve = report["learning_curve"]
     assert [p["step"] for p in curve["points"]] == sorted(p["step"] for p in curve["points"]) and len(curve["points"]) >= 1
     png = cv2.imread(curve["png"])

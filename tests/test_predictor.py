@@ -8,7 +8,7 @@ import torch
 
 from conftest import collect_json, run_gvf
 from gvf_data.camera import Camera
-from pipelines.eval_predictor import psnr, ssim
+from pipelines.eval_predictor import elite_gain, psnr, spearman, ssim
 from pipelines.train_predictor import load_predictor
 from pipelines.training import load_episodes, parse_dataset_arg
 from policies.mpc import LearnedPredictor
@@ -225,6 +225,17 @@ def test_metrics_and_dataset_weights():
     assert parse_dataset_arg("data/random")[1] == 1.0
     with pytest.raises(ValueError, match="positive"):
         parse_dataset_arg("data/random:0")
+
+
+def test_elite_gain_is_one_for_the_truths_own_pick_zero_for_chance_and_negative_for_the_worst():
+    truth = np.random.default_rng(0).random(100)
+    assert elite_gain(truth, truth) == pytest.approx(1.0) and spearman(truth, truth) == pytest.approx(1.0)
+    worst, best = np.sort(truth)[-10:].mean(), np.sort(truth)[:10].mean()
+    gain = elite_gain(-truth, truth)
+    assert gain == pytest.approx((truth.mean() - worst) / (truth.mean() - best)) and gain < -0.5, "it picks the ten worst"
+    chance = [elite_gain(np.random.default_rng(k).random(100), truth) for k in range(200)]
+    assert abs(np.mean(chance)) < 0.05, "a cost unrelated to the truth gains nothing on average"
+    assert elite_gain(truth, np.ones(100)) == 0.0, "nothing to gain where every sample costs the same"
 
 
 @pytest.fixture(scope="module")
