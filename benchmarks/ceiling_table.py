@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from gvf_data.dataset import write_atomic
-from pipelines.evaluate import method_rows, start_distance
+from gvf.pipelines.evaluate import method_rows, start_distance
 
 
 def split_summary(rows: list[dict]) -> dict:

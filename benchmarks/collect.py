@@ -23,7 +23,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from gvf_data.env import TabletopEnv
 from gvf_data.layouts import episode_rng
-from pipelines.collect import Collection, CollectConfig
+from gvf.pipelines.collect import Collection, CollectConfig
 
 
 def raw_fps(collection: Collection, episodes: int) -> float:

@@ -22,9 +22,9 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import numpy as np
 
 from gvf_data.dataset import open_dataset
-from pipelines.train_predictor import sample_sequences, span
-from pipelines.training import load_episodes
-from policies.predictor import PredictorConfig
+from gvf.pipelines.train_predictor import sample_sequences, span
+from gvf.pipelines.training import load_episodes
+from gvf.policies.predictor import PredictorConfig
 
 
 def main() -> None:

@@ -27,11 +27,11 @@ import torch
 from gvf_data.env import EnvConfig, TabletopEnv
 from gvf_data.scene import SceneConfig
 from gvf_data.tasks import get_task, task_pixels
-from policies.cem import CEMConfig, plan
-from policies.prediction import PlanningContext
-from policies.mpc import LearnedPredictor
-from policies.oracle_predictor import SimOraclePredictor
-from policies.predictor import PredictorConfig, VideoPredictor, step_flops
+from gvf.policies.cem import CEMConfig, plan
+from gvf.policies.prediction import PlanningContext
+from gvf.policies.mpc import LearnedPredictor
+from gvf.policies.oracle_predictor import SimOraclePredictor
+from gvf.policies.predictor import PredictorConfig, VideoPredictor, step_flops
 
 
 def conv_throughput(repeats: int = 10) -> float:

@@ -32,9 +32,9 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import numpy as np
 import torch
 
-from pipelines.train_predictor import load_predictor, min_frames, sample_sequences, sequence_batch
-from pipelines.training import load_episodes
-from policies.predictor import IMAGE_KEY, PredictorConfig, VideoPredictor, ground_truth_probability
+from gvf.pipelines.train_predictor import load_predictor, min_frames, sample_sequences, sequence_batch
+from gvf.pipelines.training import load_episodes
+from gvf.policies.predictor import IMAGE_KEY, PredictorConfig, VideoPredictor, ground_truth_probability
 
 
 def flow_stats(model: VideoPredictor, batch: dict) -> str:
@@ -64,7 +64,7 @@ def diagnose(checkpoint: Path, datasets: list[Path]) -> None:
 def cost_spread(checkpoint: Path, proposal: Path, task_name: str) -> None:
     from gvf_data.env import TabletopEnv
     from gvf_data.tasks import get_task
-    from pipelines.evaluate import EvalSetup, Models, get_method
+    from gvf.pipelines.evaluate import EvalSetup, Models, get_method
 
     task = get_task(task_name).instance()
     env = TabletopEnv()
@@ -102,8 +102,8 @@ def train_from_scratch(datasets: list[Path], steps: int, action_repeat: int, tra
 
 
 def hand_candidates(datasets: list[Path]) -> None:
-    from pipelines.training import images_tensor
-    from policies.transforms import StepFeatures
+    from gvf.pipelines.training import images_tensor
+    from gvf.policies.transforms import StepFeatures
 
     cfg = PredictorConfig.preset("lean", device="cpu", push_to_hub=False)
     hand = VideoPredictor(cfg).hand

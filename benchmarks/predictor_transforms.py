@@ -52,8 +52,8 @@ def train(variant: str, datasets: list[str], out: Path, steps: int) -> Path:
 
 
 def score(run: Path, eval_root: Path, cases: list | None) -> dict:
-    from pipelines.eval_predictor import held_out_episodes, ranking_agreement, sequence_quality, train_info
-    from pipelines.train_predictor import load_predictor
+    from gvf.pipelines.eval_predictor import held_out_episodes, ranking_agreement, sequence_quality, train_info
+    from gvf.pipelines.train_predictor import load_predictor
 
     model = load_predictor(run).cpu()
     ep, _ = held_out_episodes(run, eval_root, model.config, 40)
@@ -86,7 +86,7 @@ def main() -> None:
     cases = None
     if args.proposal is not None:
         from gvf_data.tasks import suite
-        from pipelines.eval_predictor import ranking_samples
+        from gvf.pipelines.eval_predictor import ranking_samples
 
         cases = ranking_samples(args.proposal, suite("seen"), 50, 21)
     rows = {v: score(r, args.eval, cases) for v, r in zip(variants, runs)}

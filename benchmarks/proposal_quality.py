@@ -28,8 +28,8 @@ import torch
 
 from gvf_data.env import TabletopEnv
 from gvf_data.tasks import evaluate, suite
-from pipelines.train_proposal import load_policy
-from policies.proposal import observation_batch
+from gvf.pipelines.train_proposal import load_policy
+from gvf.policies.proposal import observation_batch
 
 
 def handle_frame(env: TabletopEnv, task) -> tuple[int, np.ndarray, np.ndarray, float]:
@@ -76,7 +76,7 @@ def descent_summary(results: list[dict]) -> dict:
 
 def demo_reference(task, env: TabletopEnv, demos: int, seed: int) -> dict:
     """The scripted demonstrator on the task: its grasps and descent errors (the tolerance that worked)."""
-    from pipelines.demonstrator import ScriptedDemonstrator
+    from gvf.pipelines.demonstrator import ScriptedDemonstrator
 
     results = []
     for j in range(demos):  # the demonstrator reads the env only when it acts: play's reset comes first

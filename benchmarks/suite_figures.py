@@ -16,7 +16,7 @@ from pathlib import Path
 
 from gvf_data.dataset import write_atomic
 from gvf_data.tasks import FIGURES_FILE, SUITE
-from pipelines.evaluate import method_rows, start_distance
+from gvf.pipelines.evaluate import method_rows, start_distance
 
 
 def figure(row: dict) -> dict:

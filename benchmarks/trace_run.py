@@ -20,9 +20,9 @@ import numpy as np
 
 from gvf_data.env import TabletopEnv
 from gvf_data.tasks import get_task, goal_distances, without_tools
-from pipelines.evaluate import EvalSetup, Models, get_method, run_seed
-from policies.cem import CEMConfig
-from policies.mpc import MPCConfig
+from gvf.pipelines.evaluate import EvalSetup, Models, get_method, run_seed
+from gvf.policies.cem import CEMConfig
+from gvf.policies.mpc import MPCConfig
 
 
 def main() -> None:

@@ -56,7 +56,7 @@ def collect(
     as_json: bool = typer.Option(False, "--json", help="Print the summary as one JSON object."),
 ):
     """Collect episodes into a crash-safe LeRobot dataset."""
-    from pipelines.collect import Collection, CollectConfig, WorkerError
+    from gvf.pipelines.collect import Collection, CollectConfig, WorkerError
 
     try:
         pool = tools if tools is not None else ("custom" if tool_spec else "train")
@@ -91,7 +91,7 @@ def view(
     predictor: Optional[Path] = typer.Option(None, help="Show this video predictor's prediction of the episode instead."),
 ):
     """Log one episode to Rerun: camera, state, action, gripper, object positions, grasp events (or a prediction of it)."""
-    from pipelines.view import log_episode, log_prediction
+    from gvf.pipelines.view import log_episode, log_prediction
 
     if save is None and not web:
         _fail("give --save FILE.rrd to write a recording, or --web to serve the viewer")
@@ -189,7 +189,7 @@ def tasks_show(name: str = typer.Argument(..., help="Task name (gvf tasks lists 
     """Render a task's first frame with its designated points and goal arrows."""
     from gvf_data.env import TabletopEnv
     from gvf_data.tasks import get_task
-    from pipelines.task_view import save_task_image
+    from gvf.pipelines.task_view import save_task_image
 
     try:
         task = get_task(name).instance()
@@ -214,9 +214,9 @@ app.add_typer(eval_app, name="eval")
 
 def _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
            proposal_share, oracle_samples, oracle_iterations, lerobot_policy=None, temperature=1.0):
-    from pipelines.evaluate import EvalSetup
-    from policies.cem import CEMConfig
-    from policies.mpc import MPCConfig
+    from gvf.pipelines.evaluate import EvalSetup
+    from gvf.policies.cem import CEMConfig
+    from gvf.policies.mpc import MPCConfig
 
     for flag, value in (("--samples", samples), ("--oracle-samples", oracle_samples)):
         if value is not None and value < 2:
@@ -274,7 +274,7 @@ def eval_cmd(ctx: typer.Context,
 
     from gvf_data.dataset import write_atomic
     from gvf_data.tasks import get_task, suite as get_suite
-    from pipelines.evaluate import check_setup, complete_marker, evaluate_suite, get_method, write_reports
+    from gvf.pipelines.evaluate import check_setup, complete_marker, evaluate_suite, get_method, write_reports
 
     methods = method or ["scripted"]
     try:
@@ -332,7 +332,7 @@ def plan_cmd(task: str = typer.Option(..., help="Task name (gvf tasks lists them
              oracle_samples: Optional[int] = ORACLE_SAMPLES, oracle_iterations: Optional[int] = ORACLE_ITERATIONS,
              as_json: bool = typer.Option(False, "--json")):
     """Run one task and log frames, goal, every CEM iteration's samples and costs, and the best predicted video to Rerun."""
-    from pipelines.plan import plan_task
+    from gvf.pipelines.plan import plan_task
 
     if save is None and not web:
         _fail("give --save FILE.rrd to write a recording, or --web to serve the viewer")
@@ -365,7 +365,7 @@ def eval_predictor(checkpoint: Path = typer.Option(..., help="The --out of gvf t
     """Tracking error of designated pixels, action sensitivity, ranking agreement with the oracle, PSNR/SSIM."""
     from gvf_data.dataset import write_atomic
     from gvf_data.tasks import suite as get_suite
-    from pipelines.eval_predictor import evaluate_predictor, learning_curve
+    from gvf.pipelines.eval_predictor import evaluate_predictor, learning_curve
 
     try:
         get_suite(suite)
@@ -439,7 +439,7 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
               save_every: int = typer.Option(500, help="Checkpoint period (steps)."),
               as_json: bool = typer.Option(False, "--json")):
     """Train a model: proposal or imitation (on demonstrations), or the video predictor (on any mix of data)."""
-    from pipelines.training import parse_dataset_arg
+    from gvf.pipelines.training import parse_dataset_arg
 
     try:
         if model not in TRAINABLE:
@@ -447,7 +447,7 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
         pairs = tuple(parse_dataset_arg(d) for d in dataset)
         given = {k: v for k, v in (("steps", steps), ("batch_size", batch_size)) if v is not None}  # else the config's defaults
         if model == "predictor":
-            from pipelines.train_predictor import PredictorTrainConfig, train
+            from gvf.pipelines.train_predictor import PredictorTrainConfig, train
 
             cfg = PredictorTrainConfig(datasets=pairs, out=out, preset=preset, **given, seed=seed, device=device, loss=loss,
                                        resume=resume, save_every=save_every, transforms=tuple(t.strip() for t in transforms.split(",")) if transforms else None,
@@ -455,7 +455,7 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
                                        track_tools=track_tools, track_balance=track_balance)
             label = "loss"
         else:
-            from pipelines.train_proposal import TrainConfig, train
+            from gvf.pipelines.train_proposal import TrainConfig, train
 
             if any(w != 1.0 for _, w in pairs):
                 raise ValueError("dataset weights (DIR:WEIGHT) are for the predictor; proposal and imitation sample episodes uniformly")
@@ -496,7 +496,7 @@ def pipeline_run(preset: str = typer.Option("small", help="small (about 2 h on 2
                  run: Path = typer.Option(Path("runs/small"), help="Directory of the run (data, models, eval)."),
                  until: Optional[str] = typer.Option(None, help="Stop after this stage.")):
     """Run every stage that is not complete yet (an interrupted run picks up where it stopped)."""
-    from pipelines.pipeline import get_preset, gvf_executable, run_pipeline
+    from gvf.pipelines.pipeline import get_preset, gvf_executable, run_pipeline
 
     try:
         status = run_pipeline(get_preset(preset), run, gvf_executable(), lambda m: err.print(m, highlight=False, markup=False), until)

@@ -32,7 +32,7 @@ from gvf_data.layouts import OBJECT_SETS, episode_rng
 from gvf_data.scene import SceneConfig
 from gvf_data.tasks import evaluate, goal_image, task_points
 from gvf_data.tools import ObjectSpec, load_tool_spec, resolve_tools, tool_to_dict
-from pipelines.sources import Setting, get_source
+from gvf.pipelines.sources import Setting, get_source
 
 MAX_ATTEMPTS = 10  # fresh draws per episode for sources that keep only successes
 
@@ -142,8 +142,8 @@ class Collection:
         }
         self.model = None
         if self.source.needs_model:
-            from pipelines.train_proposal import load_policy
-            from policies.factory import model_folder
+            from gvf.pipelines.train_proposal import load_policy
+            from gvf.policies.factory import model_folder
 
             self.model = load_policy(cfg.policy)
             weights = model_folder(cfg.policy) / "model.safetensors"

@@ -32,9 +32,9 @@ import torch.nn.functional as F
 from gvf_data.camera import Camera
 from gvf_data.dataset import open_dataset
 from gvf_data.dataset import IMAGE_KEY
-from pipelines.train_predictor import all_sequences, load_predictor, min_frames, sequence_batch, track_targets
-from pipelines.training import fingerprint, last_checkpoint, load_episodes
-from policies.warp import expected_pixels
+from gvf.pipelines.train_predictor import all_sequences, load_predictor, min_frames, sequence_batch, track_targets
+from gvf.pipelines.training import fingerprint, last_checkpoint, load_episodes
+from gvf.policies.warp import expected_pixels
 
 
 def psnr(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -159,10 +159,10 @@ def ranking_samples(proposal_path: Path, tasks: list, samples: int, horizon: int
     there and their sim-oracle cost (the truth), computed once and shared by every checkpoint scored."""
     from gvf_data.env import TabletopEnv
     from gvf_data.tasks import task_pixels
-    from pipelines.demonstrator import ScriptedDemonstrator
-    from pipelines.train_proposal import load_policy
-    from policies.oracle_predictor import SimOraclePredictor
-    from policies.proposal import observation_batch
+    from gvf.pipelines.demonstrator import ScriptedDemonstrator
+    from gvf.pipelines.train_proposal import load_policy
+    from gvf.policies.oracle_predictor import SimOraclePredictor
+    from gvf.policies.proposal import observation_batch
 
     proposal = load_policy(proposal_path).eval()
     device = next(proposal.parameters()).device
@@ -212,8 +212,8 @@ def elite_gain(learned: np.ndarray, truth: np.ndarray, elites: int = 10) -> floa
 @torch.no_grad()
 def ranking_agreement(model, cases: list[dict]) -> dict:
     """Spearman correlation between the learned predictor's and the oracle's cost of the same samples, per task."""
-    from policies.mpc import LearnedPredictor
-    from policies.prediction import context_from_history
+    from gvf.policies.mpc import LearnedPredictor
+    from gvf.policies.prediction import context_from_history
 
     pred = LearnedPredictor(model)
     per_task = {}

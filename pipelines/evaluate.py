@@ -29,11 +29,11 @@ import numpy as np
 from gvf_data.dataset import DatasetError, write_atomic
 from gvf_data.env import EnvConfig, TabletopEnv
 from gvf_data.tasks import TaskInstance, TaskSpec, evaluate, goal_image, scene_hash, without_tools
-from pipelines.demonstrator import ScriptedDemonstrator
-from pipelines.sources import chunk_agent
-from policies.cem import CEMConfig
-from policies.factory import ModelError, model_folder
-from policies.mpc import LearnedPredictor, MPCConfig, VisualMPC
+from gvf.pipelines.demonstrator import ScriptedDemonstrator
+from gvf.pipelines.sources import chunk_agent
+from gvf.policies.cem import CEMConfig
+from gvf.policies.factory import ModelError, model_folder
+from gvf.policies.mpc import LearnedPredictor, MPCConfig, VisualMPC
 
 
 @dataclass(frozen=True)
@@ -70,15 +70,15 @@ class Models:
             if path is None:
                 raise ValueError(f"this method needs --{name.replace('_', '-')} DIR (the --out of gvf train)")
             if name in ("predictor", "predictor_nodemo"):
-                from pipelines.train_predictor import load_predictor
+                from gvf.pipelines.train_predictor import load_predictor
 
                 self.cache[name] = load_predictor(path)
             elif name == "lerobot_policy":
-                from policies.lerobot_agent import load_lerobot_policy
+                from gvf.policies.lerobot_agent import load_lerobot_policy
 
                 self.cache[name] = load_lerobot_policy(path)
             else:
-                from pipelines.train_proposal import load_policy
+                from gvf.pipelines.train_proposal import load_policy
 
                 model = load_policy(path).eval()
                 want = "gvf_imitation" if name == "imitation" else "gvf_proposal"
@@ -94,7 +94,7 @@ def _mpc(predictor: str | None, guided: bool) -> Callable:
     def build(task, env, rng, models: Models, record: bool = False):
         setup, cfg = models.setup, models.setup.mpc
         if predictor is None:
-            from policies.oracle_predictor import SimOraclePredictor
+            from gvf.policies.oracle_predictor import SimOraclePredictor
 
             pred = SimOraclePredictor(env)
             samples = setup.oracle_samples or cfg.cem.samples
@@ -154,7 +154,7 @@ METHODS: dict[str, Method] = {m.name: m for m in [
 
 
 def _lerobot_agent(loaded, rng: np.random.Generator, goal: np.ndarray):
-    from policies.lerobot_agent import LeRobotAgent
+    from gvf.policies.lerobot_agent import LeRobotAgent
 
     return LeRobotAgent(loaded, rng, goal)
 

@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Callable
 
 from gvf_data.dataset import write_atomic
-from pipelines.evaluate import complete_marker
+from gvf.pipelines.evaluate import complete_marker
 
 
 @dataclass(frozen=True)
@@ -130,7 +130,7 @@ def stages(preset: PipelinePreset, run: Path) -> list[Stage]:
         return lambda: (out / "train_info.json").exists() and (out / "pretrained_model" / "config.json").exists()
 
     def has_ckpt(out: Path) -> Callable[[], bool]:
-        from pipelines.training import last_checkpoint
+        from gvf.pipelines.training import last_checkpoint
 
         return lambda: last_checkpoint(out) is not None
 

@@ -22,8 +22,8 @@ import numpy as np
 from gvf_data.camera import Camera
 from gvf_data.env import EnvConfig, TabletopEnv, env_slots
 from gvf_data.tasks import get_task, goal_distances, task_pixels
-from pipelines.evaluate import EvalSetup, Models, check_setup, get_method, play, run_seed
-from pipelines.view import heatmap, serve_until_interrupted, start_recording
+from gvf.pipelines.evaluate import EvalSetup, Models, check_setup, get_method, play, run_seed
+from gvf.pipelines.view import heatmap, serve_until_interrupted, start_recording
 
 
 def blueprint(iterations: int):

@@ -18,8 +18,8 @@ from gvf_data.layouts import LayoutSampler
 from gvf_data.scene import Layout
 from gvf_data.tasks import FAMILIES, TaskInstance, draw_task, get_family
 from gvf_data.tools import ObjectSpec
-from pipelines.demonstrator import DemoConfig, ScriptedDemonstrator
-from pipelines.random_source import RandomPolicy, RandomPolicyConfig
+from gvf.pipelines.demonstrator import DemoConfig, ScriptedDemonstrator
+from gvf.pipelines.random_source import RandomPolicy, RandomPolicyConfig
 
 
 @dataclass(frozen=True)
@@ -134,7 +134,7 @@ SOURCES: dict[str, Source] = {
 
 def chunk_agent(model, rng: np.random.Generator, goal_image: np.ndarray | None = None):
     """The proposal model acting through its action queue (imported here: torch only when a model acts)."""
-    from policies.proposal import ChunkAgent
+    from gvf.policies.proposal import ChunkAgent
 
     return ChunkAgent(model, rng, goal_image)
 

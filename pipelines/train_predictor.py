@@ -32,12 +32,12 @@ from gvf_data.camera import Camera
 from gvf_data.card import package_versions
 from gvf_data.dataset import IMAGE_KEY, open_dataset
 from gvf_data.env import EnvConfig, env_slots
-from pipelines.training import (Episodes, check_output, fit, images_tensor, load_episodes, resolve_device,
+from gvf.pipelines.training import (Episodes, check_output, fit, images_tensor, load_episodes, resolve_device,
                                 save_final, split_episodes)
-from policies.factory import load_model
-from policies.predictor import PRESETS, PredictorConfig, VideoPredictor, ground_truth_probability, schedule_k_for, step_flops
-from policies.transforms import check_names
-from policies.warp import point_maps
+from gvf.policies.factory import load_model
+from gvf.policies.predictor import PRESETS, PredictorConfig, VideoPredictor, ground_truth_probability, schedule_k_for, step_flops
+from gvf.policies.transforms import check_names
+from gvf.policies.warp import point_maps
 
 
 @dataclass(frozen=True)

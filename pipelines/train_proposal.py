@@ -25,10 +25,10 @@ import torch
 
 from gvf_data.card import package_versions
 from gvf_data.dataset import GOAL_KEY, IMAGE_KEY, open_dataset
-from pipelines.training import (Episodes, check_output, fit, images_tensor, load_episodes, resolve_device,
+from gvf.pipelines.training import (Episodes, check_output, fit, images_tensor, load_episodes, resolve_device,
                                 save_final, split_episodes)
-from policies.factory import load_model
-from policies.proposal import GRASP_KEY
+from gvf.policies.factory import load_model
+from gvf.policies.proposal import GRASP_KEY
 
 
 @dataclass(frozen=True)
@@ -191,7 +191,7 @@ def _init_first_conv(policy, path: Path) -> None:
 
 def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None = None) -> dict:
     """Train and return train_info (also written to out/train_info.json)."""
-    from policies.proposal import ImitationConfig, ImitationPolicy, ProposalConfig, ProposalPolicy
+    from gvf.policies.proposal import ImitationConfig, ImitationPolicy, ProposalConfig, ProposalPolicy
 
     device = resolve_device(cfg.device)
     for root in cfg.datasets:

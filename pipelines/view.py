@@ -132,8 +132,8 @@ def log_prediction(checkpoint: Path, root: Path, episode: int, save: Path | None
     import torch
 
     from gvf_data.camera import Camera
-    from pipelines.train_predictor import load_predictor, min_frames, sequence_batch, track_targets
-    from pipelines.training import load_episodes
+    from gvf.pipelines.train_predictor import load_predictor, min_frames, sequence_batch, track_targets
+    from gvf.pipelines.training import load_episodes
 
     model = load_predictor(checkpoint).cpu()
     cfg = model.config

@@ -17,7 +17,7 @@ import torch
 from torch import Tensor
 
 from gvf_data.env import EnvConfig
-from policies.warp import expected_distance
+from gvf.policies.warp import expected_distance
 
 
 @dataclass(frozen=True)

@@ -18,8 +18,8 @@ class ModelError(ValueError):
 
 def model_classes() -> dict:
     """Registered config type -> model class, for every gvf model."""
-    from policies.predictor import VideoPredictor
-    from policies.proposal import ImitationPolicy, ProposalPolicy
+    from gvf.policies.predictor import VideoPredictor
+    from gvf.policies.proposal import ImitationPolicy, ProposalPolicy
 
     return {"gvf_proposal": ProposalPolicy, "gvf_imitation": ImitationPolicy, "gvf_predictor": VideoPredictor}
 

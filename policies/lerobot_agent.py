@@ -16,8 +16,8 @@ import numpy as np
 import torch
 
 from gvf_data.dataset import GOAL_KEY, IMAGE_KEY
-from policies.factory import ModelError, model_folder
-from policies.proposal import image_batch, observation_batch
+from gvf.policies.factory import ModelError, model_folder
+from gvf.policies.proposal import image_batch, observation_batch
 
 INPUTS = (IMAGE_KEY, GOAL_KEY, "observation.state")  # what the robot observes; observation.environment_state is privileged
 INPUT_FEATURES = ('{"observation.images.front": {"type": "VISUAL", "shape": [3, H, W]}, '

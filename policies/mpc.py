@@ -23,9 +23,9 @@ import torch
 from gvf_data.camera import Camera
 from gvf_data.env import TabletopEnv
 from gvf_data.tasks import TaskInstance, task_pixels
-from policies.cem import CEMConfig, PlanResult, plan
-from policies.prediction import PlanningContext, Prediction, Predictor, context_from_history
-from policies.warp import point_maps
+from gvf.policies.cem import CEMConfig, PlanResult, plan
+from gvf.policies.prediction import PlanningContext, Prediction, Predictor, context_from_history
+from gvf.policies.warp import point_maps
 
 
 @dataclass(frozen=True)
@@ -106,7 +106,7 @@ class VisualMPC:
         designated = context.designated
         proposal = None
         if self.proposal is not None:
-            from policies.proposal import observation_batch
+            from gvf.policies.proposal import observation_batch
 
             device = next(self.proposal.parameters()).device
             batch = {k: v.to(device) for k, v in observation_batch(obs.image, obs.state).items()}

@@ -21,7 +21,7 @@ import numpy as np
 
 from gvf_data.camera import Camera
 from gvf_data.env import TabletopEnv
-from policies.prediction import PlanningContext, Prediction
+from gvf.policies.prediction import PlanningContext, Prediction
 
 
 def default_workers() -> int:

@@ -13,7 +13,7 @@ from typing import Protocol
 
 import numpy as np
 
-from policies.cem import pixel_cost
+from gvf.policies.cem import pixel_cost
 
 
 @dataclass

@@ -41,9 +41,9 @@ from lerobot.optim.optimizers import AdamConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
 
 from gvf_data.dataset import IMAGE_KEY
-from policies.normalize import Standardizer
-from policies.transforms import CDNA, StepFeatures, build_transform, check_kernel_size, check_names
-from policies.warp import composite, expected_pixels
+from gvf.policies.normalize import Standardizer
+from gvf.policies.transforms import CDNA, StepFeatures, build_transform, check_kernel_size, check_names
+from gvf.policies.warp import composite, expected_pixels
 
 
 DEFAULT_TRANSFORMS = ("hand",)  # with the contact prior: measured best here (README, "Predictions that move")

@@ -37,7 +37,7 @@ from lerobot.optim.optimizers import AdamConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
 
 from gvf_data.dataset import GOAL_KEY, IMAGE_KEY
-from policies.normalize import Standardizer
+from gvf.policies.normalize import Standardizer
 
 GRASP_KEY = "grasp_target"  # (B, 3) training label: fingertips' x, y, yaw at the demo's first grasp (NaN: none)
 GRASP_DIM = 4  # the head's output: standardised x, y, cos 2 yaw, sin 2 yaw

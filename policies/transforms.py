@@ -32,7 +32,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
-from policies.warp import flow_warp, pixel_grid
+from gvf.policies.warp import flow_warp, pixel_grid
 
 
 @dataclass

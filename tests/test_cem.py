@@ -10,8 +10,8 @@ from gvf_data.camera import Camera
 from gvf_data.env import TabletopEnv
 from gvf_data.scene import Layout, Placement
 from gvf_data.tasks import TaskInstance, evaluate, task_pixels
-from policies.cem import CEMConfig, pixel_cost, plan
-from policies.oracle_predictor import SimOraclePredictor
+from gvf.policies.cem import CEMConfig, pixel_cost, plan
+from gvf.policies.oracle_predictor import SimOraclePredictor
 
 
 def test_cem_finds_the_minimum_of_a_quadratic():

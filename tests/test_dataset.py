@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from gvf_data.dataset import DatasetError, EpisodeJournal, episode_infos, open_dataset
-from pipelines.collect import Collection, CollectConfig
+from gvf.pipelines.collect import Collection, CollectConfig
 from conftest import tree
 
 

@@ -170,7 +170,7 @@ def test_the_whole_hand_stays_in_the_allowed_region_open_fingers_included():
 def demo_run(task_name: str, steps: int, seed: int = 0):
     """The scripted demonstrator's actions on a suite task, and the env it played them in (left open)."""
     from gvf_data.tasks import get_task
-    from pipelines.demonstrator import ScriptedDemonstrator
+    from gvf.pipelines.demonstrator import ScriptedDemonstrator
 
     task = get_task(task_name).instance()
     env = TabletopEnv()

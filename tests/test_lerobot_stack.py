@@ -11,7 +11,7 @@ import torch
 from safetensors.torch import load_file
 
 from conftest import collect_json, run_gvf
-from policies.lerobot_agent import INPUT_FEATURES
+from gvf.policies.lerobot_agent import INPUT_FEATURES
 
 LEROBOT_TRAIN = str(Path(sys.executable).parent / "lerobot-train")
 

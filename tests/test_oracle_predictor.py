@@ -5,8 +5,8 @@ import numpy as np
 from gvf_data.camera import Camera
 from gvf_data.env import TabletopEnv
 from gvf_data.tasks import get_task, task_pixels
-from pipelines.demonstrator import ScriptedDemonstrator
-from policies.oracle_predictor import SimOraclePredictor
+from gvf.pipelines.demonstrator import ScriptedDemonstrator
+from gvf.policies.oracle_predictor import SimOraclePredictor
 
 
 def demo_actions(task, steps):
@@ -71,7 +71,7 @@ def test_parallel_cost_only_predictions_equal_one_worker_rendering():
     expected = np.linalg.norm(fast.points - goal_px[None, None], axis=-1).sum(axis=(1, 2))
     np.testing.assert_allclose(fast.cost(goal_px), expected)
     # the points are exact, the maps their pixel: the two costs agree to within the quantisation
-    from policies.cem import pixel_cost
+    from gvf.policies.cem import pixel_cost
     assert np.abs(pixel_cost(full.pixel_maps, goal_px) - expected).max() < 6 * 0.71 + 1e-6
     for o in (one, two):
         o.close()

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from conftest import GVF, run_gvf
-from pipelines.pipeline import get_preset, stages
+from gvf.pipelines.pipeline import get_preset, stages
 
 TINY_METHODS = ["gvf", "vmpc", "imitation", "gvf-nodemo"]
 
@@ -148,7 +148,7 @@ def test_oracle_controls_run_with_a_small_sample_count(tiny_run, tmp_path):
 
 
 def test_gvf_view_predictor_shows_each_transformation(tiny_run, tmp_path):
-    from policies.predictor import PredictorConfig, VideoPredictor
+    from gvf.policies.predictor import PredictorConfig, VideoPredictor
 
     run, _, _ = tiny_run
     # the trained default (hand, contact prior) and an untrained cdna + hand model, for the kernels
@@ -165,7 +165,7 @@ def test_gvf_view_predictor_shows_each_transformation(tiny_run, tmp_path):
 
 def test_planned_paths_follow_the_commanded_fingertips_and_mark_where_the_reflex_closes():
     from gvf_data.env import EnvConfig
-    from pipelines.plan import planned_paths
+    from gvf.pipelines.plan import planned_paths
 
     down = np.tile([0.01, 0.0, -0.05, 0.0], (4, 1))  # 1 cm right and 5 cm down a step: the floor stops it
     level = np.tile([0.0, 0.02, 0.0, 0.0], (4, 1))

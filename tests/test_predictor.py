@@ -8,13 +8,13 @@ import torch
 
 from conftest import collect_json, run_gvf
 from gvf_data.camera import Camera
-from pipelines.eval_predictor import elite_gain, psnr, spearman, ssim
-from pipelines.train_predictor import load_predictor
-from pipelines.training import load_episodes, parse_dataset_arg
-from policies.mpc import LearnedPredictor
-from policies.prediction import PlanningContext
-from policies.predictor import IMAGE_KEY, PredictorConfig, VideoPredictor, ground_truth_probability, schedule_k_for
-from policies.warp import one_hot_maps
+from gvf.pipelines.eval_predictor import elite_gain, psnr, spearman, ssim
+from gvf.pipelines.train_predictor import load_predictor
+from gvf.pipelines.training import load_episodes, parse_dataset_arg
+from gvf.policies.mpc import LearnedPredictor
+from gvf.policies.prediction import PlanningContext
+from gvf.policies.predictor import IMAGE_KEY, PredictorConfig, VideoPredictor, ground_truth_probability, schedule_k_for
+from gvf.policies.warp import one_hot_maps
 
 
 def make(preset="tiny", seed=0, **kw):
@@ -137,7 +137,7 @@ def test_a_tiny_model_learns_a_moving_square_and_tracks_it(transforms, seed):
     centre = torch.tensor([[[20 + 3 * (c - 1) + 4, 16 + 4]], [[20 - 2 * (c - 1) + 4, 16 + 2 * (c - 1) + 4]]])
     with torch.no_grad():
         out = model.rollout(batch[IMAGE_KEY], batch["observation.state"][:, 0], batch["action"], pixel_maps=one_hot_maps(centre, 48, 64))
-    from policies.warp import expected_pixels
+    from gvf.policies.warp import expected_pixels
 
     where = expected_pixels(out.pixel_maps[:, -1, 0]) - 0.5  # pixel indices
     truth = centre[:, 0].float() + torch.tensor([[3.0, 0.0], [-2.0, 2.0]]) * (5 - c)
@@ -190,7 +190,7 @@ def test_a_tiny_model_with_the_contact_prior_learns_that_the_held_bar_pushes_a_s
     start = torch.tensor(np.floor(centres[:, c - 1])).long()[:, None]
     with torch.no_grad():
         out = model.rollout(batch[IMAGE_KEY], batch["observation.state"][:, 0], batch["action"], pixel_maps=one_hot_maps(start, 48, 64))
-    from policies.warp import expected_pixels
+    from gvf.policies.warp import expected_pixels
 
     where = expected_pixels(out.pixel_maps[:, -1, 0]).numpy()
     error = np.linalg.norm(where - centres[:, -1], axis=1)
@@ -247,7 +247,7 @@ def random15(tmp_path_factory):
 
 
 def test_weighted_sampling_gives_each_dataset_its_weight(random15, tiny_demo_dataset):
-    from pipelines.train_predictor import span
+    from gvf.pipelines.train_predictor import span
 
     ep = load_episodes((random15, tiny_demo_dataset), span(PredictorConfig.preset("tiny")))
     assert sorted(set(ep.source.tolist())) == [0, 1] and (ep.source == 0).sum() == 6
@@ -301,7 +301,7 @@ def test_the_first_frame_candidate_carries_the_first_frames_map():
 def test_action_sensitivity_is_zero_for_a_copy_and_large_for_the_hand(random15):
     """gvf eval predictor's action sensitivity: a model that copies the last frame ignores its actions; one that
     moves everything with the commanded hand motion does not."""
-    from pipelines.eval_predictor import sequence_quality
+    from gvf.pipelines.eval_predictor import sequence_quality
 
     ep = load_episodes((random15,), 7)
     model = make()
@@ -318,8 +318,8 @@ def test_supervised_points_are_items_never_the_tool_unless_asked():
     """The tool moves with the hand; a task designates items. Tracking the tool taught 'what is near the hand moves'."""
     from gvf_data.camera import Camera
     from gvf_data.env import N_FLAGS, SLOT_FIELDS, EnvConfig
-    from pipelines.train_predictor import supervision_points, track_targets
-    from pipelines.training import Episodes
+    from gvf.pipelines.train_predictor import supervision_points, track_targets
+    from gvf.pipelines.training import Episodes
 
     cfg = PredictorConfig.preset("tiny")
     env, camera = EnvConfig(), Camera.for_scene(*cfg.image_shape[1:])

@@ -12,8 +12,8 @@ import torch
 
 from conftest import GVF, collect_json, run_gvf
 from gvf_data.dataset import episode_infos, open_dataset
-from pipelines.train_proposal import load_episodes, load_policy, sample_windows, validation_nll
-from policies.proposal import IMAGE_KEY, ProposalConfig, ProposalPolicy
+from gvf.pipelines.train_proposal import load_episodes, load_policy, sample_windows, validation_nll
+from gvf.policies.proposal import IMAGE_KEY, ProposalConfig, ProposalPolicy
 
 
 def make_policy(k=3, seed=0, **kw):
@@ -130,7 +130,7 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
 
 
 def test_random_shift_translates_each_image_by_its_own_offset_and_copies_the_edges():
-    from pipelines.train_proposal import random_shift
+    from gvf.pipelines.train_proposal import random_shift
 
     images = torch.zeros(8, 3, 48, 64)
     images[:, :, 20, 30] = 1.0  # one lit pixel, well inside
@@ -183,7 +183,7 @@ def test_imitation_and_on_policy_collection(tiny_demo_dataset, tmp_path):
 
 
 def test_init_from_a_vgg16_state_dict_loads_the_first_conv(tmp_path):
-    from pipelines.train_proposal import _init_first_conv
+    from gvf.pipelines.train_proposal import _init_first_conv
 
     vgg = {"features.0.weight": torch.randn(64, 3, 3, 3), "features.0.bias": torch.randn(64),
            "features.2.weight": torch.randn(64, 64, 3, 3)}
@@ -200,7 +200,7 @@ def test_init_from_a_vgg16_state_dict_loads_the_first_conv(tmp_path):
 def test_chunk_agent_plays_a_sampled_chunk_then_samples_again_from_the_new_frame():
     from types import SimpleNamespace
 
-    from policies.proposal import ChunkAgent, observation_batch
+    from gvf.policies.proposal import ChunkAgent, observation_batch
 
     model = make_policy(horizon=4)
     frames = [np.random.default_rng(k).integers(0, 255, (48, 64, 3), dtype=np.uint8) for k in range(2)]
@@ -217,7 +217,7 @@ def test_chunk_agent_plays_a_sampled_chunk_then_samples_again_from_the_new_frame
 
 
 def test_a_non_finite_loss_stops_training_before_it_reaches_the_weights_or_a_checkpoint(tmp_path):
-    from pipelines.training import fit, last_checkpoint
+    from gvf.pipelines.training import fit, last_checkpoint
 
     policy, b = make_policy(), batch()
 
@@ -232,8 +232,8 @@ def test_a_non_finite_loss_stops_training_before_it_reaches_the_weights_or_a_che
 
 
 def test_grasp_labels_are_the_state_at_the_first_close_up_to_it_and_none_after():
-    from pipelines.train_proposal import grasp_labels
-    from pipelines.training import Episodes
+    from gvf.pipelines.train_proposal import grasp_labels
+    from gvf.pipelines.training import Episodes
 
     state = np.zeros((9, 5), np.float32)
     state[:, 4] = 0.09  # open

@@ -13,7 +13,7 @@ from gvf_data.env import EnvConfig
 from gvf_data.scene import Layout, Placement, SceneConfig, build_model
 from gvf_data.tasks import (FAMILIES, SUITE, TaskInstance, can_hook, draw_task, evaluate, get_task, goal_distances,
                             parse_pixel, suite, task_pixels, with_pixel_goals)
-from pipelines.evaluate import evaluate_suite, get_method, run_task
+from gvf.pipelines.evaluate import evaluate_suite, get_method, run_task
 from conftest import collect_json, run_gvf
 
 
@@ -233,7 +233,7 @@ def test_a_new_task_family_is_one_registry_line(monkeypatch):
     """A family is one typed object in gvf_data.tasks.FAMILIES: drawing, decor, task strings and the
     demonstrator read it from there (mujoco_playground's one-file-one-registry-line rule)."""
     from gvf_data.tasks import FAMILIES, Family, _board
-    from pipelines.sources import _demo_task_string, Setting
+    from gvf.pipelines.sources import _demo_task_string, Setting
 
     monkeypatch.setitem(FAMILIES, "clear", Family("clear", "clear", "off the tray", 0.0, _board))
     env = TabletopEnv()

@@ -5,9 +5,9 @@ import pytest
 import torch
 
 from gvf_data.camera import Camera
-from policies.predictor import PredictorConfig, VideoPredictor
-from policies.transforms import TRANSFORMS, StepFeatures, build_transform
-from policies.warp import one_hot_maps, pixel_grid
+from gvf.policies.predictor import PredictorConfig, VideoPredictor
+from gvf.policies.transforms import TRANSFORMS, StepFeatures, build_transform
+from gvf.policies.warp import one_hot_maps, pixel_grid
 
 H, W = 48, 64
 
@@ -180,7 +180,7 @@ def test_cdna_by_fft_equals_a_direct_zero_padded_correlation():
 def test_a_predictor_saved_before_the_contact_prior_loads_without_it(tmp_path):
     import json
 
-    from policies.factory import load_model
+    from gvf.policies.factory import load_model
 
     torch.manual_seed(0)
     old = VideoPredictor(PredictorConfig.preset("tiny", transforms=("cdna", "hand"), push=False, device="cpu", push_to_hub=False))

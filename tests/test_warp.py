@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from policies.warp import composite, expected_distance, flow_warp
+from gvf.policies.warp import composite, expected_distance, flow_warp
 
 
 def test_zero_flow_with_masks_on_the_previous_frame_reproduces_it():
