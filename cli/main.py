@@ -464,7 +464,7 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
             cfg = TrainConfig(datasets=tuple(p for p, _ in pairs), out=out, kind=model, **given, seed=seed, device=device,
                               num_components=components, horizon=window, resume=resume, init_from=init_from, save_every=save_every,
                               shift=shift, grasp_weight=grasp_weight)
-            label = "nll"
+            label = "loss" if grasp_weight else "nll"  # with the auxiliary loss the bar shows the sum
         kwargs = {}
         if model == "predictor":
             kwargs["announce"] = lambda sp: err.print(
