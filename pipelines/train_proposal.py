@@ -144,6 +144,7 @@ def grasp_point_errors(policy, ep: Episodes, grasp: np.ndarray, device: str) -> 
     policy.eval()
     pred = policy.predict_grasp({IMAGE_KEY: images_tensor(ep.images[t0], device)}).cpu().numpy()  # (E, 3)
     policy.train()
+
     def errors(guess: np.ndarray) -> tuple[float, float]:  # median cm, median degrees (mod 180)
         yaw = (guess[:, 2] - grasp[t0, 2]) % np.pi
         return (round(float(np.median(100 * np.linalg.norm(guess[:, :2] - grasp[t0, :2], axis=-1))), 2),
