@@ -397,8 +397,8 @@ def eval_predictor(checkpoint: Path = typer.Option(..., help="The --out of gvf t
         err.print(f"action sensitivity: last frame changes by {s['image']:.4f}, tracked point by {s['point_px']:.2f} px "
                   f"when the actions are shuffled", highlight=False)
     if "ranking" in report:
-        err.print(f"ranking agreement with the oracle: mean Spearman {report['ranking']['mean_spearman']:.3f} over "
-                  f"{len(report['ranking']['tasks'])} tasks", highlight=False)
+        err.print(f"ranking agreement with the oracle: mean Spearman {report['ranking']['mean_spearman']:.3f}, elite gain "
+                  f"{report['ranking']['mean_elite_gain']:.3f} over {len(report['ranking']['tasks'])} tasks", highlight=False)
 
 
 TRAINABLE = {"proposal": "the action proposal model g_theta (MDN over action sequences)",

@@ -15,8 +15,10 @@ all its actions, with no ground truth afterwards. Per predicted step:
   the tracked point (px) change when the actions are shuffled across the batch; a predictor that ignores
   its actions cannot rank action sequences.
 Ranking agreement (`ranking_agreement`, with a proposal model): on each task of a suite, M proposal
-samples from the first frame are scored by this predictor and by the sim oracle (the executed truth);
-the Spearman correlation of the two costs says whether CEM would pick what the truth would pick.
+samples from the situation after N scripted demonstrator steps (`--ranking-after`, 12 by default; 0 = the
+first frame) are scored by this predictor and by the sim oracle (the executed truth); the Spearman
+correlation of the two costs says whether the two order the samples alike, and the elite gain
+(`elite_gain`) what CEM's elites picked by this predictor are worth in the truth's cost.
 `learning_curve` scores every checkpoint of a run (tracking at the last step, ranking) and draws a PNG.
 """
 
