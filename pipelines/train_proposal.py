@@ -28,7 +28,7 @@ from gvf_data.dataset import GOAL_KEY, IMAGE_KEY, open_dataset
 from gvf.pipelines.training import (Episodes, check_output, fit, images_tensor, load_episodes, resolve_device,
                                 save_final, split_episodes)
 from gvf.policies.factory import load_model
-from gvf.policies.proposal import GRASP_KEY
+from gvf.policies.proposal import GRASP_KEY, ImitationConfig, ImitationPolicy, ProposalConfig, ProposalPolicy
 
 
 @dataclass(frozen=True)
@@ -192,8 +192,6 @@ def _init_first_conv(policy, path: Path) -> None:
 
 def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None = None) -> dict:
     """Train and return train_info (also written to out/train_info.json)."""
-    from gvf.policies.proposal import ImitationConfig, ImitationPolicy, ProposalConfig, ProposalPolicy
-
     device = resolve_device(cfg.device)
     for root in cfg.datasets:
         open_dataset(root)  # fail early and clearly on a wrong path
