@@ -31,25 +31,28 @@ def main() -> None:
     parser.add_argument("--method", required=True)
     parser.add_argument("--seed", type=int, default=0, help="the run index, as gvf eval's --seeds counts them")
     parser.add_argument("--proposal", type=Path, default=None)
+    parser.add_argument("--predictor", type=Path, default=None, help="the learned methods' predictor (gvf train predictor --out)")
     parser.add_argument("--temperature", type=float, default=1.0)
+    parser.add_argument("--iterations", type=int, default=3)
     parser.add_argument("--replan-every", type=int, default=3)
     args = parser.parse_args()
     spec, method = get_task(args.task), get_method(args.method)
     task = spec.instance()
     task = without_tools(task) if method.hand_only else task
-    setup = EvalSetup(proposal=args.proposal, mpc=MPCConfig(CEMConfig(action_repeat=3), replan_every=args.replan_every,
+    setup = EvalSetup(proposal=args.proposal, predictor=args.predictor,
+                      mpc=MPCConfig(CEMConfig(action_repeat=3, iterations=args.iterations), replan_every=args.replan_every,
                                                              temperature=args.temperature))
     env = TabletopEnv()
     obs = env.reset(task.layout, task.allowed_region)
     policy = method.build(task, env, np.random.default_rng([run_seed(spec, args.seed), 1234]), Models(setup))
     bodies = env._obj_bodies[list(task.designated)]
-    print("step | distance to goal per piece (cm) | speed per piece (cm/s) | touching each piece | holding")
+    print("step | distance to goal per piece (cm) | speed per piece (cm/s) | touching each piece | holding | hand x, y, z (cm), opening")
     for t in range(task.steps):
         obs = env.step(policy.act(obs))
         touching = [sorted(env.touching(b)) for b in bodies]
         speed = [100 * float(np.linalg.norm(env.data.cvel[b][3:5])) for b in bodies]
         print(t + 1, np.round(goal_distances(env.object_positions(), task), 2).tolist(), np.round(speed, 1).tolist(),
-              touching, env.holding, sep=" | ")
+              touching, env.holding, np.round(100 * obs.state[[0, 1, 2, 4]], 1).tolist(), sep=" | ")
     if hasattr(getattr(policy, "predictor", None), "close"):
         policy.predictor.close()
     env.close()

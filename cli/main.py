@@ -356,8 +356,12 @@ def eval_predictor(checkpoint: Path = typer.Option(..., help="The --out of gvf t
                                                            "proposal samples (the --out of gvf train proposal)."),
                    suite: str = typer.Option("seen", help="Tasks for the ranking agreement: seen, novel, choice or all."),
                    samples: int = typer.Option(100, help="Proposal samples per task for the ranking agreement."),
-                   ranking_after: int = typer.Option(12, help="Steps of the scripted demonstrator before the ranking's samples "
-                                                     "(12: the tool in hand, near the pieces; 0: the task's first frame)."),
+                   ranking_after: str = typer.Option("12", help="Where the ranking's samples start: after N steps of the "
+                                                     "scripted demonstrator (12: the tool in hand, near the pieces; 0: the "
+                                                     "task's first frame), or 'grasp': right after the proposal's own first "
+                                                     "sample that lifts a tool."),
+                   horizon: int = typer.Option(21, help="Control steps each ranked sample spans (the planner's --horizon; a "
+                                               "multiple of the predictor's action repeat)."),
                    curve: bool = typer.Option(False, help="Score every checkpoint of the run and draw the learning curve "
                                               "(PNG beside --out)."),
                    out: Optional[Path] = typer.Option(None, help="Also write the report as JSON to this file."),
@@ -365,19 +369,19 @@ def eval_predictor(checkpoint: Path = typer.Option(..., help="The --out of gvf t
     """Tracking error of designated pixels, action sensitivity, ranking agreement with the oracle, PSNR/SSIM."""
     from gvf_data.dataset import write_atomic
     from gvf_data.tasks import suite as get_suite
-    from gvf.pipelines.eval_predictor import evaluate_predictor, learning_curve
+    from gvf.pipelines.eval_predictor import evaluate_predictor, learning_curve, ranking_situation
 
     try:
         get_suite(suite)
         if samples < 2:
             raise ValueError(f"--samples must be at least 2 (a ranking needs two), got {samples}")
-        if ranking_after < 0:
-            raise ValueError(f"--ranking-after must be >= 0 demonstrator steps, got {ranking_after}")
+        ranking_situation(ranking_after)
         report = evaluate_predictor(checkpoint, dataset, episodes, proposal=proposal, suite_name=suite, samples=samples,
-                                    ranking_after=ranking_after)
+                                    ranking_after=ranking_after, horizon=horizon)
         if curve:
             png = (out.with_suffix(".png") if out is not None else Path(checkpoint) / "learning_curve.png")
-            report["learning_curve"] = learning_curve(checkpoint, dataset, png, proposal, suite, min(samples, 32), episodes)
+            report["learning_curve"] = learning_curve(checkpoint, dataset, png, proposal, suite, min(samples, 32), episodes,
+                                                      ranking_after, horizon)
             report["learning_curve"]["png"] = str(png)
     except _user_errors() as e:
         _fail(_message(e))
@@ -397,8 +401,11 @@ def eval_predictor(checkpoint: Path = typer.Option(..., help="The --out of gvf t
         err.print(f"action sensitivity: last frame changes by {s['image']:.4f}, tracked point by {s['point_px']:.2f} px "
                   f"when the actions are shuffled", highlight=False)
     if "ranking" in report:
-        err.print(f"ranking agreement with the oracle: mean Spearman {report['ranking']['mean_spearman']:.3f}, elite gain "
-                  f"{report['ranking']['mean_elite_gain']:.3f} over {len(report['ranking']['tasks'])} tasks", highlight=False)
+        r = report["ranking"]
+        err.print(f"ranking agreement with the oracle: mean Spearman {r['mean_spearman']:.3f}, elite gain "
+                  f"{r['mean_elite_gain']:.3f} over {len(r['tasks'])} tasks"
+                  + (f" (left out, no sample lifted a tool: {', '.join(r['tasks_left_out'])})" if r["tasks_left_out"] else ""),
+                  highlight=False)
 
 
 TRAINABLE = {"proposal": "the action proposal model g_theta (MDN over action sequences)",

@@ -155,10 +155,55 @@ def spearman(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.corrcoef(ra, rb)[0, 1])
 
 
-def ranking_samples(proposal_path: Path, tasks: list, samples: int, horizon: int, after: int = 12, seed: int = 0) -> list[dict]:
-    """Per task, the situation after `after` steps of the scripted demonstrator (by then the tool is in hand and near
-    the pieces: from the first frame nothing moves within a horizon and every sample ties), M proposal samples from
-    there and their sim-oracle cost (the truth), computed once and shared by every checkpoint scored."""
+GRASP = "grasp"  # the ranking situation right after the proposal's own first grasp (see ranking_samples)
+
+
+def ranking_situation(after: int | str) -> int | str:
+    """`--ranking-after` as given: a number of demonstrator steps (>= 0) or "grasp"; anything else is refused."""
+    if isinstance(after, str) and after.strip().lower() == GRASP:
+        return GRASP
+    try:
+        steps = int(after)
+    except (TypeError, ValueError):
+        steps = -1
+    if steps < 0:
+        raise ValueError(f"--ranking-after must be a number of demonstrator steps >= 0 or '{GRASP}' (right after the "
+                         f"proposal's own first grasp), got {after!r}")
+    return steps
+
+
+def first_grasp(env, proposal, obs, seed: int, horizon: int, tries: int = 16) -> np.ndarray | None:
+    """The actions of the first of `tries` proposal samples from `obs` that lifts a tool, up to the step it does (the
+    situation a planner that grasped on the proposal alone replans from); None when none of them lifts one. The env
+    is left where it was."""
+    from gvf.policies.proposal import observation_batch
+
+    device = next(proposal.parameters()).device
+    batch = {k: v.to(device) for k, v in observation_batch(obs.image, obs.state).items()}
+    gen = torch.Generator(device).manual_seed(seed + 1)  # another stream than the ranked samples' (seed)
+    seqs = proposal.sample(batch, tries, horizon=horizon, generator=gen)[0].cpu().numpy()
+    seqs = np.clip(seqs, -np.asarray(env.config.max_delta), env.config.max_delta)
+    start = env.snapshot()
+    try:
+        for seq in seqs:
+            env.restore(start)
+            for t, action in enumerate(seq):
+                env.step(action)
+                if env.tool_lifted:
+                    return seq[:t + 1]
+        return None
+    finally:
+        env.restore(start)
+
+
+def ranking_samples(proposal_path: Path, tasks: list, samples: int, horizon: int, after: int | str = 12,
+                    seed: int = 0) -> list[dict]:
+    """Per task, the situation the samples start from, M proposal samples from there and their sim-oracle cost (the
+    truth), computed once and shared by every checkpoint scored. The situation: after `after` steps of the scripted
+    demonstrator (12: the tool in hand and near the pieces; from the first frame nothing moves within a horizon and
+    every sample ties), or, with after = "grasp", right after the proposal's own first sample that lifts a tool
+    (where the demonstrator puts the tool is not where a planner's own grasp leaves it); a task where none of 16
+    samples lifts one is left out."""
     from gvf_data.env import TabletopEnv
     from gvf_data.tasks import task_pixels
     from gvf.pipelines.demonstrator import ScriptedDemonstrator
@@ -166,6 +211,7 @@ def ranking_samples(proposal_path: Path, tasks: list, samples: int, horizon: int
     from gvf.policies.oracle_predictor import SimOraclePredictor
     from gvf.policies.proposal import observation_batch
 
+    after = ranking_situation(after)
     proposal = load_policy(proposal_path).eval()
     device = next(proposal.parameters()).device
     out = []
@@ -177,10 +223,17 @@ def ranking_samples(proposal_path: Path, tasks: list, samples: int, horizon: int
             camera = Camera.from_model(env.model, env.config.scene.height, env.config.scene.width)
             _, goals = task_pixels(task, camera)
             designated = lambda: camera.project(env.object_centres()[list(task.designated)])
-            demo = ScriptedDemonstrator(task, env, np.random.default_rng(seed))
+            if after == GRASP:
+                plan = first_grasp(env, proposal, obs, seed, horizon)
+                if plan is None:
+                    continue
+                act = lambda _obs, steps=iter(plan): next(steps)
+                steps = len(plan)
+            else:
+                act, steps = ScriptedDemonstrator(task, env, np.random.default_rng(seed)).act, after
             frames, states, actions, pixels = [obs.image], [obs.state], [], [designated()]
-            for _ in range(after):
-                actions.append(np.asarray(demo.act(obs), np.float32))
+            for _ in range(steps):
+                actions.append(np.asarray(act(obs), np.float32))
                 obs = env.step(actions[-1])
                 frames.append(obs.image), states.append(obs.state), pixels.append(designated())
             batch = {k: v.to(device) for k, v in observation_batch(obs.image, obs.state).items()}
@@ -194,7 +247,7 @@ def ranking_samples(proposal_path: Path, tasks: list, samples: int, horizon: int
         finally:
             env.close()
         out.append({"task": spec.name, "history": (frames, states, actions, pixels), "goals": goals, "samples": seqs,
-                    "oracle_cost": truth})
+                    "oracle_cost": truth, "start_step": steps})
     return out
 
 
@@ -202,13 +255,18 @@ def elite_gain(learned: np.ndarray, truth: np.ndarray, elites: int = 10) -> floa
     """What picking the elites by the learned cost is worth, in the truth's cost: (mean of all - mean of the learned
     elites) / (mean of all - mean of the true elites). 1 = the planner's refit starts from the samples the truth
     would pick, 0 = from a random draw, below 0 = worse than random; 0 when every sample costs the same.
-    `elites` is capped at a quarter of the samples, so that some are left to be wrong about."""
-    truth = np.asarray(truth, float)
+    `elites` is capped at a quarter of the samples, so that some are left to be wrong about. Samples the learned
+    cost ties at the elite boundary count by the mean of their truth (ties broken at random, in expectation): a
+    predictor that predicts the same for every sample gains exactly 0, not whatever the samples' order gives."""
+    learned, truth = np.asarray(learned, float), np.asarray(truth, float)
     k = max(1, min(elites, len(truth) // 4))
     mean, best = truth.mean(), np.sort(truth)[:k].mean()
     if mean - best <= 1e-9:
         return 0.0
-    return float((mean - truth[np.argsort(learned, kind="stable")[:k]].mean()) / (mean - best))
+    edge = np.sort(learned)[k - 1]
+    inside, tied = learned < edge, learned == edge
+    picked = truth[inside].sum() + (k - inside.sum()) * truth[tied].mean()  # the boundary's share of k, at its mean
+    return float((mean - picked / k) / (mean - best))
 
 
 @torch.no_grad()
@@ -231,9 +289,12 @@ def ranking_agreement(model, cases: list[dict]) -> dict:
 
 
 def evaluate_predictor(checkpoint: Path, dataset: Path, max_episodes: int = 20, batch: int = 32, proposal: Path | None = None,
-                       suite_name: str = "seen", samples: int = 100, ranking_after: int = 12) -> dict:
+                       suite_name: str = "seen", samples: int = 100, ranking_after: int | str = 12, horizon: int = 21) -> dict:
     model = load_predictor(checkpoint).cpu()  # small batches of small images: the CPU is fine, and inputs live there
     cfg = model.config
+    if horizon < 1 or horizon % cfg.action_repeat:
+        raise ValueError(f"--horizon must be a positive multiple of the predictor's action_repeat ({cfg.action_repeat}: "
+                         f"one predicted frame per {cfg.action_repeat} control steps), got {horizon}")
     open_dataset(dataset)
     ep, which = held_out_episodes(checkpoint, dataset, cfg, max_episodes)
     report = {"checkpoint": str(checkpoint), "dataset": str(dataset), "which": which, "transforms": list(cfg.transforms), "push": bool(cfg.push),
@@ -246,13 +307,16 @@ def evaluate_predictor(checkpoint: Path, dataset: Path, max_episodes: int = 20, 
     if proposal is not None:
         from gvf_data.tasks import suite
 
-        report["ranking"] = {**ranking_agreement(model, ranking_samples(proposal, suite(suite_name), samples, 21, after=ranking_after)),
-                             "after_demo_steps": ranking_after}
+        tasks = suite(suite_name)
+        cases = ranking_samples(proposal, tasks, samples, horizon, after=ranking_after)
+        report["ranking"] = {**ranking_agreement(model, cases), "after": ranking_situation(ranking_after), "horizon": horizon,
+                             "start_steps": {c["task"]: c["start_step"] for c in cases},
+                             "tasks_left_out": [t.name for t in tasks if t.name not in {c["task"] for c in cases}]}
     return report
 
 
 def learning_curve(run: Path, dataset: Path, png: Path, proposal: Path | None = None, suite_name: str = "seen",
-                   samples: int = 32, max_episodes: int = 20) -> dict:
+                   samples: int = 32, max_episodes: int = 20, ranking_after: int | str = 12, horizon: int = 21) -> dict:
     """Tracking error at the last step (ratio to leave-in-place) and ranking agreement of every checkpoint of a run."""
     ckpts = sorted(p for p in (Path(run) / "checkpoints").glob("[0-9]*") if (p / "pretrained_model" / "config.json").exists())
     if not ckpts:
@@ -261,7 +325,7 @@ def learning_curve(run: Path, dataset: Path, png: Path, proposal: Path | None = 
     if proposal is not None:
         from gvf_data.tasks import suite
 
-        cases = ranking_samples(proposal, suite(suite_name), samples, 21)
+        cases = ranking_samples(proposal, suite(suite_name), samples, horizon, after=ranking_after)
     models = [load_predictor(ck / "pretrained_model").cpu() for ck in ckpts]
     ep, which = held_out_episodes(run, dataset, models[0].config, max_episodes)  # one run: one config, decoded once
     if ep is None:

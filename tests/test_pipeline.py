@@ -113,7 +113,7 @@ def test_eval_predictor_measures_what_planning_needs_and_draws_the_learning_curv
     assert report["action_sensitivity"]["sequences"] == (report["sequences"] if report["sequences"] > 1 else 0) and report["sequences"] >= 1
     ranking = report["ranking"]
     assert sorted(ranking["tasks"]) == ["choice_one_object", "choice_two_objects"] and ranking["samples"] == 6
-    assert ranking["after_demo_steps"] == 12
+    assert ranking["after"] == 12 and ranking["start_steps"] == {t: 12 for t in ranking["tasks"]} and ranking["tasks_left_out"] == []
     assert all(-1 <= t["spearman"] <= 1 and t["oracle_cost_std"] >= 0 for t in ranking["tasks"].values())
     assert ranking["mean_spearman"] == pytest.approx(np.mean([t["spearman"] for t in ranking["tasks"].values()]), abs=1e-3)
     assert all(t["elite_gain"] <= 1 for t in ranking["tasks"].values())
@@ -128,9 +128,18 @@ def test_eval_predictor_measures_what_planning_needs_and_draws_the_learning_curv
     start = json.loads(run_gvf("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", held,
                                "--proposal", run / "models" / "proposal", "--suite", "choice", "--samples", 4, "--ranking-after", 0,
                                "--json").stdout)["ranking"]
-    assert start["after_demo_steps"] == 0 and start["samples"] == 4 and all(-1 <= t["spearman"] <= 1 for t in start["tasks"].values())
-    bad = run_gvf("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", held, "--ranking-after", -1, check=False)
-    assert bad.returncode == 2 and "--ranking-after must be >= 0" in bad.stderr
+    assert start["after"] == 0 and start["samples"] == 4 and all(-1 <= t["spearman"] <= 1 for t in start["tasks"].values())
+    grasp = json.loads(run_gvf("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", held,
+                               "--proposal", run / "models" / "proposal", "--suite", "choice", "--samples", 4, "--ranking-after",
+                               "grasp", "--horizon", 12, "--json").stdout)["ranking"]
+    assert grasp["after"] == "grasp" and grasp["horizon"] == 12
+    assert sorted([*grasp["tasks"], *grasp["tasks_left_out"]]) == ["choice_one_object", "choice_two_objects"]
+    assert all(1 <= grasp["start_steps"][t] <= 12 for t in grasp["tasks"]), "the proposal's own steps up to its lift"
+    for wrong in (-1, "nowhere"):
+        bad = run_gvf("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", held, "--ranking-after", wrong, check=False)
+        assert bad.returncode == 2 and "--ranking-after must be a number of demonstrator steps >= 0 or 'grasp'" in bad.stderr
+    bad = run_gvf("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", held, "--horizon", 20, check=False)
+    assert bad.returncode == 2 and "--horizon must be a positive multiple of the predictor's action_repeat (3" in bad.stderr
 
 
 def test_oracle_controls_run_with_a_small_sample_count(tiny_run, tmp_path):

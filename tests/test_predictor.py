@@ -236,6 +236,10 @@ def test_elite_gain_is_one_for_the_truths_own_pick_zero_for_chance_and_negative_
     chance = [elite_gain(np.random.default_rng(k).random(100), truth) for k in range(200)]
     assert abs(np.mean(chance)) < 0.05, "a cost unrelated to the truth gains nothing on average"
     assert elite_gain(truth, np.ones(100)) == 0.0, "nothing to gain where every sample costs the same"
+    assert elite_gain(np.zeros(100), truth) == pytest.approx(0.0, abs=1e-12), "a constant prediction picks at chance"
+    two_levels = np.where(np.arange(100) < 5, 0.0, 1.0)  # 5 clear picks, then 5 of the other 95 tied
+    expected = (truth[:5].sum() + 5 * truth[5:].mean()) / 10
+    assert elite_gain(two_levels, truth) == pytest.approx((truth.mean() - expected) / (truth.mean() - best))
 
 
 @pytest.fixture(scope="module")
@@ -349,3 +353,54 @@ def test_supervised_points_are_items_never_the_tool_unless_asked():
     evaluated = track_targets(ep, frames, cfg, camera)  # evaluation tracks items too: the planner's currency
     assert np.allclose(evaluated["truth"][0, -1], moving_item, atol=1e-4) and evaluated["moved"][1] <= 0
     assert evaluated["still"].tolist() == [True, False]
+
+
+class _FixedSequences(torch.nn.Module):
+    """Stands in for the proposal's sampler only: hands back the same action sequences for any observation."""
+
+    def __init__(self, seqs: np.ndarray):
+        super().__init__()
+        self.seqs = torch.as_tensor(seqs, dtype=torch.float32)
+        self.anchor = torch.nn.Parameter(torch.zeros(1))  # the device first_grasp reads
+
+    def sample(self, batch, num_samples, horizon=None, generator=None):
+        return self.seqs[None, :num_samples, :horizon]
+
+
+def _lifted_after(env, task, actions) -> bool:
+    env.reset(task.layout, task.allowed_region)
+    for a in actions:
+        env.step(a)
+    return env.tool_lifted
+
+
+def test_first_grasp_plays_samples_until_one_lifts_a_tool_and_leaves_the_env_as_it_was():
+    from gvf_data.env import TabletopEnv
+    from gvf_data.tasks import suite
+    from gvf.pipelines.demonstrator import ScriptedDemonstrator
+    from gvf.pipelines.eval_predictor import first_grasp, ranking_situation
+
+    task = suite("seen")[0].instance()
+    env = TabletopEnv()
+    try:
+        obs = env.reset(task.layout, task.allowed_region)
+        start = env.object_positions().copy()
+        demo, o, grasp = ScriptedDemonstrator(task, env, np.random.default_rng(0)), obs, []
+        for _ in range(21):  # the demonstrator's own grasp, recorded, then undone
+            grasp.append(np.asarray(demo.act(o), np.float32))
+            o = env.step(grasp[-1])
+        lifted_at = next(t for t in range(1, 22) if _lifted_after(env, task, grasp[:t]))
+        obs = env.reset(task.layout, task.allowed_region)
+        still = np.zeros_like(np.stack(grasp))
+        seqs = np.stack([still, np.stack(grasp)])  # (2, 21, 4): the first never grasps, the second does
+        plan = first_grasp(env, _FixedSequences(seqs), obs, seed=0, horizon=21, tries=2)
+        np.testing.assert_allclose(plan, np.stack(grasp)[:lifted_at])  # up to the step the tool is lifted, no further
+        np.testing.assert_allclose(env.object_positions(), start)  # restored: nothing moved, nothing lifted
+        assert not env.tool_lifted
+        assert first_grasp(env, _FixedSequences(still[None]), obs, seed=0, horizon=21, tries=1) is None
+    finally:
+        env.close()
+    assert ranking_situation("grasp") == "grasp" and ranking_situation(" Grasp ") == "grasp" and ranking_situation("6") == 6
+    for wrong in (-1, "-3", "soon", None):
+        with pytest.raises(ValueError, match=r"a number of demonstrator steps >= 0 or 'grasp'.*got"):
+            ranking_situation(wrong)
