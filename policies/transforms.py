@@ -289,8 +289,9 @@ class HandMotion(Transformation):
         way, so backward-warping `held` by -(1 - a) f gives the footprint at a; their maximum over a is the region
         swept. A piece there is pushed along: the table-plane candidate reads from the swept region."""
         held_flow, table_flow = params[:, 0], params[:, 1]  # (B, 2, H, W) each
-        back = torch.stack([-(1.0 - a) * held_flow for a in torch.linspace(0, 1, fractions).tolist()], 1)  # (B, n, 2, H, W)
-        swept = warp_all(held[:, None], back).amax(1)  # (B, 1, H, W) swept region, before the step
+        # fractions 0, 1/(n-1), ..., 1; at a = 1 the footprint is `held` itself (no warp needed)
+        back = torch.stack([-(1.0 - a) * held_flow for a in torch.linspace(0, 1, fractions).tolist()[:-1]], 1)  # (B, n-1, 2, H, W)
+        swept = torch.maximum(warp_all(held[:, None], back).amax(1), held[:, None])  # (B, 1, H, W) swept region, before the step
         return flow_warp(swept, table_flow)[:, 0].clamp(0.0, 1.0)  # moved like a pushed piece
 
     @staticmethod

@@ -26,10 +26,12 @@ def pixel_grid(height: int, width: int, device=None, dtype=torch.float32) -> Ten
 def flow_warp(image: Tensor, flow: Tensor) -> Tensor:
     """Backward-warp (B, C, H, W) by flow (B, 2, H, W) (dx, dy in pixels); outside the image reads as 0."""
     b, _, h, w = image.shape
-    src = pixel_grid(h, w, image.device, image.dtype) + flow.permute(0, 2, 3, 1)  # (B, H, W, 2) source pixels
-    # grid_sample wants [-1, 1] with -1 / 1 at the centres of the border pixels (align_corners=True).
+    src = flow.permute(0, 2, 3, 1) + pixel_grid(h, w, image.device, image.dtype)  # (B, H, W, 2) source pixels
+    # grid_sample wants [-1, 1] with -1 / 1 at the centres of the border pixels (align_corners=True). In place on
+    # the fresh `src` (the planner warps ~400 maps a step; three new tensors cost as much as the sampling), the same
+    # arithmetic as 2 * src / scale - 1, so an integer shift still lands exactly on pixel centres.
     scale = torch.tensor([max(w - 1, 1), max(h - 1, 1)], device=image.device, dtype=image.dtype)
-    return F.grid_sample(image, 2 * src / scale - 1, mode="bilinear", padding_mode="zeros", align_corners=True)
+    return F.grid_sample(image, src.mul_(2).div_(scale).sub_(1), mode="bilinear", padding_mode="zeros", align_corners=True)
 
 
 def composite(candidates: Tensor | list[Tensor], mask_logits: Tensor) -> tuple[Tensor, Tensor]:
