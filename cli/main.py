@@ -369,13 +369,12 @@ def eval_predictor(checkpoint: Path = typer.Option(..., help="The --out of gvf t
     """Tracking error of designated pixels, action sensitivity, ranking agreement with the oracle, PSNR/SSIM."""
     from gvf_data.dataset import write_atomic
     from gvf_data.tasks import suite as get_suite
-    from gvf.pipelines.eval_predictor import evaluate_predictor, learning_curve, ranking_situation
+    from gvf.pipelines.eval_predictor import evaluate_predictor, learning_curve
 
     try:
         get_suite(suite)
         if samples < 2:
             raise ValueError(f"--samples must be at least 2 (a ranking needs two), got {samples}")
-        ranking_situation(ranking_after)
         report = evaluate_predictor(checkpoint, dataset, episodes, proposal=proposal, suite_name=suite, samples=samples,
                                     ranking_after=ranking_after, horizon=horizon)
         if curve:

@@ -172,17 +172,23 @@ def ranking_situation(after: int | str) -> int | str:
     return steps
 
 
-def first_grasp(env, proposal, obs, seed: int, horizon: int, tries: int = 16) -> np.ndarray | None:
-    """The actions of the first of `tries` proposal samples from `obs` that lifts a tool, up to the step it does (the
-    situation a planner that grasped on the proposal alone replans from); None when none of them lifts one. The env
-    is left where it was."""
+def proposal_samples(proposal, obs, samples: int, horizon: int, seed: int, max_delta) -> np.ndarray:
+    """(samples, horizon, A) proposal action sequences from `obs`, clipped to the env's limits as it would clip them."""
     from gvf.policies.proposal import observation_batch
 
     device = next(proposal.parameters()).device
     batch = {k: v.to(device) for k, v in observation_batch(obs.image, obs.state).items()}
-    gen = torch.Generator(device).manual_seed(seed + 1)  # another stream than the ranked samples' (seed)
-    seqs = proposal.sample(batch, tries, horizon=horizon, generator=gen)[0].cpu().numpy()
-    seqs = np.clip(seqs, -np.asarray(env.config.max_delta), env.config.max_delta)
+    gen = torch.Generator(device).manual_seed(seed)
+    seqs = proposal.sample(batch, samples, horizon=horizon, generator=gen)[0].cpu().numpy()
+    return np.clip(seqs, -np.asarray(max_delta), max_delta)
+
+
+def first_grasp(env, proposal, obs, seed: int, horizon: int, tries: int = 16) -> np.ndarray | None:
+    """The actions of the first of `tries` proposal samples from `obs` that lifts a tool, up to the step it does (the
+    situation a planner that grasped on the proposal alone replans from); None when none of them lifts one. The env
+    is left where it was."""
+    # seed + 1: another stream than the ranked samples' (seed)
+    seqs = proposal_samples(proposal, obs, tries, horizon, seed + 1, env.config.max_delta)
     start = env.snapshot()
     try:
         for seq in seqs:
@@ -209,11 +215,9 @@ def ranking_samples(proposal_path: Path, tasks: list, samples: int, horizon: int
     from gvf.pipelines.demonstrator import ScriptedDemonstrator
     from gvf.pipelines.train_proposal import load_policy
     from gvf.policies.oracle_predictor import SimOraclePredictor
-    from gvf.policies.proposal import observation_batch
 
     after = ranking_situation(after)
     proposal = load_policy(proposal_path).eval()
-    device = next(proposal.parameters()).device
     out = []
     for spec in tasks:
         task = spec.instance()
@@ -227,8 +231,7 @@ def ranking_samples(proposal_path: Path, tasks: list, samples: int, horizon: int
                 plan = first_grasp(env, proposal, obs, seed, horizon)
                 if plan is None:
                     continue
-                act = lambda _obs, steps=iter(plan): next(steps)
-                steps = len(plan)
+                act, steps = (lambda _obs, queue=iter(plan): next(queue)), len(plan)
             else:
                 act, steps = ScriptedDemonstrator(task, env, np.random.default_rng(seed)).act, after
             frames, states, actions, pixels = [obs.image], [obs.state], [], [designated()]
@@ -236,10 +239,7 @@ def ranking_samples(proposal_path: Path, tasks: list, samples: int, horizon: int
                 actions.append(np.asarray(act(obs), np.float32))
                 obs = env.step(actions[-1])
                 frames.append(obs.image), states.append(obs.state), pixels.append(designated())
-            batch = {k: v.to(device) for k, v in observation_batch(obs.image, obs.state).items()}
-            gen = torch.Generator(device).manual_seed(seed)
-            seqs = proposal.sample(batch, samples, horizon=horizon, generator=gen)[0].cpu().numpy()
-            seqs = np.clip(seqs, -np.asarray(env.config.max_delta), env.config.max_delta)
+            seqs = proposal_samples(proposal, obs, samples, horizon, seed, env.config.max_delta)
             oracle = SimOraclePredictor(env)
             oracle.set_context(pixels[-1])
             truth = oracle.predict(seqs, images=False).cost(goals)
@@ -290,6 +290,7 @@ def ranking_agreement(model, cases: list[dict]) -> dict:
 
 def evaluate_predictor(checkpoint: Path, dataset: Path, max_episodes: int = 20, batch: int = 32, proposal: Path | None = None,
                        suite_name: str = "seen", samples: int = 100, ranking_after: int | str = 12, horizon: int = 21) -> dict:
+    after = ranking_situation(ranking_after)  # refused before anything is loaded
     model = load_predictor(checkpoint).cpu()  # small batches of small images: the CPU is fine, and inputs live there
     cfg = model.config
     if horizon < 1 or horizon % cfg.action_repeat:
@@ -308,10 +309,10 @@ def evaluate_predictor(checkpoint: Path, dataset: Path, max_episodes: int = 20, 
         from gvf_data.tasks import suite
 
         tasks = suite(suite_name)
-        cases = ranking_samples(proposal, tasks, samples, horizon, after=ranking_after)
-        report["ranking"] = {**ranking_agreement(model, cases), "after": ranking_situation(ranking_after), "horizon": horizon,
-                             "start_steps": {c["task"]: c["start_step"] for c in cases},
-                             "tasks_left_out": [t.name for t in tasks if t.name not in {c["task"] for c in cases}]}
+        cases = ranking_samples(proposal, tasks, samples, horizon, after=after)
+        start_steps = {c["task"]: c["start_step"] for c in cases}
+        report["ranking"] = {**ranking_agreement(model, cases), "after": after, "horizon": horizon, "start_steps": start_steps,
+                             "tasks_left_out": [t.name for t in tasks if t.name not in start_steps]}
     return report
 
 
