@@ -11,6 +11,8 @@ all its actions, with no ground truth afterwards. Per predicted step:
   to the point's true projection. The baseline leaves the point in place. Only points that really
   move (more than 1 px over the sequence) are scored: a still point is trivially tracked by both;
 - false motion: how far a point of an object that stays put is predicted to drift (px; 0 is right);
+- the fingertips: how far the projection of the predicted robot state is from the true one (px): the hand
+  transformation moves the fingers from there, so an error of a few px there makes copying the better answer;
 - action sensitivity: how much the last predicted frame (mean absolute difference, pixels in [0, 1]) and
   the tracked point (px) change when the actions are shuffled across the batch; a predictor that ignores
   its actions cannot rank action sequences.
@@ -97,7 +99,7 @@ def sequence_quality(model, ep, batch: int = 32, image_metrics: bool = True) -> 
     camera = Camera.for_scene(h, w)
     starts, ends = all_sequences(ep, cfg)
     c, steps = cfg.context_frames, cfg.sequence_length - cfg.context_frames
-    sums = {k: np.zeros(steps) for k in ("psnr", "psnr_copy", "ssim", "ssim_copy", "track", "track_copy", "still")}
+    sums = {k: np.zeros(steps) for k in ("psnr", "psnr_copy", "ssim", "ssim_copy", "track", "track_copy", "still", "tips")}
     tracked, stills, sens_image, sens_point, n_sens = np.zeros(steps), 0, 0.0, 0.0, 0
     for k in range(0, len(starts), batch):
         b = sequence_batch(ep, starts[k:k + batch], cfg, "cpu", ends[k:k + batch])
@@ -118,6 +120,8 @@ def sequence_quality(model, ep, batch: int = 32, image_metrics: bool = True) -> 
         sums["track"] += (np.linalg.norm(expected - t["truth"], axis=-1) * valid[:, None]).sum(0)
         sums["track_copy"] += (np.linalg.norm(t["start"][:, 0][:, None] - t["truth"], axis=-1) * valid[:, None]).sum(0)
         tracked += valid.sum()
+        project = lambda xyz: camera.project(xyz.reshape(-1, 3).numpy()).reshape(n, steps, 2)
+        sums["tips"] += np.linalg.norm(project(out.states[:, c - 1:, :3]) - project(b["observation.state"][:, c:, :3]), axis=-1).sum(0)
         # false motion: how far a point that stays put is predicted to go
         drift = np.linalg.norm(expected_pixels(out.pixel_maps[:, :, 1]).numpy() - t["start"][:, 1][:, None], axis=-1)  # (B, steps)
         sums["still"] += (drift * t["still"][:, None]).sum(0)
@@ -132,7 +136,8 @@ def sequence_quality(model, ep, batch: int = 32, image_metrics: bool = True) -> 
                  "ssim": round(float(sums["ssim"][i]) / n, 4), "ssim_copy": round(float(sums["ssim_copy"][i]) / n, 4),
                  "tracking_px": round(float(sums["track"][i]) / max(tracked[i], 1), 3),
                  "tracking_px_copy": round(float(sums["track_copy"][i]) / max(tracked[i], 1), 3),
-                 "still_point_drift_px": round(float(sums["still"][i]) / max(stills, 1), 3)} for i in range(steps)]
+                 "still_point_drift_px": round(float(sums["still"][i]) / max(stills, 1), 3),
+                 "fingertips_px": round(float(sums["tips"][i]) / n, 3)} for i in range(steps)]
     last = per_step[-1]
     return {"sequences": int(n), "tracked_sequences": int(tracked[0]), "still_sequences": stills, "per_step": per_step,
             "tracking_ratio_last": round(float(last["tracking_px"]) / max(last["tracking_px_copy"], 1e-9), 4),

@@ -7,7 +7,8 @@ of the samples is its weight, whatever its size). Episodes shorter than a sequen
 last frame is held with zero actions after it. The loss is the config's l1/l2 image loss plus the flow
 total-variation and state terms; scheduled sampling feeds the true frame with the inverse-sigmoid
 probability k / (k + exp(step / k)), per sequence and step (SAVP), with k scaled to the run so the second
-half trains mostly on the model's own predictions. The recipe against the copy trap: for `warmup` steps the
+half trains mostly on the model's own predictions. The recipe against the copy trap: the robot's state predicted
+by the commanded motion plus a learned residual (PredictorConfig.kinematic_state, the model's default); for `warmup` steps the
 previous- and first-frame candidates are withheld, so the masks learn to use the transformations first (a quarter
 of the run by default; none for a model with the contact prior, whose analytic candidates need no warm-up).
 Optional and reported apart (`track_weight`): supervision of the designated-pixel maps with tracked object

@@ -12,6 +12,13 @@ import sys
 from pathlib import Path
 
 
+PREDICTOR_FIELDS_BEFORE = {
+    "push": False,  # before the contact prior: no push gate
+    "kinematic_state": False,  # before the kinematic state prior: the state head predicted the whole change
+    "workspace": None,  # before the workspace box: the commanded motion was unbounded
+}
+
+
 class ModelError(ValueError):
     """A folder that holds no gvf model, or not the kind asked for."""
 
@@ -49,8 +56,11 @@ def load_model(path: Path, expect: str | tuple[str, ...] | None = None, device: 
     allowed = (expect,) if isinstance(expect, str) else (expect or tuple(classes))
     if config.type not in allowed:
         raise ModelError(f"{path} holds a {config.type!r} model; expected {' or '.join(allowed)}")
-    if config.type == "gvf_predictor" and "push" not in json.loads((folder / "config.json").read_text()):
-        config.push = False  # saved before the contact prior existed: the model has no push gate
+    if config.type == "gvf_predictor":  # fields added since: a model saved before one existed was trained without it
+        saved = json.loads((folder / "config.json").read_text())
+        for name, before in PREDICTOR_FIELDS_BEFORE.items():
+            if name not in saved:
+                setattr(config, name, before)
     config.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     with contextlib.redirect_stdout(sys.stderr):  # LeRobot prints a progress line; stdout is for --json
         return classes[config.type].from_pretrained(folder, config=config).eval()

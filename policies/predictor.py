@@ -13,12 +13,18 @@ that occluded parts can be recovered from the first frame):
     d_2 = conv(up(h_3) ++ h_2) + A_4;  d_1 = conv(up(d_2) ++ h_1) + A_5;  d_0 = conv(up(d_1) ++ I_t)
     params_j = transform_j(d_0, d_2, [pool(h_3), a_t, s_t], s_t, a_t);  masks = softmax(conv(d_0))
     I_{t+1} = sum_k mask_k * [transform_1(I_t), ..., I_t, I_1]_k
-    s_{t+1} = s_t + MLP(pool(h_3), a_t, s_t)
+    s_{t+1} = s_t + [commanded fingertip motion, 0] + MLP(pool(h_3), a_t, s_t)     (kinematic_state)
 
 The actions and state enter every level (A_i: a learned per-channel bias, which is what tiling them as
 channels into a conv amounts to away from the border). Designated-pixel propagation (equation 8) moves the
 maps with the very same operators: each transformation is applied once to the image and the maps stacked
 along the channels, and the same masks blend them (the maps renormalised to sum 1).
+
+The robot's own next state is known from the actions up to contact and the servo's lag (the commanded
+displacement, clipped as the env clips it, lands the fingertips within 0.3 px per model step on the demos), so
+the state head learns only the residual. Learning the whole change instead left the predicted fingertips 5-20 px
+off for hundreds of steps; the hand transformation, which reads them, then moved the fingers from the wrong
+place, copying the previous frame was the better answer there, and 1 run in 3 fell into the copy for good.
 
 Action repeat: with `action_repeat = k` one model step spans k control steps and takes the k actions
 concatenated; the planner then predicts 7 frames for a 21-step horizon. It is the lean preset's main
@@ -41,8 +47,9 @@ from lerobot.optim.optimizers import AdamConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
 
 from gvf_data.dataset import IMAGE_KEY
+from gvf_data.env import EnvConfig
 from gvf.policies.normalize import Standardizer
-from gvf.policies.transforms import CDNA, StepFeatures, build_transform, check_kernel_size, check_names
+from gvf.policies.transforms import CDNA, StepFeatures, build_transform, check_kernel_size, check_names, CommandedMotion
 from gvf.policies.warp import composite, expected_pixels
 
 
@@ -80,6 +87,8 @@ class PredictorConfig(PreTrainedConfig):
         camera: the rendering camera {pos, rot (row-major 3x3), fovy} (the hand transformation projects with it);
             None: the scene's fixed camera at image_shape, filled in when the model is built.
         max_delta: the env's per-step action limits (dx, dy, dz, dyaw): the hand transformation clips as the env does.
+        workspace: the env's box for the fingertips ((x0, x1), (y0, y1), (z0, z1)), kept as the env keeps its target
+            (EnvConfig.workspace); None: unbounded.
         lr: Adam learning rate (1e-3 as SAVP).
         tv_weight: weight of the flows' total-variation smoothness term (1e-3 as the reference).
         state_weight: weight of the predicted-state loss (squared error in normalised units).
@@ -92,6 +101,8 @@ class PredictorConfig(PreTrainedConfig):
             footprint swept during the step (HandMotion.pushed), scaled by a learned gate of the actions and state (a
             tool lifted over the pieces pushes nothing); elsewhere it starts 4 logits down, like the held prior.
             None: on whenever the transformations include hand.
+        kinematic_state: the predicted state moves by the commanded fingertip motion (x, y, z, yaw; clipped and kept in
+            the workspace as the env does) plus a learned residual (zero at the start); False: the state head learns the whole change.
     """
 
     image_shape: tuple[int, int, int] = (3, 48, 64)
@@ -108,6 +119,8 @@ class PredictorConfig(PreTrainedConfig):
     kernel_size: int = 27
     camera: dict | None = None
     max_delta: tuple[float, float, float, float] = (0.05, 0.05, 0.05, 0.4)
+    workspace: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] | None = field(
+        default_factory=lambda: EnvConfig().workspace)
     lr: float = 1e-3
     tv_weight: float = 1e-3
     state_weight: float = 1e-2
@@ -115,6 +128,7 @@ class PredictorConfig(PreTrainedConfig):
     schedule_k: float | None = None
     warmup_steps: int = 0
     push: bool | None = None
+    kinematic_state: bool = True
     normalization_mapping: dict[str, NormalizationMode] = field(default_factory=lambda: {
         "VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.MEAN_STD, "ACTION": NormalizationMode.MEAN_STD})
 
@@ -133,6 +147,8 @@ class PredictorConfig(PreTrainedConfig):
             self.push = "hand" in self.transforms
         if self.push and "hand" not in self.transforms:
             raise ValueError(f"push needs the hand transformation (it reads the held footprint), got transforms {self.transforms}")
+        if self.kinematic_state and self.state_dim < 4:
+            raise ValueError(f"kinematic_state needs a state that starts with x, y, z, yaw (state_dim >= 4), got state_dim {self.state_dim}")
         if self.warmup_steps < 0:
             raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
         if self.sequence_length <= self.context_frames:
@@ -286,7 +302,7 @@ class VideoPredictor(PreTrainedPolicy):
         counts = {"flow": cfg.num_flows, "flow_coarse": cfg.num_flows, "cdna": cfg.num_kernels, "hand": 2}
         self.transforms = nn.ModuleList([build_transform(
             name, channels=g, count=counts[name], summary=summary, kernel_size=cfg.kernel_size, image_hw=(h, w),
-            camera=cfg.camera, max_delta=cfg.max_delta) for name in cfg.transforms])
+            camera=cfg.camera, max_delta=cfg.max_delta, workspace=cfg.workspace) for name in cfg.transforms])
         # robot-aware input: where the hand is and goes, as two image channels of the last decoder level (the masks read them)
         self.hand = next((t for t in self.transforms if hasattr(t, "proximity")), None)
         starts = [sum(t.count for t in self.transforms[:i]) for i in range(len(self.transforms))]
@@ -304,6 +320,10 @@ class VideoPredictor(PreTrainedPolicy):
             nn.init.zeros_(self.push_gate.weight)
             nn.init.constant_(self.push_gate.bias, 2.0)
         self.state_head = nn.Sequential(nn.Linear(4 * g + cond, 64), nn.ReLU(), nn.Linear(64, cfg.state_dim))
+        self.kinematics = CommandedMotion(cfg.max_delta, cfg.workspace) if cfg.kinematic_state else None
+        if cfg.kinematic_state:  # the residual starts at 0: the state starts where the commanded motion takes it
+            nn.init.zeros_(self.state_head[2].weight)
+            nn.init.zeros_(self.state_head[2].bias)
 
     # ---- LeRobot's policy interface ----------------------------------------------------------------
 
@@ -378,7 +398,12 @@ class VideoPredictor(PreTrainedPolicy):
             eps = 1e-6
             next_maps = (next_maps + eps / next_maps[0, 0].numel()) / (next_maps.sum(dim=(-2, -1), keepdim=True) + eps)
         motion = torch.cat([t.motion(p) for t, p in zip(self.transforms, params)], dim=1) if details else None  # (B, N, 2, H, W)
-        next_state = state + self.state_head(torch.cat([x.mean(dim=(-2, -1)), cond], dim=-1))
+        change = self.state_head(torch.cat([x.mean(dim=(-2, -1)), cond], dim=-1))  # (B, S) normalised
+        if self.kinematics is not None:
+            d, yaw = self.kinematics(raw_state[:, :3], step_actions)  # (B, 3), (B,) data units
+            moved = torch.cat([d, yaw[:, None], d.new_zeros(len(d), self.config.state_dim - 4)], dim=1)  # the opening: learned
+            change = change + moved / self.norm.state_std
+        next_state = state + change
         return StepOutput(blend[:, :3], next_state, next_maps, motion, masks, params), new_hidden
 
     def group_actions(self, actions: Tensor) -> Tensor:
@@ -420,7 +445,10 @@ class VideoPredictor(PreTrainedPolicy):
             if pixel_maps is not None and t == context - 1:  # the maps start at the last context frame
                 maps = pixel_maps
             out, hidden = self.step(image, first, acts[:, t], state, hidden, maps, first_map, withhold_copies, details)
-            image, state, maps = out.image, out.state, out.maps
+            # the next step reads the predicted state as a measurement (where the hand transformation moves the fingers
+            # from); detached, only the state loss shapes it: the image and track losses, flowing back through the hand
+            # transformation, pulled the fingertips 2-4 px off over 500 steps
+            image, state, maps = out.image, out.state.detach(), out.maps
             if maps is not None:
                 out_maps.append(maps)
             outs.append(out)

@@ -53,6 +53,28 @@ class StepFeatures:
     """(B, k, A) the control actions of this model step in data units: dx, dy, dz, dyaw."""
 
 
+class CommandedMotion(nn.Module):
+    """Where k control actions take the fingertips, as the env moves its servo target: each action clipped to
+    max_delta, the position kept inside the workspace box after every step (None: no box; a random walk leans on
+    the walls, and without the box its prediction drifts off by centimetres within an episode). What it cannot
+    know, the servo's lag, contact and the task's allowed region, is left to a learned residual."""
+
+    def __init__(self, max_delta: tuple[float, ...], workspace: tuple[tuple[float, float], ...] | None):
+        super().__init__()
+        self.register_buffer("max_delta", torch.tensor(max_delta, dtype=torch.float32), persistent=False)
+        inf = [[-math.inf] * 3, [math.inf] * 3]
+        box = torch.tensor(workspace, dtype=torch.float32).T if workspace is not None else torch.tensor(inf)
+        self.register_buffer("box", box, persistent=False)  # (2, 3) low and high corner
+
+    def forward(self, tip: Tensor, actions: Tensor) -> tuple[Tensor, Tensor]:
+        """tip (B, 3), actions (B, k, A) in data units -> the displacement (B, 3) and the yaw change (B,) over the k steps."""
+        a = torch.maximum(torch.minimum(actions, self.max_delta), -self.max_delta)
+        p = tip
+        for i in range(a.shape[1]):
+            p = torch.maximum(torch.minimum(p + a[:, i, :3], self.box[1]), self.box[0])
+        return p - tip, a[..., 3].sum(1)
+
+
 class Transformation(nn.Module):
     """Base: `count` operators from `forward(features)`; `apply` moves a tensor with them."""
 
@@ -202,7 +224,8 @@ class HandMotion(Transformation):
     were rendered with (PredictorConfig.camera). No learned parameters: right from step 0 where it applies.
     """
 
-    def __init__(self, camera: dict, image_hw: tuple[int, int], max_delta: tuple[float, ...], plane_z: float = 0.012, **_):
+    def __init__(self, camera: dict, image_hw: tuple[int, int], max_delta: tuple[float, ...],
+                 workspace: tuple[tuple[float, float], ...] | None = None, plane_z: float = 0.012, **_):
         super().__init__()
         self.count = 2
         h, w = image_hw
@@ -213,17 +236,11 @@ class HandMotion(Transformation):
         self.register_buffer("ray", ray, persistent=False)  # (H, W, 3) world direction of each pixel's ray
         self.register_buffer("cam_pos", pos, persistent=False)
         self.register_buffer("cam_rot", rot, persistent=False)
-        self.register_buffer("max_delta", torch.tensor(max_delta, dtype=torch.float32), persistent=False)
+        self.commanded = CommandedMotion(max_delta, workspace)
         self.focal, self.plane_z, self.hw = focal, plane_z, (h, w)
         # what does not change from step to step: the pixel grid and where every ray meets the table plane
         self.register_buffer("pix", pixel_grid(h, w), persistent=False)  # (1, H, W, 2)
         self.register_buffer("table", self.on_plane(torch.tensor([plane_z])), persistent=False)  # (1, H, W, 3)
-
-    def commanded(self, actions: Tensor) -> tuple[Tensor, Tensor]:
-        """(B, k, A) actions (data units) -> the displacement (B, 3) and yaw (B,) over the k steps, each step clipped
-        as the env clips it."""
-        a = torch.maximum(torch.minimum(actions, self.max_delta), -self.max_delta)
-        return a[..., :3].sum(1), a[..., 3].sum(1)
 
     def on_plane(self, z: Tensor) -> Tensor:
         """(B,) plane heights -> (B, H, W, 3) where each pixel's ray meets the plane z."""
@@ -254,8 +271,8 @@ class HandMotion(Transformation):
         return flow.permute(0, 3, 1, 2)
 
     def forward(self, f: StepFeatures) -> Tensor:
-        d, yaw = self.commanded(f.actions)  # (B, 3), (B,)
         tip = f.state[:, :3]
+        d, yaw = self.commanded(tip, f.actions)  # (B, 3), (B,)
         held = self._flow(self.on_plane(tip[:, 2] + d[:, 2]), tip, d, yaw)  # the fingertips' plane, full motion
         on_table = torch.cat([tip[:, :2], torch.full_like(tip[:, 2:], self.plane_z)], 1)  # the point of the table below them
         flat = torch.cat([d[:, :2], torch.zeros_like(d[:, 2:])], 1)  # a pushed piece does not move vertically
@@ -274,7 +291,7 @@ class HandMotion(Transformation):
         now and one around where the commanded motion takes them."""
         tip = state[:, :3]
         maps = [torch.exp(-(self.pix - self.project(p)[:, None, None]).square().sum(-1) / (2 * sigma_px**2))
-                for p in (tip, tip + self.commanded(actions)[0])]
+                for p in (tip, tip + self.commanded(tip, actions)[0])]
         return torch.stack(maps, 1)
 
     PUSH_DEPTH = 4.0

@@ -116,7 +116,9 @@ def moving_square_batch(n=2, t=5, k=3):
 # end at 0.0101): the softmaxes saturate, as README says (benchmarks/predictor_flows.py --square).
 @pytest.mark.parametrize("transforms,seed", [(("cdna", "hand"), 1), (("flow_coarse",), 0)])  # the contact prior off: its own test below
 def test_a_tiny_model_learns_a_moving_square_and_tracks_it(transforms, seed):
-    model = make(ngf=8, transforms=transforms, push=False, seed=seed)
+    # a synthetic world: the actions move the square, not a hand, and the hand waits outside the env's workspace; the
+    # kinematic state and the workspace box would walk it into view
+    model = make(ngf=8, transforms=transforms, push=False, seed=seed, kinematic_state=False, workspace=None)
     model.train()
     batch = moving_square_batch()
     copy_loss = (batch[IMAGE_KEY][:, 1:] - batch[IMAGE_KEY][:, 1:2].expand(-1, 4, -1, -1, -1)).abs().mean().item()
@@ -196,6 +198,31 @@ def test_a_tiny_model_with_the_contact_prior_learns_that_the_held_bar_pushes_a_s
     error = np.linalg.norm(where - centres[:, -1], axis=1)
     stay = np.linalg.norm(centres[0, -1] - centres[0, c - 1])
     assert error[0] < 0.3 * stay and error[1] < 1.0, (where, centres[:, -1])
+
+
+def test_the_predicted_state_starts_at_the_commanded_motion_and_the_env_agrees(random15):
+    """kinematic_state: before any training the state moves by the commanded displacement and yaw, clipped and kept
+    in the workspace as the env does, the opening stays; on recorded random episodes that puts the fingertips'
+    projection within a pixel of the truth at every predicted step (gvf eval predictor's fingertips_px), where the
+    untrained whole-change head is far off."""
+    model = make()
+    k = model.config.action_repeat
+    state = torch.tensor([[0.0, 0.0, 0.05, 0.0, 0.02]])
+    actions = torch.tensor([[0.01, -0.02, 0.10, 0.5]]).repeat(1, 2 * k, 1)  # dz and dyaw beyond max_delta (0.05, 0.4)
+    with torch.no_grad():
+        states = model.rollout(torch.rand(1, 2, 3, 48, 64), state, actions).states  # (1, 2, 5)
+    # 3 steps of (0.01, -0.02, 0.05 (clipped), 0.4 (clipped)); z stops at the workspace's top, 0.20
+    expected = torch.tensor([[0.03, -0.06, 0.20, 1.2, 0.02], [0.06, -0.12, 0.20, 2.4, 0.02]])
+    torch.testing.assert_close(states[0], expected, atol=1e-5, rtol=0)
+
+    from gvf.pipelines.eval_predictor import sequence_quality
+
+    ep = load_episodes((random15,), 7)
+    err = {}
+    for name, mdl in (("kinematic", model), ("whole", make(kinematic_state=False))):
+        mdl.set_normalization(ep.stats)
+        err[name] = [p["fingertips_px"] for p in sequence_quality(mdl, ep, image_metrics=False)["per_step"]]
+    assert max(err["kinematic"]) < 1.0 and min(err["whole"]) > 5 * max(err["kinematic"]), err  # px, gvf eval predictor's measure
 
 
 @torch.no_grad()

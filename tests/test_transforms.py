@@ -177,17 +177,24 @@ def test_cdna_by_fft_equals_a_direct_zero_padded_correlation():
                 torch.testing.assert_close(fast[b, n], direct, rtol=0, atol=2e-5)
 
 
-def test_a_predictor_saved_before_the_contact_prior_loads_without_it(tmp_path):
+@pytest.mark.parametrize("field, absent", [("push", False), ("kinematic_state", False)])
+def test_a_predictor_saved_before_a_field_existed_loads_as_it_was_trained(tmp_path, field, absent):
+    """push (the contact prior) and kinematic_state came after models that were trained without them."""
     import json
 
     from gvf.policies.factory import load_model
 
     torch.manual_seed(0)
-    old = VideoPredictor(PredictorConfig.preset("tiny", transforms=("cdna", "hand"), push=False, device="cpu", push_to_hub=False))
+    old = VideoPredictor(PredictorConfig.preset("tiny", transforms=("cdna", "hand"), device="cpu", push_to_hub=False,
+                                                **{field: absent}))
     old.save_pretrained(tmp_path)
     cfg = json.loads((tmp_path / "config.json").read_text())
-    del cfg["push"]  # what a checkpoint from before the field holds
+    del cfg[field]  # what a checkpoint from before the field holds
     (tmp_path / "config.json").write_text(json.dumps(cfg))
     loaded = load_model(tmp_path, "gvf_predictor", device="cpu")
-    assert loaded.config.push is False and loaded.push_gate is None
+    assert getattr(loaded.config, field) is absent
+    assert (loaded.push_gate is None) == (not loaded.config.push)
     torch.testing.assert_close(loaded.mask_head.weight, old.mask_head.weight)
+    x, s, a = torch.rand(2, 3, 3, 48, 64), torch.randn(2, 5), 0.02 * torch.randn(2, 6, 4)
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.rollout(x, s, a).states, old.eval().rollout(x, s, a).states)
