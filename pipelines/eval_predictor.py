@@ -13,6 +13,10 @@ all its actions, with no ground truth afterwards. Per predicted step:
 - false motion: how far a point of an object that stays put is predicted to drift (px; 0 is right);
 - the fingertips: how far the projection of the predicted robot state is from the true one (px): the hand
   transformation moves the fingers from there, so an error of a few px there makes copying the better answer;
+- where the masks look on the pixels that change (`changing_pixels`): fed the true frames, on the pixels whose
+  colour changes by more than CHANGE from one model step to the next, each candidate's mean mask weight next to
+  how often it is the candidate with the smallest error there: a model in the copy trap weighs the previous frame
+  where it is almost never right;
 - action sensitivity: how much the last predicted frame (mean absolute difference, pixels in [0, 1]) and
   the tracked point (px) change when the actions are shuffled across the batch; a predictor that ignores
   its actions cannot rank action sequences.
@@ -91,6 +95,24 @@ def held_out_episodes(checkpoint: Path, dataset: Path, cfg, max_episodes: int):
     return ep.subset(np.arange(min(max_episodes, len(ep.starts)))), "a dataset the model did not train on"
 
 
+CHANGE = 0.08
+"""A pixel 'changes' when its colour (mean over the channels, in [0, 1]) moves by more than this in one model step."""
+
+
+def changing_pixels(model, images: torch.Tensor, states: torch.Tensor, actions: torch.Tensor) -> tuple[np.ndarray, np.ndarray, int]:
+    """One-step predictions from true frames (B, T, 3, H, W) -> per candidate, the summed mask weight and the count of
+    'smallest error' on the pixels that change, and how many pixels change."""
+    steps = images.shape[1] - 1
+    out = model.rollout(images, states, actions, true_mask=torch.ones(len(images), steps, dtype=torch.bool))
+    target = images[:, 1:]  # (B, T-1, 3, H, W)
+    change = (target - images[:, :-1]).abs().mean(2) > CHANGE  # (B, T-1, H, W)
+    best = (out.candidates - target[:, :, None]).abs().mean(3).argmin(2)  # (B, T-1, H, W) index of the closest candidate
+    k = out.masks.shape[2]
+    weight = np.array([(out.masks[:, :, j] * change).sum().item() for j in range(k)])
+    closest = np.array([((best == j) & change).sum().item() for j in range(k)])
+    return weight, closest, int(change.sum())
+
+
 @torch.no_grad()
 def sequence_quality(model, ep, batch: int = 32, image_metrics: bool = True) -> dict:
     """Per-step PSNR/SSIM (with copy-last), tracking error (with leave-in-place) and action sensitivity."""
@@ -101,6 +123,7 @@ def sequence_quality(model, ep, batch: int = 32, image_metrics: bool = True) -> 
     c, steps = cfg.context_frames, cfg.sequence_length - cfg.context_frames
     sums = {k: np.zeros(steps) for k in ("psnr", "psnr_copy", "ssim", "ssim_copy", "track", "track_copy", "still", "tips")}
     tracked, stills, sens_image, sens_point, n_sens = np.zeros(steps), 0, 0.0, 0.0, 0
+    weight, closest, changed, pixels = 0.0, 0.0, 0, 0
     for k in range(0, len(starts), batch):
         b = sequence_batch(ep, starts[k:k + batch], cfg, "cpu", ends[k:k + batch])
         t = track_targets(ep, b["frames"], cfg, camera)
@@ -126,6 +149,8 @@ def sequence_quality(model, ep, batch: int = 32, image_metrics: bool = True) -> 
         drift = np.linalg.norm(expected_pixels(out.pixel_maps[:, :, 1]).numpy() - t["start"][:, 1][:, None], axis=-1)  # (B, steps)
         sums["still"] += (drift * t["still"][:, None]).sum(0)
         stills += int(t["still"].sum())
+        w_k, c_k, ch = changing_pixels(model, images, b["observation.state"][:, 0], b["action"])
+        weight, closest, changed, pixels = weight + w_k, closest + c_k, changed + ch, pixels + images[:, 1:, 0].numel()
         if n > 1:  # the same frames with another sequence's actions
             other = run(b["action"].roll(1, dims=0))
             sens_image += (other.images[:, -1] - out.images[:, -1]).abs().mean().item() * n
@@ -142,7 +167,10 @@ def sequence_quality(model, ep, batch: int = 32, image_metrics: bool = True) -> 
     return {"sequences": int(n), "tracked_sequences": int(tracked[0]), "still_sequences": stills, "per_step": per_step,
             "tracking_ratio_last": round(float(last["tracking_px"]) / max(last["tracking_px_copy"], 1e-9), 4),
             "action_sensitivity": {"image": round(float(sens_image) / max(n_sens, 1), 5), "point_px": round(float(sens_point) / max(n_sens, 1), 4),
-                                   "sequences": n_sens}}
+                                   "sequences": n_sens},
+            "changing_pixels": {"share_of_image": round(changed / max(pixels, 1), 4),
+                                "mask_weight": {name: round(float(v) / max(changed, 1), 4) for name, v in zip(model.candidate_names, weight)},
+                                "closest": {name: round(float(v) / max(changed, 1), 4) for name, v in zip(model.candidate_names, closest)}}}
 
 
 def spearman(a: np.ndarray, b: np.ndarray) -> float:

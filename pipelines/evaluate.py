@@ -275,7 +275,15 @@ def evaluate_suite(specs: list[TaskSpec], method: str, seeds: int = 1, progress:
                 progress(i + 1, len(specs))
     finally:
         env.close()
-    return summarize(method, seeds, rows, time.time() - t0)
+    return summarize(method_label(method, setup), seeds, rows, time.time() - t0)
+
+
+def method_label(method: str, setup: EvalSetup) -> str:
+    """The name a method's rows carry in the report, the table and the chart: for a LeRobot policy its own type (act,
+    diffusion, ...), so that two stock policies stand side by side; the method's name otherwise."""
+    if method == "lerobot" and setup.lerobot_policy is not None:
+        return json.loads((model_folder(setup.lerobot_policy) / "config.json").read_text())["type"]
+    return method
 
 
 def read_cache(path: Path) -> list[dict]:

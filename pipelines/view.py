@@ -150,7 +150,7 @@ def log_prediction(checkpoint: Path, root: Path, episode: int, save: Path | None
     t = track_targets(ep, b["frames"], cfg, Camera.for_scene(h, w))  # the object point that moves most
     with torch.no_grad():
         out = model.rollout(b[IMAGE_KEY], b["observation.state"][:, 0], b["action"], pixel_maps=t["maps"], first_maps=t["first_maps"])
-    names = [f"{name}_{j}" for name, tr in zip(cfg.transforms, model.transforms) for j in range(tr.count)] + ["previous", "first"]
+    names = model.candidate_names
     views = rrb.Blueprint(rrb.Vertical(
         rrb.Horizontal(rrb.Spatial2DView(origin="truth", name="ground truth"), rrb.Spatial2DView(origin="prediction", name="prediction"),
                        rrb.Spatial2DView(origin="pixel_map", name="designated-pixel map")),

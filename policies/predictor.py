@@ -251,6 +251,8 @@ class StepOutput:
     """(B, N + 2, H, W): weights of the N transformed frames, the previous frame, the first frame."""
     params: list[Tensor]
     """Each transformation's raw parameters (flows, kernels), in config.transforms order."""
+    candidates: Tensor | None = None
+    """(B, N + 2, 3, H, W) the images the masks blend (None without details)."""
 
 
 @dataclass
@@ -271,6 +273,8 @@ class Rollout:
     """(B, T-1, n, K, K) the cdna kernels, when the model has them."""
     regularizer: Tensor | None = None
     """() the transformations' smoothness penalty, averaged over the steps."""
+    candidates: Tensor | None = None
+    """(B, T-1, N + 2, 3, H, W) the images each step's masks blend (None with details=False)."""
 
 
 class VideoPredictor(PreTrainedPolicy):
@@ -401,10 +405,16 @@ class VideoPredictor(PreTrainedPolicy):
         change = self.state_head(torch.cat([x.mean(dim=(-2, -1)), cond], dim=-1))  # (B, S) normalised
         if self.kinematics is not None:
             d, yaw = self.kinematics(raw_state[:, :3], step_actions)  # (B, 3), (B,) data units
-            moved = torch.cat([d, yaw[:, None], d.new_zeros(len(d), self.config.state_dim - 4)], dim=1)  # the opening: learned
-            change = change + moved / self.norm.state_std
+            commanded = torch.cat([d, yaw[:, None], d.new_zeros(len(d), self.config.state_dim - 4)], dim=1)  # the opening: learned
+            change = change + commanded / self.norm.state_std
         next_state = state + change
-        return StepOutput(blend[:, :3], next_state, next_maps, motion, masks, params), new_hidden
+        shown = torch.cat([g[:, :, :3] for g in candidates], dim=1) if details else None  # (B, N + 2, 3, H, W)
+        return StepOutput(blend[:, :3], next_state, next_maps, motion, masks, params, shown), new_hidden
+
+    @property
+    def candidate_names(self) -> list[str]:
+        """Names of the N + 2 candidates, in the masks' order: each transformation's (hand_0, ...), previous, first."""
+        return [f"{name}_{j}" for name, t in zip(self.config.transforms, self.transforms) for j in range(t.count)] + ["previous", "first"]
 
     def group_actions(self, actions: Tensor) -> Tensor:
         """(B, T*k, A) control actions (data units) -> (B, T, k*A) normalised model actions."""
@@ -426,7 +436,7 @@ class VideoPredictor(PreTrainedPolicy):
         (B, (T-1)*k, A) data units. pixel_maps (B, D, H, W): designated-pixel maps at the last context
         frame, propagated from there on; first_maps (B, D, H, W): the same points in the first frame (what
         the first-frame candidate carries; default pixel_maps, right when nothing moved in the context).
-        `details=False` leaves motion, masks and kernels out (None): planning and training need only the
+        `details=False` leaves motion, masks, kernels and candidates out (None): planning and training need only the
         images, states and maps, and stacking the rest cost a quarter of a planning rollout.
         """
         cfg = self.config
@@ -454,13 +464,13 @@ class VideoPredictor(PreTrainedPolicy):
             outs.append(out)
         stack = lambda xs: torch.stack(xs, 1)
         reg = torch.stack([tr.regularizer(p) for o in outs for tr, p in zip(self.transforms, o.params)]).mean()
-        motion = masks = kernels = None
+        motion = masks = kernels = candidates = None
         if details:
-            motion, masks = stack([o.motion for o in outs]), stack([o.masks for o in outs])
+            motion, masks, candidates = stack([o.motion for o in outs]), stack([o.masks for o in outs]), stack([o.candidates for o in outs])
             cdna = [[p for tr, p in zip(self.transforms, o.params) if isinstance(tr, CDNA)] for o in outs]
             kernels = stack([torch.cat(k, 1) for k in cdna]) if cdna[0] else None  # (B, T-1, n, K, K)
         return Rollout(stack([o.image for o in outs]), self.norm.unstate(stack([o.state for o in outs])), motion, masks,
-                       stack(out_maps) if out_maps else None, kernels, reg)
+                       stack(out_maps) if out_maps else None, kernels, reg, candidates)
 
     def forward(self, batch: dict[str, Tensor], p_true: float = 0.0, withhold_copies: bool = False,
                 track: dict | None = None) -> tuple[Tensor, dict]:

@@ -54,7 +54,7 @@ def test_lerobot_train_runs_a_stock_policy_on_gvf_demos_with_their_goal_camera_a
     last_line = lambda proc: json.loads(proc.stdout.strip().splitlines()[-1])
     report = last_line(run_gvf("eval", "--method", "lerobot", "--policy", out, "--task", "choice_one_object", "--json"))
     run = report["tasks"][0]["runs"][0]
-    assert run["steps"] == 30 and np.isfinite(run["mean_distance_cm"]) and report["method"] == "lerobot"
+    assert run["steps"] == 30 and np.isfinite(run["mean_distance_cm"]) and report["method"] == "act"  # its rows carry the policy's type
     again = last_line(run_gvf("eval", "--method", "lerobot", "--policy", out, "--task", "choice_one_object", "--json"))
     assert again["tasks"][0]["runs"] == report["tasks"][0]["runs"], "the same seed, the same run"
     bad = run_gvf("eval", "--method", "lerobot", "--task", "choice_one_object", check=False)

@@ -331,7 +331,7 @@ def test_the_first_frame_candidate_carries_the_first_frames_map():
 
 def test_action_sensitivity_is_zero_for_a_copy_and_large_for_the_hand(random15):
     """gvf eval predictor's action sensitivity: a model that copies the last frame ignores its actions; one that
-    moves everything with the commanded hand motion does not."""
+    moves everything with the commanded hand motion does not. Its changing-pixel report shows where each looks."""
     from gvf.pipelines.eval_predictor import sequence_quality
 
     ep = load_episodes((random15,), 7)
@@ -343,6 +343,12 @@ def test_action_sensitivity_is_zero_for_a_copy_and_large_for_the_hand(random15):
     index = sum(t.count for t in model.transforms[:hand])
     moving = sequence_quality(force(model, candidate=index), ep, image_metrics=False)
     assert moving["action_sensitivity"]["image"] > 0.01 and moving["action_sensitivity"]["point_px"] > 1.0
+    # where the masks look on the pixels that change: all on the forced candidate, whichever is closest there
+    for report, name in ((copy, "previous"), (moving, model.candidate_names[index])):
+        changing = report["changing_pixels"]
+        assert 0 < changing["share_of_image"] < 0.5 and changing["mask_weight"][name] == pytest.approx(1.0, abs=1e-3)
+        assert sum(changing["closest"].values()) == pytest.approx(1.0, abs=1e-3) and changing["closest"] == moving["changing_pixels"]["closest"]
+    assert copy["changing_pixels"]["closest"]["previous"] < 0.5  # the copy is rarely right where the image changes
 
 
 def test_supervised_points_are_items_never_the_tool_unless_asked():
