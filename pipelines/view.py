@@ -1,8 +1,9 @@
 """`gvf view`: log one episode of a gvf dataset to Rerun, in lerobot-dataset-viz's conventions.
 
 Same entity paths and timelines as `lerobot-dataset-viz` (`frame_index`, `timestamp`; the camera under its
-feature key, `action` and `state` as scalar series), plus what a gvf dataset adds: the gripper (opening,
-reflex, holding), the privileged object positions in 3-D with their names, and grasp events as a log.
+feature key, `action` and `state` as scalar series named by the dataset's features; `timestamp` as a duration
+from the episode's start), plus what a gvf dataset adds: the gripper (opening, reflex, holding), the objects in
+3-D as their own boxes, capsules and cylinders at the privileged poses, and grasp events as a log.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import numpy as np
 
 from gvf_data.dataset import IMAGE_KEY, DatasetError, episode_infos, open_dataset
 from gvf_data.env import ACTION_NAMES, STATE_NAMES, env_slots
+from gvf_data.tools import get_object
 
 
 def blueprint():
@@ -22,7 +24,7 @@ def blueprint():
 
     return rrb.Blueprint(rrb.Grid(
         rrb.Spatial2DView(origin=IMAGE_KEY, name="camera"),
-        rrb.Spatial3DView(origin="world", name="privileged object positions"),
+        rrb.Spatial3DView(origin="world", name="objects at their privileged poses"),
         rrb.TimeSeriesView(origin="action", name="action", overrides={"action": rr.SeriesLines(names=list(ACTION_NAMES))}),
         rrb.TimeSeriesView(origin="state", name="state", overrides={"state": rr.SeriesLines(names=list(STATE_NAMES))}),
         rrb.TimeSeriesView(origin="gripper", name="gripper"),
@@ -47,13 +49,16 @@ def log_episode(root: Path, episode: int, save: Path | None = None, web: bool = 
     start_recording(f"{ds.repo_id}/episode_{episode}", blueprint(), save, web, web_port)
 
     rr.log("world/table", rr.Boxes3D(centers=[[0, 0, -0.01]], half_sizes=[[0.28, 0.22, 0.01]], colors=[[160, 150, 135]]), static=True)
+    objects = {i: f"world/objects/{i}_{name}" for i, name in enumerate(labels) if name}
+    for i, path in objects.items():
+        log_shape(path, labels[i])
     rr.log("events", rr.TextLog(f"episode {episode}: tools {info['tools']}, items {info['items']}, source {info['source']}, seed {info['seed']}"), static=True)
     was_closed, was_holding = False, False
     for index in range(start, stop):
         item = ds[index]
         frame = int(item["frame_index"])
         rr.set_time("frame_index", sequence=frame)
-        rr.set_time("timestamp", timestamp=float(item["timestamp"]))
+        rr.set_time("timestamp", duration=float(item["timestamp"]))  # seconds from the start, not a date
         image = (item[IMAGE_KEY].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
         rr.log(IMAGE_KEY, rr.Image(image))
         state, action = item["observation.state"].numpy(), item["action"].numpy()
@@ -71,11 +76,40 @@ def log_episode(root: Path, episode: int, save: Path | None = None, web: bool = 
         was_closed, was_holding = closed, holding
         slots = env_slots(env)
         present = slots[:, 0] > 0.5
-        rr.log("world/objects", rr.Points3D(slots[present, 1:4], radii=0.012,
-                                            labels=[labels[i] if i < len(labels) else f"slot{i}" for i in np.flatnonzero(present)]))
+        for i in np.flatnonzero(present):  # the slot's pose: x, y, z and MuJoCo's quaternion (w, x, y, z)
+            if i in objects:
+                w, x, y, z = slots[i, 4:8]
+                rr.log(objects[i], rr.Transform3D(translation=slots[i, 1:4], quaternion=rr.Quaternion(xyzw=[x, y, z, w])))
         rr.log("world/fingertip", rr.Points3D([state[:3]], radii=0.01, colors=[[255, 60, 60]], labels=["fingertip"]))
     serve_until_interrupted(web and save is None, web_port)
     return save
+
+
+def log_shape(path: str, name: str) -> None:
+    """An object's parts (boxes, capsules, cylinders, spheres: MuJoCo sizes) as static children of `path`, in the object's
+    frame; the object's pose is logged on `path` each frame. A name the registry does not know shows as a ball."""
+    import rerun as rr
+
+    try:
+        parts = get_object(name).parts
+    except KeyError:
+        rr.log(f"{path}/part0", rr.Ellipsoids3D(half_sizes=[[0.012] * 3], labels=[name], fill_mode="solid"), static=True)
+        return
+    for j, part in enumerate(parts):
+        where = f"{path}/part{j}"
+        rr.log(where, rr.Transform3D(translation=part.pos, mat3x3=part.rotation()), static=True)
+        colour, label = [[int(255 * c) for c in part.rgba]], [name] if j == 0 else None
+        if part.type == "box":
+            shape = rr.Boxes3D(half_sizes=[part.size], colors=colour, labels=label, fill_mode="solid")
+        elif part.type == "capsule":  # rerun's capsule runs from its origin along +z; MuJoCo's is centred
+            radius, half = part.size
+            shape = rr.Capsules3D(lengths=[2 * half], radii=[radius], translations=[[0, 0, -half]], colors=colour, labels=label)
+        elif part.type == "cylinder":
+            radius, half = part.size
+            shape = rr.Cylinders3D(lengths=[2 * half], radii=[radius], colors=colour, labels=label, fill_mode="solid")
+        else:
+            shape = rr.Ellipsoids3D(half_sizes=[[part.size[0]] * 3], colors=colour, labels=label, fill_mode="solid")
+        rr.log(where, shape, static=True)
 
 
 def start_recording(name: str, blueprint, save: Path | None, web: bool, web_port: int) -> None:

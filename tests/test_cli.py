@@ -9,6 +9,7 @@ import pytest
 
 from conftest import collect_json, run_gvf, tree
 from gvf_data.dataset import episode_infos, open_dataset
+from gvf_data.tools import get_object
 
 RERUN = str(Path(sys.executable).parent / "rerun")
 
@@ -73,10 +74,18 @@ def test_view_writes_a_verified_recording_with_the_episode(small_random_dataset,
 
     store = RrdReader(str(out)).store()
     paths = set(store.schema().entity_paths())
-    assert {"/observation.images.front", "/action", "/state", "/gripper/opening", "/world/objects", "/events"} <= paths
+    assert {"/observation.images.front", "/action", "/state", "/gripper/opening", "/events"} <= paths
     rows = {line.split()[0]: int(line.split("rows=")[1].split()[0]) for line in str(store.summary()).splitlines()
             if "static=False" in line}
     assert rows["/observation.images.front"] == rows["/state"] == rows["/action"] == 10  # one per frame
+    # the objects as their own parts (static, in the object's frame), each object's pose once a frame
+    info = episode_infos(small_random_dataset)[1]
+    tool = f"/world/objects/0_{info['tools'][0]}"
+    assert {f"{tool}/part{j}" for j in range(len(get_object(info["tools"][0]).parts))} <= paths and rows[tool] == 10
+    objects = [p for p in paths if p.startswith("/world/objects/") and p.count("/") == 3]
+    assert len(objects) == len(info["tools"]) + len(info["items"]) and all(rows[p] == 10 for p in objects)
+    state = next(c for c in store.stream().to_chunks() if c.to_record_batch().schema.metadata[b"rerun:entity_path"] == b"/state")
+    assert str(state.to_record_batch().schema.field("timestamp").type) == "duration[ns]"  # seconds from the start, not a date
     bad = run_gvf("view", "--root", small_random_dataset, "--episode", 7, "--save", tmp_path / "x.rrd", check=False)
     assert bad.returncode == 2 and "holds episodes 0..3" in bad.stderr and not (tmp_path / "x.rrd").exists()
 
