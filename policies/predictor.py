@@ -21,8 +21,8 @@ maps with the very same operators: each transformation is applied once to the im
 along the channels, and the same masks blend them (the maps renormalised to sum 1).
 
 The robot's own next state is known from the actions up to contact and the servo's lag (the commanded
-displacement, clipped as the env clips it, lands the fingertips within 0.3 px per model step on the demos), so
-the state head learns only the residual. Learning the whole change instead left the predicted fingertips 5-20 px
+displacement, clipped and kept in the workspace as the env does, puts the fingertips within a fraction of a pixel
+of the truth), so the state head learns only the residual. Learning the whole change instead left the predicted fingertips 5-20 px
 off for hundreds of steps; the hand transformation, which reads them, then moved the fingers from the wrong
 place, copying the previous frame was the better answer there, and 1 run in 3 fell into the copy for good.
 
