@@ -25,6 +25,14 @@ INPUT_FEATURES = ('{"observation.images.front": {"type": "VISUAL", "shape": [3, 
                   '"observation.state": {"type": "STATE", "shape": [5]}}')
 
 
+def observed_shapes() -> dict[str, tuple[int, ...]]:
+    """The shape of each observation the env gives a policy: the camera and the goal image (3, H, W), the state."""
+    from gvf_data.env import EnvConfig, STATE_NAMES
+
+    scene = EnvConfig().scene
+    return {IMAGE_KEY: (3, scene.height, scene.width), GOAL_KEY: (3, scene.height, scene.width), "observation.state": (len(STATE_NAMES),)}
+
+
 def load_lerobot_policy(path: Path, device: str = "cpu"):
     """(policy, preprocessor, postprocessor) from a folder lerobot-train wrote."""
     from lerobot.configs.policies import PreTrainedConfig
@@ -37,6 +45,12 @@ def load_lerobot_policy(path: Path, device: str = "cpu"):
         raise ModelError(f"{folder} was trained with inputs the robot does not observe here ({', '.join(extra)}; "
                          f"observation.environment_state is privileged): retrain with lerobot-train "
                          f"'--policy.input_features={INPUT_FEATURES}' (H, W: the image size)")
+    given = observed_shapes()
+    wrong = [f"{key} {list(feature.shape)} (the scene gives {list(given[key])})" for key, feature in config.input_features.items()
+             if tuple(feature.shape) != given[key]]
+    if wrong:
+        raise ModelError(f"{folder} was trained on inputs of other shapes than this scene's: {'; '.join(wrong)}; retrain on "
+                         f"data collected with the scene's camera ({given[IMAGE_KEY][1]} x {given[IMAGE_KEY][2]}) and state")
     config.device = device
     policy = get_policy_class(config.type).from_pretrained(folder, config=config).eval()
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(folder),

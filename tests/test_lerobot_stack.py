@@ -68,6 +68,13 @@ def test_lerobot_train_runs_a_stock_policy_on_gvf_demos_with_their_goal_camera_a
     (privileged / "config.json").write_text(json.dumps(config))
     bad = run_gvf("eval", "--method", "lerobot", "--policy", privileged, "--task", "choice_one_object", check=False)
     assert bad.returncode == 2 and "observation.environment_state is privileged" in " ".join(bad.stderr.split())
+    bigger = tmp_path / "bigger"  # trained on a larger camera than the scene's
+    shutil.copytree(saved, bigger)
+    config = json.loads((bigger / "config.json").read_text())
+    config["input_features"]["observation.images.front"]["shape"] = [3, 96, 128]
+    (bigger / "config.json").write_text(json.dumps(config))
+    bad = run_gvf("eval", "--method", "lerobot", "--policy", bigger, "--task", "choice_one_object", check=False)
+    assert bad.returncode == 2 and "observation.images.front [3, 96, 128] (the scene gives [3, 48, 64])" in " ".join(bad.stderr.split())
 
 
 def test_video_datasets_decode_with_lerobots_default_backend(tmp_path):
