@@ -17,7 +17,8 @@ PYTHON312 := $(shell for p in $$HOME/.pyenv/versions/3.12*/bin/python3.12 /usr/l
 install: $(STAMP)
 
 # EGL (Mesa) renders MuJoCo offscreen without a display; FFmpeg's shared libraries let torchcodec (LeRobot's
-# default video decoder) load. Install them where the image lacks them (Debian bookworm ships FFmpeg 5.1).
+# default video decoder) load; Chromium (driven by Playwright) opens the served viewer in a test. Install them
+# where the image lacks them (Debian bookworm ships FFmpeg 5.1).
 FFMPEG_LIBS := libavutil57 libavcodec59 libavformat59 libavdevice59 libavfilter8 libswscale6 libswresample4
 system-deps:
 	@if ! ldconfig -p | grep -q 'libEGL.so.1'; then \
@@ -27,6 +28,10 @@ system-deps:
 	@if ! ldconfig -p | grep -q 'libavformat.so'; then \
 		echo "installing FFmpeg's libraries for torchcodec"; \
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(FFMPEG_LIBS); \
+	fi
+	@if ! test -x /usr/bin/chromium; then \
+		echo "installing Chromium for the web viewer's browser test"; \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; \
 	fi
 
 $(STAMP): requirements.lock pyproject.toml | system-deps

@@ -58,7 +58,7 @@ def plan_task(task_name: str, method: str, setup: EvalSetup, seed: int = 0, save
     _, goals = task_pixels(task, camera)
     plans = getattr(played.policy, "plans", [])
     iterations = max((len(result.samples) for _, _, result, _ in plans), default=0)  # the oracle may run fewer
-    start_recording(f"plan/{task_name}/{method}", blueprint(iterations), save, web, web_port)
+    viewer_url = start_recording(f"plan/{task_name}/{method}", blueprint(iterations), save, web, web_port)
     rr.log("camera/goal", rr.Points2D(goals, radii=1.2, colors=[[255, 220, 0]], labels=["goal"] * len(goals)), static=True)
     rr.log("events", rr.TextLog(f"{task_name}: {task.family} with {task.tool.name if task.tool else 'no tool'}; method {method}"),
            static=True)
@@ -95,7 +95,7 @@ def plan_task(task_name: str, method: str, setup: EvalSetup, seed: int = 0, save
     rr.set_time("step", sequence=len(played.observations) - 1)
     rr.log("events", rr.TextLog(f"final: {played.result['mean_distance_cm']:.1f} cm mean distance, success {played.result['success']}, "
                                 f"tool grasped {played.result['tool_grasped']}"))
-    serve_until_interrupted(web and save is None, web_port)
+    serve_until_interrupted(viewer_url)
     return played.result
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from urllib.parse import quote
 
 import numpy as np
 
@@ -46,12 +47,15 @@ def log_episode(root: Path, episode: int, save: Path | None = None, web: bool = 
     n_tool_slots = sum(1 for n in names if n.startswith("tool") and n.endswith(".present"))
     labels = info["tools"] + [""] * (n_tool_slots - len(info["tools"])) + info["items"]
 
-    start_recording(f"{ds.repo_id}/episode_{episode}", blueprint(), save, web, web_port)
+    viewer_url = start_recording(f"{ds.repo_id}/episode_{episode}", blueprint(), save, web, web_port)
 
     rr.log("world/table", rr.Boxes3D(centers=[[0, 0, -0.01]], half_sizes=[[0.28, 0.22, 0.01]], colors=[[160, 150, 135]]), static=True)
     objects = {i: f"world/objects/{i}_{name}" for i, name in enumerate(labels) if name}
     for i, path in objects.items():
         log_shape(path, labels[i])
+    # The series' names travel with the data, so any view of them (not only the blueprint's) shows dx, dy, ...
+    rr.log("action", rr.SeriesLines(names=list(ACTION_NAMES)), static=True)
+    rr.log("state", rr.SeriesLines(names=list(STATE_NAMES)), static=True)
     rr.log("events", rr.TextLog(f"episode {episode}: tools {info['tools']}, items {info['items']}, source {info['source']}, seed {info['seed']}"), static=True)
     was_closed, was_holding = False, False
     for index in range(start, stop):
@@ -81,7 +85,7 @@ def log_episode(root: Path, episode: int, save: Path | None = None, web: bool = 
                 w, x, y, z = slots[i, 4:8]
                 rr.log(objects[i], rr.Transform3D(translation=slots[i, 1:4], quaternion=rr.Quaternion(xyzw=[x, y, z, w])))
         rr.log("world/fingertip", rr.Points3D([state[:3]], radii=0.01, colors=[[255, 60, 60]], labels=["fingertip"]))
-    serve_until_interrupted(web and save is None, web_port)
+    serve_until_interrupted(viewer_url)
     return save
 
 
@@ -112,23 +116,29 @@ def log_shape(path: str, name: str) -> None:
         rr.log(where, shape, static=True)
 
 
-def start_recording(name: str, blueprint, save: Path | None, web: bool, web_port: int) -> None:
-    """A Rerun recording that goes to the `save` file (.rrd) or to a locally served web viewer."""
+def start_recording(name: str, blueprint, save: Path | None, web: bool, web_port: int) -> str | None:
+    """A Rerun recording that goes to the `save` file (.rrd) or to a locally served web viewer; returns the
+    viewer's address when serving. The address names the recording's gRPC server in `?url=`: the bare port opens
+    Rerun's welcome screen with no recording in it."""
     import rerun as rr
 
     rr.init(name, spawn=False, default_blueprint=blueprint)
     if save is not None:
         Path(save).parent.mkdir(parents=True, exist_ok=True)
         rr.save(save, default_blueprint=blueprint)
-    elif web:
-        uri = rr.serve_grpc()
-        rr.serve_web_viewer(open_browser=False, web_port=web_port, connect_to=uri)
+        return None
+    if not web:
+        return None
+    uri = rr.serve_grpc(default_blueprint=blueprint)  # a served recording ignores rr.init's blueprint
+    rr.serve_web_viewer(open_browser=False, web_port=web_port, connect_to=uri)
+    return f"http://localhost:{web_port}/?url={quote(uri, safe='')}"
 
 
-def serve_until_interrupted(serving: bool, web_port: int) -> None:
-    if not serving:
+def serve_until_interrupted(viewer_url: str | None) -> None:
+    """Keep the web viewer (and the recording's server) up until Ctrl-C; nothing to do for a saved file."""
+    if viewer_url is None:
         return
-    print(f"serving the Rerun web viewer on http://localhost:{web_port} (Ctrl-C to stop)")
+    print(f"serving the Rerun web viewer on {viewer_url} (Ctrl-C to stop)", flush=True)
     try:
         while True:
             time.sleep(1)
@@ -189,7 +199,7 @@ def log_prediction(checkpoint: Path, root: Path, episode: int, save: Path | None
         rrb.Horizontal(rrb.Spatial2DView(origin="truth", name="ground truth"), rrb.Spatial2DView(origin="prediction", name="prediction"),
                        rrb.Spatial2DView(origin="pixel_map", name="designated-pixel map")),
         rrb.Horizontal(*[rrb.Spatial2DView(origin=f"transform/{n}", name=n) for n in names])))
-    start_recording(f"prediction/{Path(root).name}/episode_{episode}", views, save, web, web_port)
+    viewer_url = start_recording(f"prediction/{Path(root).name}/episode_{episode}", views, save, web, web_port)
     truth = ep.images[frames]
     track = np.concatenate([np.full((c, 2), np.nan), t["truth"][0]])  # the point's true position per frame (after the context)
     for i in range(cfg.sequence_length):
@@ -212,5 +222,5 @@ def log_prediction(checkpoint: Path, root: Path, episode: int, save: Path | None
             if out.kernels is not None:
                 for j in range(out.kernels.shape[2]):
                     rr.log(f"transform/cdna_{j}/kernel", rr.Image(heatmap(out.kernels[0, i - 1, j].numpy())))
-    serve_until_interrupted(web and save is None, web_port)
+    serve_until_interrupted(viewer_url)
     return save

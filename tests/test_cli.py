@@ -84,8 +84,15 @@ def test_view_writes_a_verified_recording_with_the_episode(small_random_dataset,
     assert {f"{tool}/part{j}" for j in range(len(get_object(info["tools"][0]).parts))} <= paths and rows[tool] == 10
     objects = [p for p in paths if p.startswith("/world/objects/") and p.count("/") == 3]
     assert len(objects) == len(info["tools"]) + len(info["items"]) and all(rows[p] == 10 for p in objects)
-    state = next(c for c in store.stream().to_chunks() if c.to_record_batch().schema.metadata[b"rerun:entity_path"] == b"/state")
-    assert str(state.to_record_batch().schema.field("timestamp").type) == "duration[ns]"  # seconds from the start, not a date
+    chunks = {}  # entity -> its record batches (static: the series' names; per frame: the values)
+    for c in store.stream().to_chunks():
+        batch = c.to_record_batch()
+        chunks.setdefault(batch.schema.metadata[b"rerun:entity_path"].decode(), []).append(batch)
+    state = next(b for b in chunks["/state"] if "timestamp" in b.schema.names)
+    assert str(state.schema.field("timestamp").type) == "duration[ns]"  # seconds from the start, not a date
+    names = {e: next(b for b in chunks[e] if "SeriesLines:names" in b.schema.names).to_pylist()[0]["SeriesLines:names"]
+             for e in ("/action", "/state")}  # with the data, so any view names the series, not only the blueprint's
+    assert names == {"/action": ["dx", "dy", "dz", "dyaw"], "/state": ["x", "y", "z", "yaw", "opening"]}
     bad = run_gvf("view", "--root", small_random_dataset, "--episode", 7, "--save", tmp_path / "x.rrd", check=False)
     assert bad.returncode == 2 and "holds episodes 0..3" in bad.stderr and not (tmp_path / "x.rrd").exists()
 
