@@ -53,6 +53,8 @@ def collect(
     keep_failures: bool = typer.Option(False, help="demo: keep failed demonstrations (marked) instead of retrying."),
     policy: Optional[Path] = typer.Option(None, help="proposal: the trained model (gvf train proposal --out DIR)."),
     workers: int = typer.Option(1, help="Processes simulating episodes in parallel (the same data whatever the number)."),
+    backend: str = typer.Option("local", help="Where the workers run: local (processes) or ray (Ray actors)."),
+    ray_address: Optional[str] = typer.Option(None, help="ray: a running cluster's address (default: a local Ray for this run)."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as one JSON object."),
 ):
     """Collect episodes into a crash-safe LeRobot dataset."""
@@ -62,9 +64,10 @@ def collect(
         pool = tools if tools is not None else ("custom" if tool_spec else "train")
         cfg = CollectConfig(source=source, episodes=episodes, root=root, seed=seed, objects=objects, tools=pool,
                             tool_specs=tuple(tool_spec), steps=steps, height=height, width=width, use_videos=video,
-                            keep_failures=keep_failures, policy=policy, workers=workers)
+                            keep_failures=keep_failures, policy=policy, workers=workers, backend=backend,
+                            ray_address=ray_address)
         collection = Collection(cfg)
-    except _user_errors() as e:
+    except (*_user_errors(), WorkerError) as e:  # WorkerError here: a --ray-address nothing answers at
         _fail(_message(e))
     with Progress(TextColumn("collect [bold]{task.fields[source]}"), BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), TimeRemainingColumn(), console=err, transient=as_json) as bar:

@@ -6,7 +6,8 @@ and committed one by one, and the journal is written out as a LeRobot dataset wi
 `workers` > 1, that many processes simulate disjoint episodes (every workers-th missing one) and commit them
 to the same journal; since episode i depends only on (seed, i), the dataset is the one a single process
 writes. A worker dies with its parent (PR_SET_PDEATHSIG); a worker that dies lets the others finish their
-share, then the run fails naming it, and the same command resumes from what was committed.
+share, then the run fails naming it, and the same command resumes from what was committed. `backend="ray"`
+runs the workers as Ray actors instead, on a local Ray or a cluster (pipelines/collect_ray.py).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from gvf_data.tools import ObjectSpec, load_tool_spec, resolve_tools, tool_to_di
 from gvf.pipelines.sources import Setting, get_source
 
 MAX_ATTEMPTS = 10  # fresh draws per episode for sources that keep only successes
+BACKENDS = ("local", "ray")  # where --workers run: local processes, or Ray actors (pipelines/collect_ray.py)
 
 
 class WorkerError(RuntimeError):
@@ -74,7 +76,11 @@ class CollectConfig:
     policy: Path | None = None
     """Trained proposal model (gvf train proposal --out DIR) for --source proposal."""
     workers: int = 1
-    """Processes simulating episodes in parallel (the data does not depend on it)."""
+    """Processes (local) or Ray actors (ray) simulating episodes in parallel (the data does not depend on it)."""
+    backend: str = "local"
+    """Where the workers run: local processes, or Ray actors (a local Ray, or the cluster at ray_address)."""
+    ray_address: str | None = None
+    """An existing Ray cluster (ray://HOST:10001 or HOST:6379) for backend ray; none: a local Ray just for this run."""
     command: str = field(default_factory=lambda: shlex.join(["gvf", *sys.argv[1:]]))
     """The command line recorded with the dataset."""
 
@@ -90,6 +96,10 @@ class CollectConfig:
             raise ValueError(f"--seed must be a non-negative integer, got {self.seed}")
         if not 1 <= self.workers <= 64:
             raise ValueError(f"--workers must be between 1 and 64 processes, got {self.workers}")
+        if self.backend not in BACKENDS:
+            raise KeyError(f"unknown backend {self.backend!r}; valid backends: {', '.join(BACKENDS)}")
+        if self.ray_address is not None and self.backend != "ray":
+            raise ValueError(f"--ray-address is for --backend ray (got --backend {self.backend})")
         if get_source(self.source).needs_model != (self.policy is not None):
             raise ValueError(f"--policy CKPT is {'required' if get_source(self.source).needs_model else 'only for --source proposal'}"
                              f" (got --source {self.source}{' --policy ' + str(self.policy) if self.policy else ''})")
@@ -122,7 +132,8 @@ class Summary:
 class Collection:
     """A validated collection: `run()` fills the journal and writes the LeRobot dataset."""
 
-    def __init__(self, cfg: CollectConfig):
+    def __init__(self, cfg: CollectConfig, journal: bool = True):
+        """`journal=False`: only simulate (a Ray actor, maybe on a node without the root; the driver commits)."""
         self.cfg = cfg
         self.source = get_source(cfg.source)
         custom: list[ObjectSpec] = [load_tool_spec(p) for p in cfg.tool_specs]
@@ -148,6 +159,12 @@ class Collection:
             self.model = load_policy(cfg.policy)
             weights = model_folder(cfg.policy) / "model.safetensors"
             self.identity["policy_sha256"] = hashlib.sha256(weights.read_bytes()).hexdigest()[:16]
+        if not journal:
+            return
+        if cfg.ray_address is not None:  # before the root is touched
+            from gvf.pipelines.collect_ray import check_reachable
+
+            check_reachable(cfg.ray_address)
         self.journal = EpisodeJournal(Path(cfg.root), self.identity)
         self.journal.check_compatible()
         done = self.journal.committed()
@@ -162,7 +179,11 @@ class Collection:
         done = set(self.journal.committed())  # one directory listing, not one per episode
         todo = [i for i in range(cfg.episodes) if i not in done]
         report = (lambda k: progress(cfg.episodes - len(todo) + k, cfg.episodes)) if progress else (lambda k: None)
-        if cfg.workers > 1 and len(todo) > 1:
+        if cfg.backend == "ray" and todo:
+            from gvf.pipelines.collect_ray import simulate_on_ray
+
+            simulate_on_ray(self, todo, report)
+        elif cfg.workers > 1 and len(todo) > 1:
             self.simulate_in_workers(todo, report)
         else:
             self.simulate(todo, report)
@@ -282,12 +303,17 @@ def _worker(cfg: CollectConfig, indices: list[int]) -> None:
     """A collection worker: simulate and commit `indices`."""
     if sys.platform.startswith("linux"):  # die with the parent, even when it is SIGKILLed
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    one_torch_thread(cfg)
+    collection = Collection(cfg)
+    collection.simulate(indices, lambda k: None)
+
+
+def one_torch_thread(cfg: CollectConfig) -> None:
+    """A worker that runs a model uses one core: side-by-side torch processes oversubscribe the cores otherwise."""
     if get_source(cfg.source).needs_model:
         import torch
 
-        torch.set_num_threads(1)  # one core each: side-by-side torch processes oversubscribe otherwise
-    collection = Collection(cfg)
-    collection.simulate(indices, lambda k: None)
+        torch.set_num_threads(1)
 
 
 def _exit_reason(code: int | None) -> str:

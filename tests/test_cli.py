@@ -47,6 +47,10 @@ def test_collect_with_named_novel_tools_and_a_tool_spec(tmp_path):
     (["--tools", "custom"], "needs at least one --tool-spec"),
     (["--tool-spec", "{spec}"], "handle must index one of the 1 parts"),
     (["--root", "{file}/sub"], "is a file, not a directory"),
+    (["--workers", "0"], "--workers must be between 1 and 64"),
+    (["--backend", "dask"], "unknown backend 'dask'; valid backends: local, ray"),
+    (["--ray-address", "127.0.0.1:1"], "--ray-address is for --backend ray"),
+    (["--backend", "ray", "--ray-address", "127.0.0.1:1"], "no Ray cluster answers at 127.0.0.1:1"),
 ])
 def test_bad_input_is_refused_clearly_and_writes_nothing(tmp_path, args, message):
     bad_spec = tmp_path / "bad.json"

@@ -100,3 +100,47 @@ def test_a_killed_worker_fails_the_run_keeps_the_others_episodes_and_the_rerun_r
     summary = collect_json(*ARGS, "--root", root, "--workers", 2)
     assert summary["new_episodes"] == 6 - done
     assert all(np.array_equal(a, b) for a, b in zip(frames(root), reference))
+
+
+# ---- the Ray backend: a local Ray with 2 actors (real Ray, started by the command) -------------------------
+
+RAY = ("--backend", "ray", "--workers", "2")
+
+
+def ray_workers() -> list[int]:
+    """PIDs of live Ray collection actors (their processes are named after the actor class)."""
+    pids = []
+    for proc in Path("/proc").iterdir():
+        try:
+            if proc.name.isdigit() and (proc / "cmdline").read_bytes().startswith(b"ray::EpisodeWorker"):
+                pids.append(int(proc.name))
+        except OSError:  # gone meanwhile
+            pass
+    return pids
+
+
+def test_ray_backend_survives_a_killed_driver_and_resumes_to_the_single_process_dataset(tmp_path, reference):
+    root = tmp_path / "ds"
+    assert kill_when(root, lambda r: committed(r) >= 2, extra=RAY).returncode == -signal.SIGKILL
+    done = committed(root)
+    deadline = time.time() + 30
+    while ray_workers() and time.time() < deadline:  # Ray ends the actors of an owner that died
+        time.sleep(0.5)
+    assert not ray_workers(), "the actors outlived the driver"
+    assert committed(root) == done < 6 and not (root / "meta" / "info.json").exists()
+    summary = collect_json(*ARGS, "--root", root, *RAY)
+    assert summary["episodes"] == 6 and summary["new_episodes"] == 6 - done
+    assert all(np.array_equal(a, b) for a, b in zip(frames(root), reference)), "bit-identical to --workers 1"
+
+
+def test_a_killed_ray_worker_fails_the_run_keeps_the_others_episodes_and_the_rerun_resumes(tmp_path, reference):
+    root = tmp_path / "ds"
+    proc = kill_when(root, lambda r: committed(r) >= 1 and len(ray_workers()) == 2, extra=RAY, victim=lambda p: ray_workers()[0])
+    message = " ".join(proc.stderr_text.split())
+    assert proc.returncode == 2 and "Ray collection worker failed" in message and "run the same command again" in message, message
+    done = committed(root)
+    assert done == 5, "the other actor finished every episode but the one lost with the killed actor"
+    assert not (root / "meta" / "info.json").exists()
+    summary = collect_json(*ARGS, "--root", root, *RAY)
+    assert summary["new_episodes"] == 1
+    assert all(np.array_equal(a, b) for a, b in zip(frames(root), reference))
