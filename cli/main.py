@@ -486,6 +486,10 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
             info = train(cfg, progress=lambda s, n, v: bar.update(job, completed=s, loss=v), **kwargs)
     except (*_user_errors(), FloatingPointError) as e:
         _fail(_message(e))
+    from gvf.pipelines.training import is_main_process
+
+    if not is_main_process(device):  # under accelerate launch the first process reports
+        return
     if as_json:
         print(json.dumps(info))
     elif model == "predictor":

@@ -33,7 +33,7 @@ from gvf_data.camera import Camera
 from gvf_data.card import package_versions
 from gvf_data.dataset import IMAGE_KEY, open_dataset
 from gvf_data.env import EnvConfig, env_slots
-from gvf.pipelines.training import (Episodes, check_output, fit, images_tensor, load_episodes, resolve_device,
+from gvf.pipelines.training import (Episodes, check_output, fit, images_tensor, is_main_process, load_episodes, resolve_device,
                                 save_final, split_episodes)
 from gvf.policies.factory import load_model
 from gvf.policies.predictor import PRESETS, PredictorConfig, VideoPredictor, ground_truth_probability, schedule_k_for, step_flops
@@ -321,6 +321,8 @@ def train(cfg: PredictorTrainConfig, progress: Callable[[int, int, float], None]
         return loss, parts
 
     last = fit(model, Path(cfg.out), cfg.steps, cfg.save_every, rng, info, loss_fn, cfg.resume, progress)
+    if not is_main_process(device):  # the first process scores and writes the final model
+        return info
     info["train_loss"] = round(last, 5)
     info["val_loss"] = round(validation_loss(model, val, device), 5)
     save_final(Path(cfg.out), model, info)

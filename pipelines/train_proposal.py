@@ -25,7 +25,7 @@ import torch
 
 from gvf_data.card import package_versions
 from gvf_data.dataset import GOAL_KEY, IMAGE_KEY, open_dataset
-from gvf.pipelines.training import (Episodes, check_output, fit, images_tensor, load_episodes, resolve_device,
+from gvf.pipelines.training import (Episodes, check_output, fit, images_tensor, is_main_process, load_episodes, resolve_device,
                                 save_final, split_episodes)
 from gvf.policies.factory import load_model
 from gvf.policies.proposal import GRASP_KEY, ImitationConfig, ImitationPolicy, ProposalConfig, ProposalPolicy
@@ -227,6 +227,8 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
         return loss, out
 
     last = fit(policy, Path(cfg.out), cfg.steps, cfg.save_every, rng, info, loss_fn, cfg.resume, progress)
+    if not is_main_process(device):  # the first process scores and writes the final model
+        return info
     info["train_nll"] = round(parts.get("nll", last), 4)
     info["val_nll"] = round(validation_nll(policy, val, cfg.horizon, pconf.goal_conditioned, device), 4)
     if grasp is not None:

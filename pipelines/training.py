@@ -4,6 +4,11 @@ Each trainer (`train_proposal.py`, `train_predictor.py`) builds its model and sa
 `fit` runs Adam with gradient clipping, checkpoints every `save_every` steps and at the end, resumes
 from the last checkpoint, and writes the final model and train_info.json.
 
+Several processes (`accelerate launch --num_processes N gvf train ...`, CPUs or GPUs): each draws its own batches,
+the gradients are averaged over the processes every step (what DDP does, the model left unwrapped so the
+trainers' loss functions stay as they are), every process starts from and keeps the same weights, and only the
+first writes checkpoints and the final model, in the same format a single process writes.
+
 Output directory of a run:
     checkpoints/NNNNNN/{pretrained_model/, training_state.pt}   every save_every steps (temp dir + rename)
     pretrained_model/                                          the final model (config.json, model.safetensors)
@@ -29,12 +34,29 @@ ENV_KEY = "observation.environment_state"
 
 
 def resolve_device(name: str) -> str:
-    """The one place the device is decided: cuda if asked for or available (auto), else cpu."""
+    """The one place the device is decided: cuda if asked for or available (auto), else cpu. Under `accelerate
+    launch` on GPUs, "cuda" is this process's own GPU (LOCAL_RANK)."""
     if name not in ("auto", "cpu", "cuda"):
         raise ValueError(f"--device must be auto, cpu or cuda, got {name!r}")
     if name == "cuda" and not torch.cuda.is_available():
         raise ValueError("--device cuda asked for, but no CUDA device is available")
-    return "cuda" if name == "cuda" or (name == "auto" and torch.cuda.is_available()) else "cpu"
+    device = "cuda" if name == "cuda" or (name == "auto" and torch.cuda.is_available()) else "cpu"
+    if device == "cuda" and "LOCAL_RANK" in os.environ:
+        torch.cuda.set_device(int(os.environ["LOCAL_RANK"]))
+    return device
+
+
+def processes(device: str):
+    """accelerate's view of the training processes (one unless `accelerate launch` started several); the first
+    call joins the process group."""
+    from accelerate import PartialState
+
+    return PartialState(cpu=str(device) == "cpu")
+
+
+def is_main_process(device: str) -> bool:
+    """Whether this process writes (the first of several, or the only one)."""
+    return processes(device).is_main_process
 
 
 def parse_dataset_arg(text: str) -> tuple[Path, float]:
@@ -164,14 +186,16 @@ def _replace_dir(tmp: Path, final: Path) -> None:
     os.replace(tmp, final)
 
 
-def save_checkpoint(out: Path, step: int, policy, optimizer, rng: np.random.Generator, info: dict, loss: float) -> Path:
-    """checkpoints/NNNNNN written in a temp dir, then renamed: a kill never leaves half a checkpoint."""
+def save_checkpoint(out: Path, step: int, policy, optimizer, rng: np.random.Generator, info: dict, loss: float,
+                    rngs: list[dict] | None = None) -> Path:
+    """checkpoints/NNNNNN written in a temp dir, then renamed: a kill never leaves half a checkpoint. `rngs`: every
+    process's random states (several processes), so a resume with as many continues each one's stream."""
     final = out / "checkpoints" / f"{step:06d}"
     tmp = out / "checkpoints" / f".tmp-{step:06d}"
     shutil.rmtree(tmp, ignore_errors=True)
     policy.save_pretrained(tmp / "pretrained_model")
     torch.save({"step": step, "optimizer": optimizer.state_dict(), "numpy_rng": rng.bit_generator.state,
-                "torch_rng": torch.get_rng_state(), "info": info, "loss": loss}, tmp / "training_state.pt")
+                "torch_rng": torch.get_rng_state(), "info": info, "loss": loss, "process_rngs": rngs}, tmp / "training_state.pt")
     _replace_dir(tmp, final)
     return final
 
@@ -204,13 +228,16 @@ def save_final(out: Path, policy, info: dict) -> None:
 def fit(policy, out: Path, steps: int, save_every: int, rng: np.random.Generator, info: dict,
         loss_fn: Callable[[int], tuple[torch.Tensor, dict]], resume: bool = False,
         progress: Callable[[int, int, float], None] | None = None) -> float:
-    """Optimise `loss_fn(step)` with the config's Adam preset; returns the last loss.
+    """Optimise `loss_fn(step)` with the config's Adam preset; returns the last loss (the mean over processes).
 
     `info` is saved with every checkpoint (its "saves" counts them); on resume the model, optimizer and
     both RNGs come back from the last checkpoint, and its info must name the same datasets.
     """
     from safetensors.torch import load_model
 
+    group = processes(policy.config.device)
+    n, rank = group.num_processes, group.process_index
+    info["processes"] = n
     preset = policy.config.get_optimizer_preset()
     optimizer = preset.build(policy.parameters())
     start = 0
@@ -225,28 +252,75 @@ def fit(policy, out: Path, steps: int, save_every: int, rng: np.random.Generator
         optimizer.load_state_dict(state["optimizer"])
         rng.bit_generator.state = state["numpy_rng"]
         torch.set_rng_state(state["torch_rng"])
+        saved = state.get("process_rngs")
+        if n > 1 and saved is not None and len(saved) == n:  # each process goes on with its own stream
+            rng.bit_generator.state = saved[rank]["numpy"]
+            torch.set_rng_state(saved[rank]["torch"])
+        elif n > 1:  # another process count: streams derived from the first's (the batches differ from an unbroken run)
+            split_streams(rng, rank)
         start, info["saves"], info["resumed_from"] = state["step"], state["info"]["saves"], state["step"]
         loss_value = state.get("loss", float("nan"))  # what to report if no step is left to run
     else:
         loss_value = float("nan")
+        if n > 1:
+            split_streams(rng, rank)
+    if n > 1:  # one model: every process starts from the first's weights
+        for p in policy.parameters():
+            torch.distributed.broadcast(p.data, src=0)
     policy.train()
     for step in range(start + 1, steps + 1):
         loss, _ = loss_fn(step)
-        if not torch.isfinite(loss):  # stop before a non-finite step reaches the weights or a checkpoint
-            raise FloatingPointError(f"the loss became {loss.item()} at step {step}; the last good checkpoint is "
+        mean_loss = average(loss.detach().clone(), n)  # every process decides alike (one stops: all stop)
+        if not torch.isfinite(mean_loss):  # stop before a non-finite step reaches the weights or a checkpoint
+            raise FloatingPointError(f"the loss became {mean_loss.item()} at step {step}; the last good checkpoint is "
                                      f"{last_checkpoint(out) or 'none'} (lower the learning rate or check the data)")
         optimizer.zero_grad()
         loss.backward()
+        if n > 1:
+            for p in policy.parameters():
+                p.grad = average(p.grad if p.grad is not None else torch.zeros_like(p), n)
         norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), preset.grad_clip_norm)
         if not torch.isfinite(norm):
-            raise FloatingPointError(f"the gradient became {norm.item()} at step {step} (loss {loss.item():.4g}); "
+            raise FloatingPointError(f"the gradient became {norm.item()} at step {step} (loss {mean_loss.item():.4g}); "
                                      f"the last good checkpoint is {last_checkpoint(out) or 'none'}")
         optimizer.step()
-        loss_value = loss.item()
-        if progress:
+        loss_value = mean_loss.item()
+        if progress and group.is_main_process:
             progress(step, steps, loss_value)
         if step % save_every == 0 or step == steps:
             info["saves"] += 1
-            save_checkpoint(Path(out), step, policy, optimizer, rng, info, loss_value)
+            rngs = None
+            if n > 1:
+                check_same_weights(policy, n, step)
+                from accelerate.utils import gather_object
+
+                rngs = gather_object([{"numpy": rng.bit_generator.state, "torch": torch.get_rng_state()}])
+            if group.is_main_process:
+                save_checkpoint(Path(out), step, policy, optimizer, rng, info, loss_value, rngs)
+            group.wait_for_everyone()
     return loss_value
 
+
+def split_streams(rng: np.random.Generator, rank: int) -> None:
+    """Process `rank`'s own batches: its numpy stream jumped `rank` times ahead (PCG64 jumps never overlap), and a
+    torch stream of its own."""
+    rng.bit_generator.state = rng.bit_generator.jumped(rank).state
+    torch.manual_seed(int(rng.integers(2**62)))
+
+
+def average(x: torch.Tensor, n: int) -> torch.Tensor:
+    """The mean of `x` over the n processes (x itself for one)."""
+    if n > 1:
+        torch.distributed.all_reduce(x)
+        x /= n
+    return x
+
+
+def check_same_weights(policy, n: int, step: int) -> None:
+    """The processes must hold one model; a drift (a parameter updated outside the averaged gradients) is a bug."""
+    total = torch.stack([p.detach().double().sum() for p in policy.parameters()]).sum().reshape(1)
+    spread = [total.clone(), total.clone()]
+    torch.distributed.all_reduce(spread[0], op=torch.distributed.ReduceOp.MAX)
+    torch.distributed.all_reduce(spread[1], op=torch.distributed.ReduceOp.MIN)
+    if not torch.equal(spread[0], spread[1]):
+        raise RuntimeError(f"the {n} training processes hold different weights at step {step}")
