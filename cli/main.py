@@ -55,6 +55,7 @@ def collect(
     workers: int = typer.Option(1, help="Processes simulating episodes in parallel (the same data whatever the number)."),
     backend: str = typer.Option("local", help="Where the workers run: local (processes) or ray (Ray actors)."),
     ray_address: Optional[str] = typer.Option(None, help="ray: a running cluster's address (default: a local Ray for this run)."),
+    publish_every: int = typer.Option(50, help="Episodes per batch made readable while the dataset grows."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as one JSON object."),
 ):
     """Collect episodes into a crash-safe LeRobot dataset."""
@@ -65,7 +66,7 @@ def collect(
         cfg = CollectConfig(source=source, episodes=episodes, root=root, seed=seed, objects=objects, tools=pool,
                             tool_specs=tuple(tool_spec), steps=steps, height=height, width=width, use_videos=video,
                             keep_failures=keep_failures, policy=policy, workers=workers, backend=backend,
-                            ray_address=ray_address)
+                            ray_address=ray_address, publish_every=publish_every)
         collection = Collection(cfg)
     except (*_user_errors(), WorkerError) as e:  # WorkerError here: a --ray-address nothing answers at
         _fail(_message(e))

@@ -1,25 +1,33 @@
-"""Crash-safe LeRobot v3.0 datasets: a per-episode journal, materialised with LeRobot's own writer.
+"""Crash-safe LeRobot v3.0 datasets: a per-episode journal, published in batches with LeRobot's own writer.
 
 LeRobot's writer keeps its parquet files open until `finalize()`; a process killed before that leaves
 every episode of the session unreadable (seen with lerobot 0.4.4 and 0.6.1; huggingface/lerobot#2495). So a collection
 commits each finished episode on its own to `ROOT/.gvf/episodes/episode_NNNNNN.npz` (temp file, fsync,
-`os.replace`: an episode file is either complete or absent). Once all N episodes are committed, the
-journal is written out as a LeRobot dataset with `LeRobotDataset.create / add_frame / save_episode /
-finalize` into `ROOT/.gvf/build`, which is then moved into ROOT. The journal is the source of truth: a
-run killed at any moment loses at most the episode in progress, and the next run resumes from the
-journal and rebuilds the LeRobot files (derived data) if they were not marked complete.
+`os.replace`: an episode file is either complete or absent). Every `publish_every` episodes (and at the end) the
+committed episodes that follow the published ones without a gap are *published*: written as a LeRobot dataset of
+their own (`ROOT/.gvf/shard`: `LeRobotDataset.create / add_frame / save_episode / finalize`), merged with the
+LeRobot files already in ROOT by LeRobot's `aggregate_datasets` (into `ROOT/.gvf/merge`), and moved into ROOT;
+their journal files are then deleted, so at the end ROOT holds the LeRobot files and little else. A dataset is
+therefore readable by `LeRobotDataset` while it grows, one batch at a time.
+
+Crash safety: ROOT's LeRobot files change only by the move, which starts once `.gvf/publishing.json` names what to
+move in and the new episode count; a run killed before that finds the old files intact (the half-built shard
+or merge is thrown away and rebuilt from the journal), a run killed after it finishes the move first (every
+step of it can be repeated). So a kill at any moment loses at most the episodes in progress.
 
 Layout of ROOT:
-    meta/ data/ [videos/]       the LeRobot dataset (read it with `open_dataset`)
+    meta/ data/ [videos/]       the LeRobot dataset (read it with `open_dataset`): episodes 0..published-1
     meta/gvf_episodes.jsonl     one JSON object per episode: tools, families, split, seed, grasp, ...
-    README.md                   the dataset card (rendered from dataset_cards/)
+    README.md                   the dataset card (rendered from dataset_cards/), written at the end
     .gvf/manifest.json          what made the dataset; a rerun with other settings is refused
-    .gvf/episodes/              the journal
-    .gvf/complete.json          written last: the LeRobot files match the journal
+    .gvf/episodes/              the journal: committed episodes not yet published
+    .gvf/published.json         how many episodes the LeRobot files hold
+    .gvf/complete.json          written last: all N asked for are published and the card is written
 """
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
@@ -36,6 +44,8 @@ CAMERA = "front"
 IMAGE_KEY = f"observation.images.{CAMERA}"
 GOAL_KEY = "observation.images.goal"  # demos: the scene with the designated objects at their goals, every frame
 INFO_FILE = "meta/gvf_episodes.jsonl"
+PUBLISH_EVERY = 50  # episodes per batch that becomes readable while a dataset grows
+LEROBOT_DIRS = ("meta", "data", "videos", "images")  # what LeRobot writes under a dataset root
 
 
 class DatasetError(RuntimeError):
@@ -143,11 +153,31 @@ class EpisodeJournal:
 
     # ---- the journal --------------------------------------------------------------------------------
 
-    def committed(self) -> list[int]:
-        """Indices of the committed episodes, sorted."""
+    def journalled(self) -> list[int]:
+        """Indices of the committed episodes still in the journal (not yet published), sorted."""
         if not self.episodes_dir.exists():
             return []
         return sorted(int(p.stem.split("_")[1]) for p in self.episodes_dir.glob("episode_*.npz"))
+
+    def committed(self) -> list[int]:
+        """Indices of the committed episodes (published or in the journal), sorted."""
+        return sorted(set(range(self.published())) | set(self.journalled()))
+
+    def contiguous(self) -> int:
+        """How many episodes, from episode 0 on, are committed without a gap."""
+        done, k = set(self.committed()), 0
+        while k in done:
+            k += 1
+        return k
+
+    def published(self) -> int:
+        """The LeRobot files in ROOT hold episodes 0..published-1."""
+        path = self.dir / "published.json"
+        if path.exists():
+            return json.loads(path.read_text())["episodes"]
+        # A dataset written whole before publication in batches: its journal still holds every episode.
+        legacy = self.dir / "complete.json"
+        return json.loads(legacy.read_text())["episodes"] if legacy.exists() else 0
 
     def start(self) -> None:
         """Record the manifest (once); from here on the root belongs to this dataset."""
@@ -155,6 +185,7 @@ class EpisodeJournal:
             write_atomic(self.dir / "manifest.json", json.dumps(self.manifest, indent=2).encode())
         for leftover in self.episodes_dir.glob(".*.tmp") if self.episodes_dir.exists() else ():
             leftover.unlink()  # a half-written episode of a killed run
+        self.recover()
 
     def commit(self, index: int, record: EpisodeRecord) -> None:
         buf = io.BytesIO()
@@ -171,9 +202,11 @@ class EpisodeJournal:
                                  z["goal"] if "goal" in z.files else None)
 
     def infos(self, n: int) -> list[dict]:
-        """Per-episode facts of episodes 0..n-1 (reads only the small 'info' member of each file)."""
-        out = []
-        for i in range(n):
+        """Per-episode facts of episodes 0..n-1: the published ones' from ROOT, the others' from the small 'info'
+        member of their journal files."""
+        p = min(self.published(), n)
+        out = [{k: v for k, v in info.items() if k != "episode_index"} for info in episode_infos(self.root)[:p]] if p else []
+        for i in range(p, n):
             with np.load(self.episodes_dir / f"episode_{i:06d}.npz") as z:
                 out.append(json.loads(str(z["info"])))
         return out
@@ -182,40 +215,75 @@ class EpisodeJournal:
 
     def is_complete(self, n: int) -> bool:
         path = self.dir / "complete.json"
-        return path.exists() and json.loads(path.read_text()).get("episodes") == n
+        return path.exists() and json.loads(path.read_text()).get("episodes") == n and self.published() == n
 
-    def materialize(self, n: int, repo_id: str, fps: int, feature_spec: dict, use_videos: bool, card: str | None = None) -> None:
-        """Write episodes 0..n-1 of the journal as a LeRobot dataset in ROOT (replacing older LeRobot files)."""
-        import datasets
-        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    def publish(self, upto: int, repo_id: str, fps: int, feature_spec: dict, use_videos: bool) -> None:
+        """Append the committed episodes published..upto-1 (no gap among them) to the LeRobot dataset in ROOT."""
+        self.recover()
+        start = self.published()
+        if upto <= start:
+            return
+        shard = self.dir / "shard"
+        write_lerobot(shard, ((i, self.load(i)) for i in range(start, upto)), repo_id, fps, feature_spec, use_videos)
+        source = shard
+        if start > 0:
+            from lerobot.datasets.aggregate import aggregate_datasets
 
-        datasets.disable_progress_bars()  # one rich bar per collection is enough
-        build = self.dir / "build"
-        shutil.rmtree(build, ignore_errors=True)
-        ds = LeRobotDataset.create(repo_id, fps, feature_spec, root=build, use_videos=use_videos, video_backend="pyav",
-                                   robot_type="gvf_cartesian_gripper")
-        infos = []
-        for i in range(n):
-            ep = self.load(i)
-            goal = {GOAL_KEY: ep.goal} if GOAL_KEY in feature_spec else {}
-            for t in range(len(ep.images)):
-                ds.add_frame({IMAGE_KEY: ep.images[t], "observation.state": ep.state[t], "action": ep.action[t],
-                              "observation.environment_state": ep.env_state[t], "task": ep.task, **goal})
-            ds.save_episode()
-            infos.append({"episode_index": i, **ep.info})
-        ds.finalize()
-        (build / INFO_FILE).write_text("".join(json.dumps(info) + "\n" for info in infos))
-        # Swap the LeRobot folders in. Not atomic as a whole, which is why complete.json is written last:
-        # a run killed in between finds no marker and rebuilds from the journal.
-        (self.dir / "complete.json").unlink(missing_ok=True)
-        for name in ("meta", "data", "videos", "images"):
-            shutil.rmtree(self.root / name, ignore_errors=True)
-            if (build / name).exists():
-                os.replace(build / name, self.root / name)
-        shutil.rmtree(build, ignore_errors=True)
+            source = self.dir / "merge"
+            shutil.rmtree(source, ignore_errors=True)
+            with contextlib.redirect_stderr(io.StringIO()):  # its tqdm bars; the collection has its own
+                aggregate_datasets([repo_id, repo_id], repo_id, roots=[self.root, shard], aggr_root=source)
+            (source / INFO_FILE).write_text((self.root / INFO_FILE).read_text() + (shard / INFO_FILE).read_text())
+        write_atomic(self.dir / "publishing.json", json.dumps({"from": source.name, "episodes": upto}).encode())
+        self.recover()
+
+    def recover(self) -> None:
+        """Finish what a publication left: with its marker, move the new LeRobot files in (each step repeatable),
+        record the count and drop the published episodes' journal files; a half-built shard or merge goes."""
+        marker = self.dir / "publishing.json"
+        if marker.exists():
+            todo = json.loads(marker.read_text())
+            source = self.dir / todo["from"]
+            for name in LEROBOT_DIRS:
+                if (source / name).exists():  # not moved yet (a kill may have come between the two lines)
+                    shutil.rmtree(self.root / name, ignore_errors=True)
+                    os.replace(source / name, self.root / name)
+            write_atomic(self.dir / "published.json", json.dumps({"episodes": todo["episodes"]}).encode())
+        published = self.published()
+        if (self.dir / "published.json").exists():  # (a dataset written whole keeps its journal)
+            for i in self.journalled():
+                if i < published:
+                    (self.episodes_dir / f"episode_{i:06d}.npz").unlink()
+        for half in ("shard", "merge", "build"):  # build: a dataset written whole by an older gvf, killed
+            shutil.rmtree(self.dir / half, ignore_errors=True)
+        marker.unlink(missing_ok=True)
+
+    def finish(self, n: int, card: str | None) -> None:
+        """After the last publication: the card, then the marker that all n episodes are there."""
         if card is not None:
             write_atomic(self.root / "README.md", card.encode())
         write_atomic(self.dir / "complete.json", json.dumps({"episodes": n}).encode())
+
+
+def write_lerobot(out: Path, episodes, repo_id: str, fps: int, feature_spec: dict, use_videos: bool) -> None:
+    """`episodes` ((index, EpisodeRecord), ...) as a new LeRobot dataset at `out`, with LeRobot's own writer."""
+    import datasets
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    datasets.disable_progress_bars()  # one rich bar per collection is enough
+    shutil.rmtree(out, ignore_errors=True)
+    ds = LeRobotDataset.create(repo_id, fps, feature_spec, root=out, use_videos=use_videos, video_backend="pyav",
+                               robot_type="gvf_cartesian_gripper")
+    infos = []
+    for index, ep in episodes:
+        goal = {GOAL_KEY: ep.goal} if GOAL_KEY in feature_spec else {}
+        for t in range(len(ep.images)):
+            ds.add_frame({IMAGE_KEY: ep.images[t], "observation.state": ep.state[t], "action": ep.action[t],
+                          "observation.environment_state": ep.env_state[t], "task": ep.task, **goal})
+        ds.save_episode()
+        infos.append({"episode_index": index, **ep.info})
+    ds.finalize()
+    (out / INFO_FILE).write_text("".join(json.dumps(info) + "\n" for info in infos))
 
 
 # ---- reading -----------------------------------------------------------------------------------------

@@ -27,7 +27,7 @@ import numpy as np
 
 from gvf_data import card as cards
 from gvf_data.camera import Camera
-from gvf_data.dataset import DatasetError, EpisodeJournal, EpisodeRecord, features
+from gvf_data.dataset import PUBLISH_EVERY, DatasetError, EpisodeJournal, EpisodeRecord, features
 from gvf_data.env import EnvConfig, TabletopEnv
 from gvf_data.layouts import OBJECT_SETS, episode_rng
 from gvf_data.scene import SceneConfig
@@ -81,6 +81,8 @@ class CollectConfig:
     """Where the workers run: local processes, or Ray actors (a local Ray, or the cluster at ray_address)."""
     ray_address: str | None = None
     """An existing Ray cluster (ray://HOST:10001 or HOST:6379) for backend ray; none: a local Ray just for this run."""
+    publish_every: int = PUBLISH_EVERY
+    """Episodes per batch made readable (published to the LeRobot files) while the dataset grows."""
     command: str = field(default_factory=lambda: shlex.join(["gvf", *sys.argv[1:]]))
     """The command line recorded with the dataset."""
 
@@ -94,6 +96,8 @@ class CollectConfig:
             raise ValueError(f"--steps must be between 1 and 1000 frames per episode, got {self.steps}")
         if self.seed < 0:
             raise ValueError(f"--seed must be a non-negative integer, got {self.seed}")
+        if self.publish_every < 1:
+            raise ValueError(f"--publish-every must be a positive number of episodes, got {self.publish_every}")
         if not 1 <= self.workers <= 64:
             raise ValueError(f"--workers must be between 1 and 64 processes, got {self.workers}")
         if self.backend not in BACKENDS:
@@ -173,12 +177,20 @@ class Collection:
                                f"--episodes {cfg.episodes} would drop some. Ask for at least {done[-1] + 1}.")
 
     def run(self, progress: Callable[[int, int], None] | None = None) -> Summary:
-        """Collect the missing episodes, then materialise the LeRobot dataset. `progress(done, total)`."""
+        """Collect the missing episodes, publishing them to the LeRobot dataset in batches of `publish_every` as
+        they complete a gap-free run from episode 0, and the rest at the end. `progress(done, total)`."""
         cfg, t0 = self.cfg, time.time()
         self.journal.start()
         done = set(self.journal.committed())  # one directory listing, not one per episode
         todo = [i for i in range(cfg.episodes) if i not in done]
-        report = (lambda k: progress(cfg.episodes - len(todo) + k, cfg.episodes)) if progress else (lambda k: None)
+
+        def report(k: int) -> None:
+            if progress:
+                progress(cfg.episodes - len(todo) + k, cfg.episodes)
+            batch = self.journal.contiguous() // cfg.publish_every * cfg.publish_every
+            if batch > self.journal.published():
+                self.journal.publish(batch, self.repo_id, self.fps, self.features, cfg.use_videos)
+
         if cfg.backend == "ray" and todo:
             from gvf.pipelines.collect_ray import simulate_on_ray
 
@@ -187,12 +199,15 @@ class Collection:
             self.simulate_in_workers(todo, report)
         else:
             self.simulate(todo, report)
+        complete = not todo and self.journal.is_complete(cfg.episodes)
+        if not complete:
+            self.journal.publish(cfg.episodes, self.repo_id, self.fps, self.features, cfg.use_videos)
         infos = self.journal.infos(cfg.episodes)
         frames = sum(i["frames"] for i in infos)
-        if todo or not self.journal.is_complete(cfg.episodes):
+        if not complete:
             provenance = {**self.identity, "command": cfg.command, "versions": cards.package_versions()}
-            card = cards.render_card(self.repo_id, cfg.source, self.source.description, provenance, infos, frames=frames)
-            self.journal.materialize(cfg.episodes, self.repo_id, self.fps, self.features, cfg.use_videos, card)
+            self.journal.finish(cfg.episodes, cards.render_card(self.repo_id, cfg.source, self.source.description, provenance,
+                                                                infos, frames=frames))
         n = cfg.episodes
         summary = Summary(episodes=n, frames=frames, grasp_fraction=sum(i["grasped"] for i in infos) / n,
                           tool_grasp_fraction=sum(i["grasped_kind"] == "tool" for i in infos) / n,

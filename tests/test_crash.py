@@ -1,5 +1,6 @@
 """SIGKILL a real `gvf collect` at different moments; the rerun must end with the uninterrupted dataset."""
 
+import json
 import os
 import signal
 import subprocess
@@ -11,6 +12,8 @@ import pytest
 
 from conftest import GVF, collect_json
 from test_dataset import frames
+from gvf_data.dataset import episode_infos, open_dataset
+from gvf.pipelines.training import load_episodes
 
 ARGS = ["--source", "random", "--episodes", "6", "--steps", "10", "--seed", "21"]
 
@@ -47,28 +50,70 @@ def workers_of(proc) -> list[int]:
 
 
 def committed(root):
+    """Episodes committed: published to the LeRobot files, or waiting in the journal."""
     d = root / ".gvf" / "episodes"
-    return len(list(d.glob("episode_*.npz"))) if d.exists() else 0
+    return published(root) + (len(list(d.glob("episode_*.npz"))) if d.exists() else 0)
 
 
-@pytest.mark.parametrize("moment", ["mid-collection", "during-lerobot-write"])
+def published(root) -> int:
+    path = root / ".gvf" / "published.json"
+    return json.loads(path.read_text())["episodes"] if path.exists() else 0
+
+
+BATCHES = ("--publish-every", "2")  # 6 episodes published 2 at a time: a shard, then shard + merge twice
+
+
+@pytest.mark.parametrize("moment", ["mid-collection", "during-lerobot-write", "mid-batch", "mid-merge"])
 def test_sigkill_then_rerun_gives_the_uninterrupted_dataset(tmp_path, reference, moment):
     root = tmp_path / "ds"
     if moment == "mid-collection":
         assert kill_when(root, lambda r: committed(r) >= 3).returncode == -signal.SIGKILL
-        done = committed(root)
-        assert 3 <= done < 6
+        assert 3 <= committed(root) < 6
         assert not (root / "meta" / "info.json").exists()
-    else:
-        assert kill_when(root, lambda r: (r / ".gvf" / "build").exists()).returncode == -signal.SIGKILL
-        done = committed(root)
-        assert done == 6
+    elif moment == "during-lerobot-write":  # the one batch, at the end
+        assert kill_when(root, lambda r: (r / ".gvf" / "shard").exists()).returncode == -signal.SIGKILL
+        assert committed(root) == 6
         assert not (root / ".gvf" / "complete.json").exists()
-    summary = collect_json(*ARGS, "--root", root)
+    else:  # while the second batch's own LeRobot files are written, or while they are merged with the first's
+        folder = "shard" if moment == "mid-batch" else "merge"
+        ready = lambda r: published(r) == 2 and (r / ".gvf" / folder).exists()
+        assert kill_when(root, ready, extra=BATCHES).returncode == -signal.SIGKILL
+        assert published(root) == 2 and open_dataset(root).num_episodes == 2, "the published batch is intact and readable"
+        assert all(np.array_equal(a, b[:20]) for a, b in zip(frames(root), reference))
+    done = committed(root)
+    summary = collect_json(*ARGS, "--root", root, *(BATCHES if moment.startswith("mid-") else ()))
     assert summary["episodes"] == 6 and summary["new_episodes"] == 6 - done
     got = frames(root)
     assert all(np.array_equal(a, b) for a, b in zip(got, reference)), "resumed content equals the uninterrupted run"
-    assert not list((root / ".gvf").rglob("*.tmp")) and not (root / ".gvf" / "build").exists()
+    assert not list((root / ".gvf").rglob("*.tmp")) and not list(root.rglob("*.npz"))
+    assert not any((root / ".gvf" / d).exists() for d in ("shard", "merge", "publishing.json"))
+
+
+def test_a_growing_dataset_is_readable_batch_by_batch(tmp_path, reference):
+    """Stopped (SIGSTOP) after a batch is published, the dataset opens in LeRobot, gvf view and gvf's training
+    loader with the published episodes, equal to the finished dataset's first ones; the run then ends as usual."""
+    root = tmp_path / "ds"
+    proc = subprocess.Popen([GVF, "collect", *ARGS, *BATCHES, "--root", str(root)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        while True:  # stop it between publications, never within one
+            assert proc.poll() is None, "the collection ended before a batch was seen"
+            if 2 <= published(root) < 6 and not (root / ".gvf" / "publishing.json").exists():
+                os.kill(proc.pid, signal.SIGSTOP)
+                if not (root / ".gvf" / "publishing.json").exists():
+                    break
+                os.kill(proc.pid, signal.SIGCONT)
+            time.sleep(0.002)
+        n = published(root)
+        assert open_dataset(root).num_episodes == n and len(episode_infos(root)) == n
+        assert all(np.array_equal(a, b[:10 * n]) for a, b in zip(frames(root), reference))
+        assert load_episodes((root,), 5).starts.size == n  # training accepts it
+        view = subprocess.run([GVF, "view", "--root", str(root), "--episode", str(n - 1), "--save", str(tmp_path / "last.rrd")],
+                              capture_output=True, text=True, timeout=300)
+        assert view.returncode == 0 and (tmp_path / "last.rrd").stat().st_size > 10_000, view.stderr[-2000:]
+    finally:
+        os.kill(proc.pid, signal.SIGCONT)
+        proc.wait(timeout=300)
+    assert proc.returncode == 0 and all(np.array_equal(a, b) for a, b in zip(frames(root), reference))
 
 
 def test_two_workers_write_the_dataset_one_process_writes(tmp_path, reference):

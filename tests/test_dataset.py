@@ -1,10 +1,15 @@
 """Datasets on disk: LeRobot round trip, reproducibility, resume/extend, refusals that write nothing."""
 
 
+import json
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from gvf_data.dataset import DatasetError, EpisodeJournal, episode_infos, open_dataset
+from gvf_data.dataset import DatasetError, EpisodeJournal, EpisodeRecord, episode_infos, open_dataset
+from gvf_data.env import TabletopEnv
 from gvf.pipelines.collect import Collection, CollectConfig
 from conftest import tree
 
@@ -12,6 +17,17 @@ from conftest import tree
 def collect(root, episodes=3, **kw):
     cfg = CollectConfig(source="random", episodes=episodes, root=root, steps=kw.pop("steps", 8), command="pytest", **kw)
     return Collection(cfg).run()
+
+
+def simulated(root, index, **kw) -> EpisodeRecord:
+    """Episode `index` as `collect(root, **kw)` simulates it, made again in memory (nothing read from disk)."""
+    cfg = CollectConfig(source="random", episodes=index + 1, root=root, steps=kw.pop("steps", 8), command="pytest", **kw)
+    maker = Collection(cfg, journal=False)
+    env = TabletopEnv(maker.env_config)
+    try:
+        return maker.episode(env, index)
+    finally:
+        env.close()
 
 
 def frames(root):
@@ -30,11 +46,10 @@ def test_lerobot_round_trip_equals_what_was_simulated(tmp_path):
     assert ds.num_episodes == 3 and len(ds) == 24 and ds.fps == 5
     assert ds.meta.info.codebase_version == "v3.0"
     assert set(ds.features) >= {"observation.images.front", "observation.state", "action", "observation.environment_state"}
-    journal = EpisodeJournal(root, {})
     img, state, action, env_state = frames(root)
     for e in range(3):
         lo, hi = int(ds.meta.episodes["dataset_from_index"][e]), int(ds.meta.episodes["dataset_to_index"][e])
-        rec = journal.load(e)
+        rec = simulated(root, e, seed=4)
         assert np.array_equal(img[lo:hi], rec.images), "images are stored losslessly"
         assert np.array_equal(state[lo:hi], rec.state) and np.array_equal(action[lo:hi], rec.action)
         assert np.array_equal(env_state[lo:hi], rec.env_state)
@@ -108,6 +123,51 @@ def test_video_storage_opens_with_pyav(tmp_path):
     ds = open_dataset(root)
     assert ds.meta.video_keys == ["observation.images.front"]
     img, state, _, _ = frames(root)
-    exact = EpisodeJournal(root, {}).load(0).images
+    exact = simulated(root, 0, seed=2, use_videos=True).images
     assert img.shape == (16, 48, 64, 3)
     assert np.abs(img[:8].astype(int) - exact.astype(int)).mean() < 6, "lossy, but the same pictures"
+
+
+def test_batches_are_published_as_they_complete_and_the_journal_empties(tmp_path, monkeypatch):
+    root = tmp_path / "ds"
+    seen, publish = [], EpisodeJournal.publish
+
+    def watched(self, upto, *args):
+        publish(self, upto, *args)
+        seen.append((upto, open_dataset(root).num_episodes, len(self.journalled())))
+
+    monkeypatch.setattr(EpisodeJournal, "publish", watched)
+    collect(root, episodes=5, seed=3, publish_every=2)
+    assert seen == [(2, 2, 0), (4, 4, 0), (5, 5, 0)], "readable 2 at a time; what is published leaves the journal"
+    collect(tmp_path / "whole", episodes=5, seed=3)  # one batch at the end
+    assert all(np.array_equal(x, y) for x, y in zip(frames(root), frames(tmp_path / "whole")))
+    assert episode_infos(root) == episode_infos(tmp_path / "whole")
+    assert not list(root.rglob("*.npz")) and not any((root / ".gvf" / d).exists() for d in ("shard", "merge"))
+    size = lambda d: sum(f.stat().st_size for f in d.rglob("*") if f.is_file())
+    lerobot = sum(size(root / d) for d in ("meta", "data", "images") if (root / d).exists())
+    assert size(root) <= 1.05 * lerobot, "at the end the LeRobot files are (nearly) all there is (the card, the manifest)"
+
+
+class Killed(BaseException):
+    """Stands in for a SIGKILL at an exact line (tests/test_crash.py kills real processes)."""
+
+
+def test_a_publication_killed_while_moving_its_files_in_is_finished_by_the_next_run(tmp_path, monkeypatch):
+    root, replace = tmp_path / "ds", os.replace
+
+    def dies_between_meta_and_data(src, dst):
+        if Path(src).parent.name == "merge" and Path(src).name == "data":
+            raise Killed
+        replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", dies_between_meta_and_data)
+    with pytest.raises(Killed):
+        collect(root, episodes=4, seed=3, publish_every=2)
+    monkeypatch.undo()
+    assert json.loads((root / ".gvf" / "published.json").read_text())["episodes"] == 2  # the move had begun
+    assert (root / ".gvf" / "publishing.json").exists() and (root / ".gvf" / "merge" / "data").exists()
+    summary = collect(root, episodes=4, seed=3, publish_every=2)  # finishes the move, then has nothing to simulate
+    assert summary.new_episodes == 0 and open_dataset(root).num_episodes == 4
+    collect(tmp_path / "whole", episodes=4, seed=3)
+    assert all(np.array_equal(x, y) for x, y in zip(frames(root), frames(tmp_path / "whole")))
+    assert not (root / ".gvf" / "publishing.json").exists() and not list(root.rglob("*.npz"))
