@@ -19,6 +19,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 
 from gvf_data.env import TabletopEnv
+from gvf_data.seeds import stream
 from gvf_data.tasks import get_task, goal_distances, without_tools
 from gvf.pipelines.evaluate import EvalSetup, Models, get_method, run_seed
 from gvf.policies.cem import CEMConfig
@@ -44,8 +45,8 @@ def main() -> None:
                                                              temperature=args.temperature))
     env = TabletopEnv()
     obs = env.reset(task.layout, task.allowed_region)
-    policy = method.build(task, env, np.random.default_rng([run_seed(spec, args.seed), 1234]), Models(setup))
-    bodies = env._obj_bodies[list(task.designated)]
+    policy = method.build(task, env, stream(run_seed(spec, args.seed), "planner"), Models(setup))
+    bodies = [env.object_body(i) for i in task.designated]
     print("step | distance to goal per piece (cm) | speed per piece (cm/s) | touching each piece | holding | hand x, y, z (cm), opening")
     for t in range(task.steps):
         obs = env.step(policy.act(obs))

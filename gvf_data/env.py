@@ -257,6 +257,10 @@ class TabletopEnv:
         """(n_objects, 3) world positions of the layout's objects, in layout order."""
         return self.data.xpos[self._obj_bodies].copy()
 
+    def object_body(self, index: int) -> int:
+        """The MuJoCo body id of the layout's object `index` (for `touching` and MjData's per-body arrays)."""
+        return int(self._obj_bodies[index])
+
     def object_centres(self) -> np.ndarray:
         """(n_objects, 3) world positions of each object's centre (ObjectSpec.centre in its body frame), layout order."""
         d = self.data

@@ -13,15 +13,17 @@ from dataclasses import dataclass
 import numpy as np
 
 from gvf_data.scene import Layout, Placement
+from gvf_data.seeds import stream
 from gvf_data.tools import ObjectSpec, names, get_object
 
 PLACE_REGION = ((-0.22, 0.22), (-0.17, 0.17))  # m: every object's footprint lies inside (the camera sees it all)
 OBJECT_SETS = ("tools", "household", "mixed")
 
 
-def episode_rng(seed: int, index: int, stream: str = "episode") -> np.random.Generator:
-    """The generator of episode `index`: independent of every other episode and of the run's history."""
-    return np.random.default_rng([seed, index, sum(map(ord, stream))])
+def episode_rng(seed: int, index: int, retry: int = 0) -> np.random.Generator:
+    """The generator of episode `index` (its `retry`-th new draw): independent of every other episode and of the run's
+    history (gvf_data/seeds.py)."""
+    return stream(seed, "episode" if retry == 0 else f"retry{retry}", index)
 
 
 @dataclass(frozen=True)

@@ -29,6 +29,7 @@ import numpy as np
 
 from gvf_data.layouts import PLACE_REGION, footprint, rects_overlap
 from gvf_data.scene import Layout, Placement
+from gvf_data.seeds import stream
 from gvf_data.tools import ObjectSpec, Part, faces, get_object, names
 
 SUCCESS_CM = 5.0
@@ -314,7 +315,7 @@ class TaskSpec:
     """Step budget."""
 
     def instance(self) -> TaskInstance:
-        rng = np.random.default_rng([self.seed, 7])
+        rng = stream(self.seed, "task")
         inst = draw_task(self.family, get_object(self.tool) if self.tool else None, rng, self.n_objects, hand_pieces=self.hand_pieces)
         if self.drop_last:  # same scene with one object fewer: a short push by hand is enough
             inst = replace(inst, family="push", layout=replace(inst.layout, objects=inst.layout.objects[:-1]),

@@ -31,11 +31,12 @@ from gvf_data.dataset import PUBLISH_EVERY, DatasetError, EpisodeJournal, Episod
 from gvf_data.env import EnvConfig, TabletopEnv
 from gvf_data.layouts import OBJECT_SETS, episode_rng
 from gvf_data.scene import SceneConfig
+from gvf_data.seeds import MAX_RETRIES
 from gvf_data.tasks import evaluate, goal_image, task_points
 from gvf_data.tools import ObjectSpec, load_tool_spec, resolve_tools, tool_to_dict
 from gvf.pipelines.sources import Setting, get_source
 
-MAX_ATTEMPTS = 10  # fresh draws per episode for sources that keep only successes
+MAX_ATTEMPTS = 1 + MAX_RETRIES  # draws per episode for sources that keep only successes
 BACKENDS = ("local", "ray")  # where --workers run: local processes, or Ray actors (pipelines/collect_ray.py)
 
 
@@ -265,8 +266,7 @@ class Collection:
         """
         retry = self.source.keep_only_successes and not self.cfg.keep_failures
         for attempt in range(MAX_ATTEMPTS if retry else 1):
-            stream = "episode" if attempt == 0 else f"episode/attempt{attempt}"
-            record = self.play(env, episode_rng(self.cfg.seed, index, stream))
+            record = self.play(env, episode_rng(self.cfg.seed, index, attempt))
             record.info["attempts"] = attempt + 1
             if not retry or record.info["task"]["success"]:
                 break

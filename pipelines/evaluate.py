@@ -19,7 +19,6 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-import zlib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
@@ -28,6 +27,7 @@ import numpy as np
 
 from gvf_data.dataset import DatasetError, write_atomic
 from gvf_data.env import EnvConfig, TabletopEnv
+from gvf_data.seeds import named_seed, stream
 from gvf_data.tasks import TaskInstance, TaskSpec, evaluate, goal_image, scene_hash, without_tools
 from gvf.pipelines.demonstrator import ScriptedDemonstrator
 from gvf.pipelines.sources import chunk_agent
@@ -181,7 +181,7 @@ def check_setup(methods: list[str], setup: EvalSetup) -> None:
 
 def run_seed(spec: TaskSpec, s: int) -> int:
     """The seed of run s of a task: fixed by the task's name, so runs do not depend on the suite's order."""
-    return zlib.crc32(spec.name.encode()) + s
+    return named_seed(spec.name, s)
 
 
 @dataclass
@@ -197,7 +197,7 @@ def play(task: TaskInstance, method: Method, seed: int, env: TabletopEnv, models
     """Run `method` on `task` in `env` until the step budget is spent or the policy is done."""
     task = without_tools(task) if method.hand_only else task
     obs = env.reset(task.layout, task.allowed_region)
-    policy = method.build(task, env, np.random.default_rng([seed, 1234]), models, record=record)
+    policy = method.build(task, env, stream(seed, "planner"), models, record=record)
     tools = [i for i, o in enumerate(task.layout.objects) if o.spec.kind == "tool"]
     tools_start = env.object_positions()[tools, :2]  # (n_tools, 2): a tool pushed along the table is used, not grasped
     observations, steps, grasp_step = [obs], 0, None

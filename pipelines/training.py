@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from gvf_data.dataset import DatasetError, IMAGE_KEY, open_dataset, write_atomic
+from gvf_data.seeds import stream
 
 ENV_KEY = "observation.environment_state"
 
@@ -166,7 +167,7 @@ def load_episodes(roots: tuple[Path, ...], min_length: int) -> Episodes:
 
 def split_episodes(episodes: Episodes, val_fraction: float, seed: int) -> tuple[Episodes, Episodes]:
     """(train, validation): a seeded share of the episodes is held out (at least one, if there are two)."""
-    order = np.random.default_rng([seed, 1]).permutation(len(episodes.starts))
+    order = stream(seed, "split").permutation(len(episodes.starts))
     n_val = max(1, int(round(val_fraction * len(order)))) if len(order) > 1 else 0
     if not n_val:  # a single episode: validate on what was trained on, rather than on nothing
         return episodes, episodes

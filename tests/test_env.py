@@ -127,7 +127,7 @@ def test_grasped_rake_keeps_its_pose_while_raking_six_objects():
     assert env.holding == 0 and 0.018 < obs.state[4] < 0.026, "pads closed on the 2.2 cm handle"
 
     def tool_in_hand():
-        body = env._obj_bodies[0]
+        body = env.object_body(0)
         yaw = float(obs.state[3])
         c, s = np.cos(yaw), np.sin(yaw)
         rel = env.data.xpos[body] - obs.state[:3]
