@@ -114,7 +114,7 @@ def hand_candidates(datasets: list[Path]) -> None:
     state, actions = torch.as_tensor(ep.state[rows]), torch.as_tensor(ep.action[rows[:, None] + np.arange(k)])
     with torch.no_grad():
         moved = hand.apply(hand(StepFeatures(None, None, None, state, actions)), before)  # (B, 2, 3, H, W)
-        near = (hand.proximity(state, actions).amax(1) > 0.3).float()[:, None]  # (B, 1, H, W)
+        near = (hand.proximity(state[:, :3], hand.commanded(state[:, :3], actions)[0]).amax(1) > 0.3).float()[:, None]  # (B, 1, H, W)
     changed = ((after - before).abs().amax(1, keepdim=True) > 0.1).float()
     for name, cand in (("identity", before), ("hand, fingertip plane", moved[:, 0]), ("hand, table plane", moved[:, 1])):
         err = (cand - after).abs().mean(1, keepdim=True)

@@ -324,7 +324,7 @@ class VideoPredictor(PreTrainedPolicy):
             nn.init.zeros_(self.push_gate.weight)
             nn.init.constant_(self.push_gate.bias, 2.0)
         self.state_head = nn.Sequential(nn.Linear(4 * g + cond, 64), nn.ReLU(), nn.Linear(64, cfg.state_dim))
-        self.kinematics = CommandedMotion(cfg.max_delta, cfg.workspace) if cfg.kinematic_state else None
+        self.commanded = CommandedMotion(cfg.max_delta, cfg.workspace)  # once per step, for the state and the hand
         if cfg.kinematic_state:  # the residual starts at 0: the state starts where the commanded motion takes it
             nn.init.zeros_(self.state_head[2].weight)
             nn.init.zeros_(self.state_head[2].bias)
@@ -365,7 +365,8 @@ class VideoPredictor(PreTrainedPolicy):
         d, levels = x, []  # (B, 4g, H/8, W/8)
         raw_state = self.norm.unstate(state)
         step_actions = self.norm.unaction(action.reshape(action.shape[0], self.config.action_repeat, -1))  # (B, k, A) data units
-        prox = self.hand.proximity(raw_state, step_actions) if self.hand is not None else None  # (B, 2, H, W)
+        commanded = self.commanded(raw_state[:, :3], step_actions)  # (B, 3) displacement, (B,) yaw change, data units
+        prox = self.hand.proximity(raw_state[:, :3], commanded[0]) if self.hand is not None else None  # (B, 2, H, W)
         top = image if prox is None else torch.cat([image, prox], dim=1)
         for i, (dec, skip) in enumerate(zip(self.dec, [skips[1], skips[0], top])):
             d = F.relu(dec(torch.cat([F.interpolate(d, size=skip.shape[-2:], mode="nearest"), skip], dim=1)))
@@ -373,7 +374,7 @@ class VideoPredictor(PreTrainedPolicy):
                 d = d + self.cond[3 + i](cond)[:, :, None, None]
             levels.append(d)
         feats = StepFeatures(decoded=d, coarse=levels[0], summary=torch.cat([x.mean(dim=(-2, -1)), x.amax(dim=(-2, -1)), cond], dim=1),
-                             state=raw_state, actions=step_actions)
+                             state=raw_state, actions=step_actions, commanded=commanded)
         # -- transform the image and the maps together: one set of operators for both
         stacked = image if maps is None else torch.cat([image, maps], dim=1)  # (B, 3 + D, H, W)
         first_stacked = first if maps is None else torch.cat([first, first_maps if first_maps is not None else maps], dim=1)
@@ -403,10 +404,10 @@ class VideoPredictor(PreTrainedPolicy):
             next_maps = (next_maps + eps / next_maps[0, 0].numel()) / (next_maps.sum(dim=(-2, -1), keepdim=True) + eps)
         motion = torch.cat([t.motion(p) for t, p in zip(self.transforms, params)], dim=1) if details else None  # (B, N, 2, H, W)
         change = self.state_head(torch.cat([x.mean(dim=(-2, -1)), cond], dim=-1))  # (B, S) normalised
-        if self.kinematics is not None:
-            d, yaw = self.kinematics(raw_state[:, :3], step_actions)  # (B, 3), (B,) data units
-            commanded = torch.cat([d, yaw[:, None], d.new_zeros(len(d), self.config.state_dim - 4)], dim=1)  # the opening: learned
-            change = change + commanded / self.norm.state_std
+        if self.config.kinematic_state:
+            d, yaw = commanded
+            kinematic = torch.cat([d, yaw[:, None], d.new_zeros(len(d), self.config.state_dim - 4)], dim=1)  # the opening: learned
+            change = change + kinematic / self.norm.state_std
         next_state = state + change
         shown = torch.cat([g[:, :, :3] for g in candidates], dim=1) if details else None  # (B, N + 2, 3, H, W)
         return StepOutput(blend[:, :3], next_state, next_maps, motion, masks, params, shown), new_hidden

@@ -51,6 +51,9 @@ class StepFeatures:
     """(B, S) robot state in data units: x, y, z, yaw, opening of the fingertips."""
     actions: Tensor
     """(B, k, A) the control actions of this model step in data units: dx, dy, dz, dyaw."""
+    commanded: tuple[Tensor, Tensor] | None = None
+    """Where the actions take the fingertips (CommandedMotion: (B, 3) displacement, (B,) yaw change), computed once per
+    step by the predictor; None: a transformation that needs it computes it."""
 
 
 class CommandedMotion(nn.Module):
@@ -272,7 +275,7 @@ class HandMotion(Transformation):
 
     def forward(self, f: StepFeatures) -> Tensor:
         tip = f.state[:, :3]
-        d, yaw = self.commanded(tip, f.actions)  # (B, 3), (B,)
+        d, yaw = f.commanded if f.commanded is not None else self.commanded(tip, f.actions)  # (B, 3), (B,)
         held = self._flow(self.on_plane(tip[:, 2] + d[:, 2]), tip, d, yaw)  # the fingertips' plane, full motion
         on_table = torch.cat([tip[:, :2], torch.full_like(tip[:, 2:], self.plane_z)], 1)  # the point of the table below them
         flat = torch.cat([d[:, :2], torch.zeros_like(d[:, 2:])], 1)  # a pushed piece does not move vertically
@@ -285,13 +288,12 @@ class HandMotion(Transformation):
     def motion(self, params: Tensor) -> Tensor:
         return params
 
-    def proximity(self, state: Tensor, actions: Tensor, sigma_px: float = 4.0) -> Tensor:
-        """(B, S) state and (B, k, A) actions (data units) -> (B, 2, H, W): where the hand is, from proprioception
-        and the camera (the robot-aware input of Hu et al.): a Gaussian (sigma_px) around the fingertips' pixel
-        now and one around where the commanded motion takes them."""
-        tip = state[:, :3]
+    def proximity(self, tip: Tensor, displacement: Tensor, sigma_px: float = 4.0) -> Tensor:
+        """(B, 3) fingertips and (B, 3) their commanded displacement (data units) -> (B, 2, H, W): where the hand is,
+        from proprioception and the camera (the robot-aware input of Hu et al.): a Gaussian (sigma_px) around the
+        fingertips' pixel now and one around where the commanded motion takes them."""
         maps = [torch.exp(-(self.pix - self.project(p)[:, None, None]).square().sum(-1) / (2 * sigma_px**2))
-                for p in (tip, tip + self.commanded(tip, actions)[0])]
+                for p in (tip, tip + displacement)]
         return torch.stack(maps, 1)
 
     PUSH_DEPTH = 4.0

@@ -74,7 +74,7 @@ def test_the_hand_transformation_carries_points_with_the_commanded_motion():
             assert np.linalg.norm(moved - want) < 0.35, (k, action, moved, want)
             if k == 0 or action[2] == 0:
                 assert np.linalg.norm(want - centre) > 1.0, "the motion must be visible for the test to mean anything"
-    prox = t.proximity(torch.tensor([[*tip, 0.0, 0.04]], dtype=torch.float32), torch.zeros(1, 1, 4))[0]  # (2, H, W)
+    prox = t.proximity(torch.tensor(np.asarray(tip)[None], dtype=torch.float32), torch.zeros(1, 3))[0]  # (2, H, W)
     u, v = cam.project(tip[None])[0]
     assert prox.shape == (2, H, W) and prox[0, int(v), int(u)] > 0.9 and prox[0].amax() <= 1.0
 
