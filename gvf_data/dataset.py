@@ -4,16 +4,17 @@ LeRobot's writer keeps its parquet files open until `finalize()`; a process kill
 every episode of the session unreadable (seen with lerobot 0.4.4 and 0.6.1; huggingface/lerobot#2495). So a collection
 commits each finished episode on its own to `ROOT/.gvf/episodes/episode_NNNNNN.npz` (temp file, fsync,
 `os.replace`: an episode file is either complete or absent). Every `publish_every` episodes (and at the end) the
-committed episodes that follow the published ones without a gap are *published*: written as a LeRobot dataset of
-their own (`ROOT/.gvf/shard`: `LeRobotDataset.create / add_frame / save_episode / finalize`), merged with the
-LeRobot files already in ROOT by LeRobot's `aggregate_datasets` (into `ROOT/.gvf/merge`), and moved into ROOT;
-their journal files are then deleted, so at the end ROOT holds the LeRobot files and little else. A dataset is
-therefore readable by `LeRobotDataset` while it grows, one batch at a time.
+committed episodes that follow the published ones without a gap are *published*: appended by LeRobot's own writer
+(`LeRobotDataset.create`, or `LeRobotDataset.resume` once there is a dataset; add_frame / save_episode / finalize)
+to a staging copy of ROOT's dataset (`ROOT/.gvf/merge`: `meta/` copied, the data and video files hard-linked: a
+resumed writer starts new files and never rewrites old ones), which is then moved into ROOT; their journal
+files are then deleted, so at the end ROOT holds the LeRobot files and little else. A dataset is therefore
+readable by `LeRobotDataset` while it grows, one batch at a time, and a batch costs what its own episodes cost.
 
 Crash safety: ROOT's LeRobot files change only by the move, which starts once `.gvf/publishing.json` names what to
-move in and the new episode count; a run killed before that finds the old files intact (the half-built shard
-or merge is thrown away and rebuilt from the journal), a run killed after it finishes the move first (every
-step of it can be repeated). So a kill at any moment loses at most the episodes in progress.
+move in and the new episode count; a run killed before that finds the old files intact (the half-built stage
+is thrown away and rebuilt from the journal), a run killed after it finishes the move first (every step of it
+can be repeated). So a kill at any moment loses at most the episodes in progress.
 
 Layout of ROOT:
     meta/ data/ [videos/]       the LeRobot dataset (read it with `open_dataset`): episodes 0..published-1
@@ -27,7 +28,6 @@ Layout of ROOT:
 
 from __future__ import annotations
 
-import contextlib
 import io
 import json
 import os
@@ -218,28 +218,31 @@ class EpisodeJournal:
         return path.exists() and json.loads(path.read_text()).get("episodes") == n and self.published() == n
 
     def publish(self, upto: int, repo_id: str, fps: int, feature_spec: dict, use_videos: bool) -> None:
-        """Append the committed episodes published..upto-1 (no gap among them) to the LeRobot dataset in ROOT."""
+        """Append the committed episodes published..upto-1 (no gap among them) to the LeRobot dataset in ROOT.
+
+        LeRobot's own writer appends them (`LeRobotDataset.resume`, which starts new data and episode files and never
+        rewrites old ones) to a staging copy of ROOT's dataset: `meta/` copied (small), `data/` and `videos/` hard
+        links to ROOT's files. So a batch costs what its own episodes cost, whatever the dataset's size."""
         self.recover()
         start = self.published()
         if upto <= start:
             return
-        shard = self.dir / "shard"
-        write_lerobot(shard, ((i, self.load(i)) for i in range(start, upto)), repo_id, fps, feature_spec, use_videos)
-        source = shard
+        stage = self.dir / "merge"
+        shutil.rmtree(stage, ignore_errors=True)
         if start > 0:
-            from lerobot.datasets.aggregate import aggregate_datasets
-
-            source = self.dir / "merge"
-            shutil.rmtree(source, ignore_errors=True)
-            with contextlib.redirect_stderr(io.StringIO()):  # its tqdm bars; the collection has its own
-                aggregate_datasets([repo_id, repo_id], repo_id, roots=[self.root, shard], aggr_root=source)
-            (source / INFO_FILE).write_text((self.root / INFO_FILE).read_text() + (shard / INFO_FILE).read_text())
-        write_atomic(self.dir / "publishing.json", json.dumps({"from": source.name, "episodes": upto}).encode())
+            stage.mkdir(parents=True)
+            shutil.copytree(self.root / "meta", stage / "meta")
+            for name in ("data", "videos"):
+                if (self.root / name).exists():
+                    shutil.copytree(self.root / name, stage / name, copy_function=_link_or_copy)
+        write_lerobot(stage, ((i, self.load(i)) for i in range(start, upto)), repo_id, fps, feature_spec, use_videos,
+                      resume=start > 0)
+        write_atomic(self.dir / "publishing.json", json.dumps({"from": stage.name, "episodes": upto}).encode())
         self.recover()
 
     def recover(self) -> None:
         """Finish what a publication left: with its marker, move the new LeRobot files in (each step repeatable),
-        record the count and drop the published episodes' journal files; a half-built shard or merge goes."""
+        record the count and drop the published episodes' journal files; a half-built stage goes."""
         marker = self.dir / "publishing.json"
         if marker.exists():
             todo = json.loads(marker.read_text())
@@ -254,7 +257,7 @@ class EpisodeJournal:
             for i in self.journalled():
                 if i < published:
                     (self.episodes_dir / f"episode_{i:06d}.npz").unlink()
-        for half in ("shard", "merge", "build"):  # build: a dataset written whole by an older gvf, killed
+        for half in ("merge", "build"):  # build: a dataset written whole by an older gvf, killed
             shutil.rmtree(self.dir / half, ignore_errors=True)
         marker.unlink(missing_ok=True)
 
@@ -265,15 +268,20 @@ class EpisodeJournal:
         write_atomic(self.dir / "complete.json", json.dumps({"episodes": n}).encode())
 
 
-def write_lerobot(out: Path, episodes, repo_id: str, fps: int, feature_spec: dict, use_videos: bool) -> None:
-    """`episodes` ((index, EpisodeRecord), ...) as a new LeRobot dataset at `out`, with LeRobot's own writer."""
+def write_lerobot(out: Path, episodes, repo_id: str, fps: int, feature_spec: dict, use_videos: bool, resume: bool = False) -> None:
+    """`episodes` ((index, EpisodeRecord), ...) written with LeRobot's own writer as a new LeRobot dataset at `out`, or
+    (resume) appended to the one there; their facts go to INFO_FILE."""
     import datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     datasets.disable_progress_bars()  # one rich bar per collection is enough
-    shutil.rmtree(out, ignore_errors=True)
-    ds = LeRobotDataset.create(repo_id, fps, feature_spec, root=out, use_videos=use_videos, video_backend="pyav",
-                               robot_type="gvf_cartesian_gripper")
+    if resume:
+        ds = LeRobotDataset.resume(repo_id, root=out, video_backend="pyav")
+    else:
+        shutil.rmtree(out, ignore_errors=True)
+        ds = LeRobotDataset.create(repo_id, fps, feature_spec, root=out, use_videos=use_videos, video_backend="pyav",
+                                   robot_type="gvf_cartesian_gripper")
+    datasets.disable_progress_bars()  # again: LeRobot's loaders switch them back on when they finish
     infos = []
     for index, ep in episodes:
         goal = {GOAL_KEY: ep.goal} if GOAL_KEY in feature_spec else {}
@@ -283,7 +291,16 @@ def write_lerobot(out: Path, episodes, repo_id: str, fps: int, feature_spec: dic
         ds.save_episode()
         infos.append({"episode_index": index, **ep.info})
     ds.finalize()
-    (out / INFO_FILE).write_text("".join(json.dumps(info) + "\n" for info in infos))
+    with open(out / INFO_FILE, "a") as f:
+        f.write("".join(json.dumps(info) + "\n" for info in infos))
+
+
+def _link_or_copy(src: str, dst: str) -> None:
+    """A hard link where the filesystem allows one (the staging copy costs nothing), else a copy."""
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
 
 
 # ---- reading -----------------------------------------------------------------------------------------

@@ -60,10 +60,10 @@ def published(root) -> int:
     return json.loads(path.read_text())["episodes"] if path.exists() else 0
 
 
-BATCHES = ("--publish-every", "2")  # 6 episodes published 2 at a time: a shard, then shard + merge twice
+BATCHES = ("--publish-every", "2")  # 6 episodes published 2 at a time: created, then appended to twice
 
 
-@pytest.mark.parametrize("moment", ["mid-collection", "during-lerobot-write", "mid-batch", "mid-merge"])
+@pytest.mark.parametrize("moment", ["mid-collection", "during-lerobot-write", "mid-batch"])
 def test_sigkill_then_rerun_gives_the_uninterrupted_dataset(tmp_path, reference, moment):
     root = tmp_path / "ds"
     if moment == "mid-collection":
@@ -71,12 +71,11 @@ def test_sigkill_then_rerun_gives_the_uninterrupted_dataset(tmp_path, reference,
         assert 3 <= committed(root) < 6
         assert not (root / "meta" / "info.json").exists()
     elif moment == "during-lerobot-write":  # the one batch, at the end
-        assert kill_when(root, lambda r: (r / ".gvf" / "shard").exists()).returncode == -signal.SIGKILL
+        assert kill_when(root, lambda r: (r / ".gvf" / "merge").exists()).returncode == -signal.SIGKILL
         assert committed(root) == 6
         assert not (root / ".gvf" / "complete.json").exists()
-    else:  # while the second batch's own LeRobot files are written, or while they are merged with the first's
-        folder = "shard" if moment == "mid-batch" else "merge"
-        ready = lambda r: published(r) == 2 and (r / ".gvf" / folder).exists()
+    else:  # while LeRobot's writer appends the second batch to the staging copy of the first
+        ready = lambda r: published(r) == 2 and (r / ".gvf" / "merge").exists()
         assert kill_when(root, ready, extra=BATCHES).returncode == -signal.SIGKILL
         assert published(root) == 2 and open_dataset(root).num_episodes == 2, "the published batch is intact and readable"
         assert all(np.array_equal(a, b[:20]) for a, b in zip(frames(root), reference))
@@ -86,7 +85,7 @@ def test_sigkill_then_rerun_gives_the_uninterrupted_dataset(tmp_path, reference,
     got = frames(root)
     assert all(np.array_equal(a, b) for a, b in zip(got, reference)), "resumed content equals the uninterrupted run"
     assert not list((root / ".gvf").rglob("*.tmp")) and not list(root.rglob("*.npz"))
-    assert not any((root / ".gvf" / d).exists() for d in ("shard", "merge", "publishing.json"))
+    assert not any((root / ".gvf" / d).exists() for d in ("merge", "publishing.json"))
 
 
 def test_a_growing_dataset_is_readable_batch_by_batch(tmp_path, reference):

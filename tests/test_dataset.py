@@ -142,7 +142,7 @@ def test_batches_are_published_as_they_complete_and_the_journal_empties(tmp_path
     collect(tmp_path / "whole", episodes=5, seed=3)  # one batch at the end
     assert all(np.array_equal(x, y) for x, y in zip(frames(root), frames(tmp_path / "whole")))
     assert episode_infos(root) == episode_infos(tmp_path / "whole")
-    assert not list(root.rglob("*.npz")) and not any((root / ".gvf" / d).exists() for d in ("shard", "merge"))
+    assert not list(root.rglob("*.npz")) and not (root / ".gvf" / "merge").exists()
     size = lambda d: sum(f.stat().st_size for f in d.rglob("*") if f.is_file())
     lerobot = sum(size(root / d) for d in ("meta", "data", "images") if (root / d).exists())
     assert size(root) <= 1.05 * lerobot, "at the end the LeRobot files are (nearly) all there is (the card, the manifest)"
@@ -155,8 +155,8 @@ class Killed(BaseException):
 def test_a_publication_killed_while_moving_its_files_in_is_finished_by_the_next_run(tmp_path, monkeypatch):
     root, replace = tmp_path / "ds", os.replace
 
-    def dies_between_meta_and_data(src, dst):
-        if Path(src).parent.name == "merge" and Path(src).name == "data":
+    def dies_between_meta_and_data(src, dst):  # while the second batch (2 already published) is moved in
+        if Path(src).parent.name == "merge" and Path(src).name == "data" and (root / ".gvf" / "published.json").exists():
             raise Killed
         replace(src, dst)
 
