@@ -431,6 +431,8 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
                                                  "demo's grasp point from the first frame (0 = the paper's model)."),
               preset: str = typer.Option("lean", help="predictor: size preset, paper, lean or tiny."),
               loss: str = typer.Option("l1", help="predictor: image loss, l1 or l2."),
+              change_weight: float = typer.Option(0.0, help="predictor: extra image-loss weight on the pixels that change "
+                                                  "between true frames (0 = every pixel alike)."),
               transforms: Optional[str] = typer.Option(None, help="predictor: transformations, comma-separated (flow, flow_coarse, "
                                                        "cdna, hand; default hand, with the contact prior)."),
               push: Optional[bool] = typer.Option(None, "--push/--no-push", help="predictor: contact prior, the table-plane "
@@ -460,7 +462,7 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
             from gvf.pipelines.train_predictor import PredictorTrainConfig, train
 
             cfg = PredictorTrainConfig(datasets=pairs, out=out, preset=preset, **given, seed=seed, device=device, loss=loss,
-                                       resume=resume, save_every=save_every, transforms=tuple(t.strip() for t in transforms.split(",")) if transforms else None,
+                                       change_weight=change_weight, resume=resume, save_every=save_every, transforms=tuple(t.strip() for t in transforms.split(",")) if transforms else None,
                                        push=push, warmup=warmup, track_weight=track_weight, track_points=track_points,
                                        track_tools=track_tools, track_balance=track_balance)
             label = "loss"

@@ -42,6 +42,7 @@ from gvf_data.dataset import open_dataset
 from gvf_data.dataset import IMAGE_KEY
 from gvf.pipelines.train_predictor import all_sequences, load_predictor, min_frames, sequence_batch, track_targets
 from gvf.pipelines.training import fingerprint, last_checkpoint, load_episodes
+from gvf.policies.predictor import CHANGE
 from gvf.policies.warp import expected_pixels
 
 
@@ -95,8 +96,6 @@ def held_out_episodes(checkpoint: Path, dataset: Path, cfg, max_episodes: int):
     return ep.subset(np.arange(min(max_episodes, len(ep.starts)))), "a dataset the model did not train on"
 
 
-CHANGE = 0.08
-"""A pixel 'changes' when its colour (mean over the channels, in [0, 1]) moves by more than this in one model step."""
 
 
 def changing_pixels(model, images: torch.Tensor, states: torch.Tensor, actions: torch.Tensor) -> tuple[np.ndarray, np.ndarray, int]:

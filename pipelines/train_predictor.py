@@ -75,6 +75,8 @@ class PredictorTrainConfig:
     """cpu, cuda, or auto (cuda if available)."""
     loss: str = "l1"
     """Image loss: l1 (reference) or l2."""
+    change_weight: float = 0.0
+    """Extra image-loss weight on the pixels that change between true frames (PredictorConfig.change_weight)."""
     val_fraction: float = 0.05
     """Episodes held out for the validation loss and `gvf eval predictor`."""
     save_every: int = 500
@@ -284,7 +286,7 @@ def train(cfg: PredictorTrainConfig, progress: Callable[[int, int, float], None]
     if cfg.push is not None:
         extra["push"] = cfg.push
     mconf = PredictorConfig.preset(cfg.preset, device=device, image_shape=(3, h, w), state_dim=episodes.state.shape[1],
-                                   action_dim=episodes.action.shape[1], loss=cfg.loss, push_to_hub=False,
+                                   action_dim=episodes.action.shape[1], loss=cfg.loss, change_weight=cfg.change_weight, push_to_hub=False,
                                    schedule_k=schedule_k_for(cfg.steps), **extra)
     # the warm-up keeps learned transformations from losing their gradient to the copies; with the contact prior the
     # copies are right on the static background and withholding them made the model copy (README)

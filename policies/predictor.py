@@ -64,6 +64,7 @@ PRESETS = {
     "tiny": dict(ngf=4, kernel=3, num_flows=2, action_repeat=3, context_frames=2, sequence_length=5, kernel_size=9),
 }
 COPY_CANDIDATES = 2  # the unwarped previous frame and the first frame, after the transformations' candidates
+CHANGE = 0.08  # a pixel 'changes' when its colour (mean over the channels, in [0, 1]) moves by more than this in a model step
 
 
 @PreTrainedConfig.register_subclass("gvf_predictor")
@@ -103,6 +104,8 @@ class PredictorConfig(PreTrainedConfig):
             None: on whenever the transformations include hand.
         kinematic_state: the predicted state moves by the commanded fingertip motion (x, y, z, yaw; clipped and kept in
             the workspace as the env does) plus a learned residual (zero at the start); False: the state head learns the whole change.
+        change_weight: extra weight of the image loss on the pixels whose colour changes (by more than CHANGE in a
+            mean over the channels) between consecutive true frames, the ~5 % that carry the motion (0: every pixel alike).
     """
 
     image_shape: tuple[int, int, int] = (3, 48, 64)
@@ -125,6 +128,7 @@ class PredictorConfig(PreTrainedConfig):
     tv_weight: float = 1e-3
     state_weight: float = 1e-2
     loss: str = "l1"
+    change_weight: float = 0.0
     schedule_k: float | None = None
     warmup_steps: int = 0
     push: bool | None = None
@@ -157,6 +161,8 @@ class PredictorConfig(PreTrainedConfig):
             raise ValueError(f"kernel must be odd (same padding), got {self.kernel}")
         if self.loss not in ("l1", "l2"):
             raise ValueError(f"loss must be l1 or l2, got {self.loss!r}")
+        if self.change_weight < 0:
+            raise ValueError(f"change_weight must be >= 0 (0: every pixel alike), got {self.change_weight}")
         if self.schedule_k is not None and self.schedule_k <= 0:
             raise ValueError(f"schedule_k must be positive, got {self.schedule_k}")
         if not self.input_features:
@@ -490,8 +496,7 @@ class VideoPredictor(PreTrainedPolicy):
                            first_maps=track["first_maps"] if track is not None else None, withhold_copies=withhold_copies,
                            details=False)
         target = images[:, 1:]
-        diff = out.images - target
-        image_loss = diff.abs().mean() if cfg.loss == "l1" else diff.square().mean()
+        image_loss = frame_loss(out.images, target, images[:, :-1], cfg.loss, cfg.change_weight)
         state_loss = (self.norm.state(out.states) - self.norm.state(states[:, 1:])).square().mean()
         loss = image_loss + cfg.tv_weight * out.regularizer + cfg.state_weight * state_loss
         parts = {"image_loss": image_loss.item(), "tv": out.regularizer.item(), "state_loss": state_loss.item()}
@@ -501,6 +506,17 @@ class VideoPredictor(PreTrainedPolicy):
             w = track["weight"][:, None].expand_as(huber)
             parts["track_loss"] = (huber * w).sum() / w.sum().clamp_min(1.0)
         return loss, parts
+
+
+def frame_loss(pred: Tensor, target: Tensor, previous: Tensor, loss: str = "l1", change_weight: float = 0.0) -> Tensor:
+    """The image loss: pred, target, previous (B, T, 3, H, W) -> (). A mean of |pred - target| (l1) or its square (l2)
+    in which the pixels that change from `previous` to `target` count 1 + change_weight times."""
+    err = (pred - target).abs() if loss == "l1" else (pred - target).square()
+    if change_weight == 0:
+        return err.mean()
+    changed = ((target - previous).abs().mean(dim=2, keepdim=True) > CHANGE).float()  # (B, T, 1, H, W)
+    weight = 1.0 + change_weight * changed
+    return (err * weight).sum() / (weight.sum() * err.shape[2])
 
 
 def step_flops(config: PredictorConfig) -> int:

@@ -437,3 +437,18 @@ def test_first_grasp_plays_samples_until_one_lifts_a_tool_and_leaves_the_env_as_
     for wrong in (-1, "-3", "soon", None):
         with pytest.raises(ValueError, match=r"a number of demonstrator steps >= 0 or 'grasp'.*got"):
             ranking_situation(wrong)
+
+
+def test_the_changing_pixels_weigh_more_in_the_image_loss_when_asked():
+    """A copy of the previous frame errs only where the frame changes (5 % of the pixels, by 0.5): the plain mean
+    is 0.5 x 0.05; with change_weight w the changing pixels count 1 + w times: 0.5 x 0.05 (1 + w) / (1 + 0.05 w)."""
+    from gvf.policies.predictor import frame_loss
+
+    previous = torch.zeros(2, 3, 3, 10, 20)
+    target = previous.clone()
+    target[:, :, :, 0, :10] = 0.5  # 10 of the 200 pixels: 5 %
+    assert torch.isclose(frame_loss(previous, target, previous), torch.tensor(0.5 * 0.05))
+    assert torch.isclose(frame_loss(previous, target, previous, change_weight=4.0), torch.tensor(0.5 * 0.05 * 5 / 1.2))
+    assert torch.isclose(frame_loss(previous, target, previous, "l2", 4.0), torch.tensor(0.25 * 0.05 * 5 / 1.2))
+    with pytest.raises(ValueError, match="change_weight must be >= 0"):
+        PredictorConfig.preset("tiny", change_weight=-1.0)
