@@ -67,9 +67,9 @@ def simulate_on_ray(collection: Collection, todo: list[int], committed: Callable
                 failures.append(f"worker {a} on episode {index}: {type(e).__name__}: {str(e).strip().splitlines()[0][:200]}")
                 continue
             collection.journal.commit(index, record)
+            hand_out(a)  # before committed(k), which may publish a batch: the actor simulates meanwhile
             k += 1
             committed(k)
-            hand_out(a)
     finally:
         for actor in actors:
             ray.kill(actor)
