@@ -277,9 +277,12 @@ def fit(policy, out: Path, steps: int, save_every: int, rng: np.random.Generator
                                      f"{last_checkpoint(out) or 'none'} (lower the learning rate or check the data)")
         optimizer.zero_grad()
         loss.backward()
-        if n > 1:
-            for p in policy.parameters():
-                p.grad = average(p.grad if p.grad is not None else torch.zeros_like(p), n)
+        if n > 1:  # one all-reduce of every gradient flattened together, not one per parameter
+            params = list(policy.parameters())
+            grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
+            flat = average(torch.cat([g.reshape(-1) for g in grads]), n)
+            for p, g in zip(params, flat.split([g.numel() for g in grads])):
+                p.grad = g.view_as(p)
         norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), preset.grad_clip_norm)
         if not torch.isfinite(norm):
             raise FloatingPointError(f"the gradient became {norm.item()} at step {step} (loss {mean_loss.item():.4g}); "
