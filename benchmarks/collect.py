@@ -6,7 +6,7 @@
 1. raw: the same episodes (same settings, same policy) stepped and rendered in memory, nothing written;
 2. collect with each --workers count and each --publish-every batch size (0: all at the end, as one batch):
    `Collection.run()` end to end: simulate, commit each episode to the journal, publish the batches to the
-   LeRobot files (LeRobot's writer, aggregate_datasets) and write the card.
+   LeRobot files (LeRobot's writer, appending to a staging copy) and write the card.
 Prints frames/s of each, their ratio to raw (per worker: the cost of crash safety, LeRobot's writer and the
 workers' start-up), the speed-up of N workers over 1, and the seconds spent publishing (all batches, and the
 last one: what is left to wait for once the last episode is simulated). Run it on an otherwise idle machine.

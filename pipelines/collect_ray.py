@@ -34,9 +34,6 @@ class EpisodeWorker:
     def episode(self, index: int):
         return self.collection.episode(self.env, index)
 
-    def pid(self) -> int:
-        return os.getpid()
-
 
 def simulate_on_ray(collection: Collection, todo: list[int], committed: Callable[[int], None]) -> None:
     """Simulate `todo` on Ray actors and commit each episode as it arrives; `committed(k)` after the k-th."""

@@ -96,8 +96,6 @@ def held_out_episodes(checkpoint: Path, dataset: Path, cfg, max_episodes: int):
     return ep.subset(np.arange(min(max_episodes, len(ep.starts)))), "a dataset the model did not train on"
 
 
-
-
 def changing_pixels(model, images: torch.Tensor, states: torch.Tensor, actions: torch.Tensor) -> tuple[np.ndarray, np.ndarray, int]:
     """One-step predictions from true frames (B, T, 3, H, W) -> per candidate, the summed mask weight and the count of
     'smallest error' on the pixels that change, and how many pixels change."""
