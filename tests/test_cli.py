@@ -48,6 +48,7 @@ def test_collect_with_named_novel_tools_and_a_tool_spec(tmp_path):
     (["--tool-spec", "{spec}"], "handle must index one of the 1 parts"),
     (["--root", "{file}/sub"], "is a file, not a directory"),
     (["--workers", "0"], "--workers must be between 1 and 64"),
+    (["--publish-every", "0"], "--publish-every must be a positive number of episodes"),
     (["--backend", "dask"], "unknown backend 'dask'; valid backends: local, ray"),
     (["--ray-address", "127.0.0.1:1"], "--ray-address is for --backend ray"),
     (["--backend", "ray", "--ray-address", "127.0.0.1:1"], "no Ray cluster answers at 127.0.0.1:1"),
