@@ -21,8 +21,9 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import numpy as np
 
+from gvf_data.constants import ACTION_KEY, IMAGE_KEY, STATE_KEY
 from gvf_data.dataset import open_dataset
-from gvf.pipelines.train_predictor import sample_sequences, span
+from gvf.pipelines.predictor_data import sample_sequences, span
 from gvf.pipelines.training import load_episodes
 from gvf.policies.predictor import PredictorConfig
 
@@ -37,9 +38,9 @@ def main() -> None:
     cfg = PredictorConfig.preset(args.preset)
     plain = open_dataset(args.root)
     fps = plain.fps
-    delta = {"observation.images.front": [i / fps for i in cfg.observation_delta_indices],
-             "observation.state": [i / fps for i in cfg.observation_delta_indices],
-             "action": [i / fps for i in cfg.action_delta_indices]}
+    delta = {IMAGE_KEY: [i / fps for i in cfg.observation_delta_indices],
+             STATE_KEY: [i / fps for i in cfg.observation_delta_indices],
+             ACTION_KEY: [i / fps for i in cfg.action_delta_indices]}
     ds = open_dataset(args.root, delta_timestamps=delta)
     rng = np.random.default_rng(0)
     starts, ends = np.asarray(ds.meta.episodes["dataset_from_index"]), np.asarray(ds.meta.episodes["dataset_to_index"])
@@ -49,7 +50,7 @@ def main() -> None:
         e = rng.choice(ok, 16)
         for s, n in zip(starts[e], ends[e] - starts[e] - span(cfg) + 1):
             item = ds[int(s + rng.integers(n))]
-            assert item["observation.images.front"].shape[0] == cfg.sequence_length
+            assert item[IMAGE_KEY].shape[0] == cfg.sequence_length
     lerobot = (time.perf_counter() - t0) / args.batches
     t0 = time.perf_counter()
     ep = load_episodes((args.root,), span(cfg))

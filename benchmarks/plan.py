@@ -83,7 +83,7 @@ def oracle_ms_per_step(samples: int = 20, horizon: int = 21, workers: int = 1, i
     env = TabletopEnv(EnvConfig(scene=SceneConfig(sleep=sleep)))
     env.reset(task.layout, task.allowed_region)
     oracle = SimOraclePredictor(env, workers=workers)
-    oracle.set_context(task_pixels(task, oracle.camera)[0])
+    oracle.set_context(PlanningContext.of_pixels(task_pixels(task, oracle.camera)[0]))
     actions = np.random.default_rng(0).normal(0, 0.02, (samples, horizon, 4))
     t0 = time.perf_counter()
     oracle.predict(actions, images=images)

@@ -32,14 +32,16 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import numpy as np
 import torch
 
-from gvf.pipelines.train_predictor import load_predictor, min_frames, sample_sequences, sequence_batch
+from gvf_data.constants import ACTION_KEY, IMAGE_KEY, STATE_KEY
+from gvf.pipelines.predictor_data import min_frames, sample_sequences, sequence_batch
+from gvf.policies.factory import PREDICTOR, load_model
 from gvf.pipelines.training import load_episodes
-from gvf.policies.predictor import IMAGE_KEY, PredictorConfig, VideoPredictor, ground_truth_probability
+from gvf.policies.predictor import PredictorConfig, VideoPredictor, ground_truth_probability
 
 
 def flow_stats(model: VideoPredictor, batch: dict) -> str:
     with torch.no_grad():
-        out = model.rollout(batch[IMAGE_KEY], batch["observation.state"][:, 0], batch["action"])
+        out = model.rollout(batch[IMAGE_KEY], batch[STATE_KEY][:, 0], batch[ACTION_KEY])
     f = out.motion.norm(dim=3)  # (B, T, N, H, W) px
     shares = out.masks.mean(dim=(0, 1, 3, 4)).numpy().round(3)
     return (f"motion per candidate {f.mean(dim=(0, 1, 3, 4)).numpy().round(4)} px; "
@@ -47,12 +49,12 @@ def flow_stats(model: VideoPredictor, batch: dict) -> str:
 
 
 def diagnose(checkpoint: Path, datasets: list[Path]) -> None:
-    model = load_predictor(checkpoint).cpu()
+    model = load_model(checkpoint, PREDICTOR).cpu()
     ep = load_episodes(tuple(datasets), min_frames(model.config))
     batch = sequence_batch(ep, ep.starts[:16], model.config, "cpu", ep.ends[:16])
     print(flow_stats(model, batch))
     model.train()
-    out = model.rollout(batch[IMAGE_KEY], batch["observation.state"][:, 0], batch["action"])
+    out = model.rollout(batch[IMAGE_KEY], batch[STATE_KEY][:, 0], batch[ACTION_KEY])
     (out.images - batch[IMAGE_KEY][:, 1:]).abs().mean().backward()
     grads = {name: sum(float(p.grad.norm()) for p in t.parameters() if p.grad is not None)
              for name, t in zip(model.config.transforms, model.transforms)}

@@ -28,7 +28,7 @@ import torch
 
 from gvf_data.env import TabletopEnv
 from gvf_data.tasks import evaluate, suite
-from gvf.pipelines.train_proposal import load_policy
+from gvf.policies.factory import PROPOSERS, load_model
 from gvf.policies.proposal import observation_batch
 
 
@@ -117,7 +117,7 @@ def main() -> None:
             info = json.loads(open(os.path.join(path, "train_info.json")).read())
             report[f"{key}_val_nll"] = info["val_nll"]
             report[f"{key}_components"] = info["num_components"]
-    policy = load_policy(args.policy)
+    policy = load_model(args.policy, PROPOSERS)
     env = TabletopEnv()
     rows = []
     for k, spec in enumerate(suite(args.suite)):

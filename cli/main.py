@@ -25,7 +25,6 @@ def _fail(message: str) -> None:
     raise typer.Exit(2)
 
 
-
 def _user_errors():
     from gvf_data.dataset import DatasetError
     from gvf_data.tools import SpecError
@@ -35,6 +34,21 @@ def _user_errors():
 
 def _message(e: Exception) -> str:
     return e.args[0] if isinstance(e, KeyError) and e.args else str(e)
+
+
+# Where `gvf view` and `gvf plan` send their recording (pipelines/recording.Sink)
+WEB = typer.Option(False, help="Serve Rerun's web viewer locally (runs until Ctrl-C).")
+WEB_PORT = typer.Option(9090, help="Port of the web viewer's page.")
+GRPC_PORT = typer.Option(9876, help="Port of the gRPC server the web viewer reads the recording from.")
+
+
+def _sink(save, web, web_port, grpc_port):
+    from gvf.pipelines.recording import Sink
+
+    try:
+        return Sink(save, web, web_port, grpc_port)
+    except ValueError as e:
+        _fail(str(e))
 
 
 @app.command()
@@ -90,20 +104,18 @@ def view(
     root: Path = typer.Option(..., help="Dataset directory."),
     episode: int = typer.Option(0, help="Episode index."),
     save: Optional[Path] = typer.Option(None, help="Write a Rerun recording (.rrd) instead of viewing."),
-    web: bool = typer.Option(False, help="Serve Rerun's web viewer locally."),
-    web_port: int = typer.Option(9090, help="Port of the web viewer."),
+    web: bool = WEB, web_port: int = WEB_PORT, grpc_port: int = GRPC_PORT,
     predictor: Optional[Path] = typer.Option(None, help="Show this video predictor's prediction of the episode instead."),
 ):
     """Log one episode to Rerun: camera, state, action, gripper, object positions, grasp events (or a prediction of it)."""
     from gvf.pipelines.view import log_episode, log_prediction
 
-    if save is None and not web:
-        _fail("give --save FILE.rrd to write a recording, or --web to serve the viewer")
+    sink = _sink(save, web, web_port, grpc_port)
     try:
         if predictor is not None:
-            out = log_prediction(predictor, root, episode, save=save, web=web, web_port=web_port)
+            out = log_prediction(predictor, root, episode, sink)
         else:
-            out = log_episode(root, episode, save=save, web=web, web_port=web_port)
+            out = log_episode(root, episode, sink)
     except _user_errors() as e:
         _fail(_message(e))
     if out is not None:
@@ -217,8 +229,8 @@ app.add_typer(eval_app, name="eval")
 
 
 def _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
-           proposal_share, oracle_samples, oracle_iterations, lerobot_policy=None, temperature=1.0):
-    from gvf.pipelines.evaluate import EvalSetup
+           proposal_share, oracle_samples, oracle_iterations, lerobot_policy=None, temperature=1.0, action_repeat=None):
+    from gvf.pipelines.evaluate import EvalSetup, action_repeat_for
     from gvf.policies.cem import CEMConfig
     from gvf.policies.mpc import MPCConfig
 
@@ -229,7 +241,7 @@ def _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations
         if value is not None and value < 1:
             raise ValueError(f"{flag} must be at least 1, got {value}")
     cem = CEMConfig(samples=samples, horizon=horizon, iterations=iterations, elites=min(elites, samples), proposal_share=proposal_share,
-                    action_repeat=3 if horizon % 3 == 0 else 1)
+                    action_repeat=action_repeat_for(horizon, action_repeat))
     if temperature <= 0:
         raise ValueError(f"--temperature must be positive, got {temperature}")
     return EvalSetup(proposal, imitation, predictor, predictor_nodemo, lerobot_policy,
@@ -248,6 +260,7 @@ SAMPLES = typer.Option(100, help="CEM: sequences per iteration (M).")
 ITERATIONS = typer.Option(3, help="CEM iterations.")
 HORIZON = typer.Option(21, help="CEM: actions per sequence (H).")
 ELITES = typer.Option(10, help="CEM: sequences the Gaussian is refit to.")
+ACTION_REPEAT = typer.Option(None, help="CEM: control steps each Gaussian sample holds an action (default 3 where it divides --horizon, else 1).")
 REPLAN_EVERY = typer.Option(3, help="Control steps executed between replans.")
 PROPOSAL_SHARE = typer.Option(1.0, help="Share of iteration-0 samples from the proposal (0.5: the paper's mix).")
 TEMPERATURE = typer.Option(1.0, help="Sampling temperature of the proposal in iteration 0 (below 1: nearer its modes; "
@@ -268,6 +281,7 @@ def eval_cmd(ctx: typer.Context,
              predictor_nodemo: Optional[Path] = PREDICTOR_NODEMO, lerobot_policy: Optional[Path] = LEROBOT_POLICY,
              samples: int = SAMPLES, iterations: int = ITERATIONS,
              horizon: int = HORIZON, elites: int = ELITES, replan_every: int = REPLAN_EVERY, proposal_share: float = PROPOSAL_SHARE, temperature: float = TEMPERATURE,
+             action_repeat: Optional[int] = ACTION_REPEAT,
              oracle_samples: Optional[int] = ORACLE_SAMPLES, oracle_iterations: Optional[int] = ORACLE_ITERATIONS,
              out: Optional[Path] = typer.Option(None, help="Directory for report.json, table.md, chart.png and the per-task cache runs/."),
              as_json: bool = typer.Option(False, "--json", help="Print the report as JSON.")):
@@ -291,7 +305,7 @@ def eval_cmd(ctx: typer.Context,
         if seeds <= 0:
             raise ValueError(f"--seeds must be a positive number of runs per task, got {seeds}")
         setup = _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
-                       proposal_share, oracle_samples, oracle_iterations, lerobot_policy, temperature)
+                       proposal_share, oracle_samples, oracle_iterations, lerobot_policy, temperature, action_repeat)
         check_setup(methods, setup)
         reports = []
         for m in methods:
@@ -327,23 +341,22 @@ def plan_cmd(task: str = typer.Option(..., help="Task name (gvf tasks lists them
              method: str = typer.Option("gvf", help="gvf, vmpc, imitation, gvf-nodemo, oracle, oracle-vmpc, oracle-hand or scripted."),
              seed: int = typer.Option(0, help="Run index (as gvf eval's seeds)."),
              save: Optional[Path] = typer.Option(None, help="Write the Rerun recording (.rrd) here."),
-             web: bool = typer.Option(False, help="Serve Rerun's web viewer locally instead."),
-             web_port: int = typer.Option(9090),
+             web: bool = WEB, web_port: int = WEB_PORT, grpc_port: int = GRPC_PORT,
              proposal: Optional[Path] = PROPOSAL, imitation: Optional[Path] = IMITATION, predictor: Optional[Path] = PREDICTOR,
              predictor_nodemo: Optional[Path] = PREDICTOR_NODEMO, lerobot_policy: Optional[Path] = LEROBOT_POLICY,
              samples: int = SAMPLES, iterations: int = ITERATIONS,
              horizon: int = HORIZON, elites: int = ELITES, replan_every: int = REPLAN_EVERY, proposal_share: float = PROPOSAL_SHARE, temperature: float = TEMPERATURE,
+             action_repeat: Optional[int] = ACTION_REPEAT,
              oracle_samples: Optional[int] = ORACLE_SAMPLES, oracle_iterations: Optional[int] = ORACLE_ITERATIONS,
              as_json: bool = typer.Option(False, "--json")):
     """Run one task and log frames, goal, every CEM iteration's samples and costs, and the best predicted video to Rerun."""
     from gvf.pipelines.plan import plan_task
 
-    if save is None and not web:
-        _fail("give --save FILE.rrd to write a recording, or --web to serve the viewer")
+    sink = _sink(save, web, web_port, grpc_port)
     try:
         setup = _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
-                       proposal_share, oracle_samples, oracle_iterations, lerobot_policy, temperature)
-        result = plan_task(task, method, setup, seed, save, web, web_port)
+                       proposal_share, oracle_samples, oracle_iterations, lerobot_policy, temperature, action_repeat)
+        result = plan_task(task, method, setup, sink, seed)
     except _user_errors() as e:
         _fail(_message(e))
     if as_json:

@@ -38,11 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gvf_data.env import ACTION_NAMES, STATE_NAMES, EnvConfig
-
-CAMERA = "front"
-IMAGE_KEY = f"observation.images.{CAMERA}"
-GOAL_KEY = "observation.images.goal"  # demos: the scene with the designated objects at their goals, every frame
+from gvf_data.constants import ACTION_KEY, ACTION_NAMES, ENV_KEY, GOAL_KEY, IMAGE_KEY, STATE_KEY, STATE_NAMES
+from gvf_data.env import EnvConfig
 INFO_FILE = "meta/gvf_episodes.jsonl"
 PUBLISH_EVERY = 50  # episodes per batch that becomes readable while a dataset grows
 LEROBOT_DIRS = ("meta", "data", "videos", "images")  # what LeRobot writes under a dataset root
@@ -85,9 +82,9 @@ def features(env_config: EnvConfig, use_videos: bool, goal_camera: bool = False)
     return {
         IMAGE_KEY: camera,
         **({GOAL_KEY: dict(camera)} if goal_camera else {}),
-        "observation.state": {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": list(STATE_NAMES)},
-        "action": {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": list(ACTION_NAMES)},
-        "observation.environment_state": {"dtype": "float32", "shape": (len(env_config.env_state_names),),
+        STATE_KEY: {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": list(STATE_NAMES)},
+        ACTION_KEY: {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": list(ACTION_NAMES)},
+        ENV_KEY: {"dtype": "float32", "shape": (len(env_config.env_state_names),),
                                           "names": env_config.env_state_names},
     }
 
@@ -198,7 +195,7 @@ class EpisodeJournal:
 
     def load(self, index: int) -> EpisodeRecord:
         with np.load(self.episodes_dir / f"episode_{index:06d}.npz") as z:
-            return EpisodeRecord(z["images"], z["state"], z["action"], z["env_state"], str(z["task"]), json.loads(str(z["info"])),
+            return EpisodeRecord(z["images"], z["state"], z[ACTION_KEY], z["env_state"], str(z["task"]), json.loads(str(z["info"])),
                                  z["goal"] if "goal" in z.files else None)
 
     def infos(self, n: int) -> list[dict]:
@@ -286,8 +283,8 @@ def write_lerobot(out: Path, episodes, repo_id: str, fps: int, feature_spec: dic
     for index, ep in episodes:
         goal = {GOAL_KEY: ep.goal} if GOAL_KEY in feature_spec else {}
         for t in range(len(ep.images)):
-            ds.add_frame({IMAGE_KEY: ep.images[t], "observation.state": ep.state[t], "action": ep.action[t],
-                          "observation.environment_state": ep.env_state[t], "task": ep.task, **goal})
+            ds.add_frame({IMAGE_KEY: ep.images[t], STATE_KEY: ep.state[t], ACTION_KEY: ep.action[t],
+                          ENV_KEY: ep.env_state[t], "task": ep.task, **goal})
         ds.save_episode()
         infos.append({"episode_index": index, **ep.info})
     ds.finalize()

@@ -22,8 +22,6 @@ import numpy as np
 from gvf_data.scene import FINGER_HALF_LENGTH, FINGER_OUTER, MAX_HALF_OPENING, Layout, SceneConfig, body_name, build_model
 
 SLOT_FIELDS = ("present", "x", "y", "z", "qw", "qx", "qy", "qz")
-STATE_NAMES = ("x", "y", "z", "yaw", "opening")
-ACTION_NAMES = ("dx", "dy", "dz", "dyaw")
 REFLEX_WATCH_MARGIN = 0.005  # m: a control step that stays this far above the reflex height is stepped in one call
 N_FLAGS = 2  # environment_state starts with reflex_closed and holding, then the object slots
 

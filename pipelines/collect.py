@@ -158,10 +158,10 @@ class Collection:
         }
         self.model = None
         if self.source.needs_model:
-            from gvf.pipelines.train_proposal import load_policy
+            from gvf.policies.factory import PROPOSERS, load_model
             from gvf.policies.factory import model_folder
 
-            self.model = load_policy(cfg.policy)
+            self.model = load_model(cfg.policy, PROPOSERS)
             weights = model_folder(cfg.policy) / "model.safetensors"
             self.identity["policy_sha256"] = hashlib.sha256(weights.read_bytes()).hexdigest()[:16]
         if not journal:

@@ -37,11 +37,13 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from gvf_data.constants import ACTION_KEY, IMAGE_KEY, STATE_KEY
 from gvf_data.camera import Camera
 from gvf_data.dataset import open_dataset
-from gvf_data.dataset import IMAGE_KEY
-from gvf.pipelines.train_predictor import all_sequences, load_predictor, min_frames, sequence_batch, track_targets
+from gvf.pipelines.predictor_data import all_sequences, min_frames, sequence_batch, track_targets
 from gvf.pipelines.training import fingerprint, last_checkpoint, load_episodes
+from gvf.policies.factory import PREDICTOR, PROPOSERS, load_model
+from gvf.policies.prediction import PlanningContext, context_from_history
 from gvf.policies.predictor import CHANGE
 from gvf.policies.warp import expected_pixels
 
@@ -86,9 +88,14 @@ def held_out_episodes(checkpoint: Path, dataset: Path, cfg, max_episodes: int):
     """(episodes, which) to evaluate on: the run's held-out ones of a training dataset, else the first of another."""
     info = train_info(checkpoint)
     ep = load_episodes((Path(dataset),), min_frames(cfg))
-    root = fingerprint(dataset)["root"]
-    if any(d["root"] == root for d in info.get("datasets", [])):
-        held = {i for r, i in info.get("held_out", []) if r == root}
+    # Training records its roots as given (relative to where it ran: a pipeline stage, to its run), so a recorded
+    # dataset is this one if the roots agree resolved here, or, read from elsewhere, if its contents are the same.
+    mine = fingerprint(dataset)
+    same = lambda d: Path(d["root"]).resolve() == Path(dataset).resolve() or \
+        all(d.get(k) == mine[k] for k in ("sha256", "episodes", "frames"))
+    roots = {d["root"] for d in info.get("datasets", []) if same(d)}
+    if roots:
+        held = {i for r, i in info.get("held_out", []) if r in roots}
         keep = np.array([i for i, e in enumerate(ep.index) if e in held], dtype=int)
         if not len(keep):
             return None, "no held-out episode of this training dataset (evaluate on one collected with another --seed)"
@@ -125,8 +132,8 @@ def sequence_quality(model, ep, batch: int = 32, image_metrics: bool = True) -> 
         b = sequence_batch(ep, starts[k:k + batch], cfg, "cpu", ends[k:k + batch])
         t = track_targets(ep, b["frames"], cfg, camera)
         images = b[IMAGE_KEY]
-        run = lambda acts: model.rollout(images, b["observation.state"][:, 0], acts, pixel_maps=t["maps"], first_maps=t["first_maps"])
-        out = run(b["action"])
+        run = lambda acts: model.rollout(images, b[STATE_KEY][:, 0], acts, pixel_maps=t["maps"], first_maps=t["first_maps"])
+        out = run(b[ACTION_KEY])
         pred, true = out.images[:, c - 1:].clamp(0, 1), images[:, c:]  # (B, steps, 3, H, W)
         n = len(pred)
         if image_metrics:
@@ -141,15 +148,15 @@ def sequence_quality(model, ep, batch: int = 32, image_metrics: bool = True) -> 
         sums["track_copy"] += (np.linalg.norm(t["start"][:, 0][:, None] - t["truth"], axis=-1) * valid[:, None]).sum(0)
         tracked += valid.sum()
         project = lambda xyz: camera.project(xyz.reshape(-1, 3).numpy()).reshape(n, steps, 2)
-        sums["tips"] += np.linalg.norm(project(out.states[:, c - 1:, :3]) - project(b["observation.state"][:, c:, :3]), axis=-1).sum(0)
+        sums["tips"] += np.linalg.norm(project(out.states[:, c - 1:, :3]) - project(b[STATE_KEY][:, c:, :3]), axis=-1).sum(0)
         # false motion: how far a point that stays put is predicted to go
         drift = np.linalg.norm(expected_pixels(out.pixel_maps[:, :, 1]).numpy() - t["start"][:, 1][:, None], axis=-1)  # (B, steps)
         sums["still"] += (drift * t["still"][:, None]).sum(0)
         stills += int(t["still"].sum())
-        w_k, c_k, ch = changing_pixels(model, images, b["observation.state"][:, 0], b["action"])
+        w_k, c_k, ch = changing_pixels(model, images, b[STATE_KEY][:, 0], b[ACTION_KEY])
         weight, closest, changed, pixels = weight + w_k, closest + c_k, changed + ch, pixels + images[:, 1:, 0].numel()
         if n > 1:  # the same frames with another sequence's actions
-            other = run(b["action"].roll(1, dims=0))
+            other = run(b[ACTION_KEY].roll(1, dims=0))
             sens_image += (other.images[:, -1] - out.images[:, -1]).abs().mean().item() * n
             sens_point += np.linalg.norm(expected_pixels(other.pixel_maps[:, -1, 0]).numpy() - expected[:, -1], axis=-1).sum()
             n_sens += n
@@ -243,11 +250,10 @@ def ranking_samples(proposal_path: Path, tasks: list, samples: int, horizon: int
     from gvf_data.env import TabletopEnv
     from gvf_data.tasks import task_pixels
     from gvf.pipelines.demonstrator import ScriptedDemonstrator
-    from gvf.pipelines.train_proposal import load_policy
     from gvf.policies.oracle_predictor import SimOraclePredictor
 
     after = ranking_situation(after)
-    proposal = load_policy(proposal_path).eval()
+    proposal = load_model(proposal_path, PROPOSERS).eval()
     out = []
     for spec in tasks:
         task = spec.instance()
@@ -271,7 +277,7 @@ def ranking_samples(proposal_path: Path, tasks: list, samples: int, horizon: int
                 frames.append(obs.image), states.append(obs.state), pixels.append(designated())
             seqs = proposal_samples(proposal, obs, samples, horizon, seed, env.config.max_delta)
             oracle = SimOraclePredictor(env)
-            oracle.set_context(pixels[-1])
+            oracle.set_context(PlanningContext.of_pixels(pixels[-1]))
             truth = oracle.predict(seqs, images=False).cost(goals)
             oracle.close()
         finally:
@@ -303,7 +309,6 @@ def elite_gain(learned: np.ndarray, truth: np.ndarray, elites: int = 10) -> floa
 def ranking_agreement(model, cases: list[dict]) -> dict:
     """Spearman correlation between the learned predictor's and the oracle's cost of the same samples, per task."""
     from gvf.policies.mpc import LearnedPredictor
-    from gvf.policies.prediction import context_from_history
 
     pred = LearnedPredictor(model)
     per_task = {}
@@ -321,7 +326,7 @@ def ranking_agreement(model, cases: list[dict]) -> dict:
 def evaluate_predictor(checkpoint: Path, dataset: Path, max_episodes: int = 20, batch: int = 32, proposal: Path | None = None,
                        suite_name: str = "seen", samples: int = 100, ranking_after: int | str = 12, horizon: int = 21) -> dict:
     after = ranking_situation(ranking_after)  # refused before anything is loaded
-    model = load_predictor(checkpoint).cpu()  # small batches of small images: the CPU is fine, and inputs live there
+    model = load_model(checkpoint, PREDICTOR).cpu()  # small batches of small images: the CPU is fine, and inputs live there
     cfg = model.config
     if horizon < 1 or horizon % cfg.action_repeat:
         raise ValueError(f"--horizon must be a positive multiple of the predictor's action_repeat ({cfg.action_repeat}: "
@@ -357,7 +362,7 @@ def learning_curve(run: Path, dataset: Path, png: Path, proposal: Path | None = 
         from gvf_data.tasks import suite
 
         cases = ranking_samples(proposal, suite(suite_name), samples, horizon, after=ranking_after)
-    models = [load_predictor(ck / "pretrained_model").cpu() for ck in ckpts]
+    models = [load_model(ck, PREDICTOR).cpu() for ck in ckpts]
     ep, which = held_out_episodes(run, dataset, models[0].config, max_episodes)  # one run: one config, decoded once
     if ep is None:
         raise ValueError(f"{dataset}: {which}")

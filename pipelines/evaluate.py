@@ -32,8 +32,20 @@ from gvf_data.tasks import TaskInstance, TaskSpec, evaluate, goal_image, scene_h
 from gvf.pipelines.demonstrator import ScriptedDemonstrator
 from gvf.pipelines.sources import chunk_agent
 from gvf.policies.cem import CEMConfig
-from gvf.policies.factory import ModelError, model_folder
+from gvf.policies.factory import PREDICTOR, ModelError, load_model, model_folder
 from gvf.policies.mpc import LearnedPredictor, MPCConfig, VisualMPC
+
+
+HELD_ACTIONS = 3
+"""Control steps a Gaussian CEM sample holds each action by default: visual_foresight's 3, one model step of the
+lean predictor. (The learned predictor takes every control action, so this is the planner's choice, not the model's.)"""
+
+
+def action_repeat_for(horizon: int, given: int | None = None) -> int:
+    """The planner's action repeat: `given`, else HELD_ACTIONS where it divides the horizon, else 1 (any horizon plans)."""
+    if given is not None:
+        return given
+    return HELD_ACTIONS if horizon % HELD_ACTIONS == 0 else 1
 
 
 @dataclass(frozen=True)
@@ -50,7 +62,7 @@ class EvalSetup:
     """Video predictor trained on random data only (for gvf-nodemo)."""
     lerobot_policy: Path | None = None
     """A LeRobot policy trained by lerobot-train on gvf demos (its --output_dir or a pretrained_model folder)."""
-    mpc: MPCConfig = field(default_factory=lambda: MPCConfig(CEMConfig(action_repeat=3)))
+    mpc: MPCConfig = field(default_factory=lambda: MPCConfig(CEMConfig(action_repeat=action_repeat_for(CEMConfig.horizon))))
     """CEM and replanning settings (the paper's M = 100, H = 21, 3 iterations by default)."""
     oracle_samples: int | None = None
     """CEM samples for the oracle (physics is ~10 ms per predicted step; None: as mpc)."""
@@ -69,22 +81,16 @@ class Models:
             path = getattr(self.setup, name)
             if path is None:
                 raise ValueError(f"this method needs --{name.replace('_', '-')} DIR (the --out of gvf train)")
-            if name in ("predictor", "predictor_nodemo"):
-                from gvf.pipelines.train_predictor import load_predictor
-
-                self.cache[name] = load_predictor(path)
-            elif name == "lerobot_policy":
+            if name == "lerobot_policy":
                 from gvf.policies.lerobot_agent import load_lerobot_policy
 
                 self.cache[name] = load_lerobot_policy(path)
-            else:
-                from gvf.pipelines.train_proposal import load_policy
-
-                model = load_policy(path).eval()
-                want = "gvf_imitation" if name == "imitation" else "gvf_proposal"
-                if model.config.type != want:
-                    raise DatasetError(f"--{name} {path} holds a {model.config.type} model, not {want}")
-                self.cache[name] = model
+                return self.cache[name]
+            kind = {"predictor": PREDICTOR, "predictor_nodemo": PREDICTOR, "imitation": "gvf_imitation"}.get(name, "gvf_proposal")
+            try:
+                self.cache[name] = load_model(path, kind)
+            except ModelError as e:
+                raise DatasetError(f"--{name.replace('_', '-')}: {e}") from None
         return self.cache[name]
 
 

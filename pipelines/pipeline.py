@@ -12,6 +12,9 @@ records the command that made it, exactly as a user would type it):
     eval_<method>                    gvf eval --method <method> (per-task results cached, so it resumes)
     table                            gvf eval over every method: Markdown, JSON and the bar chart
 
+Stages run inside RUN with paths relative to it, so everything the run records names its files relative to
+the run rather than by this machine's absolute paths (the run can be moved, and its records committed).
+
 Each stage records its command in RUN/stages/<name>.json when it finishes and is skipped when that
 record exists with the same command and its output is complete; an interrupted stage is rerun, and the
 commands themselves resume (collection continues its journal, training continues from its last
@@ -22,6 +25,7 @@ the stage named, rather than silently mixing runs.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -118,21 +122,25 @@ class Stage:
 
 
 def stages(preset: PipelinePreset, run: Path) -> list[Stage]:
-    """The stages of `preset` writing under `run`."""
-    p, d = preset, run / "data"
-    m = run / "models"
-    ev = run / "eval"
+    """The stages of `preset` writing under `run`.
+
+    Their arguments are paths relative to `run` (the stages run in it), so what they record (stage commands,
+    dataset and checkpoint commands, train_info roots, reports) is relative to the run, not this machine's paths;
+    the `done` checks look under `run` itself."""
+    p, d = preset, Path("data")
+    m = Path("models")
+    ev = Path("eval")
 
     def dataset_done(root: Path) -> Callable[[], bool]:
-        return lambda: (root / ".gvf" / "complete.json").exists()
+        return lambda: (run / root / ".gvf" / "complete.json").exists()
 
     def trained(out: Path) -> Callable[[], bool]:
-        return lambda: (out / "train_info.json").exists() and (out / "pretrained_model" / "config.json").exists()
+        return lambda: (run / out / "train_info.json").exists() and (run / out / "pretrained_model" / "config.json").exists()
 
     def has_ckpt(out: Path) -> Callable[[], bool]:
         from gvf.pipelines.training import last_checkpoint
 
-        return lambda: last_checkpoint(out) is not None
+        return lambda: last_checkpoint(run / out) is not None
 
     def collect(name, source, episodes, seed, *extra):
         root = d / name
@@ -148,14 +156,14 @@ def stages(preset: PipelinePreset, run: Path) -> list[Stage]:
     models = ("--proposal", str(m / "proposal"), "--imitation", str(m / "imitation"), "--predictor", str(m / "predictor"),
               "--predictor-nodemo", str(m / "predictor_nodemo"))
     evals = [Stage(f"eval_{meth}", ("eval", "--method", meth, "--suite", p.suite, "--seeds", str(p.eval_seeds), *models,
-                                    *p.planner, "--out", str(ev)), lambda meth=meth: complete_marker(ev, meth).exists())
+                                    *p.planner, "--out", str(ev)), lambda meth=meth: complete_marker(run / ev, meth).exists())
              for meth in p.methods]
     quality = [Stage(f"quality_{model}_{data}", ("eval", "predictor", "--checkpoint", str(m / model), "--dataset", str(d / data),
                                                    "--out", str(ev / f"predictor_quality_{model}_{data}.json")),
-                     lambda model=model, data=data: (ev / f"predictor_quality_{model}_{data}.json").exists())
+                     lambda model=model, data=data: (run / ev / f"predictor_quality_{model}_{data}.json").exists())
                for model in ("predictor", "predictor_nodemo") for data in ("random", "demo")]
     table = Stage("table", ("eval", *[a for meth in p.methods for a in ("--method", meth)], "--suite", p.suite, "--seeds",
-                            str(p.eval_seeds), *models, *p.planner, "--out", str(ev)), lambda: (ev / "table.md").exists())
+                            str(p.eval_seeds), *models, *p.planner, "--out", str(ev)), lambda: (run / ev / "table.md").exists())
     return [
         collect("random", "random", p.random_episodes, 0, "--objects", "tools"),
         collect("random_household", "random", p.household_episodes, 1, "--objects", "mixed"),
@@ -187,11 +195,12 @@ def run_pipeline(preset: PipelinePreset, run: Path, gvf: str, log: Callable[[str
                          f"use another directory for --preset {preset.name}")
     write_atomic(manifest, json.dumps({"preset": preset.name, "stages": names}, indent=2).encode())
     status = {}
+    gvf = os.path.abspath(gvf) if os.sep in gvf else gvf  # the stages run in `run`: a relative path would break
     for stage in all_stages:
         record = run / "stages" / f"{stage.name}.json"
         command = ["gvf", *stage.args]
         if record.exists():
-            recorded = json.loads(record.read_text())["command"]
+            recorded = [relative_to_run(a, run) for a in json.loads(record.read_text())["command"]]
             if recorded != command:
                 raise ValueError(f"stage {stage.name} finished with another command ({' '.join(recorded)}); "
                                  f"remove {record} to redo it")
@@ -206,7 +215,7 @@ def run_pipeline(preset: PipelinePreset, run: Path, gvf: str, log: Callable[[str
         args = list(stage.args) + (list(stage.resume_args) if stage.partial() else [])
         log(f"[{stage.name}] gvf {' '.join(args)}")
         t0 = time.time()
-        proc = subprocess.run([gvf, *args])
+        proc = subprocess.run([gvf, *args], cwd=run)
         if proc.returncode != 0 or not stage.done():
             raise RuntimeError(f"stage {stage.name} failed (exit {proc.returncode}); rerun the pipeline to resume it")
         write_atomic(record, json.dumps({"command": command, "seconds": round(time.time() - t0, 1),
@@ -215,6 +224,15 @@ def run_pipeline(preset: PipelinePreset, run: Path, gvf: str, log: Callable[[str
         if stage.name == until:
             break
     return status
+
+
+def relative_to_run(arg: str, run: Path) -> str:
+    """A recorded argument with the run's own path prefix removed: records written before the stages ran in the run
+    named its paths through it (absolute, or as --run was given), and still match the run-relative commands."""
+    for prefix in (f"{run.resolve()}{os.sep}", f"{run}{os.sep}"):
+        if arg.startswith(prefix):
+            return arg[len(prefix):]
+    return arg
 
 
 def gvf_executable() -> str:

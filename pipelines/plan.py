@@ -15,15 +15,13 @@ Timeline `step` (control steps). Entities:
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 from gvf_data.camera import Camera
 from gvf_data.env import EnvConfig, TabletopEnv, env_slots
 from gvf_data.tasks import get_task, goal_distances, task_pixels
 from gvf.pipelines.evaluate import EvalSetup, Models, check_setup, get_method, play, run_seed
-from gvf.pipelines.view import heatmap, serve_until_interrupted, start_recording
+from gvf.pipelines.recording import Sink, heatmap, serve_until_interrupted, start_recording
 
 
 def blueprint(iterations: int):
@@ -40,8 +38,7 @@ def blueprint(iterations: int):
     ))
 
 
-def plan_task(task_name: str, method: str, setup: EvalSetup, seed: int = 0, save: Path | None = None, web: bool = False,
-              web_port: int = 9090) -> dict:
+def plan_task(task_name: str, method: str, setup: EvalSetup, sink: Sink, seed: int = 0) -> dict:
     """Run `method` on the task with recording on, log it, and return the run's result."""
     import rerun as rr
 
@@ -58,7 +55,7 @@ def plan_task(task_name: str, method: str, setup: EvalSetup, seed: int = 0, save
     _, goals = task_pixels(task, camera)
     plans = getattr(played.policy, "plans", [])
     iterations = max((len(result.samples) for _, _, result, _ in plans), default=0)  # the oracle may run fewer
-    viewer_url = start_recording(f"plan/{task_name}/{method}", blueprint(iterations), save, web, web_port)
+    viewer_url = start_recording(f"plan/{task_name}/{method}", blueprint(iterations), sink)
     rr.log("camera/goal", rr.Points2D(goals, radii=1.2, colors=[[255, 220, 0]], labels=["goal"] * len(goals)), static=True)
     rr.log("events", rr.TextLog(f"{task_name}: {task.family} with {task.tool.name if task.tool else 'no tool'}; method {method}"),
            static=True)

@@ -23,11 +23,11 @@ from typing import Callable
 import numpy as np
 import torch
 
+from gvf_data.constants import ACTION_KEY, GOAL_KEY, IMAGE_KEY, STATE_KEY
 from gvf_data.card import package_versions
-from gvf_data.dataset import GOAL_KEY, IMAGE_KEY, open_dataset
+from gvf_data.dataset import open_dataset
 from gvf.pipelines.training import (Episodes, check_output, fit, images_tensor, is_main_process, load_episodes, resolve_device,
                                 save_final, split_episodes)
-from gvf.policies.factory import load_model
 from gvf.policies.proposal import GRASP_KEY, ImitationConfig, ImitationPolicy, ProposalConfig, ProposalPolicy
 
 
@@ -108,8 +108,8 @@ def window_batch(ep: Episodes, t0: np.ndarray, last: np.ndarray, horizon: int, g
     """Windows starting at frames t0 (B,): first frame and state, `horizon` actions, and frame `last` as the goal
     (and the grasp_labels row of each first frame, if given)."""
     idx = t0[:, None] + np.arange(horizon)[None]  # (B, T)
-    out = {IMAGE_KEY: images_tensor(ep.images[t0], device), "observation.state": torch.as_tensor(ep.state[t0], device=device),
-           "action": torch.as_tensor(ep.action[idx], device=device)}
+    out = {IMAGE_KEY: images_tensor(ep.images[t0], device), STATE_KEY: torch.as_tensor(ep.state[t0], device=device),
+           ACTION_KEY: torch.as_tensor(ep.action[idx], device=device)}
     if goal:
         out[GOAL_KEY] = images_tensor(ep.images[last], device)
     if grasp is not None:
@@ -235,8 +235,3 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
         info.update(grasp_point_errors(policy, val, grasp, device))
     save_final(Path(cfg.out), policy, info)
     return info
-
-
-def load_policy(path: Path):
-    """A trained proposal or imitation model from a pretrained_model folder (or a training output dir)."""
-    return load_model(path, ("gvf_proposal", "gvf_imitation"))

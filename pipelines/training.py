@@ -28,10 +28,9 @@ from typing import Callable
 import numpy as np
 import torch
 
-from gvf_data.dataset import DatasetError, IMAGE_KEY, open_dataset, write_atomic
+from gvf_data.constants import ACTION_KEY, ENV_KEY, IMAGE_KEY, STATE_KEY
+from gvf_data.dataset import DatasetError, open_dataset, write_atomic
 from gvf_data.seeds import stream
-
-ENV_KEY = "observation.environment_state"
 
 
 def resolve_device(name: str) -> str:
@@ -114,15 +113,25 @@ class Episodes:
 
 
 def fingerprint(root: Path) -> dict:
-    """What identifies a dataset: its path, counts and a hash of its metadata and episode facts."""
+    """What identifies a dataset: its path, counts and a hash of its metadata and episode facts.
+
+    The path is recorded as given (not resolved), so a record made inside a run names its datasets relative to
+    it rather than by this machine's absolute paths; compare roots with `same_datasets` (resolved when read)."""
     h = hashlib.sha256()
     for name in ("meta/info.json", "meta/gvf_episodes.jsonl"):
         path = Path(root) / name
         if path.exists():
             h.update(path.read_bytes())
     info = json.loads((Path(root) / "meta/info.json").read_text())
-    return {"root": str(Path(root).resolve()), "episodes": info["total_episodes"], "frames": info["total_frames"],
+    return {"root": str(root), "episodes": info["total_episodes"], "frames": info["total_frames"],
             "sha256": h.hexdigest()[:16]}
+
+
+def same_datasets(a: list[dict], b: list[dict]) -> bool:
+    """Whether two lists of fingerprints name the same datasets: roots compared resolved (here, at read time), so
+    "data/demo" and /abs/run/data/demo (a record written before roots were kept as given) agree."""
+    resolved = lambda fps: [{**f, "root": Path(f["root"]).resolve()} for f in fps]
+    return resolved(a) == resolved(b)
 
 
 def load_episodes(roots: tuple[Path, ...], min_length: int) -> Episodes:
@@ -137,14 +146,14 @@ def load_episodes(roots: tuple[Path, ...], min_length: int) -> Episodes:
         if ds.meta.video_keys:  # videos decode through LeRobot's reader, frame by frame
             items = [ds[i] for i in range(len(ds))]
             cols = {IMAGE_KEY: np.stack([(it[IMAGE_KEY].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8) for it in items]),
-                    "observation.state": np.stack([it["observation.state"].numpy() for it in items]),
-                    "action": np.stack([it["action"].numpy() for it in items]),
+                    STATE_KEY: np.stack([it[STATE_KEY].numpy() for it in items]),
+                    ACTION_KEY: np.stack([it[ACTION_KEY].numpy() for it in items]),
                     ENV_KEY: np.stack([it[ENV_KEY].numpy() for it in items])}
         else:
             cols = ds.hf_dataset.with_format("numpy")[:]
         images.append(cols[IMAGE_KEY])
-        state.append(cols["observation.state"])
-        action.append(cols["action"])
+        state.append(cols[STATE_KEY])
+        action.append(cols[ACTION_KEY])
         env_state.append(cols[ENV_KEY])
         for e in range(ds.num_episodes):
             lo, hi = int(ds.meta.episodes["dataset_from_index"][e]), int(ds.meta.episodes["dataset_to_index"][e])
@@ -153,13 +162,13 @@ def load_episodes(roots: tuple[Path, ...], min_length: int) -> Episodes:
                 ends.append(offset + hi)
                 source.append(k)
                 index.append(e)
-        offset += len(cols["action"])
+        offset += len(cols[ACTION_KEY])
     if not starts:
         raise DatasetError(f"no episode of {[str(r) for r in roots]} has the {min_length} frames a training sample needs")
     state_all, action_all = np.concatenate(state), np.concatenate(action)
     # Normalisation from the data itself (all datasets together), in LeRobot's stats layout.
     stats = {k: {"mean": v.mean(0).tolist(), "std": v.std(0).tolist()} for k, v in
-             (("observation.state", state_all), ("action", action_all))}
+             ((STATE_KEY, state_all), (ACTION_KEY, action_all))}
     return Episodes(np.concatenate(images), state_all, action_all, np.concatenate(env_state), np.array(starts), np.array(ends), np.array(source),
                     np.array(index), stats,
                     [fingerprint(r) for r in roots])
@@ -247,7 +256,7 @@ def fit(policy, out: Path, steps: int, save_every: int, rng: np.random.Generator
     if resume:
         ckpt = last_checkpoint(out)
         state = torch.load(ckpt / "training_state.pt", map_location=policy.config.device, weights_only=False)
-        if state["info"]["datasets"] != info["datasets"]:
+        if not same_datasets(state["info"]["datasets"], info["datasets"]):
             raise DatasetError(f"--resume: {out} was trained on other data ({state['info']['datasets']})")
         load_model(policy, str(ckpt / "pretrained_model" / "model.safetensors"), device=str(policy.config.device))
         optimizer.load_state_dict(state["optimizer"])

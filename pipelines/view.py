@@ -8,15 +8,15 @@ from the episode's start), plus what a gvf dataset adds: the gripper (opening, r
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
-from urllib.parse import quote
 
 import numpy as np
 
-from gvf_data.dataset import IMAGE_KEY, DatasetError, episode_infos, open_dataset
-from gvf_data.env import ACTION_NAMES, STATE_NAMES, env_slots
+from gvf_data.constants import ACTION_KEY, ACTION_NAMES, ENV_KEY, IMAGE_KEY, STATE_KEY, STATE_NAMES
+from gvf_data.dataset import DatasetError, episode_infos, open_dataset
+from gvf_data.env import env_slots
 from gvf_data.tools import get_object
+from gvf.pipelines.recording import Sink, flow_image, heatmap, serve_until_interrupted, start_recording
 
 
 def blueprint():
@@ -26,15 +26,15 @@ def blueprint():
     return rrb.Blueprint(rrb.Grid(
         rrb.Spatial2DView(origin=IMAGE_KEY, name="camera"),
         rrb.Spatial3DView(origin="world", name="objects at their privileged poses"),
-        rrb.TimeSeriesView(origin="action", name="action", overrides={"action": rr.SeriesLines(names=list(ACTION_NAMES))}),
+        rrb.TimeSeriesView(origin="action", name="action", overrides={ACTION_KEY: rr.SeriesLines(names=list(ACTION_NAMES))}),
         rrb.TimeSeriesView(origin="state", name="state", overrides={"state": rr.SeriesLines(names=list(STATE_NAMES))}),
         rrb.TimeSeriesView(origin="gripper", name="gripper"),
         rrb.TextLogView(origin="events", name="grasp events"),
     ))
 
 
-def log_episode(root: Path, episode: int, save: Path | None = None, web: bool = False, web_port: int = 9090) -> Path | None:
-    """Log episode `episode` of the dataset at `root`; write `save` (.rrd) or serve the web viewer."""
+def log_episode(root: Path, episode: int, sink: Sink) -> Path | None:
+    """Log episode `episode` of the dataset at `root` to the sink; returns the .rrd written, if any."""
     import rerun as rr
 
     ds = open_dataset(root)
@@ -43,11 +43,11 @@ def log_episode(root: Path, episode: int, save: Path | None = None, web: bool = 
     info = episode_infos(root)[episode]
     start = int(ds.meta.episodes["dataset_from_index"][episode])
     stop = int(ds.meta.episodes["dataset_to_index"][episode])
-    names = ds.features["observation.environment_state"]["names"]
+    names = ds.features[ENV_KEY]["names"]
     n_tool_slots = sum(1 for n in names if n.startswith("tool") and n.endswith(".present"))
     labels = info["tools"] + [""] * (n_tool_slots - len(info["tools"])) + info["items"]
 
-    viewer_url = start_recording(f"{ds.repo_id}/episode_{episode}", blueprint(), save, web, web_port)
+    viewer_url = start_recording(f"{ds.repo_id}/episode_{episode}", blueprint(), sink)
 
     rr.log("world/table", rr.Boxes3D(centers=[[0, 0, -0.01]], half_sizes=[[0.28, 0.22, 0.01]], colors=[[160, 150, 135]]), static=True)
     objects = {i: f"world/objects/{i}_{name}" for i, name in enumerate(labels) if name}
@@ -65,10 +65,10 @@ def log_episode(root: Path, episode: int, save: Path | None = None, web: bool = 
         rr.set_time("timestamp", duration=float(item["timestamp"]))  # seconds from the start, not a date
         image = (item[IMAGE_KEY].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
         rr.log(IMAGE_KEY, rr.Image(image))
-        state, action = item["observation.state"].numpy(), item["action"].numpy()
+        state, action = item[STATE_KEY].numpy(), item[ACTION_KEY].numpy()
         rr.log("action", rr.Scalars(action))
         rr.log("state", rr.Scalars(state))
-        env = item["observation.environment_state"].numpy()
+        env = item[ENV_KEY].numpy()
         closed, holding = bool(env[0] > 0.5), bool(env[1] > 0.5)
         rr.log("gripper/opening", rr.Scalars(float(state[4])))
         rr.log("gripper/reflex_closed", rr.Scalars(float(closed)))
@@ -86,7 +86,7 @@ def log_episode(root: Path, episode: int, save: Path | None = None, web: bool = 
                 rr.log(objects[i], rr.Transform3D(translation=slots[i, 1:4], quaternion=rr.Quaternion(xyzw=[x, y, z, w])))
         rr.log("world/fingertip", rr.Points3D([state[:3]], radii=0.01, colors=[[255, 60, 60]], labels=["fingertip"]))
     serve_until_interrupted(viewer_url)
-    return save
+    return sink.save
 
 
 def log_shape(path: str, name: str) -> None:
@@ -116,59 +116,7 @@ def log_shape(path: str, name: str) -> None:
         rr.log(where, shape, static=True)
 
 
-def start_recording(name: str, blueprint, save: Path | None, web: bool, web_port: int) -> str | None:
-    """A Rerun recording that goes to the `save` file (.rrd) or to a locally served web viewer; returns the
-    viewer's address when serving. The address names the recording's gRPC server in `?url=`: the bare port opens
-    Rerun's welcome screen with no recording in it."""
-    import rerun as rr
-
-    rr.init(name, spawn=False, default_blueprint=blueprint)
-    if save is not None:
-        Path(save).parent.mkdir(parents=True, exist_ok=True)
-        rr.save(save, default_blueprint=blueprint)
-        return None
-    if not web:
-        return None
-    uri = rr.serve_grpc(default_blueprint=blueprint)  # a served recording ignores rr.init's blueprint
-    rr.serve_web_viewer(open_browser=False, web_port=web_port, connect_to=uri)
-    return f"http://localhost:{web_port}/?url={quote(uri, safe='')}"
-
-
-def serve_until_interrupted(viewer_url: str | None) -> None:
-    """Keep the web viewer (and the recording's server) up until Ctrl-C; nothing to do for a saved file."""
-    if viewer_url is None:
-        return
-    print(f"serving the Rerun web viewer on {viewer_url} (Ctrl-C to stop)", flush=True)
-    try:
-        while True:
-            time.sleep(1)
-    except KeyboardInterrupt:
-        pass
-
-
-def heatmap(prob: np.ndarray) -> np.ndarray:
-    """(H, W) probability map -> (H, W, 3) uint8 image, scaled to its maximum (visible however spread it is)."""
-    import cv2
-
-    scaled = (255 * prob / max(float(prob.max()), 1e-12)).astype(np.uint8)
-    return cv2.applyColorMap(scaled, cv2.COLORMAP_INFERNO)[..., ::-1].copy()
-
-
-def flow_image(motion: np.ndarray, scale: float = 8.0) -> np.ndarray:
-    """(2, H, W) displacement in pixels -> (H, W, 3) uint8: hue is the direction, brightness the length (full at `scale` px)."""
-    import cv2
-
-    dx, dy = motion
-    mag, ang = cv2.cartToPolar(dx.astype(np.float32), dy.astype(np.float32), angleInDegrees=True)
-    hsv = np.zeros((*dx.shape, 3), np.uint8)
-    hsv[..., 0] = (ang / 2).astype(np.uint8)
-    hsv[..., 1] = 255
-    hsv[..., 2] = np.clip(255 * mag / scale, 0, 255).astype(np.uint8)
-    return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
-
-
-def log_prediction(checkpoint: Path, root: Path, episode: int, save: Path | None = None, web: bool = False,
-                   web_port: int = 9090) -> Path | None:
+def log_prediction(checkpoint: Path, root: Path, episode: int, sink: Sink) -> Path | None:
     """Predict an episode's first sequence from its context frames and all its actions; log truth, prediction, the
     designated-pixel map, and what each transformation does (flow images, CDNA kernels) with its mask."""
     import rerun as rr
@@ -176,10 +124,11 @@ def log_prediction(checkpoint: Path, root: Path, episode: int, save: Path | None
     import torch
 
     from gvf_data.camera import Camera
-    from gvf.pipelines.train_predictor import load_predictor, min_frames, sequence_batch, track_targets
+    from gvf.pipelines.predictor_data import min_frames, sequence_batch, track_targets
+    from gvf.policies.factory import PREDICTOR, load_model
     from gvf.pipelines.training import load_episodes
 
-    model = load_predictor(checkpoint).cpu()
+    model = load_model(checkpoint, PREDICTOR).cpu()
     cfg = model.config
     ep = load_episodes((Path(root),), 1)
     if not 0 <= episode < len(ep.starts):
@@ -193,13 +142,13 @@ def log_prediction(checkpoint: Path, root: Path, episode: int, save: Path | None
     frames = b["frames"][0]
     t = track_targets(ep, b["frames"], cfg, Camera.for_scene(h, w))  # the object point that moves most
     with torch.no_grad():
-        out = model.rollout(b[IMAGE_KEY], b["observation.state"][:, 0], b["action"], pixel_maps=t["maps"], first_maps=t["first_maps"])
+        out = model.rollout(b[IMAGE_KEY], b[STATE_KEY][:, 0], b[ACTION_KEY], pixel_maps=t["maps"], first_maps=t["first_maps"])
     names = model.candidate_names
     views = rrb.Blueprint(rrb.Vertical(
         rrb.Horizontal(rrb.Spatial2DView(origin="truth", name="ground truth"), rrb.Spatial2DView(origin="prediction", name="prediction"),
                        rrb.Spatial2DView(origin="pixel_map", name="designated-pixel map")),
         rrb.Horizontal(*[rrb.Spatial2DView(origin=f"transform/{n}", name=n) for n in names])))
-    viewer_url = start_recording(f"prediction/{Path(root).name}/episode_{episode}", views, save, web, web_port)
+    viewer_url = start_recording(f"prediction/{Path(root).name}/episode_{episode}", views, sink)
     truth = ep.images[frames]
     track = np.concatenate([np.full((c, 2), np.nan), t["truth"][0]])  # the point's true position per frame (after the context)
     for i in range(cfg.sequence_length):
@@ -223,4 +172,4 @@ def log_prediction(checkpoint: Path, root: Path, episode: int, save: Path | None
                 for j in range(out.kernels.shape[2]):
                     rr.log(f"transform/cdna_{j}/kernel", rr.Image(heatmap(out.kernels[0, i - 1, j].numpy())))
     serve_until_interrupted(viewer_url)
-    return save
+    return sink.save

@@ -19,6 +19,10 @@ PREDICTOR_FIELDS_BEFORE = {
 }
 
 
+PREDICTOR = "gvf_predictor"  # the video prediction model
+PROPOSERS = ("gvf_proposal", "gvf_imitation")  # models that propose actions from frames (GVF's proposal, the imitation baseline)
+
+
 class ModelError(ValueError):
     """A folder that holds no gvf model, or not the kind asked for."""
 

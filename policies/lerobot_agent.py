@@ -15,22 +15,23 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from gvf_data.dataset import GOAL_KEY, IMAGE_KEY
+from gvf_data.constants import GOAL_KEY, IMAGE_KEY, STATE_KEY, STATE_NAMES
 from gvf.policies.factory import ModelError, model_folder
 from gvf.policies.proposal import image_batch, observation_batch
 
-INPUTS = (IMAGE_KEY, GOAL_KEY, "observation.state")  # what the robot observes; observation.environment_state is privileged
-INPUT_FEATURES = ('{"observation.images.front": {"type": "VISUAL", "shape": [3, H, W]}, '
-                  '"observation.images.goal": {"type": "VISUAL", "shape": [3, H, W]}, '
-                  '"observation.state": {"type": "STATE", "shape": [5]}}')
+INPUTS = (IMAGE_KEY, GOAL_KEY, STATE_KEY)  # what the robot observes; observation.environment_state is privileged
+# lerobot-train's --policy.input_features for a gvf dataset (H, W: the image size)
+INPUT_FEATURES = ('{' + f'"{IMAGE_KEY}": {{"type": "VISUAL", "shape": [3, H, W]}}, '
+                  f'"{GOAL_KEY}": {{"type": "VISUAL", "shape": [3, H, W]}}, '
+                  f'"{STATE_KEY}": {{"type": "STATE", "shape": [{len(STATE_NAMES)}]}}' + '}')
 
 
 def observed_shapes() -> dict[str, tuple[int, ...]]:
     """The shape of each observation the env gives a policy: the camera and the goal image (3, H, W), the state."""
-    from gvf_data.env import EnvConfig, STATE_NAMES
+    from gvf_data.env import EnvConfig
 
     scene = EnvConfig().scene
-    return {IMAGE_KEY: (3, scene.height, scene.width), GOAL_KEY: (3, scene.height, scene.width), "observation.state": (len(STATE_NAMES),)}
+    return {IMAGE_KEY: (3, scene.height, scene.width), GOAL_KEY: (3, scene.height, scene.width), STATE_KEY: (len(STATE_NAMES),)}
 
 
 def load_lerobot_policy(path: Path, device: str = "cpu"):

@@ -10,6 +10,8 @@ import torch
 import torch.nn as nn
 from torch import Tensor
 
+from gvf_data.constants import ACTION_KEY, STATE_KEY
+
 
 class Standardizer(nn.Module):
     """x -> (x - mean) / std for observation.state and action; `set` copies LeRobot-layout stats."""
@@ -23,7 +25,7 @@ class Standardizer(nn.Module):
 
     def set(self, stats: dict) -> None:
         """Copy mean/std of observation.state and action from {key: {"mean": .., "std": ..}}."""
-        for key, prefix in (("observation.state", "state"), ("action", "action")):
+        for key, prefix in ((STATE_KEY, "state"), (ACTION_KEY, "action")):
             getattr(self, f"{prefix}_mean").copy_(torch.as_tensor(stats[key]["mean"], dtype=torch.float32).reshape(-1))
             std = torch.as_tensor(stats[key]["std"], dtype=torch.float32).reshape(-1)
             getattr(self, f"{prefix}_std").copy_(std.clamp_min(1e-4))  # a constant dimension must not divide by 0

@@ -20,6 +20,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from gvf_data.camera import Camera
+from gvf_data.constants import STATE_NAMES
 from gvf_data.env import TabletopEnv
 from gvf.policies.prediction import PlanningContext, Prediction
 
@@ -44,9 +45,10 @@ class SimOraclePredictor:
         self.camera = Camera.from_model(self.sims[0].model, env.config.scene.height, env.config.scene.width)
         self.pool = ThreadPoolExecutor(len(self.sims)) if len(self.sims) > 1 else None
 
-    def set_context(self, context: PlanningContext | np.ndarray) -> None:
-        """Snapshot the real env; attach each designated pixel (D, 2) to the object point under it."""
-        designated = context.designated if isinstance(context, PlanningContext) else context
+    def set_context(self, context: PlanningContext) -> None:
+        """Snapshot the real env; attach each designated pixel (D, 2) to the object point under it (the frames are
+        not needed: the simulator is the world itself)."""
+        designated = context.designated
         self.snap = self.real.snapshot()
         sim = self.sims[0]
         sim.restore(self.snap)
@@ -71,7 +73,7 @@ class SimOraclePredictor:
         h, w = self.real.config.scene.height, self.real.config.scene.width
         frames = np.zeros((m, t, h, w, 3), np.uint8) if images else None
         points = np.zeros((m, t, len(self.tracked), 3))
-        states = np.zeros((m, t, 5), np.float32)
+        states = np.zeros((m, t, len(STATE_NAMES)), np.float32)
         for i in range(m):
             sim.restore(self.snap)
             for j in range(t):

@@ -31,6 +31,12 @@ class PlanningContext:
     first_designated: np.ndarray
     """(D, 2) the same points in the first of the frames."""
 
+    @classmethod
+    def of_pixels(cls, designated: np.ndarray) -> PlanningContext:
+        """Designated pixels alone, no history: all a predictor that reads the world itself (the sim oracle) needs."""
+        d = np.asarray(designated, dtype=float).reshape(-1, 2)
+        return cls(np.zeros((0, 0, 0, 3), np.uint8), np.zeros(0, np.float32), np.zeros((0, 0), np.float32), d, d)
+
 
 def context_from_history(frames: list, states: list, actions: list, pixels: list, action_repeat: int, context_frames: int,
                          action_dim: int) -> PlanningContext:

@@ -46,7 +46,7 @@ from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
 from lerobot.optim.optimizers import AdamConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
 
-from gvf_data.dataset import IMAGE_KEY
+from gvf_data.constants import ACTION_KEY, IMAGE_KEY, STATE_KEY
 from gvf_data.env import EnvConfig
 from gvf.policies.normalize import Standardizer
 from gvf.policies.transforms import CDNA, StepFeatures, build_transform, check_kernel_size, check_names, CommandedMotion
@@ -121,7 +121,7 @@ class PredictorConfig(PreTrainedConfig):
     num_kernels: int = 2
     kernel_size: int = 27
     camera: dict | None = None
-    max_delta: tuple[float, float, float, float] = (0.05, 0.05, 0.05, 0.4)
+    max_delta: tuple[float, float, float, float] = field(default_factory=lambda: EnvConfig().max_delta)
     workspace: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] | None = field(
         default_factory=lambda: EnvConfig().workspace)
     lr: float = 1e-3
@@ -167,9 +167,9 @@ class PredictorConfig(PreTrainedConfig):
             raise ValueError(f"schedule_k must be positive, got {self.schedule_k}")
         if not self.input_features:
             self.input_features = {IMAGE_KEY: PolicyFeature(FeatureType.VISUAL, tuple(self.image_shape)),
-                                   "observation.state": PolicyFeature(FeatureType.STATE, (self.state_dim,))}
+                                   STATE_KEY: PolicyFeature(FeatureType.STATE, (self.state_dim,))}
         if not self.output_features:
-            self.output_features = {"action": PolicyFeature(FeatureType.ACTION, (self.action_dim,))}
+            self.output_features = {ACTION_KEY: PolicyFeature(FeatureType.ACTION, (self.action_dim,))}
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "PredictorConfig":
@@ -488,11 +488,11 @@ class VideoPredictor(PreTrainedPolicy):
         then holds "track_loss", the weighted Huber distance (in units of 4 px) of each propagated map's expected
         position from the truth."""
         cfg = self.config
-        images, states = batch[IMAGE_KEY], batch["observation.state"]
+        images, states = batch[IMAGE_KEY], batch[STATE_KEY]
         b, t = images.shape[:2]
         true_mask = torch.rand(b, t - 1, device=images.device) < p_true
         maps = track["maps"] if track is not None else None
-        out = self.rollout(images, states[:, 0], batch["action"], pixel_maps=maps, true_mask=true_mask,
+        out = self.rollout(images, states[:, 0], batch[ACTION_KEY], pixel_maps=maps, true_mask=true_mask,
                            first_maps=track["first_maps"] if track is not None else None, withhold_copies=withhold_copies,
                            details=False)
         target = images[:, 1:]

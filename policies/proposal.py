@@ -36,7 +36,7 @@ from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
 from lerobot.optim.optimizers import AdamConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
 
-from gvf_data.dataset import GOAL_KEY, IMAGE_KEY
+from gvf_data.constants import ACTION_KEY, GOAL_KEY, IMAGE_KEY, STATE_KEY
 from gvf.policies.normalize import Standardizer
 
 GRASP_KEY = "grasp_target"  # (B, 3) training label: fingertips' x, y, yaw at the demo's first grasp (NaN: none)
@@ -92,9 +92,9 @@ class ProposalConfig(PreTrainedConfig):
             raise ValueError(f"grasp_weight must be >= 0 (0 = no auxiliary grasp-point loss), got {self.grasp_weight}")
         if not self.input_features:
             self.input_features = {IMAGE_KEY: PolicyFeature(FeatureType.VISUAL, tuple(self.image_shape)),
-                                   "observation.state": PolicyFeature(FeatureType.STATE, (self.state_dim,))}
+                                   STATE_KEY: PolicyFeature(FeatureType.STATE, (self.state_dim,))}
         if not self.output_features:
-            self.output_features = {"action": PolicyFeature(FeatureType.ACTION, (self.action_dim,))}
+            self.output_features = {ACTION_KEY: PolicyFeature(FeatureType.ACTION, (self.action_dim,))}
 
     @property
     def observation_delta_indices(self) -> list[int]:
@@ -134,7 +134,7 @@ def image_batch(image) -> Tensor:
 
 def observation_batch(image, state, goal: Tensor | None = None) -> dict[str, Tensor]:
     """One env observation, (H, W, 3) uint8 image and (S,) state (and a goal image_batch), as a batch of one."""
-    batch = {IMAGE_KEY: image_batch(image), "observation.state": torch.as_tensor(state, dtype=torch.float32)[None]}
+    batch = {IMAGE_KEY: image_batch(image), STATE_KEY: torch.as_tensor(state, dtype=torch.float32)[None]}
     if goal is not None:
         batch[GOAL_KEY] = goal
     return batch
@@ -222,11 +222,11 @@ class ProposalPolicy(PreTrainedPolicy):
         self.norm.set(stats)
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
-        """Mean negative log-likelihood per action step of batch["action"] (B, T, A) given the first frame,
+        """Mean negative log-likelihood per action step of batch[ACTION_KEY] (B, T, A) given the first frame,
         plus grasp_weight x the grasp-point error where the batch carries GRASP_KEY labels."""
         points, hc = self.encode(batch)
         dists = self.unroll(batch, hc)
-        actions = self.norm.action(batch["action"])  # (B, T, A)
+        actions = self.norm.action(batch[ACTION_KEY])  # (B, T, A)
         nll = -torch.stack([d.log_prob(actions[:, t]) for t, d in enumerate(dists)], dim=1)  # (B, T)
         # log|det| of the standardisation: NLL in the units of the data, comparable across models.
         nll = nll + torch.log(self.norm.action_std).sum()
@@ -278,7 +278,7 @@ class ProposalPolicy(PreTrainedPolicy):
         if self.config.goal_conditioned:
             points.append(self.encoder(batch[GOAL_KEY]))
         points = torch.cat(points, dim=-1)
-        state = self.norm.state(batch["observation.state"])
+        state = self.norm.state(batch[STATE_KEY])
         embed = F.relu(self.g_e(torch.cat([points, state], dim=-1)))  # (B, embed)
         return points, self.lstm(embed)
 
@@ -301,12 +301,12 @@ class ProposalPolicy(PreTrainedPolicy):
         return MixtureSameFamily(weights, components)
 
     def distributions(self, batch: dict[str, Tensor]) -> list[MixtureSameFamily]:
-        """Teacher-forced p(a_t | a_<t, I_1, s_1) for t = 1..T of batch["action"] (B, T, A)."""
+        """Teacher-forced p(a_t | a_<t, I_1, s_1) for t = 1..T of batch[ACTION_KEY] (B, T, A)."""
         return self.unroll(batch, self.initial_state(batch))
 
     def unroll(self, batch: dict[str, Tensor], hc: tuple[Tensor, Tensor]) -> list[MixtureSameFamily]:
         """The teacher-forced mixtures from the LSTM state after the first frame."""
-        actions = self.norm.action(batch["action"])
+        actions = self.norm.action(batch[ACTION_KEY])
         prev = torch.zeros_like(actions[:, 0])  # a_0 = 0 marks the start
         dists = []
         for t in range(actions.shape[1]):

@@ -12,6 +12,7 @@ from gvf_data.scene import Layout, Placement
 from gvf_data.tasks import TaskInstance, evaluate, task_pixels
 from gvf.policies.cem import CEMConfig, pixel_cost, plan
 from gvf.policies.oracle_predictor import SimOraclePredictor
+from gvf.policies.prediction import PlanningContext
 
 
 def test_cem_finds_the_minimum_of_a_quadratic():
@@ -63,7 +64,7 @@ def test_oracle_guided_cem_solves_an_easy_push():
     mean = np.zeros((4, 4))
     for _ in range(4):  # MPC: plan, execute 2 steps, replan from the new state
         designated = cam.project((env.object_positions()[0] + [0, 0, 0.016])[None])
-        oracle.set_context(designated)
+        oracle.set_context(PlanningContext.of_pixels(designated))
         result = plan(lambda s: oracle.predict(s, images=False).cost(goal_px), cfg, rng, mean=mean)
         for action in result.best[:2]:
             env.step(action)

@@ -69,6 +69,16 @@ def test_bad_input_is_refused_clearly_and_writes_nothing(tmp_path, args, message
     assert tree(tmp_path) == before and not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("args, message", [
+    ([], "give --save FILE.rrd to write a recording, or --web to serve the viewer"),
+    (["--web", "--web-port", "7000", "--grpc-port", "7000"], "--web-port and --grpc-port are both 7000"),
+    (["--web", "--grpc-port", "70000"], "--grpc-port 70000 is not a port; give 1..65535"),
+])
+def test_view_refuses_a_recording_with_nowhere_to_go(small_random_dataset, args, message):
+    proc = run_gvf("view", "--root", small_random_dataset, "--episode", 0, *args, check=False, timeout=60)
+    assert proc.returncode == 2 and message in " ".join(proc.stderr.split()) and "Traceback" not in proc.stderr, proc.stderr
+
+
 def test_view_writes_a_verified_recording_with_the_episode(small_random_dataset, tmp_path):
     out = tmp_path / "ep1.rrd"
     run_gvf("view", "--root", small_random_dataset, "--episode", 1, "--save", out)

@@ -13,7 +13,7 @@ import torch
 from safetensors.torch import load_file
 
 from conftest import GVF
-from gvf.pipelines.train_proposal import load_policy
+from gvf.policies.factory import PROPOSERS, load_model
 
 ACCELERATE = [str(Path(sys.executable).parent / "accelerate"), "launch", "--multi_gpu", "--num_processes", "2", "--num_machines", "1",
               "--mixed_precision", "no", "--dynamo_backend", "no", "--num_cpu_threads_per_process", "1"]
@@ -38,7 +38,7 @@ def test_two_processes_train_average_their_gradients_and_resume_exactly(tiny_dem
     state = torch.load(out / "checkpoints" / "000004" / "training_state.pt", weights_only=False)
     streams = state["process_rngs"]
     assert len(streams) == 2 and streams[0]["numpy"] != streams[1]["numpy"], "each process draws its own batches"
-    policy = load_policy(out)  # the same checkpoint format: the one factory loads it
+    policy = load_model(out, PROPOSERS)  # the same checkpoint format: the one factory loads it
     final = weights(out / "pretrained_model")
     assert all(torch.equal(policy.state_dict()[k].cpu(), v) for k, v in final.items())
     assert not all(torch.equal(weights(out / "checkpoints" / "000002" / "pretrained_model")[k], v) for k, v in final.items())

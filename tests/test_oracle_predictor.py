@@ -7,6 +7,7 @@ from gvf_data.env import TabletopEnv
 from gvf_data.tasks import get_task, task_pixels
 from gvf.pipelines.demonstrator import ScriptedDemonstrator
 from gvf.policies.oracle_predictor import SimOraclePredictor
+from gvf.policies.prediction import PlanningContext
 
 
 def demo_actions(task, steps):
@@ -30,7 +31,7 @@ def test_oracle_predicts_exactly_what_then_happens_and_tracks_the_objects():
     cam = Camera.from_model(env.model, 48, 64)
     start_px, _ = task_pixels(task, cam)
     oracle = SimOraclePredictor(env)
-    oracle.set_context(start_px)
+    oracle.set_context(PlanningContext.of_pixels(start_px))
     rng = np.random.default_rng(0)
     actions = np.stack([pushing, rng.normal(0, 0.03, pushing.shape).astype(np.float32)])  # (M=2, T=20, 4)
     before = env.snapshot()
@@ -63,7 +64,7 @@ def test_parallel_cost_only_predictions_equal_one_worker_rendering():
     actions = np.random.default_rng(1).normal(0, 0.03, (5, 6, 4)).astype(np.float32)
     one, two = SimOraclePredictor(env, workers=1), SimOraclePredictor(env, workers=2)
     for o in (one, two):
-        o.set_context(start_px)
+        o.set_context(PlanningContext.of_pixels(start_px))
     full, fast = one.predict(actions), two.predict(actions, images=False)
     assert fast.images is None and fast.pixel_maps is None and full.images.shape == (5, 6, 48, 64, 3)
     np.testing.assert_array_equal(full.points, fast.points)  # the same physics, whichever thread ran it

@@ -47,10 +47,11 @@ def test_tiny_pipeline_runs_every_stage_and_writes_the_table(tiny_run):
     # every stage recorded its command; datasets and checkpoints recorded theirs
     record = json.loads((run / "stages" / "predictor.json").read_text())
     assert record["command"][:3] == ["gvf", "train", "predictor"]
+    assert not any(str(run) in a for a in record["command"]) and "models/predictor" in record["command"], "paths relative to the run"
     info = json.loads((run / "models" / "predictor" / "train_info.json").read_text())
     assert info["preset"] == "tiny" and len(info["datasets"]) == 4 and info["weights"] == [1.0, 0.5, 1.0, 0.5]
     nodemo = json.loads((run / "models" / "predictor_nodemo" / "train_info.json").read_text())
-    assert [d["root"].rsplit("/", 1)[1] for d in nodemo["datasets"]] == ["random", "random_household"]
+    assert [d["root"] for d in nodemo["datasets"]] == ["data/random", "data/random_household"]
 
 
 def test_a_second_run_skips_every_complete_stage_and_a_changed_preset_is_refused(tiny_run):
@@ -102,11 +103,13 @@ def test_eval_cache_is_not_reused_for_other_settings(tiny_run, tmp_path):
 def test_eval_predictor_measures_what_planning_needs_and_draws_the_learning_curve(tiny_run, tmp_path):
     run, _, _ = tiny_run
     out = tmp_path / "quality.json"
-    held = json.loads((run / "models" / "predictor" / "train_info.json").read_text())["held_out"][0][0]  # a dataset with a held-out episode
+    # a dataset with a held-out episode (recorded relative to the run, where training ran)
+    held = run / json.loads((run / "models" / "predictor" / "train_info.json").read_text())["held_out"][0][0]
     report = json.loads(run_gvf("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", held,
                                 "--proposal", run / "models" / "proposal", "--suite", "choice", "--samples", 6, "--curve",
                                 "--out", out, "--json").stdout)
     assert report["transforms"] == ["hand"] and report["push"] is True and report["supervision"] == "pixels"
+    assert report["which"].startswith("held-out"), "found from another directory than the one training ran in"
     last = report["per_step"][-1]
     assert report["tracking_ratio_last"] == pytest.approx(last["tracking_px"] / last["tracking_px_copy"], rel=1e-3)
     # shuffled actions need two sequences (the values themselves: test_predictor)

@@ -7,13 +7,14 @@ import pytest
 import torch
 
 from conftest import collect_json, run_gvf
+from gvf_data.constants import IMAGE_KEY
 from gvf_data.camera import Camera
 from gvf.pipelines.eval_predictor import elite_gain, psnr, spearman, ssim
-from gvf.pipelines.train_predictor import load_predictor
+from gvf.policies.factory import PREDICTOR, load_model
 from gvf.pipelines.training import load_episodes, parse_dataset_arg
 from gvf.policies.mpc import LearnedPredictor
 from gvf.policies.prediction import PlanningContext
-from gvf.policies.predictor import IMAGE_KEY, PredictorConfig, VideoPredictor, ground_truth_probability, schedule_k_for
+from gvf.policies.predictor import PredictorConfig, VideoPredictor, ground_truth_probability, schedule_k_for
 from gvf.policies.warp import one_hot_maps
 
 
@@ -278,7 +279,7 @@ def random15(tmp_path_factory):
 
 
 def test_weighted_sampling_gives_each_dataset_its_weight(random15, tiny_demo_dataset):
-    from gvf.pipelines.train_predictor import span
+    from gvf.pipelines.predictor_data import span
 
     ep = load_episodes((random15, tiny_demo_dataset), span(PredictorConfig.preset("tiny")))
     assert sorted(set(ep.source.tolist())) == [0, 1] and (ep.source == 0).sum() == 6
@@ -297,9 +298,9 @@ def test_cli_trains_resumes_round_trips_and_evaluates(random15, tmp_path):
     info = json.loads(run_gvf(*args, "--steps", 9, "--resume", "--json").stdout)
     assert info["resumed_from"] == 6 and info["saves"] == 3
     # the checkpoint round trip: the loaded model predicts exactly what the saved one did
-    model = load_predictor(out)
+    model = load_model(out, PREDICTOR)
     images, state, actions = inputs()
-    again = load_predictor(out / "checkpoints" / "000009" / "pretrained_model")
+    again = load_model(out / "checkpoints" / "000009" / "pretrained_model", PREDICTOR)
     with torch.no_grad():
         torch.testing.assert_close(model.rollout(images, state, actions).images, again.rollout(images, state, actions).images)
     torch.testing.assert_close(model.norm.action_std, torch.as_tensor(np.std(load_episodes((random15,), 1).action, 0)).float().clamp_min(1e-4))
@@ -355,7 +356,7 @@ def test_supervised_points_are_items_never_the_tool_unless_asked():
     """The tool moves with the hand; a task designates items. Tracking the tool taught 'what is near the hand moves'."""
     from gvf_data.camera import Camera
     from gvf_data.env import N_FLAGS, SLOT_FIELDS, EnvConfig
-    from gvf.pipelines.train_predictor import supervision_points, track_targets
+    from gvf.pipelines.predictor_data import supervision_points, track_targets
     from gvf.pipelines.training import Episodes
 
     cfg = PredictorConfig.preset("tiny")

@@ -11,9 +11,11 @@ import pytest
 import torch
 
 from conftest import GVF, collect_json, run_gvf
+from gvf_data.constants import IMAGE_KEY
 from gvf_data.dataset import episode_infos, open_dataset
-from gvf.pipelines.train_proposal import load_episodes, load_policy, sample_windows, validation_nll
-from gvf.policies.proposal import IMAGE_KEY, ProposalConfig, ProposalPolicy
+from gvf.pipelines.train_proposal import load_episodes, sample_windows, validation_nll
+from gvf.policies.factory import PROPOSERS, load_model
+from gvf.policies.proposal import ProposalConfig, ProposalPolicy
 
 
 def make_policy(k=3, seed=0, **kw):
@@ -92,7 +94,7 @@ def test_checkpoint_round_trip_gives_identical_outputs(tmp_path):
     policy.save_pretrained(tmp_path / "pm")
     assert {p.name for p in (tmp_path / "pm").iterdir()} == {"config.json", "model.safetensors"}
     assert json.loads((tmp_path / "pm" / "config.json").read_text())["type"] == "gvf_proposal"
-    loaded = load_policy(tmp_path / "pm")
+    loaded = load_model(tmp_path / "pm", PROPOSERS)
     b = batch()
     torch.testing.assert_close(loaded(b)[0], policy(b)[0])
     g1, g2 = torch.Generator().manual_seed(2), torch.Generator().manual_seed(2)
@@ -279,7 +281,7 @@ def test_the_grasp_head_learns_where_a_square_lies_and_nan_labels_never_reach_th
     assert torch.allclose(pred[:, 2], torch.full((64,), 2.0 - np.pi), atol=0.1), "2.0 rad is -1.14 modulo pi"
     assert "grasp" in parts and parts["nll"] != loss.item()
     policy.save_pretrained(tmp_path / "pm")
-    loaded = load_policy(tmp_path / "pm")
+    loaded = load_model(tmp_path / "pm", PROPOSERS)
     assert torch.equal(loaded.predict_grasp(test), pred), "the head is saved with the model"
     assert not hasattr(make_policy(), "grasp_head"), "without the loss the model is the paper's, parameter for parameter"
     with pytest.raises(ValueError, match="grasp_weight must be >= 0"):

@@ -2,27 +2,86 @@
 Playwright loads the served viewer, connects to the recording, draws the episode's camera frames in the blueprint's
 layout, and logs no errors to the console. The machine is offline, so requests to other hosts (Rerun's telemetry,
 web fonts, the examples manifest) are refused at once and the errors they cause are told apart from the viewer's own.
+
+The viewer and the browser each run in their own process group with a deadline, and are killed with everything
+they started when it passes: a wedged Chromium or Playwright driver fails this test, it never stalls the suite.
+Run as a script (`python test_web_viewer.py URL R,G,B`), this file is the browser side: it prints what it saw as JSON.
 """
 
 from __future__ import annotations
 
+import json
+import os
+import queue
 import re
+import signal
 import socket
 import subprocess
+import sys
+import threading
 import time
 from pathlib import Path
 from urllib.parse import urlparse
 
 import numpy as np
-import pytest
-
-from conftest import GVF
-from gvf_data.dataset import IMAGE_KEY, open_dataset
 
 CHROMIUM = Path("/usr/bin/chromium")
 LOCAL = {"localhost", "127.0.0.1"}
 # What a refused request to another host prints (and nothing else may be an error)
 OFFLINE = re.compile(r"Failed to load resource: net::ERR_FAILED|TypeError: Failed to fetch|Failed to load examples")
+BROWSER_SECONDS = 420  # the browser side's deadline: it takes ~40 s here, ~80 s with both cores busy
+
+
+def share_of(png: bytes, colour: np.ndarray, tol: int = 10) -> float:
+    import cv2
+
+    shot = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1].astype(int)  # BGR -> RGB
+    return float((np.abs(shot - colour).max(-1) <= tol).mean())
+
+
+def browse(url: str, colour: np.ndarray) -> dict:
+    """Open `url` in headless Chromium; wait (up to 300 s) until `colour` covers 1 % of the page; collect the console."""
+    from playwright.sync_api import sync_playwright
+
+    console, refused, shown = [], [], 0.0
+    with sync_playwright() as pw:
+        # --disable-dev-shm-usage: a container's /dev/shm is often 64 MB, too small for the wasm viewer's tab
+        browser = pw.chromium.launch(executable_path=str(CHROMIUM), timeout=60_000,
+                                     args=["--no-sandbox", "--disable-dev-shm-usage", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
+        try:
+            page = browser.new_page(viewport={"width": 1600, "height": 1000})
+            page.set_default_timeout(30_000)
+
+            def offline(route):
+                if urlparse(route.request.url).hostname in LOCAL:
+                    route.continue_()
+                else:
+                    refused.append(route.request.url)
+                    route.abort()
+
+            page.route("**/*", offline)
+            page.on("console", lambda m: console.append((m.type, m.text)))
+            page.on("pageerror", lambda e: console.append(("pageerror", str(e))))
+            page.goto(url)
+            deadline = time.time() + 300  # the wasm viewer compiles its shaders on the CPU: tens of seconds, more on a busy machine
+            while time.time() < deadline and shown < 0.01:
+                page.wait_for_timeout(5000)
+                shown = share_of(page.screenshot(), colour)
+            page.wait_for_timeout(5000)  # errors logged while the views settle count too
+        finally:
+            browser.close()
+    return {"console": console, "refused": refused, "shown": shown}
+
+
+if __name__ == "__main__":
+    print(json.dumps(browse(sys.argv[1], np.array([float(c) for c in sys.argv[2].split(",")]))))
+    sys.exit(0)
+
+import pytest  # noqa: E402 (the browser side above needs none of the test's imports)
+
+from conftest import GVF  # noqa: E402
+from gvf_data.constants import IMAGE_KEY  # noqa: E402
+from gvf_data.dataset import open_dataset  # noqa: E402
 
 
 def free_port() -> int:
@@ -39,63 +98,58 @@ def table_colour(root: Path, episode: int) -> np.ndarray:
     return np.median(image.reshape(-1, 3), axis=0)
 
 
-def share_of(png: bytes, colour: np.ndarray, tol: int = 10) -> float:
-    import cv2
+def printed_url(proc: subprocess.Popen, timeout: float) -> str:
+    """The address `gvf view --web` prints once the whole episode is logged; fails (never blocks) if it does not come."""
+    lines: queue.Queue[str] = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(line) for line in proc.stdout], daemon=True).start()
+    printed, deadline = [], time.time() + timeout
+    while time.time() < deadline:
+        try:
+            line = lines.get(timeout=1)
+        except queue.Empty:
+            assert proc.poll() is None, "gvf view exited:\n" + "".join(printed)
+            continue
+        printed.append(line)
+        if found := re.search(r"serving the Rerun web viewer on (\S+)", line):
+            return found.group(1)
+    pytest.fail(f"gvf view printed no address in {timeout:.0f} s:\n" + "".join(printed))
 
-    shot = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1].astype(int)  # BGR -> RGB
-    return float((np.abs(shot - colour).max(-1) <= tol).mean())
+
+def run_group(args: list[str], timeout: float) -> subprocess.CompletedProcess:
+    """Run `args` in a new process group; past `timeout` kill the group (and whatever it started) and fail."""
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, err = proc.communicate()
+        pytest.fail(f"{' '.join(args[:2])} did not finish in {timeout:.0f} s; killed:\n{err[-3000:]}")
+    return subprocess.CompletedProcess(args, proc.returncode, out, err)
 
 
+@pytest.mark.timeout(BROWSER_SECONDS + 240)  # every wait below is bounded; this is the backstop
 def test_served_viewer_loads_the_episode_in_headless_chromium(small_random_dataset):
     if not CHROMIUM.exists():
         pytest.fail(f"{CHROMIUM} is missing: `make install` installs Debian's chromium for this test")
-    from playwright.sync_api import sync_playwright
-
-    port = free_port()
-    proc = subprocess.Popen([str(GVF), "view", "--root", str(small_random_dataset), "--episode", "0", "--web", "--web-port", str(port)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    port, grpc_port = free_port(), free_port()  # not Rerun's fixed default: another server may hold it
+    proc = subprocess.Popen([str(GVF), "view", "--root", str(small_random_dataset), "--episode", "0", "--web",
+                             "--web-port", str(port), "--grpc-port", str(grpc_port)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
     try:
-        url, printed = None, []
-        while url is None:  # the address is printed once the whole episode is logged
-            line = proc.stdout.readline()
-            assert line or proc.poll() is None, "gvf view exited:\n" + "".join(printed)
-            printed.append(line)
-            found = re.search(r"serving the Rerun web viewer on (\S+)", line)
-            url = found.group(1) if found else None
-        assert f"localhost:{port}/?url=" in url  # the bare port would open Rerun's welcome screen, no recording
-
+        url = printed_url(proc, timeout=240)
+        assert f"localhost:{port}/?url=" in url and str(grpc_port) in url  # the bare port would open Rerun's welcome screen
         colour = table_colour(small_random_dataset, 0)
-        console, refused, shown = [], [], 0.0
-        with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=str(CHROMIUM),
-                                         args=["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
-            page = browser.new_page(viewport={"width": 1600, "height": 1000})
-
-            def offline(route):
-                if urlparse(route.request.url).hostname in LOCAL:
-                    route.continue_()
-                else:
-                    refused.append(route.request.url)
-                    route.abort()
-
-            page.route("**/*", offline)
-            page.on("console", lambda m: console.append((m.type, m.text)))
-            page.on("pageerror", lambda e: console.append(("pageerror", str(e))))
-            page.goto(url)
-            deadline = time.time() + 120  # the wasm viewer compiles its shaders on the CPU: tens of seconds
-            while time.time() < deadline and shown < 0.01:
-                page.wait_for_timeout(5000)
-                shown = share_of(page.screenshot(), colour)
-            page.wait_for_timeout(5000)  # errors logged while the views settle count too
-            browser.close()
+        browser = run_group([sys.executable, __file__, url, ",".join(map(str, colour))], BROWSER_SECONDS)
     finally:
-        proc.terminate()
+        os.killpg(proc.pid, signal.SIGKILL)  # the viewer's servers with it; nothing of it is checked after this
         proc.wait(timeout=30)
+    assert browser.returncode == 0, browser.stderr[-3000:]
+    seen = json.loads(browser.stdout.strip().splitlines()[-1])
 
-    messages = [text for _, text in console]
+    messages = [text for _, text in seen["console"]]
     assert any("Streaming messages from gRPC endpoint" in m for m in messages), "the viewer never connected to the recording"
     # the camera view draws the episode's frame: its table colour covers a visible part of the page (3 % measured)
-    assert shown >= 0.01, f"the episode's camera frame is not on screen ({shown:.4f} of the pixels have its table colour)"
-    errors = [text for kind, text in console if kind in ("error", "pageerror") and not OFFLINE.search(text)]
+    assert seen["shown"] >= 0.01, f"the episode's camera frame is not on screen ({seen['shown']:.4f} of the pixels have its table colour)"
+    errors = [text for kind, text in seen["console"] if kind in ("error", "pageerror") and not OFFLINE.search(text)]
     assert not errors, errors
-    assert all(urlparse(u).hostname not in LOCAL for u in refused)
+    assert all(urlparse(u).hostname not in LOCAL for u in seen["refused"])
