@@ -79,7 +79,7 @@ def hook_reach(tool: ObjectSpec) -> float:
 
 
 def can_hook(tool: ObjectSpec) -> bool:
-    """Whether a tool has a head to pull with and the reach to do it (see _try_hook)."""
+    """Whether a tool has a head to pull with and the reach to do it (see _draw_pull)."""
     inner = faces(tool).get("inner")
     return inner is not None and inner.width >= 0.04 and hook_reach(tool) > 0.08
 
@@ -142,64 +142,11 @@ def _plate(centre: np.ndarray, yaw: float, size: float) -> tuple[Part, ...]:
     return (Part("cylinder", (size, 0.0008), (float(centre[0]), float(centre[1]), 0.0008), (0, 0, 0), (0.93, 0.93, 0.95, 1.0)),)
 
 
-@dataclass(frozen=True)
-class Family:
-    """A kind of task: how an instance is drawn and described (one registry line each, FAMILIES)."""
-
-    name: str
-    """Registry name."""
-    verb: str
-    """What the tool does to the pieces (for the demos' task strings)."""
-    where: str
-    """Where the pieces go (for the task strings)."""
-    demo_share: float
-    """How often demonstrations draw this family."""
-    marker: Callable[[np.ndarray, float, float], tuple[Part, ...]] | None = None
-    """Visual-only decor (centre, yaw in degrees, size) -> parts: a dustpan at the goal, a board or plate under the pile."""
-    marker_at_goal: bool = False
-    """The marker sits at the goal (a dustpan), else under the pile."""
-    pulls: bool = False
-    """The piece lies beyond the hand's region and is pulled back with the tool's inner face (hooks)."""
-    by_hand: bool = False
-    """One piece moved by the fingers: no tool pays off."""
-
-    def usable(self, tool: ObjectSpec) -> bool:
-        """Whether `tool` can do this family's task."""
-        return can_hook(tool) if self.pulls else True
-
-
-FAMILIES: dict[str, Family] = {f.name: f for f in [
-    Family("sweep", "sweep", "into the dustpan", 0.30, _dustpan, marker_at_goal=True),
-    Family("scrape", "scrape", "off the board", 0.15, _board),
-    Family("wipe", "wipe", "off the plate", 0.15, _plate),
-    Family("hook", "hook", "back into reach", 0.25, pulls=True),
-    Family("push", "push", "to the goal by hand", 0.15, by_hand=True),
-]}
-
-
-def get_family(name: str) -> Family:
-    if name not in FAMILIES:
-        raise KeyError(f"unknown task family {name!r}; valid: {', '.join(FAMILIES)}")
-    return FAMILIES[name]
-
-
-def draw_task(family: str, tool: ObjectSpec | None, rng: np.random.Generator, n_objects: int | None = None,
-              tries: int = 200, hand_pieces: int = 0) -> TaskInstance:
-    """A random instance of `family` with `tool` (None: no tool in the scene); deterministic given rng.
-
-    hand_pieces: the first that many pieces of a pile are cubes the hand can push, the rest crumbs."""
-    get_family(family)
-    for _ in range(tries):
-        inst = _try_draw(family, tool, rng, n_objects, hand_pieces)
-        if inst is not None:
-            return inst
-    raise RuntimeError(f"could not draw a feasible {family} task with {tool.name if tool else 'no tool'}")
-
-
-def _try_draw(name, tool, rng, n_objects, hand_pieces=0) -> TaskInstance | None:
-    family = get_family(name)
-    if family.pulls:
-        return _try_hook(tool, rng)
+def _draw_pile(family: Family, tool: ObjectSpec | None, rng: np.random.Generator, n_objects: int | None,
+               hand_pieces: int) -> TaskInstance | None:
+    """Pieces pushed along one straight line to goals beside them: a pile across the tool's widest pushing face,
+    or a cube (n_objects cubes) the fingers push when the family is by_hand or there is no tool; the family's
+    marker decorates the goal or the pile. None when this draw does not fit the table."""
     d = _unit(rng.uniform(-math.pi, math.pi))
     normal = np.array([-d[1], d[0]])
     if family.by_hand or tool is None:  # one cube (or n), pushed by the fingers
@@ -241,7 +188,11 @@ def _try_draw(name, tool, rng, n_objects, hand_pieces=0) -> TaskInstance | None:
                         tuple(d.round(6)), None, 30, not family.by_hand and tool is not None)
 
 
-def _try_hook(tool, rng) -> TaskInstance | None:
+def _draw_pull(family: Family, tool: ObjectSpec | None, rng: np.random.Generator, n_objects: int | None,
+               hand_pieces: int) -> TaskInstance | None:
+    """One piece beyond the hand's allowed region (y <= y_max), to be pulled back into reach with the inner face
+    of the tool's head (n_objects and hand_pieces do not apply). None without a tool that can hook, or when this
+    draw does not fit the table."""
     if tool is None or not can_hook(tool):
         return None
     y_max = float(rng.uniform(0.03, 0.07))  # the hand may not go beyond y_max
@@ -261,7 +212,7 @@ def _try_hook(tool, rng) -> TaskInstance | None:
         return None
     allowed = (-0.28, 0.28, -0.22, y_max)
     layout = Layout((spot, placed), hand_start=_hand_start(rng, spot))
-    return TaskInstance("hook", layout, (1,), (tuple(goal.round(4)),), (0.0, -1.0), allowed, 30, True)
+    return TaskInstance(family.name, layout, (1,), (tuple(goal.round(4)),), (0.0, -1.0), allowed, 30, True)
 
 
 def _strip(a: np.ndarray, b: np.ndarray, half_width: float) -> np.ndarray:
@@ -287,6 +238,75 @@ def _hand_start(rng, tool: Placement | None = None) -> tuple[float, float, float
     # (the camera looks over the hand's shoulder), not the hand in front of the tool.
     side = -math.copysign(1.0, tool.xy[0]) if tool is not None else float(rng.choice([-1.0, 1.0]))
     return (side * float(rng.uniform(0.12, 0.22)), -0.21, float(rng.uniform(0.06, 0.08)), 0.0)
+
+
+# ---- task families ------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Family:
+    """A kind of task: how an instance is drawn and described (one registry line each, FAMILIES).
+
+    A new family is one registry line; one whose scene is not a pushed pile also brings its drawer (see draw)."""
+
+    name: str
+    """Registry name."""
+    verb: str
+    """What the tool does to the pieces (for the demos' task strings)."""
+    where: str
+    """Where the pieces go (for the task strings)."""
+    demo_share: float
+    """How often demonstrations draw this family."""
+    marker: Callable[[np.ndarray, float, float], tuple[Part, ...]] | None = None
+    """Visual-only decor (centre, yaw in degrees, size) -> parts: a dustpan at the goal, a board or plate under the pile."""
+    marker_at_goal: bool = False
+    """The marker sits at the goal (a dustpan), else under the pile."""
+    pulls: bool = False
+    """The piece lies beyond the hand's region and is pulled back with the tool's inner face (hooks)."""
+    by_hand: bool = False
+    """One piece moved by the fingers: no tool pays off."""
+    draw: Callable[[Family, ObjectSpec | None, np.random.Generator, int | None, int], TaskInstance | None] = _draw_pile
+    """(family, tool, rng, n_objects, hand_pieces) -> one try at an instance, None if it does not fit (draw_task
+    tries again with the generator where it is, so a drawer's random calls fix every instance it draws)."""
+
+    def usable(self, tool: ObjectSpec) -> bool:
+        """Whether `tool` can do this family's task."""
+        return can_hook(tool) if self.pulls else True
+
+    def task_string(self, task: TaskInstance) -> str:
+        """The demos' LeRobot task string of an instance: the family's verb and where, and the tool when one is used
+        (a by_hand family's `where` says the hand does it)."""
+        n = len(task.designated)
+        what = "the piece" if n == 1 else f"the {n} pieces"
+        text = f"{self.verb} {what} {self.where}"
+        return f"{text} with the {task.tool.name.replace('_', ' ')}" if task.use_tool else text
+
+
+FAMILIES: dict[str, Family] = {f.name: f for f in [
+    Family("sweep", "sweep", "into the dustpan", 0.30, _dustpan, marker_at_goal=True),
+    Family("scrape", "scrape", "off the board", 0.15, _board),
+    Family("wipe", "wipe", "off the plate", 0.15, _plate),
+    Family("hook", "hook", "back into reach", 0.25, pulls=True, draw=_draw_pull),
+    Family("push", "push", "to the goal by hand", 0.15, by_hand=True),
+]}
+
+
+def get_family(name: str) -> Family:
+    if name not in FAMILIES:
+        raise KeyError(f"unknown task family {name!r}; valid: {', '.join(FAMILIES)}")
+    return FAMILIES[name]
+
+
+def draw_task(family: str, tool: ObjectSpec | None, rng: np.random.Generator, n_objects: int | None = None,
+              tries: int = 200, hand_pieces: int = 0) -> TaskInstance:
+    """A random instance of `family` with `tool` (None: no tool in the scene); deterministic given rng.
+
+    hand_pieces: the first that many pieces of a pile are cubes the hand can push, the rest crumbs."""
+    fam = get_family(family)
+    for _ in range(tries):
+        inst = fam.draw(fam, tool, rng, n_objects, hand_pieces)
+        if inst is not None:
+            return inst
+    raise RuntimeError(f"could not draw a feasible {family} task with {tool.name if tool else 'no tool'}")
 
 
 # ---- the evaluation suite --------------------------------------------------------------------------

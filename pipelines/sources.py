@@ -75,13 +75,7 @@ def _demo_setup(rng, pool, objects) -> Setting:
 
 
 def _demo_task_string(setting: Setting, objects: str) -> str:
-    task = setting.task
-    if not task.use_tool:
-        return "push the piece to the goal by hand"
-    n = len(task.designated)
-    what = "the piece" if n == 1 else f"the {n} pieces"
-    family = get_family(task.family)
-    return f"{family.verb} {what} {family.where} with the {task.tool.name.replace('_', ' ')}"
+    return get_family(setting.task.family).task_string(setting.task)  # the family words it (Family.task_string)
 
 
 SOURCES: dict[str, Source] = {

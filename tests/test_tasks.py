@@ -53,7 +53,7 @@ def test_draws_are_deterministic_and_goals_in_view(family):
     cam = Camera.from_model(build_model(SceneConfig(), a.layout), 48, 64)
     start, goal = task_pixels(a, cam)
     assert cam.inside(start).all() and cam.inside(goal).all()
-    if family == "hook":
+    if FAMILIES[family].pulls:
         assert a.allowed_region is not None and all(a.layout.objects[i].xy[1] > a.allowed_region[3] for i in a.designated)
         assert all(g[1] < a.allowed_region[3] for g in a.goals), "hook goals lie back in reach"
 
@@ -215,7 +215,7 @@ def test_the_fingers_cannot_move_a_crumb_so_piles_need_a_tool():
 
 
 def test_demos_carry_their_goal_as_a_second_camera(tiny_demo_dataset, small_random_dataset):
-    from gvf_data.dataset import GOAL_KEY
+    from gvf_data.constants import GOAL_KEY
 
     ds = open_dataset(tiny_demo_dataset)
     assert ds.meta.camera_keys == ["observation.images.front", GOAL_KEY]
@@ -247,6 +247,23 @@ def test_a_new_task_family_is_one_registry_line(monkeypatch):
     assert _demo_task_string(Setting(task.layout, task.allowed_region, task), "tools").startswith("clear the ")
     with pytest.raises(KeyError, match="valid: sweep, scrape, wipe, hook, push, clear"):
         draw_task("polish", None, np.random.default_rng(0))
+
+
+def test_a_family_brings_its_own_drawer_and_words(monkeypatch):
+    """Family.draw is the whole of how a family's scene is drawn (draw_task only retries it), and
+    Family.task_string words the demos' task: no family name is special-cased anywhere."""
+    from gvf_data.tasks import Family, _draw_pull
+    from gvf.pipelines.sources import _demo_task_string, Setting
+
+    monkeypatch.setitem(FAMILIES, "fetch", Family("fetch", "fetch", "back into reach", 0.0, pulls=True, draw=_draw_pull))
+    rake = tools.get_object("t_rake_18")
+    task = draw_task("fetch", rake, np.random.default_rng(5))
+    hook = draw_task("hook", rake, np.random.default_rng(5))
+    assert task.family == "fetch" and task.allowed_region is not None
+    assert task == TaskInstance(**{**hook.__dict__, "family": "fetch"}), "the same drawer, the same random calls"
+    assert _demo_task_string(Setting(task.layout, task.allowed_region, task), "tools") == "fetch the piece back into reach with the t rake 18"
+    push = draw_task("push", rake, np.random.default_rng(5))
+    assert not push.use_tool and _demo_task_string(Setting(push.layout, None, push), "tools") == "push the piece to the goal by hand"
 
 
 def test_the_measured_figures_cover_the_suite_as_it_is_and_say_it_needs_tools():
