@@ -429,55 +429,70 @@ TRAINABLE = {"proposal": "the action proposal model g_theta (MDN over action seq
              "predictor": "the action-conditioned video prediction model (flows, masks, designated-pixel maps)"}
 
 
+# Options of one model only: refused with another (the dataclass of each trainer holds the defaults)
+PROPOSAL_ONLY = ("components", "window", "shift", "grasp_weight", "init_from")
+PREDICTOR_ONLY = ("preset", "loss", "change_weight", "transforms", "push", "warmup", "track_weight", "track_points",
+                  "track_tools", "track_balance")
+DEFAULT = " (default: the trainer config's, recorded in train_info.json)"
+
+
 @app.command("train")
 def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, imitation or predictor."),
               dataset: list[str] = typer.Option(..., help="Dataset DIR, or DIR:WEIGHT for the predictor's mix; repeatable."),
               out: Path = typer.Option(..., help="Output directory."),
-              steps: Optional[int] = typer.Option(None, help="Optimiser steps (default 1500; predictor 2000)."),
-              batch_size: Optional[int] = typer.Option(None, help="Batch size (default 32; predictor 16)."),
+              steps: Optional[int] = typer.Option(None, help="Optimiser steps" + DEFAULT),
+              batch_size: Optional[int] = typer.Option(None, help="Batch size" + DEFAULT),
               seed: int = typer.Option(0),
               device: str = typer.Option("auto", help="auto (cuda if available), cpu or cuda."),
-              components: int = typer.Option(10, help="proposal/imitation: mixture components (1: the unimodal ablation)."),
-              window: int = typer.Option(10, help="proposal/imitation: actions per training window (the paper's 10; 30 covers a whole demo)."),
-              shift: int = typer.Option(0, help="proposal/imitation: random-shift augmentation (DrQ), pixels of padding; 0 = none."),
-              grasp_weight: float = typer.Option(0.0, help="proposal/imitation: weight of the auxiliary loss that reads the "
-                                                 "demo's grasp point from the first frame (0 = the paper's model)."),
-              preset: str = typer.Option("lean", help="predictor: size preset, paper, lean or tiny."),
-              loss: str = typer.Option("l1", help="predictor: image loss, l1 or l2."),
-              change_weight: float = typer.Option(0.0, help="predictor: extra image-loss weight on the pixels that change "
-                                                  "between true frames (0 = every pixel alike)."),
+              components: Optional[int] = typer.Option(None, help="proposal/imitation: mixture components (1: the unimodal ablation)."),
+              window: Optional[int] = typer.Option(None, help="proposal/imitation: actions per training window (the paper's 10; 30 covers a whole demo)."),
+              shift: Optional[int] = typer.Option(None, help="proposal/imitation: random-shift augmentation (DrQ), pixels of padding; 0 = none."),
+              grasp_weight: Optional[float] = typer.Option(None, help="proposal/imitation: weight of the auxiliary loss that reads the "
+                                                           "demo's grasp point from the first frame (0 = the paper's model)."),
+              preset: Optional[str] = typer.Option(None, help="predictor: size preset, paper, lean or tiny."),
+              loss: Optional[str] = typer.Option(None, help="predictor: image loss, l1 or l2."),
+              change_weight: Optional[float] = typer.Option(None, help="predictor: extra image-loss weight on the pixels that change "
+                                                            "between true frames (0 = every pixel alike)."),
               transforms: Optional[str] = typer.Option(None, help="predictor: transformations, comma-separated (flow, flow_coarse, "
                                                        "cdna, hand; default hand, with the contact prior)."),
               push: Optional[bool] = typer.Option(None, "--push/--no-push", help="predictor: contact prior, the table-plane "
                                                   "candidate where the held footprint swept (needs hand; default: the model's)."),
               warmup: Optional[int] = typer.Option(None, help="predictor: steps with the copy candidates withheld (default a quarter; 0 with --push)."),
-              track_weight: float = typer.Option(0.0, help="predictor: weight of the optional tracked-point supervision "
-                                                 "(privileged; 0 = pixels only)."),
-              track_points: int = typer.Option(1, help="predictor: points supervised per sequence (the most-moving one, "
-                                               "then others at random, weighted as much as it together)."),
-              track_tools: bool = typer.Option(False, help="predictor: supervise tool points too (default: items only, "
-                                               "the points a task designates)."),
-              track_balance: bool = typer.Option(False, help="predictor: equal total weight for supervised points that "
-                                                 "move and that stay put."),
+              track_weight: Optional[float] = typer.Option(None, help="predictor: weight of the optional tracked-point supervision "
+                                                           "(privileged; 0 = pixels only)."),
+              track_points: Optional[int] = typer.Option(None, help="predictor: points supervised per sequence (the most-moving one, "
+                                                         "then others at random, weighted as much as it together)."),
+              track_tools: Optional[bool] = typer.Option(None, "--track-tools", help="predictor: supervise tool points too (default: items only, "
+                                                         "the points a task designates)."),
+              track_balance: Optional[bool] = typer.Option(None, "--track-balance", help="predictor: equal total weight for supervised points that "
+                                                           "move and that stay put."),
               resume: bool = typer.Option(False, help="Continue from the last checkpoint in --out."),
               init_from: Optional[Path] = typer.Option(None, help="proposal/imitation: local VGG-16 state dict for the first conv layer."),
-              save_every: int = typer.Option(500, help="Checkpoint period (steps)."),
+              save_every: Optional[int] = typer.Option(None, help="Checkpoint period (steps)" + DEFAULT),
               as_json: bool = typer.Option(False, "--json")):
     """Train a model: proposal or imitation (on demonstrations), or the video predictor (on any mix of data)."""
     from gvf.pipelines.training import parse_dataset_arg
 
+    options = dict(components=components, window=window, shift=shift, grasp_weight=grasp_weight, init_from=init_from,
+                   preset=preset, loss=loss, change_weight=change_weight, transforms=transforms, push=push, warmup=warmup,
+                   track_weight=track_weight, track_points=track_points, track_tools=track_tools, track_balance=track_balance)
     try:
         if model not in TRAINABLE:
             raise KeyError(f"unknown model {model!r}; valid: {', '.join(TRAINABLE)}")
+        other = PROPOSAL_ONLY if model == "predictor" else PREDICTOR_ONLY
+        wrong = [f"--{k.replace('_', '-')}" for k in other if options[k] is not None]
+        if wrong:
+            raise ValueError(f"{', '.join(wrong)} {'is' if len(wrong) == 1 else 'are'} not an option of gvf train {model}")
         pairs = tuple(parse_dataset_arg(d) for d in dataset)
-        given = {k: v for k, v in (("steps", steps), ("batch_size", batch_size)) if v is not None}  # else the config's defaults
+        # only what was given: every other value is the trainer config's default (one source of truth)
+        given = {k: v for k, v in (("steps", steps), ("batch_size", batch_size), ("save_every", save_every)) if v is not None}
         if model == "predictor":
             from gvf.pipelines.train_predictor import PredictorTrainConfig, train
 
-            cfg = PredictorTrainConfig(datasets=pairs, out=out, preset=preset, **given, seed=seed, device=device, loss=loss,
-                                       change_weight=change_weight, resume=resume, save_every=save_every, transforms=tuple(t.strip() for t in transforms.split(",")) if transforms else None,
-                                       push=push, warmup=warmup, track_weight=track_weight, track_points=track_points,
-                                       track_tools=track_tools, track_balance=track_balance)
+            mine = {k: options[k] for k in PREDICTOR_ONLY if options[k] is not None}
+            if "transforms" in mine:
+                mine["transforms"] = tuple(t.strip() for t in transforms.split(","))
+            cfg = PredictorTrainConfig(datasets=pairs, out=out, **given, **mine, seed=seed, device=device, resume=resume)
             label = "loss"
         else:
             from gvf.pipelines.train_proposal import TrainConfig, train
@@ -486,14 +501,15 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
                 raise ValueError("dataset weights (DIR:WEIGHT) are for the predictor; proposal and imitation sample episodes uniformly")
             if init_from is not None and not init_from.exists():
                 raise ValueError(f"--init-from {init_from} does not exist")
-            cfg = TrainConfig(datasets=tuple(p for p, _ in pairs), out=out, kind=model, **given, seed=seed, device=device,
-                              num_components=components, horizon=window, resume=resume, init_from=init_from, save_every=save_every,
-                              shift=shift, grasp_weight=grasp_weight)
-            label = "loss" if grasp_weight else "nll"  # with the auxiliary loss the bar shows the sum
+            names = {"components": "num_components", "window": "horizon"}  # the CLI's words for the config's fields
+            mine = {names.get(k, k): options[k] for k in PROPOSAL_ONLY if options[k] is not None}
+            cfg = TrainConfig(datasets=tuple(p for p, _ in pairs), out=out, kind=model, **given, **mine, seed=seed, device=device,
+                              resume=resume)
+            label = "loss" if cfg.grasp_weight else "nll"  # with the auxiliary loss the bar shows the sum
         kwargs = {}
         if model == "predictor":
             kwargs["announce"] = lambda sp: err.print(
-                f"preset {preset}: {sp['mflop_per_frame']} MFLOP per predicted frame, {sp['ms_per_frame']} ms per frame at "
+                f"preset {cfg.preset}: {sp['mflop_per_frame']} MFLOP per predicted frame, {sp['ms_per_frame']} ms per frame at "
                 f"batch {sp['samples']} ({sp['seconds_per_cem_iteration']} s per CEM iteration of {sp['samples']} x "
                 f"{sp['horizon']} steps, {sp['gflops_per_s']} GFLOP/s)", highlight=False)
         with Progress(TextColumn(f"train [bold]{model}"), BarColumn(), MofNCompleteColumn(), TextColumn(label + " {task.fields[loss]:.4f}"),

@@ -21,6 +21,8 @@ Layout of ROOT:
     meta/gvf_episodes.jsonl     one JSON object per episode: tools, families, split, seed, grasp, ...
     README.md                   the dataset card (rendered from dataset_cards/), written at the end
     .gvf/manifest.json          what made the dataset; a rerun with other settings is refused
+    .gvf/world.json             the world the episodes were simulated in (EnvConfig.record()): models trained on
+                                the dataset carry it, and evaluation refuses a model from another world
     .gvf/episodes/              the journal: committed episodes not yet published
     .gvf/published.json         how many episodes the LeRobot files hold
     .gvf/complete.json          written last: all N asked for are published and the card is written
@@ -124,10 +126,12 @@ def check_writable(root: Path) -> None:
 class EpisodeJournal:
     """The committed episodes of one dataset root, and the manifest that says what made them."""
 
-    def __init__(self, root: Path, manifest: dict):
-        """`manifest` = everything that shapes the episodes (source, seed, objects, features, fps, ...)."""
+    def __init__(self, root: Path, manifest: dict, world: dict | None = None):
+        """`manifest` = everything that shapes the episodes (source, seed, objects, features, fps, ...); `world` = the
+        EnvConfig record they are simulated in."""
         self.root = Path(root)
         self.manifest = _jsonable(manifest)
+        self.world = world
         self.dir = self.root / ".gvf"
         self.episodes_dir = self.dir / "episodes"
 
@@ -179,6 +183,8 @@ class EpisodeJournal:
     def start(self) -> None:
         """Record the manifest (once); from here on the root belongs to this dataset."""
         if not (self.dir / "manifest.json").exists():
+            if self.world is not None:  # with a new dataset only: an older one's episodes may come from another world
+                write_atomic(self.dir / "world.json", json.dumps(self.world, indent=2).encode())
             write_atomic(self.dir / "manifest.json", json.dumps(self.manifest, indent=2).encode())
         for leftover in self.episodes_dir.glob(".*.tmp") if self.episodes_dir.exists() else ():
             leftover.unlink()  # a half-written episode of a killed run
@@ -321,3 +327,9 @@ def episode_infos(root: Path) -> list[dict]:
     if not path.exists():
         raise DatasetError(f"{path} is missing: {root} is not a finished gvf dataset")
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def dataset_world(root: Path) -> dict | None:
+    """The world (EnvConfig record) the dataset's episodes were simulated in; None for a dataset made before it was recorded."""
+    path = Path(root) / ".gvf" / "world.json"
+    return json.loads(path.read_text()) if path.exists() else None

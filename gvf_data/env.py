@@ -14,7 +14,8 @@ then one slot per object [present, x, y, z, qw, qx, qy, qz], tools first.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import json
+from dataclasses import asdict, dataclass, field
 
 import mujoco
 import numpy as np
@@ -24,6 +25,18 @@ from gvf_data.scene import FINGER_HALF_LENGTH, FINGER_OUTER, MAX_HALF_OPENING, L
 SLOT_FIELDS = ("present", "x", "y", "z", "qw", "qx", "qy", "qz")
 REFLEX_WATCH_MARGIN = 0.005  # m: a control step that stays this far above the reflex height is stepped in one call
 N_FLAGS = 2  # environment_state starts with reflex_closed and holding, then the object slots
+
+
+def world_differences(recorded: dict, current: dict, prefix: str = "") -> list[str]:
+    """'field: recorded vs current' for every (dotted) field where two EnvConfig records differ."""
+    out = []
+    for key in sorted(set(recorded) | set(current)):
+        a, b = recorded.get(key), current.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += world_differences(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append(f"{prefix}{key}: {a!r} vs {b!r}")
+    return out
 
 
 def env_slots(env_state: np.ndarray) -> np.ndarray:
@@ -68,6 +81,10 @@ class EnvConfig:
             raise ValueError("need 0 < reflex_close_height < reflex_open_height")
         if self.max_tools < 1 or self.max_objects < 0:
             raise ValueError("max_tools must be >= 1 and max_objects >= 0")
+
+    def record(self) -> dict:
+        """This world as JSON (nested dicts and lists): saved with every dataset and model, compared by eval and plan."""
+        return json.loads(json.dumps(asdict(self)))
 
     @property
     def substeps(self) -> int:

@@ -170,7 +170,7 @@ class Collection:
             from gvf.pipelines.collect_ray import check_reachable
 
             check_reachable(cfg.ray_address)
-        self.journal = EpisodeJournal(Path(cfg.root), self.identity)
+        self.journal = EpisodeJournal(Path(cfg.root), self.identity, self.env_config.record())
         self.journal.check_compatible()
         done = self.journal.committed()
         if done and done[-1] >= cfg.episodes:

@@ -37,8 +37,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from gvf_data.constants import ACTION_KEY, IMAGE_KEY, STATE_KEY
 from gvf_data.camera import Camera
+from gvf_data.constants import ACTION_KEY, IMAGE_KEY, STATE_KEY
 from gvf_data.dataset import open_dataset
 from gvf.pipelines.predictor_data import all_sequences, min_frames, sequence_batch, track_targets
 from gvf.pipelines.training import fingerprint, last_checkpoint, load_episodes

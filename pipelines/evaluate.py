@@ -26,7 +26,7 @@ from typing import Callable
 import numpy as np
 
 from gvf_data.dataset import DatasetError, write_atomic
-from gvf_data.env import EnvConfig, TabletopEnv
+from gvf_data.env import EnvConfig, TabletopEnv, world_differences
 from gvf_data.seeds import named_seed, stream
 from gvf_data.tasks import TaskInstance, TaskSpec, evaluate, goal_image, scene_hash, without_tools
 from gvf.pipelines.demonstrator import ScriptedDemonstrator
@@ -171,8 +171,10 @@ def get_method(name: str) -> Method:
     return METHODS[name]
 
 
-def check_setup(methods: list[str], setup: EvalSetup) -> None:
-    """Every model the methods need is given and exists (before anything runs)."""
+def check_setup(methods: list[str], setup: EvalSetup, world: EnvConfig | None = None) -> None:
+    """Every model the methods need is given, exists, and was trained in the world the evaluation simulates
+    (`world`, default EnvConfig()): a model from another camera or action scale would be scored on inputs it never saw."""
+    here = (world or EnvConfig()).record()
     for name in methods:
         for need in get_method(name).needs:
             path = getattr(setup, need)
@@ -180,9 +182,15 @@ def check_setup(methods: list[str], setup: EvalSetup) -> None:
             if path is None:
                 raise ValueError(f"method {name} needs {flag} DIR (the --out of {'lerobot-train' if need == 'lerobot_policy' else 'gvf train'})")
             try:
-                model_folder(path)
+                folder = model_folder(path)
             except ModelError as e:
                 raise DatasetError(f"{flag}: {e}") from None
+            info = folder / "train_info.json"  # gvf models record their datasets' world; older ones and LeRobot's do not
+            trained_in = json.loads(info.read_text()).get("world") if info.exists() else None
+            diffs = world_differences(trained_in, here) if trained_in is not None else []
+            if diffs:
+                raise DatasetError(f"{flag} {path} was trained in another world than this evaluation simulates "
+                                   f"({'; '.join(diffs[:4])}: the model's vs here)")
 
 
 def run_seed(spec: TaskSpec, s: int) -> int:

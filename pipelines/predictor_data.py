@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from gvf_data.constants import ACTION_KEY, IMAGE_KEY, STATE_KEY
 from gvf_data.camera import Camera
+from gvf_data.constants import ACTION_KEY, IMAGE_KEY, STATE_KEY
 from gvf_data.env import EnvConfig, env_slots
 from gvf.pipelines.training import Episodes, images_tensor
 from gvf.policies.predictor import PredictorConfig

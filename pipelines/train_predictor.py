@@ -26,12 +26,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
 import torch
 
 from gvf_data.camera import Camera
 from gvf_data.card import package_versions
 from gvf_data.dataset import open_dataset
+from gvf_data.seeds import stream
 from gvf.pipelines.predictor_data import all_sequences, min_frames, sample_sequences, sequence_batch, supervision_points
 from gvf.pipelines.training import (Episodes, check_output, fit, is_main_process, load_episodes, resolve_device, save_final,
                                 split_episodes)
@@ -148,7 +148,7 @@ def train(cfg: PredictorTrainConfig, progress: Callable[[int, int, float], None]
         open_dataset(root)
     check_output(cfg.out, cfg.resume)
     torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
+    rng = stream(cfg.seed, "train")
     probe = PredictorConfig.preset(cfg.preset)
     episodes = load_episodes(roots, min_frames(probe))
     train_set, val = split_episodes(episodes, cfg.val_fraction, cfg.seed)
@@ -170,7 +170,7 @@ def train(cfg: PredictorTrainConfig, progress: Callable[[int, int, float], None]
     model.set_normalization(episodes.stats)
     weights = tuple(w for _, w in cfg.datasets)
     info = {"kind": "predictor", "preset": cfg.preset, "command": cfg.command, "seed": cfg.seed, "versions": package_versions(),
-            "device": device, "datasets": episodes.fingerprints, "weights": list(weights),
+            "device": device, "datasets": episodes.fingerprints, "world": episodes.world, "weights": list(weights),
             "train_episodes": int(len(train_set.starts)), "val_episodes": int(len(val.starts)), "held_out": val.held_out(),
             "steps": cfg.steps, "batch_size": cfg.batch_size, "speed": speed, "transforms": list(mconf.transforms), "push": mconf.push,
             "schedule_k": mconf.schedule_k, "warmup_steps": warmup, "track_weight": cfg.track_weight, "track_points": cfg.track_points,

@@ -23,9 +23,10 @@ from typing import Callable
 import numpy as np
 import torch
 
-from gvf_data.constants import ACTION_KEY, GOAL_KEY, IMAGE_KEY, STATE_KEY
 from gvf_data.card import package_versions
+from gvf_data.constants import ACTION_KEY, GOAL_KEY, IMAGE_KEY, STATE_KEY
 from gvf_data.dataset import open_dataset
+from gvf_data.seeds import stream
 from gvf.pipelines.training import (Episodes, check_output, fit, images_tensor, is_main_process, load_episodes, resolve_device,
                                 save_final, split_episodes)
 from gvf.policies.proposal import GRASP_KEY, ImitationConfig, ImitationPolicy, ProposalConfig, ProposalPolicy
@@ -197,7 +198,7 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
         open_dataset(root)  # fail early and clearly on a wrong path
     check_output(cfg.out, cfg.resume)
     torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
+    rng = stream(cfg.seed, "train")
     episodes = load_episodes(cfg.datasets, cfg.horizon)
     train_set, val = split_episodes(episodes, cfg.val_fraction, cfg.seed)
     h, w = episodes.images.shape[1:3]
@@ -210,7 +211,7 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
     if cfg.init_from is not None:
         _init_first_conv(policy, cfg.init_from)
     info = {"kind": cfg.kind, "command": cfg.command, "seed": cfg.seed, "versions": package_versions(), "device": device,
-            "datasets": episodes.fingerprints, "train_episodes": int(len(train_set.starts)), "val_episodes": int(len(val.starts)),
+            "datasets": episodes.fingerprints, "world": episodes.world, "train_episodes": int(len(train_set.starts)), "val_episodes": int(len(val.starts)),
             "steps": cfg.steps, "batch_size": cfg.batch_size, "num_components": cfg.num_components, "horizon": cfg.horizon,
             "shift": cfg.shift, "grasp_weight": cfg.grasp_weight}
 

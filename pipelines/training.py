@@ -29,7 +29,8 @@ import numpy as np
 import torch
 
 from gvf_data.constants import ACTION_KEY, ENV_KEY, IMAGE_KEY, STATE_KEY
-from gvf_data.dataset import DatasetError, open_dataset, write_atomic
+from gvf_data.dataset import DatasetError, dataset_world, open_dataset, write_atomic
+from gvf_data.env import world_differences
 from gvf_data.seeds import stream
 
 
@@ -94,6 +95,8 @@ class Episodes:
     """(E,) the episode's index in that dataset."""
     stats: dict
     fingerprints: list[dict]
+    world: dict | None = None
+    """The world (EnvConfig record) the datasets were simulated in; None where none of them recorded it."""
 
     def held_out(self) -> list[list]:
         """[[dataset root, episode index], ...]: recorded so evaluation can find the held-out episodes again."""
@@ -140,6 +143,7 @@ def load_episodes(roots: tuple[Path, ...], min_length: int) -> Episodes:
     Measured faster than LeRobot's per-sample delta_timestamps reader for these small images (benchmarks/loader.py:
     ~6 ms per 15-frame sample there, against a numpy slice here).
     """
+    world = common_world(roots)  # before decoding: frames of two image sizes would not even stack
     images, state, action, env_state, starts, ends, source, index, offset = [], [], [], [], [], [], [], [], 0
     for k, root in enumerate(roots):
         ds = open_dataset(root)
@@ -170,8 +174,20 @@ def load_episodes(roots: tuple[Path, ...], min_length: int) -> Episodes:
     stats = {k: {"mean": v.mean(0).tolist(), "std": v.std(0).tolist()} for k, v in
              ((STATE_KEY, state_all), (ACTION_KEY, action_all))}
     return Episodes(np.concatenate(images), state_all, action_all, np.concatenate(env_state), np.array(starts), np.array(ends), np.array(source),
-                    np.array(index), stats,
-                    [fingerprint(r) for r in roots])
+                    np.array(index), stats, [fingerprint(r) for r in roots], world)
+
+
+def common_world(roots: tuple[Path, ...]) -> dict | None:
+    """The world the datasets share; refuses datasets from different worlds (a model learns one camera, one action scale)."""
+    worlds = {str(r): dataset_world(r) for r in roots}
+    known = {r: w for r, w in worlds.items() if w is not None}
+    first = next(iter(known.items()), None)
+    for root, world in known.items():
+        diffs = world_differences(first[1], world)
+        if diffs:
+            raise DatasetError(f"{first[0]} and {root} were simulated in different worlds ({'; '.join(diffs[:4])}); "
+                               "train on datasets of one world")
+    return first[1] if first else None
 
 
 def split_episodes(episodes: Episodes, val_fraction: float, seed: int) -> tuple[Episodes, Episodes]:

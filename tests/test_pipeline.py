@@ -1,6 +1,7 @@
 """The whole chain on the tiny preset (real collection, training and planning in subprocesses), gvf plan, gvf eval's table."""
 
 import json
+import shutil
 import subprocess
 import time
 from pathlib import Path
@@ -10,6 +11,7 @@ import numpy as np
 import pytest
 
 from conftest import GVF, run_gvf
+from gvf_data.env import EnvConfig
 from gvf.pipelines.pipeline import get_preset, stages
 
 TINY_METHODS = ["gvf", "vmpc", "imitation", "gvf-nodemo"]
@@ -52,6 +54,22 @@ def test_tiny_pipeline_runs_every_stage_and_writes_the_table(tiny_run):
     assert info["preset"] == "tiny" and len(info["datasets"]) == 4 and info["weights"] == [1.0, 0.5, 1.0, 0.5]
     nodemo = json.loads((run / "models" / "predictor_nodemo" / "train_info.json").read_text())
     assert [d["root"] for d in nodemo["datasets"]] == ["data/random", "data/random_household"]
+
+
+def test_eval_refuses_a_model_trained_in_another_world(tiny_run, tmp_path):
+    run, _, _ = tiny_run
+    world = EnvConfig().record()
+    assert json.loads((run / "data" / "demo" / ".gvf" / "world.json").read_text()) == world
+    assert all(json.loads((run / "models" / m / "train_info.json").read_text())["world"] == world for m in ("proposal", "imitation", "predictor"))
+    other = tmp_path / "imitation"  # the same model, as if its data had been recorded at twice the action limits
+    shutil.copytree(run / "models" / "imitation", other)
+    info_path = other / "pretrained_model" / "train_info.json"
+    info = json.loads(info_path.read_text())
+    info["world"]["max_delta"] = [2 * d for d in world["max_delta"]]
+    info_path.write_text(json.dumps(info))
+    bad = run_gvf("eval", "--method", "imitation", "--task", "choice_one_object", "--imitation", other, "--out", tmp_path / "ev", check=False)
+    assert bad.returncode == 2 and "--imitation" in bad.stderr and "was trained in another world" in " ".join(bad.stderr.split())
+    assert "max_delta: [0.1, 0.1, 0.1, 0.8] vs [0.05, 0.05, 0.05, 0.4]" in " ".join(bad.stderr.split()) and not (tmp_path / "ev").exists()
 
 
 def test_a_second_run_skips_every_complete_stage_and_a_changed_preset_is_refused(tiny_run):

@@ -7,8 +7,9 @@ import pytest
 import torch
 
 from conftest import collect_json, run_gvf
-from gvf_data.constants import IMAGE_KEY
 from gvf_data.camera import Camera
+from gvf_data.constants import IMAGE_KEY
+from gvf_data.env import EnvConfig
 from gvf.pipelines.eval_predictor import elite_gain, psnr, spearman, ssim
 from gvf.policies.factory import PREDICTOR, load_model
 from gvf.pipelines.training import load_episodes, parse_dataset_arg
@@ -294,6 +295,7 @@ def test_cli_trains_resumes_round_trips_and_evaluates(random15, tmp_path):
     info = json.loads(proc.stdout)
     assert "MFLOP per predicted frame" in proc.stderr and info["speed"]["mflop_per_frame"] > 0
     assert info["saves"] == 2 and info["command"].startswith("gvf train predictor") and np.isfinite(info["val_loss"])
+    assert info["world"] == EnvConfig().record(), "the model carries the world its data was simulated in"
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["000003", "000006"]
     info = json.loads(run_gvf(*args, "--steps", 9, "--resume", "--json").stdout)
     assert info["resumed_from"] == 6 and info["saves"] == 3
@@ -317,6 +319,11 @@ def test_cli_trains_resumes_round_trips_and_evaluates(random15, tmp_path):
     assert bad.returncode == 2 and "valid presets: paper, lean, tiny" in bad.stderr and not (tmp_path / "x").exists()
     bad = run_gvf("train", "predictor", "--dataset", f"{random15}:-1", "--out", tmp_path / "x", check=False)
     assert bad.returncode == 2 and not (tmp_path / "x").exists()
+    small = tmp_path / "small_images"  # another world: the camera renders 24 x 32
+    run_gvf("collect", "--source", "random", "--episodes", 1, "--steps", 8, "--height", 24, "--width", 32, "--root", small)
+    bad = run_gvf("train", "predictor", "--dataset", random15, "--dataset", small, "--out", tmp_path / "x", check=False)
+    assert bad.returncode == 2 and "simulated in different worlds (scene.height: 48 vs 24; scene.width: 64 vs 32)" in bad.stderr
+    assert not (tmp_path / "x").exists()
 
 
 @torch.no_grad()

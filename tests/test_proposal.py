@@ -125,6 +125,8 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     assert bad.returncode == 2 and "--shift must be 0 (none) to 16 pixels" in bad.stderr and not (tmp_path / "x").exists()
     bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--grasp-weight", -1, check=False)
     assert bad.returncode == 2 and "--grasp-weight must be >= 0" in bad.stderr and not (tmp_path / "x").exists()
+    bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--preset", "tiny", "--track-tools", check=False)
+    assert bad.returncode == 2 and "--preset, --track-tools are not an option of gvf train proposal" in bad.stderr and not (tmp_path / "x").exists()
     info = json.loads(run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "shifted", "--steps", 3,
                               "--batch-size", 4, "--shift", 4, "--grasp-weight", 1, "--json").stdout)
     assert info["shift"] == 4 and info["grasp_weight"] == 1 and np.isfinite(info["val_nll"])
