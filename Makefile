@@ -49,8 +49,10 @@ demo: $(STAMP)
 	@echo "view episode 0:  $(BIN)/gvf view --root $(DEMO_ROOT) --episode 0 --save $(DEMO_ROOT)/episode0.rrd && $(BIN)/rerun $(DEMO_ROOT)/episode0.rrd"
 	@echo "   or in a browser: $(BIN)/gvf view --root $(DEMO_ROOT) --episode 0 --web"
 
+# Two test processes, one per core (tests/conftest.py gives each one OpenMP thread); a file's tests stay together,
+# so a module's fixture (the tiny pipeline run) is built once. 7.5 min here, against 13.5 min in one process.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/collect.py

@@ -8,6 +8,8 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
+if os.environ.get("PYTEST_XDIST_WORKER"):  # test processes side by side share the cores: one thread each (and their
+    os.environ.setdefault("OMP_NUM_THREADS", "1")  # subprocesses inherit it); oversubscribed OpenMP ran 3x slower
 
 import pytest
 
