@@ -50,9 +50,11 @@ def workers_of(proc) -> list[int]:
 
 
 def committed(root):
-    """Episodes committed: published to the LeRobot files, or waiting in the journal."""
+    """Episodes committed: published to the LeRobot files, or waiting in the journal. A union, as the journal counts
+    them: a kill between recording a publication and deleting its journal files leaves episodes in both."""
     d = root / ".gvf" / "episodes"
-    return published(root) + (len(list(d.glob("episode_*.npz"))) if d.exists() else 0)
+    journal = {int(p.stem.split("_")[1]) for p in d.glob("episode_*.npz")} if d.exists() else set()
+    return len(set(range(published(root))) | journal)
 
 
 def published(root) -> int:
