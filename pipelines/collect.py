@@ -15,6 +15,7 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import multiprocessing as mp
+import os
 import shlex
 import signal
 import sys
@@ -318,13 +319,17 @@ def _worker(cfg: CollectConfig, indices: list[int]) -> None:
     """A collection worker: simulate and commit `indices`."""
     if sys.platform.startswith("linux"):  # die with the parent, even when it is SIGKILLed
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    one_torch_thread(cfg)
+    become_worker(cfg)
     collection = Collection(cfg)
     collection.simulate(indices, lambda k: None)
 
 
-def one_torch_thread(cfg: CollectConfig) -> None:
-    """A worker that runs a model uses one core: side-by-side torch processes oversubscribe the cores otherwise."""
+def become_worker(cfg: CollectConfig) -> None:
+    """Settings of a process that simulates for a publishing parent (a local worker, a Ray actor). It yields the CPU to
+    the parent (nice 5): the parent publishes what the workers commit, and starved of a core it was the run's critical
+    path (2 workers: 1.46x one worker at equal priority, 1.68x niced; benchmarks/results/collect_workers_publish.json).
+    A worker that runs a model uses one torch thread: side-by-side torch processes oversubscribe the cores otherwise."""
+    os.nice(5)
     if get_source(cfg.source).needs_model:
         import torch
 

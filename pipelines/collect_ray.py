@@ -16,16 +16,16 @@ import os
 import socket
 from typing import Callable
 
-from gvf.pipelines.collect import Collection, CollectConfig, WorkerError, one_torch_thread
+from gvf.pipelines.collect import Collection, CollectConfig, WorkerError, become_worker
 
-FORWARDED_ENV = ("MUJOCO_GL", "HF_HUB_OFFLINE")  # the renderer and LeRobot's offline mode, on every node
+FORWARDED_ENV = ("MUJOCO_GL", "LP_NUM_THREADS", "HF_HUB_OFFLINE")  # the renderer, its threads and LeRobot's offline mode, on every node
 
 
 class EpisodeWorker:
     """A Ray actor: the collection's scene and source, simulating episodes by index."""
 
     def __init__(self, cfg: CollectConfig):
-        one_torch_thread(cfg)
+        become_worker(cfg)
         from gvf_data.env import TabletopEnv
 
         self.collection = Collection(cfg, journal=False)
