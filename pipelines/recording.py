@@ -41,12 +41,16 @@ def start_recording(name: str, blueprint, sink: Sink) -> str | None:
     recording's gRPC server in `?url=`: the bare port opens Rerun's welcome screen with no recording in it."""
     import rerun as rr
 
-    rr.init(name, spawn=False, default_blueprint=blueprint)
     if sink.save is not None:
+        rr.init(name, spawn=False, default_blueprint=blueprint)
         Path(sink.save).parent.mkdir(parents=True, exist_ok=True)
         rr.save(sink.save, default_blueprint=blueprint)
         return None
-    uri = rr.serve_grpc(grpc_port=sink.grpc_port, default_blueprint=blueprint)  # a served recording ignores rr.init's blueprint
+    rr.init(name, spawn=False)
+    uri = rr.serve_grpc(grpc_port=sink.grpc_port)
+    # A served recording ignores rr.init's blueprint, so it is sent down the stream. Not as serve_grpc's
+    # default_blueprint: with it, serve_grpc never returned in 2 of 12 tries (rerun-sdk 0.33.1), 0 of 16 this way.
+    rr.send_blueprint(blueprint)
     rr.serve_web_viewer(open_browser=False, web_port=sink.web_port, connect_to=uri)
     return f"http://localhost:{sink.web_port}/?url={quote(uri, safe='')}"
 
