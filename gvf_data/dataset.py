@@ -86,8 +86,7 @@ def features(env_config: EnvConfig, use_videos: bool, goal_camera: bool = False)
         **({GOAL_KEY: dict(camera)} if goal_camera else {}),
         STATE_KEY: {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": list(STATE_NAMES)},
         ACTION_KEY: {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": list(ACTION_NAMES)},
-        ENV_KEY: {"dtype": "float32", "shape": (len(env_config.env_state_names),),
-                                          "names": env_config.env_state_names},
+        ENV_KEY: {"dtype": "float32", "shape": (len(env_config.env_state_names),), "names": env_config.env_state_names},
     }
 
 
@@ -201,7 +200,7 @@ class EpisodeJournal:
 
     def load(self, index: int) -> EpisodeRecord:
         with np.load(self.episodes_dir / f"episode_{index:06d}.npz") as z:
-            return EpisodeRecord(z["images"], z["state"], z[ACTION_KEY], z["env_state"], str(z["task"]), json.loads(str(z["info"])),
+            return EpisodeRecord(z["images"], z["state"], z["action"], z["env_state"], str(z["task"]), json.loads(str(z["info"])),
                                  z["goal"] if "goal" in z.files else None)
 
     def infos(self, n: int) -> list[dict]:

@@ -159,8 +159,7 @@ class Collection:
         }
         self.model = None
         if self.source.needs_model:
-            from gvf.policies.factory import PROPOSERS, load_model
-            from gvf.policies.factory import model_folder
+            from gvf.policies.factory import PROPOSERS, load_model, model_folder
 
             self.model = load_model(cfg.policy, PROPOSERS)
             weights = model_folder(cfg.policy) / "model.safetensors"

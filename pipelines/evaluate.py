@@ -171,10 +171,10 @@ def get_method(name: str) -> Method:
     return METHODS[name]
 
 
-def check_setup(methods: list[str], setup: EvalSetup, world: EnvConfig | None = None) -> None:
+def check_setup(methods: list[str], setup: EvalSetup) -> None:
     """Every model the methods need is given, exists, and was trained in the world the evaluation simulates
-    (`world`, default EnvConfig()): a model from another camera or action scale would be scored on inputs it never saw."""
-    here = (world or EnvConfig()).record()
+    (EnvConfig()): a model from another camera or action scale would be scored on inputs it never saw."""
+    here = EnvConfig().record()
     for name in methods:
         for need in get_method(name).needs:
             path = getattr(setup, need)
