@@ -8,6 +8,11 @@
   frame and each is played in the simulator: how often the tool gets grasped, and the mean final distance
   when the best of the M is picked by privileged cost (an oracle ranking: the planner's upper bound when
   it has a perfect predictor and only the proposal's samples).
+- `--imitator` (no --policy): the ceiling of any proposal that imitates the demos without seeing the goal. The demos'
+  goals are drawn per episode (a push direction all round, 8-14 cm; a hook's piece pulled back into reach), so for a
+  task's first frame the best such a proposal can do is the demonstrator itself aiming at goals drawn as the demos
+  draw them for that scene (`goal_blind`); the best of M of those, scored against the task's own goals, is what the
+  demos' spread of modes leaves to the oracle ranking.
 - where grasps fail: at each sample's first descent (the step the reflex closes) the fingertips' distance
   across the handle's axis, how far past the handle's ends along it, and the yaw off the axis (mod 180 deg);
   the same for the scripted demonstrator on the same tasks as the reference (`--demos N`, 0 to skip).
@@ -26,8 +31,11 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 import torch
 
+from dataclasses import replace
+
 from gvf_data.env import TabletopEnv
-from gvf_data.tasks import evaluate, suite
+from gvf_data.layouts import footprint, rects_overlap
+from gvf_data.tasks import _inside, _strip, evaluate, get_family, suite
 from gvf.policies.factory import PROPOSERS, load_model
 from gvf.policies.proposal import observation_batch
 
@@ -98,9 +106,57 @@ def oracle_best_of_m(policy, task, samples: int, seed: int, env: TabletopEnv, te
             "descent_grasped": descent_summary([r for r in results if r["tool_grasped"]])}
 
 
+def goal_blind(task, rng: np.random.Generator, tries: int = 500):
+    """The task's scene with goals drawn as the demonstrations draw them (tasks._draw_pile / _draw_pull): what a demo of
+    this very scene could have been asked to do. Pile: a direction all round and 8-14 cm (7-12 by hand), the pile moved
+    as it is, kept on the table with room behind it for the tool and the swept corridor free of the tool; hook: the
+    piece pulled to 3-7 cm inside the hand's region, within 2 cm across."""
+    pos = np.array([task.layout.objects[i].xy for i in task.designated])  # (n, 2)
+    if get_family(task.family).pulls:
+        y_max = task.allowed_region[3]
+        goal = np.array([pos[0, 0] + rng.uniform(-0.02, 0.02), y_max - rng.uniform(0.03, 0.07)])
+        return replace(task, goals=(tuple(goal.round(4)),))
+    tool = next((o for o in task.layout.objects if o.spec.kind == "tool"), None)
+    centre = pos.mean(axis=0)
+    for _ in range(tries):
+        angle = rng.uniform(-np.pi, np.pi)
+        d = np.array([np.cos(angle), np.sin(angle)])
+        distance = rng.uniform(0.07, 0.12) if not task.use_tool else rng.uniform(0.08, 0.14)
+        goals = pos + d * distance
+        if not (_inside(goals, 0.02) and _inside(centre - d * 0.06, 0.0, ((-0.26, 0.26), (-0.2, 0.2)))):
+            continue
+        half_spread = float(np.abs((pos - centre) @ np.array([-d[1], d[0]])).max())
+        corridor = _strip(centre - d * 0.05, centre + d * (distance + 0.02), half_spread + 0.03)
+        if tool is not None and rects_overlap(footprint(tool.spec, tool.xy, tool.yaw, margin=0.01), corridor):
+            continue
+        return replace(task, goals=tuple(map(tuple, goals.round(4))), direction=tuple(d.round(6)))
+    raise RuntimeError(f"no goal of the demos' kind fits {task.family} task's scene")
+
+
+def imitator_best_of_m(task, samples: int, seed: int, env: TabletopEnv) -> dict:
+    """M demonstrations of the task's scene, each aimed at goals drawn as the demos draw them (goal_blind), scored
+    against the task's own goals: the best of M by privileged cost, and how often one sample alone solves the task."""
+    from gvf.pipelines.demonstrator import ScriptedDemonstrator
+
+    rng = np.random.default_rng(seed)
+    results = []
+    for _ in range(samples):
+        demo = ScriptedDemonstrator(goal_blind(task, rng), env, rng)
+        obs = env.reset(task.layout, task.allowed_region)
+        for _t in range(task.steps):
+            obs = env.step(demo.act(obs))
+        results.append({**evaluate(env.object_positions(), task), "tool_grasped": env.tool_lifted})
+    best = min(results, key=lambda r: r["mean_distance_cm"])
+    return {"best_distance_cm": best["mean_distance_cm"], "best_success": best["success"],
+            "sample_success": float(np.mean([r["success"] for r in results])),
+            "grasp_rate": float(np.mean([r["tool_grasped"] for r in results])),
+            "mean_distance_cm": float(np.mean([r["mean_distance_cm"] for r in results]))}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--policy", required=True)
+    parser.add_argument("--policy", default=None, help="the proposal (or give --imitator)")
+    parser.add_argument("--imitator", action="store_true", help="the goal-blind demonstrator instead of a proposal")
     parser.add_argument("--compare", default=None)
     parser.add_argument("--samples", type=int, default=16)
     parser.add_argument("--suite", default="seen")
@@ -110,19 +166,26 @@ def main() -> None:
     parser.add_argument("--demos", type=int, default=4, help="scripted demos per task for the descent reference (0: none)")
     args = parser.parse_args()
     t0 = time.time()
-    report = {"command": " ".join(["benchmarks/proposal_quality.py", *sys.argv[1:]]), "policy": args.policy,
-              "samples": args.samples, "suite": args.suite, "temperature": args.temperature}
+    if (args.policy is None) == (not args.imitator):
+        parser.error("give --policy PATH (a proposal) or --imitator (the goal-blind demonstrator), not both")
+    report = {"command": " ".join(["benchmarks/proposal_quality.py", *sys.argv[1:]]),
+              "policy": args.policy or "goal-blind demonstrator", "samples": args.samples, "suite": args.suite}
+    if args.policy:
+        report["temperature"] = args.temperature
     for key, path in (("policy", args.policy), ("compare", args.compare)):
         if path:
             info = json.loads(open(os.path.join(path, "train_info.json")).read())
             report[f"{key}_val_nll"] = info["val_nll"]
             report[f"{key}_components"] = info["num_components"]
-    policy = load_model(args.policy, PROPOSERS)
+    policy = load_model(args.policy, PROPOSERS) if args.policy else None
     env = TabletopEnv()
     rows = []
     for k, spec in enumerate(suite(args.suite)):
         task = spec.instance()
         if not task.use_tool:
+            continue
+        if policy is None:
+            rows.append({"task": spec.name, **imitator_best_of_m(task, args.samples, args.seed + k, env)})
             continue
         row = {"task": spec.name, **oracle_best_of_m(policy, task, args.samples, args.seed + k, env, args.temperature)}
         if args.demos:
@@ -134,7 +197,9 @@ def main() -> None:
     report["oracle_best_of_m_distance_cm"] = round(float(np.mean([r["best_distance_cm"] for r in rows])), 2)
     report["oracle_best_of_m_success"] = round(float(np.mean([r["best_success"] for r in rows])), 3)
     report["mean_sample_distance_cm"] = round(float(np.mean([r["mean_distance_cm"] for r in rows])), 2)
-    for key in ("across_cm", "past_end_cm", "yaw_off_deg", "descended"):
+    if policy is None:
+        report["sample_success"] = round(float(np.mean([r["sample_success"] for r in rows])), 3)
+    for key in ("across_cm", "past_end_cm", "yaw_off_deg", "descended") if policy is not None else ():
         report[f"descent_{key}"] = round(float(np.median([r["descent"][key] for r in rows if r["descent"][key] is not None])), 2)
         if args.demos:
             report[f"demo_descent_{key}"] = round(float(np.median([r["demo"][key] for r in rows if r["demo"][key] is not None])), 2)
