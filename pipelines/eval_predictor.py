@@ -246,7 +246,7 @@ def ranking_samples(proposal_path: Path, tasks: list, samples: int, horizon: int
     demonstrator (12: the tool in hand and near the pieces; from the first frame nothing moves within a horizon and
     every sample ties), or, with after = "grasp", right after the proposal's own first sample that lifts a tool
     (where the demonstrator puts the tool is not where a planner's own grasp leaves it); a task where none of 16
-    samples lifts one is left out."""
+    samples lifts one is left out. Each case keeps the truth's cost and its designated points (M, T, D, 2) per step."""
     from gvf_data.env import TabletopEnv
     from gvf_data.tasks import task_pixels
     from gvf.pipelines.demonstrator import ScriptedDemonstrator
@@ -278,12 +278,12 @@ def ranking_samples(proposal_path: Path, tasks: list, samples: int, horizon: int
             seqs = proposal_samples(proposal, obs, samples, horizon, seed, env.config.max_delta)
             oracle = SimOraclePredictor(env)
             oracle.set_context(PlanningContext.of_pixels(pixels[-1]))
-            truth = oracle.predict(seqs, images=False).cost(goals)
+            truth = oracle.predict(seqs, images=False)
             oracle.close()
         finally:
             env.close()
         out.append({"task": spec.name, "history": (frames, states, actions, pixels), "goals": goals, "samples": seqs,
-                    "oracle_cost": truth, "start_step": steps})
+                    "oracle_cost": truth.cost(goals), "oracle_points": truth.points, "start_step": steps})
     return out
 
 

@@ -1,0 +1,43 @@
+"""The diagnostic helpers of benchmarks/ that README's figures rest on (the scripts themselves run for minutes)."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+from proposal_quality import goal_blind  # noqa: E402
+from ranking_diagnosis import auc  # noqa: E402
+from gvf_data.tasks import get_family, get_task  # noqa: E402
+
+
+def test_goal_blind_goals_are_drawn_as_the_demos_draw_them():
+    """A pile keeps its shape and goes 8-14 cm in one direction, the directions spread all round; a hook's piece is
+    pulled to 3-7 cm inside the hand's region, within 2 cm across; the scene itself is untouched."""
+    rng = np.random.default_rng(0)
+    pile = get_task("seen_sweep_t_rake").instance()
+    pos = np.array([pile.layout.objects[i].xy for i in pile.designated])
+    angles = []
+    for _ in range(40):
+        alt = goal_blind(pile, rng)
+        shift = np.asarray(alt.goals) - pos  # (n, 2): one vector for the whole pile
+        assert np.abs(shift - shift[0]).max() < 2e-4 and 0.08 - 1e-4 <= np.linalg.norm(shift[0]) <= 0.14 + 1e-4
+        np.testing.assert_allclose(np.asarray(alt.direction), shift[0] / np.linalg.norm(shift[0]), atol=1e-3)
+        assert alt.layout == pile.layout and alt.designated == pile.designated
+        angles.append(np.arctan2(shift[0, 1], shift[0, 0]))
+    assert np.ptp(np.unwrap(np.sort(angles))) > np.pi  # all round, not one mode
+    hook = get_task("seen_hook_l_hook").instance()
+    assert get_family(hook.family).pulls
+    piece, y_max = hook.layout.objects[hook.designated[0]].xy, hook.allowed_region[3]
+    for _ in range(20):
+        (gx, gy), = goal_blind(hook, rng).goals
+        assert abs(gx - piece[0]) <= 0.02 + 1e-4 and y_max - 0.07 - 1e-4 <= gy <= y_max - 0.03 + 1e-4
+
+
+def test_auc_is_one_for_a_perfect_score_half_for_ties_and_none_for_one_class():
+    labels = np.array([True, True, False, False])
+    assert auc(np.array([3.0, 2.0, 1.0, 0.0]), labels) == 1.0
+    assert auc(np.array([0.0, 1.0, 2.0, 3.0]), labels) == 0.0
+    assert auc(np.ones(4), labels) == 0.5
+    assert auc(np.ones(4), np.ones(4, bool)) is None
