@@ -1,7 +1,7 @@
 """Why a learned predictor ranks proposal samples the way it does: its predicted piece motion against the truth's.
 
     .venv/bin/python benchmarks/ranking_diagnosis.py --checkpoint DIR [--checkpoint DIR2 ...] --proposal P
-        [--suite seen] [--samples 100] [--after 12] [--horizon 21] [--variant FIELD=VALUE ...] [--out FILE.json]
+        [--suite seen] [--samples 100] [--after 12] [--horizon 21] [--out FILE.json]
 
 The samples and their sim-oracle truth are those of `gvf eval predictor --proposal P` (pipelines/eval_predictor
 .ranking_samples: M proposal samples per task from the situation after N demonstrator steps), drawn once and shared
@@ -15,8 +15,7 @@ by every checkpoint. Per task and checkpoint, besides the Spearman and elite gai
 - Spearman of the cost over the moving samples alone;
 - the Spearman the cost would have if the samples that move nothing were predicted exactly alike (their learned cost
   replaced by its median): what removing the false motion alone would be worth.
-`--variant FIELD=VALUE` (repeatable) scores every model again with one field of its config changed, for the fields
-that need no other weights (e.g. `push=false`: the contact prior switched off). All privileged (the truth comes from the simulator): for diagnosis only.
+All privileged (the truth comes from the simulator): for diagnosis only.
 """
 
 from __future__ import annotations
@@ -92,7 +91,6 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=100)
     parser.add_argument("--after", default="12", help="demonstrator steps before the samples (or 'grasp')")
     parser.add_argument("--horizon", type=int, default=21)
-    parser.add_argument("--variant", action="append", default=[], help="FIELD=VALUE (JSON value): also score with it")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
     t0 = time.time()
@@ -101,17 +99,9 @@ def main() -> None:
               "after": args.after, "horizon": args.horizon, "moved_px": MOVED_PX, "models": {}}
     for path in args.checkpoint:
         model = load_model(path, PREDICTOR).cpu().eval()
-        for variant in [None, *args.variant]:
-            field, value = variant.split("=", 1) if variant else (None, None)
-            saved = getattr(model.config, field) if field else None
-            if field:
-                setattr(model.config, field, json.loads(value))
-            rows = {case["task"]: diagnose(model, case) for case in cases}
-            name = f"{path} ({variant})" if variant else str(path)
-            report["models"][name] = {"mean": summary(rows), "tasks": rows}
-            print(name, json.dumps(report["models"][name]["mean"]), flush=True)
-            if field:
-                setattr(model.config, field, saved)
+        rows = {case["task"]: diagnose(model, case) for case in cases}
+        report["models"][str(path)] = {"mean": summary(rows), "tasks": rows}
+        print(path, json.dumps(report["models"][str(path)]["mean"]), flush=True)
     report["seconds"] = round(time.time() - t0, 1)
     if args.out:
         args.out.write_text(json.dumps(report, indent=1))
