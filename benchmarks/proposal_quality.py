@@ -25,13 +25,12 @@ import json
 import os
 import sys
 import time
+from dataclasses import replace
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 import torch
-
-from dataclasses import replace
 
 from gvf_data.env import TabletopEnv
 from gvf_data.layouts import footprint, rects_overlap
@@ -140,12 +139,9 @@ def imitator_best_of_m(task, samples: int, seed: int, env: TabletopEnv) -> dict:
 
     rng = np.random.default_rng(seed)
     results = []
-    for _ in range(samples):
+    for _ in range(samples):  # the demonstrator reads the env only when it acts: play's reset comes first
         demo = ScriptedDemonstrator(goal_blind(task, rng), env, rng)
-        obs = env.reset(task.layout, task.allowed_region)
-        for _t in range(task.steps):
-            obs = env.step(demo.act(obs))
-        results.append({**evaluate(env.object_positions(), task), "tool_grasped": env.tool_lifted})
+        results.append(play(env, task, lambda obs, t: demo.act(obs)))  # scored against the task's own goals
     best = min(results, key=lambda r: r["mean_distance_cm"])
     return {"best_distance_cm": best["mean_distance_cm"], "best_success": best["success"],
             "sample_success": float(np.mean([r["success"] for r in results])),

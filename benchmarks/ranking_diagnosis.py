@@ -33,10 +33,9 @@ import numpy as np
 import torch
 
 from gvf_data.tasks import suite
-from gvf.pipelines.eval_predictor import elite_gain, ranking_samples, spearman
+from gvf.pipelines.eval_predictor import elite_gain, predict_case, ranking_samples, spearman
 from gvf.policies.factory import PREDICTOR, load_model
 from gvf.policies.mpc import LearnedPredictor
-from gvf.policies.prediction import context_from_history
 from gvf.policies.warp import expected_pixels
 
 MOVED_PX = 1.0  # a piece 'moves' when the truth puts it more than this far from its start by the last step
@@ -52,10 +51,8 @@ def auc(score: np.ndarray, positive: np.ndarray) -> float | None:
 
 
 @torch.no_grad()
-def diagnose(model, case: dict) -> dict:
-    pred = LearnedPredictor(model)
-    pred.set_context(context_from_history(*case["history"], pred.action_repeat, pred.context_frames, model.config.action_dim))
-    out = pred.predict(case["samples"], images=False)
+def diagnose(pred: LearnedPredictor, case: dict) -> dict:
+    out = predict_case(pred, case)
     learned_cost = out.cost(case["goals"])
     learned = expected_pixels(torch.as_tensor(out.pixel_maps)).numpy()  # (M, T', D, 2)
     truth = case["oracle_points"]  # (M, T', D, 2)
@@ -98,8 +95,8 @@ def main() -> None:
     report = {"command": " ".join(["benchmarks/ranking_diagnosis.py", *sys.argv[1:]]), "samples": args.samples,
               "after": args.after, "horizon": args.horizon, "moved_px": MOVED_PX, "models": {}}
     for path in args.checkpoint:
-        model = load_model(path, PREDICTOR).cpu().eval()
-        rows = {case["task"]: diagnose(model, case) for case in cases}
+        pred = LearnedPredictor(load_model(path, PREDICTOR).cpu().eval())
+        rows = {case["task"]: diagnose(pred, case) for case in cases}
         report["models"][str(path)] = {"mean": summary(rows), "tasks": rows}
         print(path, json.dumps(report["models"][str(path)]["mean"]), flush=True)
     report["seconds"] = round(time.time() - t0, 1)

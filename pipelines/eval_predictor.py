@@ -306,6 +306,13 @@ def elite_gain(learned: np.ndarray, truth: np.ndarray, elites: int = 10) -> floa
 
 
 @torch.no_grad()
+def predict_case(pred, case: dict):
+    """The learned predictor's Prediction of a ranking case's samples (ranking_samples), from the case's history."""
+    pred.set_context(context_from_history(*case["history"], pred.action_repeat, pred.context_frames, pred.model.config.action_dim))
+    return pred.predict(case["samples"], images=False)
+
+
+@torch.no_grad()
 def ranking_agreement(model, cases: list[dict]) -> dict:
     """Spearman correlation between the learned predictor's and the oracle's cost of the same samples, per task."""
     from gvf.policies.mpc import LearnedPredictor
@@ -313,8 +320,7 @@ def ranking_agreement(model, cases: list[dict]) -> dict:
     pred = LearnedPredictor(model)
     per_task = {}
     for case in cases:
-        pred.set_context(context_from_history(*case["history"], pred.action_repeat, pred.context_frames, model.config.action_dim))
-        learned = pred.predict(case["samples"], images=False).cost(case["goals"])
+        learned = predict_case(pred, case).cost(case["goals"])
         per_task[case["task"]] = {"spearman": round(spearman(learned, case["oracle_cost"]), 4),
                                   "elite_gain": round(elite_gain(learned, case["oracle_cost"]), 4),
                                   "learned_cost_std": round(float(np.std(learned)), 4), "oracle_cost_std": round(float(np.std(case["oracle_cost"])), 4)}
