@@ -80,16 +80,21 @@ def summary(rows: dict[str, dict]) -> dict:
     return {k: round(float(np.mean([r[k] for r in rows.values() if r[k] is not None and np.isfinite(r[k])])), 4) for k in keys}
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--checkpoint", action="append", required=True, type=Path)
+def case_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The options that choose the ranking cases (ranking_samples), shared by the benchmarks that score them."""
     parser.add_argument("--proposal", required=True, type=Path)
     parser.add_argument("--suite", default="seen")
     parser.add_argument("--samples", type=int, default=100)
     parser.add_argument("--after", default="12", help="demonstrator steps before the samples (or 'grasp')")
     parser.add_argument("--horizon", type=int, default=21)
     parser.add_argument("--out", type=Path, default=None)
-    args = parser.parse_args()
+    return parser
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checkpoint", action="append", required=True, type=Path)
+    args = case_arguments(parser).parse_args()
     t0 = time.time()
     cases = ranking_samples(args.proposal, suite(args.suite), args.samples, args.horizon, after=args.after)
     report = {"command": " ".join(["benchmarks/ranking_diagnosis.py", *sys.argv[1:]]), "samples": args.samples,

@@ -41,3 +41,38 @@ def test_auc_is_one_for_a_perfect_score_half_for_ties_and_none_for_one_class():
     assert auc(np.array([0.0, 1.0, 2.0, 3.0]), labels) == 0.0
     assert auc(np.ones(4), labels) == 0.5
     assert auc(np.ones(4), np.ones(4, bool)) is None
+
+
+def test_the_noisy_perception_oracle_is_the_truth_at_zero_noise_and_leaves_the_env_as_it_was():
+    """At sigma 0 the jittered simulator's cost is the oracle's own, sample for sample; with noise the pieces start
+    elsewhere (so the cost can differ) and the env is restored afterwards."""
+    from ranking_ceiling import jitter_pieces, noisy_costs
+    from gvf_data.camera import Camera
+    from gvf_data.env import TabletopEnv
+    from gvf_data.tasks import task_pixels
+    from gvf.policies.oracle_predictor import SimOraclePredictor
+    from gvf.policies.prediction import PlanningContext
+
+    task = get_task("seen_sweep_t_rake").instance()
+    env = TabletopEnv()
+    try:
+        env.reset(task.layout, task.allowed_region)
+        camera = Camera.from_model(env.model, env.config.scene.height, env.config.scene.width)
+        _, goals = task_pixels(task, camera)
+        pieces = list(task.designated)
+        rng = np.random.default_rng(0)
+        samples = rng.normal(0, 0.03, (4, 6, 4)).astype(np.float32)
+        before = env.object_centres()
+        oracle = SimOraclePredictor(env, workers=1)
+        oracle.set_context(PlanningContext.of_pixels(camera.project(before[pieces])))
+        truth = oracle.predict(samples, images=False).cost(goals)
+        oracle.close()
+        np.testing.assert_allclose(noisy_costs(env, pieces, samples, goals, 0.0, rng), truth, rtol=1e-9)
+        np.testing.assert_array_equal(env.object_centres(), before)
+        noisy_costs(env, pieces, samples, goals, 0.01, rng)
+        np.testing.assert_array_equal(env.object_centres(), before)
+        jitter_pieces(env, pieces, 0.01, rng)
+        moved = np.linalg.norm(env.object_centres()[pieces, :2] - before[pieces, :2], axis=1)
+        assert (moved > 1e-4).all() and moved.max() < 0.05
+    finally:
+        env.close()
