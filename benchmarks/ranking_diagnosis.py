@@ -9,7 +9,8 @@ by every checkpoint. Per task and checkpoint, besides the Spearman and elite gai
 - moved: the share of samples that really move a designated piece (more than 1 px by the last predicted step);
 - detection AUC: how well the predicted displacement of the pieces (px, summed over them) tells the samples that
   move a piece from those that do not (0.5: chance), i.e. whether contact is predicted where it happens;
-- false motion: the mean predicted displacement of the samples that move nothing (px; 0 is right);
+- false motion: the mean predicted displacement of the samples that move nothing (px; 0 is right), measured from the
+  centre of the pixel each map starts on;
 - magnitude: Spearman of predicted against true displacement over the samples that move a piece;
 - direction: the mean cosine between predicted and true displacement of the pieces that move more than 1 px;
 - Spearman of the cost over the moving samples alone;
@@ -57,7 +58,11 @@ def diagnose(pred: LearnedPredictor, case: dict) -> dict:
     learned = expected_pixels(torch.as_tensor(out.pixel_maps)).numpy()  # (M, T', D, 2)
     truth = case["oracle_points"]  # (M, T', D, 2)
     start = np.asarray(case["history"][3][-1])  # (D, 2) the designated pixels now
-    true_move, pred_move = truth[:, -1] - start, learned[:, -1] - start  # (M, D, 2)
+    # the learned maps start one-hot on the pixel each point falls in, so at that pixel's centre: their motion is
+    # measured from there (from the exact point, a map that stays put 'moved' 1.4 px summed over a pile)
+    h, w = np.asarray(out.pixel_maps).shape[-2:]
+    origin = np.clip(np.floor(start), 0, [w - 1, h - 1]) + 0.5
+    true_move, pred_move = truth[:, -1] - start, learned[:, -1] - origin  # (M, D, 2)
     true_len, pred_len = np.linalg.norm(true_move, axis=-1), np.linalg.norm(pred_move, axis=-1)  # (M, D)
     moved = true_len.max(axis=1) > MOVED_PX  # (M,)
     moving_pieces = true_len > MOVED_PX  # (M, D)

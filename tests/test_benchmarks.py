@@ -8,7 +8,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 from proposal_quality import goal_blind  # noqa: E402
-from ranking_diagnosis import auc  # noqa: E402
+from ranking_diagnosis import auc, diagnose  # noqa: E402
 from gvf_data.tasks import get_family, get_task  # noqa: E402
 
 
@@ -76,3 +76,39 @@ def test_the_noisy_perception_oracle_is_the_truth_at_zero_noise_and_leaves_the_e
         assert (moved > 1e-4).all() and moved.max() < 0.05
     finally:
         env.close()
+
+
+class _StillPredictor:
+    """A predictor whose designated-pixel maps stay where they start, one-hot on each point's pixel."""
+
+    action_repeat, context_frames = 3, 2
+
+    class model:
+        class config:
+            action_dim = 4
+
+    def set_context(self, context):
+        self.pixels = np.asarray(context.designated)
+
+    def predict(self, actions, images=False):
+        from gvf.policies.prediction import Prediction
+        from gvf.policies.warp import point_maps
+
+        m, t = len(actions), len(actions[0]) // 3
+        maps = point_maps(np.repeat(self.pixels[None], m, 0), 48, 64).numpy()  # (M, D, H, W)
+        return Prediction(None, np.repeat(maps[:, None], t, 1), np.zeros((m, t, 5), np.float32))
+
+
+def test_the_diagnosis_measures_a_map_that_stays_put_as_no_motion():
+    """Points off their pixels' centres by up to 0.45 px: a prediction that moves nothing has 0 false motion, though
+    its maps' expected positions are the pixel centres (the first diagnosis reported 0.6 px here)."""
+    pixels = np.array([[10.05, 20.95], [30.5, 12.1]])
+    samples = np.zeros((4, 6, 4), np.float32)
+    truth = np.repeat(np.repeat(pixels[None, None], 4, 0), 2, 1)  # (M, T, D, 2): nothing moves
+    truth[0, :, 0] += [3.0, 0.0]  # but sample 0 pushes the first piece 3 px
+    case = {"history": ([np.zeros((48, 64, 3), np.uint8)] * 4, [np.zeros(5, np.float32)] * 4, [np.zeros(4, np.float32)] * 3,
+                        [pixels] * 4), "goals": np.array([[40.0, 20.0], [40.0, 20.0]]), "samples": samples,
+            "oracle_cost": np.array([1.0, 2.0, 2.0, 2.0]), "oracle_points": truth}
+    row = diagnose(_StillPredictor(), case)
+    assert row["moved"] == 0.25 and row["false_motion_px"] == 0.0 and row["predicted_motion_px"] == 0.0
+    assert row["true_motion_px"] == 3.0 and row["detection_auc"] == 0.5  # it cannot tell the mover apart
