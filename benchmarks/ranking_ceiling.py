@@ -74,6 +74,10 @@ def ceiling(cases: list[dict], specs: dict, sigmas: list[float], trials: int, se
             env.reset(task.layout, task.allowed_region)
             for action in case["history"][2]:  # the situation the samples start from
                 env.step(np.asarray(action, np.float32))
+            camera = Camera.from_model(env.model, env.config.scene.height, env.config.scene.width)
+            now = camera.project(env.object_centres()[list(task.designated)])
+            if not np.allclose(now, case["history"][3][-1], atol=1e-6):  # the replay must reach the case's own situation
+                raise RuntimeError(f"{case['task']}: replaying the case's actions put the pieces elsewhere than the case recorded")
             out[case["task"]] = {f"{s:g}": round(float(np.mean([spearman(noisy_costs(
                 env, list(task.designated), case["samples"], case["goals"], s / 100.0, rng), case["oracle_cost"])
                 for _ in range(trials)])), 4) for s in sigmas}

@@ -4,6 +4,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
@@ -76,6 +77,13 @@ def test_the_noisy_perception_oracle_is_the_truth_at_zero_noise_and_leaves_the_e
         assert (moved > 1e-4).all() and moved.max() < 0.05
     finally:
         env.close()
+    # a case whose recorded situation the replay does not reach is refused, not scored
+    from ranking_ceiling import ceiling
+
+    wrong = {"task": "seen_sweep_t_rake", "history": ([], [], [], [camera.project(before[pieces]) + 5.0]), "samples": samples,
+             "goals": goals, "oracle_cost": truth}
+    with pytest.raises(RuntimeError, match="put the pieces elsewhere"):
+        ceiling([wrong], {"seen_sweep_t_rake": get_task("seen_sweep_t_rake")}, [0.0], 1)
 
 
 class _StillPredictor:
