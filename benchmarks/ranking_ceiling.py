@@ -25,7 +25,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco
 import numpy as np
 
-from gvf_data.camera import Camera
 from gvf_data.env import TabletopEnv
 from gvf_data.tasks import suite
 from gvf.pipelines.eval_predictor import ranking_samples, spearman
@@ -42,22 +41,19 @@ def jitter_pieces(env: TabletopEnv, pieces: list[int], sigma: float, rng: np.ran
     mujoco.mj_forward(env.model, env.data)
 
 
-def noisy_costs(env: TabletopEnv, pieces: list[int], samples: np.ndarray, goals: np.ndarray, sigma: float,
+def noisy_costs(oracle: SimOraclePredictor, pieces: list[int], samples: np.ndarray, goals: np.ndarray, sigma: float,
                 rng: np.random.Generator) -> np.ndarray:
-    """The cost (M,) of `samples` as the simulator predicts it from the env's situation with the pieces jittered by
-    sigma (m), their predicted motion applied from their true start. The env is left as it was."""
-    camera = Camera.from_model(env.model, env.config.scene.height, env.config.scene.width)
+    """The cost (M,) of `samples` as the oracle predicts it from its env's situation with the pieces jittered by
+    sigma (m), their predicted motion applied from their true start. The env is left as it was; one oracle (its
+    simulators built once) serves every jitter of a case."""
+    env, camera = oracle.real, oracle.camera
     snap = env.snapshot()
     try:
         true_start = camera.project(env.object_centres()[pieces])  # (D, 2)
         jitter_pieces(env, pieces, sigma, rng)
         start = camera.project(env.object_centres()[pieces])
-        oracle = SimOraclePredictor(env)
-        try:
-            oracle.set_context(PlanningContext.of_pixels(start))
-            pred = oracle.predict(samples, images=False)
-        finally:
-            oracle.close()
+        oracle.set_context(PlanningContext.of_pixels(start))  # snapshots the jittered situation
+        pred = oracle.predict(samples, images=False)
     finally:
         env.restore(snap)
     pred.points[:] = pred.points - (start - true_start)[None, None]  # (M, T, D, 2) the motion, from the true start
@@ -69,19 +65,21 @@ def ceiling(cases: list[dict], specs: dict, sigmas: list[float], trials: int, se
     rng, out = np.random.default_rng(seed), {}
     for case in cases:
         task = specs[case["task"]].instance()
-        env = TabletopEnv()
+        env, oracle = TabletopEnv(), None
         try:
             env.reset(task.layout, task.allowed_region)
             for action in case["history"][2]:  # the situation the samples start from
                 env.step(np.asarray(action, np.float32))
-            camera = Camera.from_model(env.model, env.config.scene.height, env.config.scene.width)
-            now = camera.project(env.object_centres()[list(task.designated)])
+            oracle = SimOraclePredictor(env)
+            now = oracle.camera.project(env.object_centres()[list(task.designated)])
             if not np.allclose(now, case["history"][3][-1], atol=1e-6):  # the replay must reach the case's own situation
                 raise RuntimeError(f"{case['task']}: replaying the case's actions put the pieces elsewhere than the case recorded")
             out[case["task"]] = {f"{s:g}": round(float(np.mean([spearman(noisy_costs(
-                env, list(task.designated), case["samples"], case["goals"], s / 100.0, rng), case["oracle_cost"])
+                oracle, list(task.designated), case["samples"], case["goals"], s / 100.0, rng), case["oracle_cost"])
                 for _ in range(trials)])), 4) for s in sigmas}
         finally:
+            if oracle is not None:
+                oracle.close()
             env.close()
     return out
 
