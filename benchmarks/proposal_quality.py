@@ -99,6 +99,7 @@ def oracle_best_of_m(policy, task, samples: int, seed: int, env: TabletopEnv, te
     results = [play(env, task, lambda obs, t: seq[t]) for seq in seqs]  # (T, A) each, played open loop
     best = min(results, key=lambda r: r["mean_distance_cm"])
     return {"best_distance_cm": best["mean_distance_cm"], "best_success": best["success"],
+            "sample_success": float(np.mean([r["success"] for r in results])),
             "grasp_rate": float(np.mean([r["tool_grasped"] for r in results])),
             "mean_distance_cm": float(np.mean([r["mean_distance_cm"] for r in results])),
             "descent": descent_summary(results),
@@ -169,8 +170,9 @@ def main() -> None:
     if args.policy:
         report["temperature"] = args.temperature
     for key, path in (("policy", args.policy), ("compare", args.compare)):
-        if path:
-            info = json.loads(open(os.path.join(path, "train_info.json")).read())
+        info_path = os.path.join(path, "train_info.json") if path else None
+        if info_path and os.path.exists(info_path):  # a checkpoint's pretrained_model/ has none: no held-out NLL yet
+            info = json.loads(open(info_path).read())
             report[f"{key}_val_nll"] = info["val_nll"]
             report[f"{key}_components"] = info["num_components"]
     policy = load_model(args.policy, PROPOSERS) if args.policy else None
@@ -193,8 +195,7 @@ def main() -> None:
     report["oracle_best_of_m_distance_cm"] = round(float(np.mean([r["best_distance_cm"] for r in rows])), 2)
     report["oracle_best_of_m_success"] = round(float(np.mean([r["best_success"] for r in rows])), 3)
     report["mean_sample_distance_cm"] = round(float(np.mean([r["mean_distance_cm"] for r in rows])), 2)
-    if policy is None:
-        report["sample_success"] = round(float(np.mean([r["sample_success"] for r in rows])), 3)
+    report["sample_success"] = round(float(np.mean([r["sample_success"] for r in rows])), 3)
     for key in ("across_cm", "past_end_cm", "yaw_off_deg", "descended") if policy is not None else ():
         report[f"descent_{key}"] = round(float(np.median([r["descent"][key] for r in rows if r["descent"][key] is not None])), 2)
         if args.demos:

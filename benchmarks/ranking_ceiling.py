@@ -92,11 +92,11 @@ def main() -> None:
     sigmas = [float(s) for s in args.sigma_cm.split(",")]
     t0 = time.time()
     specs = {s.name: s for s in suite(args.suite)}
-    cases = ranking_samples(args.proposal, list(specs.values()), args.samples, args.horizon, after=args.after)
+    cases = ranking_samples(args.proposal, list(specs.values()), args.samples, args.horizon, after=args.after, seed=args.seed)
     tasks = ceiling(cases, specs, sigmas, args.trials)
     mean = {f"{s:g}": round(float(np.mean([row[f"{s:g}"] for row in tasks.values()])), 4) for s in sigmas}
     report = {"command": " ".join(["benchmarks/ranking_ceiling.py", *sys.argv[1:]]), "samples": args.samples,
-              "after": args.after, "horizon": args.horizon, "trials": args.trials, "mean_spearman_by_sigma_cm": mean,
+              "after": args.after, "seed": args.seed, "horizon": args.horizon, "trials": args.trials, "mean_spearman_by_sigma_cm": mean,
               "tasks": tasks, "seconds": round(time.time() - t0, 1)}
     print(json.dumps(report["mean_spearman_by_sigma_cm"]))
     if args.out:

@@ -92,6 +92,8 @@ def case_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--samples", type=int, default=100)
     parser.add_argument("--after", default="12", help="demonstrator steps before the samples (or 'grasp')")
     parser.add_argument("--horizon", type=int, default=21)
+    parser.add_argument("--seed", type=int, default=0, help="seeds the demonstrator's steps and the proposal's samples "
+                        "(0: those of gvf eval predictor)")
     parser.add_argument("--out", type=Path, default=None)
     return parser
 
@@ -101,9 +103,9 @@ def main() -> None:
     parser.add_argument("--checkpoint", action="append", required=True, type=Path)
     args = case_arguments(parser).parse_args()
     t0 = time.time()
-    cases = ranking_samples(args.proposal, suite(args.suite), args.samples, args.horizon, after=args.after)
+    cases = ranking_samples(args.proposal, suite(args.suite), args.samples, args.horizon, after=args.after, seed=args.seed)
     report = {"command": " ".join(["benchmarks/ranking_diagnosis.py", *sys.argv[1:]]), "samples": args.samples,
-              "after": args.after, "horizon": args.horizon, "moved_px": MOVED_PX, "models": {}}
+              "after": args.after, "seed": args.seed, "horizon": args.horizon, "moved_px": MOVED_PX, "models": {}}
     for path in args.checkpoint:
         pred = LearnedPredictor(load_model(path, PREDICTOR).cpu().eval())
         rows = {case["task"]: diagnose(pred, case) for case in cases}

@@ -430,7 +430,7 @@ TRAINABLE = {"proposal": "the action proposal model g_theta (MDN over action seq
 
 
 # Options of one model only: refused with another (the dataclass of each trainer holds the defaults)
-PROPOSAL_ONLY = ("components", "window", "shift", "grasp_weight", "init_from")
+PROPOSAL_ONLY = ("components", "window", "shift", "grasp_weight", "pose_input", "conv_kernel", "init_from")
 PREDICTOR_ONLY = ("preset", "loss", "change_weight", "transforms", "push", "warmup", "track_weight", "track_points",
                   "track_tools", "track_balance")
 DEFAULT = " (default: the trainer config's, recorded in train_info.json)"
@@ -449,6 +449,10 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
               shift: Optional[int] = typer.Option(None, help="proposal/imitation: random-shift augmentation (DrQ), pixels of padding; 0 = none."),
               grasp_weight: Optional[float] = typer.Option(None, help="proposal/imitation: weight of the auxiliary loss that reads the "
                                                            "demo's grasp point from the first frame (0 = the paper's model)."),
+              pose_input: Optional[bool] = typer.Option(None, "--pose-input", help="proposal/imitation: feed every later LSTM step "
+                                                        "the commanded pose, s_1 plus the actions so far (not in the paper)."),
+              conv_kernel: Optional[int] = typer.Option(None, help="proposal/imitation: kernel size of the image encoder's three convs "
+                                                        "(the paper's 3)."),
               preset: Optional[str] = typer.Option(None, help="predictor: size preset, paper, lean or tiny."),
               loss: Optional[str] = typer.Option(None, help="predictor: image loss, l1 or l2."),
               change_weight: Optional[float] = typer.Option(None, help="predictor: extra image-loss weight on the pixels that change "
@@ -473,8 +477,8 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
     """Train a model: proposal or imitation (on demonstrations), or the video predictor (on any mix of data)."""
     from gvf.pipelines.training import parse_dataset_arg
 
-    options = dict(components=components, window=window, shift=shift, grasp_weight=grasp_weight, init_from=init_from,
-                   preset=preset, loss=loss, change_weight=change_weight, transforms=transforms, push=push, warmup=warmup,
+    options = dict(components=components, window=window, shift=shift, grasp_weight=grasp_weight, pose_input=pose_input,
+                   conv_kernel=conv_kernel, init_from=init_from, preset=preset, loss=loss, change_weight=change_weight, transforms=transforms, push=push, warmup=warmup,
                    track_weight=track_weight, track_points=track_points, track_tools=track_tools, track_balance=track_balance)
     try:
         if model not in TRAINABLE:

@@ -65,6 +65,11 @@ class TrainConfig:
     grasp_weight: float = 0.0
     """Weight of the auxiliary grasp-point loss (policies/proposal.py): the first frame's feature points predict where
     the demo's fingertips first close; 0 = the paper's model."""
+    conv_kernel: int = 3
+    """Kernel size of the image encoder's three convs (the paper's 3)."""
+    pose_input: bool = False
+    """Feed every later LSTM step the commanded pose, s_1 plus the actions so far (policies/proposal.py); False = the
+    paper's model."""
     shift: int = 0
     """Random-shift augmentation (DrQ): each training image padded by this many pixels (edge copied) and cropped
     back at a random offset; 0 = none. The actions are not shifted: they move the hand relative to what it sees."""
@@ -88,6 +93,10 @@ class TrainConfig:
             raise ValueError(f"--shift must be 0 (none) to 16 pixels, got {self.shift}")
         if not self.grasp_weight >= 0:
             raise ValueError(f"--grasp-weight must be >= 0 (0 = none), got {self.grasp_weight}")
+        if self.conv_kernel < 1 or self.conv_kernel % 2 == 0:
+            raise ValueError(f"--conv-kernel must be an odd number of pixels (3 in the paper), got {self.conv_kernel}")
+        if self.init_from is not None and self.conv_kernel != 3:
+            raise ValueError(f"--init-from loads VGG-16's 3x3 filters: it needs --conv-kernel 3, got {self.conv_kernel}")
 
 
 def grasp_labels(ep: Episodes, drop: float = 0.01) -> np.ndarray:
@@ -204,7 +213,8 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
     h, w = episodes.images.shape[1:3]
     config_cls, policy_cls = (ImitationConfig, ImitationPolicy) if cfg.kind == "imitation" else (ProposalConfig, ProposalPolicy)
     pconf = config_cls(device=device, image_shape=(3, h, w), state_dim=episodes.state.shape[1], action_dim=episodes.action.shape[1],
-                       horizon=cfg.horizon, num_components=cfg.num_components, grasp_weight=cfg.grasp_weight, push_to_hub=False)
+                       horizon=cfg.horizon, num_components=cfg.num_components, grasp_weight=cfg.grasp_weight, pose_input=cfg.pose_input,
+                       conv_kernel=cfg.conv_kernel, push_to_hub=False)
     grasp = grasp_labels(episodes) if cfg.grasp_weight > 0 else None
     policy = policy_cls(pconf).to(device)
     policy.set_normalization(episodes.stats)
@@ -213,7 +223,8 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
     info = {"kind": cfg.kind, "command": cfg.command, "seed": cfg.seed, "versions": package_versions(), "device": device,
             "datasets": episodes.fingerprints, "world": episodes.world, "train_episodes": int(len(train_set.starts)), "val_episodes": int(len(val.starts)),
             "steps": cfg.steps, "batch_size": cfg.batch_size, "num_components": cfg.num_components, "horizon": cfg.horizon,
-            "shift": cfg.shift, "grasp_weight": cfg.grasp_weight}
+            "shift": cfg.shift, "grasp_weight": cfg.grasp_weight, "pose_input": cfg.pose_input,
+            "conv_kernel": cfg.conv_kernel}
 
     parts: dict = {}  # the last step's loss terms: the NLL apart from the auxiliary loss
 

@@ -16,6 +16,11 @@ grasp is the same turned by 180 degrees), trained beside the NLL. The label is t
 its first grasp, nothing privileged; it is Levine et al. (2016)'s pose pretraining of spatial soft-argmax
 points, made a running auxiliary loss, and it asks the feature points to say where the handle lies.
 
+Optional, not in the paper (`pose_input`): every later LSTM step also reads the commanded fingertip pose,
+s_1 plus the sum of the actions so far (x, y, z, yaw), so an open-loop sample knows where its hand is without
+integrating its own actions in the LSTM. It is computed from s_1 and the actions alone, the same in training
+and in sampling: the open-loop rollout needs no observation.
+
 Everything runs in normalised units (state and action standardised with the dataset's statistics, kept
 as buffers so a checkpoint is self-contained). The head returns a torch.distributions object.
 """
@@ -53,13 +58,15 @@ class ProposalConfig(PreTrainedConfig):
         state_dim: size of observation.state.
         action_dim: size of the action.
         horizon: length T of the modelled action sequence (training subsequences; the paper uses 10).
-        conv_channels: filters of each of the three 3x3 convs.
+        conv_channels: filters of each of the three convs.
+        conv_kernel: their kernel size (odd; the paper's 3 sees 7 px through the three, a tool is 10-25 px long).
         embed_dim: units of the fully connected layers g_e and g_a (50 in the paper).
         hidden_dim: LSTM hidden size.
         num_components: Gaussians in the mixture (10 in the paper; 1 gives the unimodal ablation).
         min_std: floor on each component's standard deviation (normalised units).
         goal_conditioned: also encode the goal image (the imitation baseline).
         grasp_weight: weight of the auxiliary grasp-point loss (module docstring); 0 = the paper's model.
+        pose_input: feed the commanded pose (s_1 + the actions so far) to every later LSTM step (module docstring).
         lr: Adam learning rate.
     """
 
@@ -68,12 +75,14 @@ class ProposalConfig(PreTrainedConfig):
     action_dim: int = 4
     horizon: int = 10
     conv_channels: int = 32
+    conv_kernel: int = 3
     embed_dim: int = 50
     hidden_dim: int = 128
     num_components: int = 10
     min_std: float = 0.01
     goal_conditioned: bool = False
     grasp_weight: float = 0.0
+    pose_input: bool = False
     lr: float = 1e-3
     normalization_mapping: dict[str, NormalizationMode] = field(default_factory=lambda: {
         "VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.MEAN_STD, "ACTION": NormalizationMode.MEAN_STD})
@@ -86,10 +95,15 @@ class ProposalConfig(PreTrainedConfig):
             raise ValueError(f"horizon must be >= 1 step, got {self.horizon}")
         if len(self.image_shape) != 3 or self.image_shape[0] != 3:
             raise ValueError(f"image_shape must be (3, H, W), got {self.image_shape}")
+        if self.conv_kernel < 1 or self.conv_kernel % 2 == 0:
+            raise ValueError(f"conv_kernel must be an odd number of pixels (3 in the paper), got {self.conv_kernel}")
         if min(self.conv_channels, self.embed_dim, self.hidden_dim) < 1 or self.min_std <= 0:
             raise ValueError("conv_channels, embed_dim, hidden_dim and min_std must be positive")
         if not self.grasp_weight >= 0:
             raise ValueError(f"grasp_weight must be >= 0 (0 = no auxiliary grasp-point loss), got {self.grasp_weight}")
+        if self.pose_input and self.action_dim > self.state_dim:
+            raise ValueError(f"pose_input adds the actions to the state's first entries: action_dim ({self.action_dim}) must be "
+                             f"<= state_dim ({self.state_dim})")
         if not self.input_features:
             self.input_features = {IMAGE_KEY: PolicyFeature(FeatureType.VISUAL, tuple(self.image_shape)),
                                    STATE_KEY: PolicyFeature(FeatureType.STATE, (self.state_dim,))}
@@ -172,13 +186,13 @@ class SpatialSoftArgmax(nn.Module):
 
 
 class ImageEncoder(nn.Module):
-    """Three 3x3 convs (32 filters, batch norm, ReLU), then spatial soft-argmax feature points."""
+    """Three k x k convs (the paper's 3x3, 32 filters, batch norm, ReLU), then spatial soft-argmax feature points."""
 
-    def __init__(self, channels: int):
+    def __init__(self, channels: int, kernel: int = 3):
         super().__init__()
         layers, c_in = [], 3
         for _ in range(3):
-            layers += [nn.Conv2d(c_in, channels, 3, padding=1), nn.BatchNorm2d(channels), nn.ReLU()]
+            layers += [nn.Conv2d(c_in, channels, kernel, padding=kernel // 2), nn.BatchNorm2d(channels), nn.ReLU()]
             c_in = channels
         self.convs = nn.Sequential(*layers)
         self.points = SpatialSoftArgmax()
@@ -196,10 +210,10 @@ class ProposalPolicy(PreTrainedPolicy):
     def __init__(self, config: ProposalConfig, **kwargs):
         super().__init__(config)
         cfg = config
-        self.encoder = ImageEncoder(cfg.conv_channels)
+        self.encoder = ImageEncoder(cfg.conv_channels, cfg.conv_kernel)
         n_points = 2 * cfg.conv_channels * (2 if cfg.goal_conditioned else 1)
         self.g_e = nn.Linear(n_points + cfg.state_dim, cfg.embed_dim)
-        self.g_a = nn.Linear(cfg.action_dim, cfg.embed_dim)
+        self.g_a = nn.Linear(cfg.action_dim * (2 if cfg.pose_input else 1), cfg.embed_dim)  # a_{t-1} (and the pose)
         self.lstm = nn.LSTMCell(cfg.embed_dim, cfg.hidden_dim)
         k, a = cfg.num_components, cfg.action_dim
         self.head = nn.Linear(cfg.hidden_dim, k + 2 * k * a)  # logits, means, log-stds
@@ -285,8 +299,13 @@ class ProposalPolicy(PreTrainedPolicy):
     def initial_state(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         return self.encode(batch)[1]
 
-    def step(self, prev_action: Tensor, hc: tuple[Tensor, Tensor], temperature: float = 1.0):
-        """One LSTM step on g_a(a_{t-1}) (normalised units) -> (mixture over a_t, new state)."""
+    def step(self, prev_action: Tensor, hc: tuple[Tensor, Tensor], temperature: float = 1.0, pose: Tensor | None = None):
+        """One LSTM step on g_a(a_{t-1}) (normalised units; with pose_input, also the commanded pose (B, A) in
+        data units) -> (mixture over a_t, new state)."""
+        if self.config.pose_input:
+            a = prev_action.shape[-1]
+            pose = (pose - self.norm.state_mean[:a]) / self.norm.state_std[:a]
+            prev_action = torch.cat([prev_action, pose], dim=-1)  # (B, 2A)
         h, c = self.lstm(F.relu(self.g_a(prev_action)), hc)
         return self.mixture(self.head(h), temperature), (h, c)
 
@@ -306,11 +325,14 @@ class ProposalPolicy(PreTrainedPolicy):
 
     def unroll(self, batch: dict[str, Tensor], hc: tuple[Tensor, Tensor]) -> list[MixtureSameFamily]:
         """The teacher-forced mixtures from the LSTM state after the first frame."""
-        actions = self.norm.action(batch[ACTION_KEY])
+        raw = batch[ACTION_KEY]  # (B, T, A) data units
+        actions = self.norm.action(raw)
+        # Commanded pose before step t: s_1 plus the actions before it (B, T, A).
+        pose = batch[STATE_KEY][:, None, : raw.shape[-1]] + torch.cumsum(raw, dim=1) - raw
         prev = torch.zeros_like(actions[:, 0])  # a_0 = 0 marks the start
         dists = []
         for t in range(actions.shape[1]):
-            dist, hc = self.step(prev, hc)
+            dist, hc = self.step(prev, hc, pose=pose[:, t])
             dists.append(dist)
             prev = actions[:, t]
         return dists
@@ -333,10 +355,12 @@ class ProposalPolicy(PreTrainedPolicy):
         uniform, normal = noise
         hc = (h.repeat_interleave(num_samples, 0), c.repeat_interleave(num_samples, 0))  # (B*M, H)
         prev = torch.zeros(n, self.config.action_dim, device=h.device)
+        pose = batch[STATE_KEY][:, : self.config.action_dim].repeat_interleave(num_samples, 0)  # (B*M, A) commanded, data units
         out = []
         for t in range(horizon):
-            dist, hc = self.step(prev, hc, temperature)
+            dist, hc = self.step(prev, hc, temperature, pose)
             prev = self._draw(dist, uniform[:, t], normal[:, t])  # (B*M, A)
+            pose = pose + self.norm.unaction(prev)
             out.append(prev)
         actions = self.norm.unaction(torch.stack(out, dim=1))  # (B*M, T, A)
         return actions.reshape(b, num_samples, horizon, -1)

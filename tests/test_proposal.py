@@ -70,6 +70,41 @@ def test_batched_sampling_matches_single_rollouts():
     assert cold[0, :, 0].std() < hot[0, :, 0].std(), "a low temperature concentrates the samples"
 
 
+def test_pose_input_is_the_same_commanded_pose_in_sampling_and_in_training():
+    """Each later step reads s_1 + the actions so far: a noise-free one-component sample (every action the mean of its
+    step) must be the teacher-forced means of itself, and the pose must change what the model proposes."""
+    policy = make_policy(k=1, pose_input=True)
+    policy.norm.state_std.fill_(0.1)
+    policy.norm.action_std.fill_(0.02)
+    b = batch(b=2, t=6)
+    t = 6
+    zero = (torch.full((2, t), 0.5), torch.zeros(2, t, 4))
+    sampled = policy.sample(b, 1, horizon=t, noise=zero)[:, 0]  # (B, T, A) data units
+    means = torch.stack([d.component_distribution.base_dist.loc[:, 0] for d in policy.distributions({**b, "action": sampled})], 1)
+    torch.testing.assert_close(policy.norm.unaction(means), sampled, rtol=1e-5, atol=1e-6)
+    # One step from the same LSTM state and previous action, with the pose 3 cm apart: another proposal.
+    hc, prev = policy.initial_state(b), torch.zeros(2, 4)
+    here = policy.step(prev, hc, pose=b["observation.state"][:, :4])[0].component_distribution.base_dist.loc
+    there = policy.step(prev, hc, pose=b["observation.state"][:, :4] + torch.tensor([0.03, 0, 0, 0]))[0].component_distribution.base_dist.loc
+    assert (here - there).abs().max() > 1e-3
+    assert policy.g_a.in_features == 8 and make_policy(k=1).g_a.in_features == 4
+    with pytest.raises(ValueError, match="action_dim .* must be <= state_dim"):
+        ProposalConfig(pose_input=True, state_dim=3, action_dim=4, push_to_hub=False)
+
+
+@pytest.mark.parametrize("kernel", [3, 5])
+def test_the_encoder_sees_three_half_kernels_around_each_pixel(kernel):
+    """Three k x k convs see a (3(k - 1) + 1)-pixel square: 7 px for the paper's 3, 13 px for 5."""
+    policy = make_policy(k=1, conv_kernel=kernel)
+    image = torch.rand(1, 3, 48, 64, generator=torch.Generator().manual_seed(0))
+    poked = image.clone()
+    poked[0, :, 24, 32] += 0.5
+    change = (policy.encoder.convs(poked) - policy.encoder.convs(image)).abs().amax(dim=(0, 1))  # (H, W)
+    reach = 3 * (kernel // 2)
+    rows, cols = torch.nonzero(change > 0, as_tuple=True)
+    assert rows.min() == 24 - reach and rows.max() == 24 + reach and cols.min() == 32 - reach and cols.max() == 32 + reach
+
+
 def test_overfits_a_tiny_demo_set(tiny_demo_dataset):
     ep = load_episodes((tiny_demo_dataset,), 10)
     policy = make_policy(k=5)
@@ -127,9 +162,17 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     assert bad.returncode == 2 and "--grasp-weight must be >= 0" in bad.stderr and not (tmp_path / "x").exists()
     bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--preset", "tiny", "--track-tools", check=False)
     assert bad.returncode == 2 and "--preset, --track-tools are not an option of gvf train proposal" in bad.stderr and not (tmp_path / "x").exists()
+    bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--conv-kernel", 4, check=False)
+    assert bad.returncode == 2 and "--conv-kernel must be an odd number of pixels" in bad.stderr and not (tmp_path / "x").exists()
+    bad = run_gvf("train", "predictor", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pose-input", check=False)
+    assert bad.returncode == 2 and "--pose-input is not an option of gvf train predictor" in bad.stderr
     info = json.loads(run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "shifted", "--steps", 3,
-                              "--batch-size", 4, "--shift", 4, "--grasp-weight", 1, "--json").stdout)
+                              "--batch-size", 4, "--shift", 4, "--grasp-weight", 1, "--pose-input", "--conv-kernel", 5,
+                              "--json").stdout)
     assert info["shift"] == 4 and info["grasp_weight"] == 1 and np.isfinite(info["val_nll"])
+    assert info["pose_input"] is True and info["conv_kernel"] == 5
+    reloaded = load_model(tmp_path / "shifted", PROPOSERS)
+    assert reloaded.config.pose_input and reloaded.encoder.convs[0].kernel_size == (5, 5)
     assert info["grasp_point_cm"] > 0 and info["grasp_point_cm_constant"] > 0, "the held-out demo's grasp point, read and guessed"
 
 
