@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import sys
 from pathlib import Path
 from typing import Optional
@@ -288,8 +289,6 @@ def eval_cmd(ctx: typer.Context,
     """Run methods on the task suite: per-task distance to goal (cm), mean and success rate, the paper's table."""
     if ctx.invoked_subcommand is not None:
         return
-    import shlex
-
     from gvf_data.dataset import write_atomic
     from gvf_data.tasks import get_task, suite as get_suite
     from gvf.pipelines.evaluate import check_setup, complete_marker, evaluate_suite, get_method, write_reports
@@ -394,6 +393,7 @@ def eval_predictor(checkpoint: Path = typer.Option(..., help="The --out of gvf t
             raise ValueError(f"--samples must be at least 2 (a ranking needs two), got {samples}")
         report = evaluate_predictor(checkpoint, dataset, episodes, proposal=proposal, suite_name=suite, samples=samples,
                                     ranking_after=ranking_after, horizon=horizon)
+        report = {"command": shlex.join(["gvf", *sys.argv[1:]]), **report}  # what made the file, as every result records
         if curve:
             png = (out.with_suffix(".png") if out is not None else Path(checkpoint) / "learning_curve.png")
             report["learning_curve"] = learning_curve(checkpoint, dataset, png, proposal, suite, min(samples, 32), episodes,

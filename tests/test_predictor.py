@@ -308,6 +308,7 @@ def test_cli_trains_resumes_round_trips_and_evaluates(random15, tmp_path):
     torch.testing.assert_close(model.norm.action_std, torch.as_tensor(np.std(load_episodes((random15,), 1).action, 0)).float().clamp_min(1e-4))
     report = json.loads(run_gvf("eval", "predictor", "--checkpoint", out, "--dataset", random15, "--json").stdout)
     assert report["which"].startswith("held-out") and report["episodes"] == len(info["held_out"]) >= 1
+    assert report["command"].startswith("gvf eval predictor --checkpoint"), "the report records what made it"
     assert len(report["per_step"]) == 3 and all(np.isfinite(r["psnr"]) and 0 < r["ssim_copy"] <= 1 for r in report["per_step"])
     # the copy-last baseline, recomputed by hand from the dataset for the first held-out sequence's first step
     ep = load_episodes((random15,), 13)
