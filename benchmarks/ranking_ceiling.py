@@ -36,7 +36,7 @@ from ranking_diagnosis import case_arguments
 def jitter_pieces(env: TabletopEnv, pieces: list[int], sigma: float, rng: np.random.Generator) -> None:
     """Move each object in `pieces` (layout indices) by N(0, sigma) metres in x and y, in place."""
     for k in pieces:
-        adr = env.model.jnt_qposadr[env.model.body_jntadr[env.object_body(k)]]  # the object's free joint
+        adr = env.object_qpos_address(k)
         env.data.qpos[adr:adr + 2] += rng.normal(0.0, sigma, 2)
     mujoco.mj_forward(env.model, env.data)
 

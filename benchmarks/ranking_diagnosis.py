@@ -37,7 +37,7 @@ from gvf_data.tasks import suite
 from gvf.pipelines.eval_predictor import elite_gain, predict_case, ranking_samples, spearman
 from gvf.policies.factory import PREDICTOR, load_model
 from gvf.policies.mpc import LearnedPredictor
-from gvf.policies.warp import expected_pixels
+from gvf.policies.warp import expected_pixels, point_pixels
 
 MOVED_PX = 1.0  # a piece 'moves' when the truth puts it more than this far from its start by the last step
 
@@ -61,7 +61,7 @@ def diagnose(pred: LearnedPredictor, case: dict) -> dict:
     # the learned maps start one-hot on the pixel each point falls in, so at that pixel's centre: their motion is
     # measured from there (from the exact point, a map that stays put 'moved' 1.4 px summed over a pile)
     h, w = np.asarray(out.pixel_maps).shape[-2:]
-    origin = np.clip(np.floor(start), 0, [w - 1, h - 1]) + 0.5
+    origin = point_pixels(start, h, w) + 0.5
     true_move, pred_move = truth[:, -1] - start, learned[:, -1] - origin  # (M, D, 2)
     true_len, pred_len = np.linalg.norm(true_move, axis=-1), np.linalg.norm(pred_move, axis=-1)  # (M, D)
     moved = true_len.max(axis=1) > MOVED_PX  # (M,)

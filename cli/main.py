@@ -478,8 +478,9 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
     from gvf.pipelines.training import parse_dataset_arg
 
     options = dict(components=components, window=window, shift=shift, grasp_weight=grasp_weight, pose_input=pose_input,
-                   conv_kernel=conv_kernel, init_from=init_from, preset=preset, loss=loss, change_weight=change_weight, transforms=transforms, push=push, warmup=warmup,
-                   track_weight=track_weight, track_points=track_points, track_tools=track_tools, track_balance=track_balance)
+                   conv_kernel=conv_kernel, init_from=init_from, preset=preset, loss=loss, change_weight=change_weight,
+                   transforms=transforms, push=push, warmup=warmup, track_weight=track_weight, track_points=track_points,
+                   track_tools=track_tools, track_balance=track_balance)
     try:
         if model not in TRAINABLE:
             raise KeyError(f"unknown model {model!r}; valid: {', '.join(TRAINABLE)}")

@@ -276,6 +276,10 @@ class TabletopEnv:
         """The MuJoCo body id of the layout's object `index` (for `touching` and MjData's per-body arrays)."""
         return int(self._obj_bodies[index])
 
+    def object_qpos_address(self, index: int) -> int:
+        """Where the layout's object `index`'s free joint starts in qpos (x, y, z, then its quaternion)."""
+        return int(self.model.jnt_qposadr[self.model.body_jntadr[self._obj_bodies[index]]])
+
     def object_centres(self) -> np.ndarray:
         """(n_objects, 3) world positions of each object's centre (ObjectSpec.centre in its body frame), layout order."""
         d = self.data
@@ -289,7 +293,7 @@ class TabletopEnv:
         snap = self.snapshot()
         try:
             for index, xy in positions.items():
-                adr = self.model.jnt_qposadr[self.model.body_jntadr[self._obj_bodies[index]]]  # the object's free joint
+                adr = self.object_qpos_address(index)
                 self.data.qpos[adr:adr + 2] = xy
             mujoco.mj_forward(self.model, self.data)
             return self.render()

@@ -16,7 +16,7 @@ from gvf_data.constants import ACTION_KEY, IMAGE_KEY, STATE_KEY
 from gvf_data.env import EnvConfig, env_slots
 from gvf.pipelines.training import Episodes, images_tensor
 from gvf.policies.predictor import PredictorConfig
-from gvf.policies.warp import point_maps
+from gvf.policies.warp import point_maps, point_pixels
 
 
 def sequence_frames(starts: np.ndarray, ends: np.ndarray, cfg: PredictorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -86,7 +86,7 @@ def track_targets(ep: Episodes, frames: np.ndarray, cfg: PredictorConfig, camera
     rows = np.arange(len(pick))
     both = np.stack([pick, other], 1)  # (B, 2)
     return {"maps": point_maps(pix[rows[:, None], c - 1, both], h, w), "first_maps": point_maps(pix[rows[:, None], 0, both], h, w),
-            "start": np.clip(np.floor(pix[rows[:, None], c - 1, both]), 0, [w - 1, h - 1]) + 0.5, "truth": pix[rows, c:, pick],
+            "start": point_pixels(pix[rows[:, None], c - 1, both], h, w) + 0.5, "truth": pix[rows, c:, pick],
             "moved": moved, "still": still}
 
 

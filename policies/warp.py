@@ -56,11 +56,16 @@ def one_hot_maps(pixels: Tensor, height: int, width: int) -> Tensor:
     return maps.scatter_(-1, index, 1.0).reshape(b, d, height, width)
 
 
+def point_pixels(points, height: int, width: int) -> np.ndarray:
+    """(..., 2) points in camera coordinates -> the (x, y) pixel each falls in, clipped to the image (integer-valued
+    floats; + 0.5 is that pixel's centre, where a one-hot map of the point has its expected position)."""
+    return np.clip(np.floor(np.asarray(points, dtype=np.float64)), 0, [width - 1, height - 1])
+
+
 def point_maps(points, height: int, width: int) -> Tensor:
     """(B, D, 2) points in camera coordinates (pixel centres at +0.5) -> (B, D, H, W) one-hot maps on the pixel
     each point falls in (clipped to the image)."""
-    pix = np.clip(np.floor(np.asarray(points, dtype=np.float64)), 0, [width - 1, height - 1])
-    return one_hot_maps(torch.as_tensor(pix), height, width)
+    return one_hot_maps(torch.as_tensor(point_pixels(points, height, width)), height, width)
 
 
 def expected_pixels(maps: Tensor) -> Tensor:
