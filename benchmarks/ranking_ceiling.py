@@ -89,7 +89,10 @@ def main() -> None:
     parser.add_argument("--sigma-cm", default="0.5,1", help="comma-separated noise levels (cm)")
     parser.add_argument("--trials", type=int, default=2)
     args = case_arguments(parser).parse_args()
-    sigmas = [float(s) for s in args.sigma_cm.split(",")]
+    try:
+        sigmas = [float(s) for s in args.sigma_cm.split(",")]
+    except ValueError:
+        parser.error(f"--sigma-cm takes comma-separated numbers of cm (e.g. 0.5,1,2), got {args.sigma_cm!r}")
     t0 = time.time()
     specs = {s.name: s for s in suite(args.suite)}
     cases = ranking_samples(args.proposal, list(specs.values()), args.samples, args.horizon, after=args.after, seed=args.seed)
