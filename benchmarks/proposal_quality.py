@@ -16,6 +16,8 @@
 - where grasps fail: at each sample's first descent (the step the reflex closes) the fingertips' distance
   across the handle's axis, how far past the handle's ends along it, and the yaw off the axis (mod 180 deg);
   the same for the scripted demonstrator on the same tasks as the reference (`--demos N`, 0 to skip).
+- where sweeps fail: how far the designated pieces' centroid moved in the samples that grasped the tool (median, and
+  the share that moved it over 3 cm), beside the same for the goal-blind demonstrator (`--imitator`).
 """
 
 from __future__ import annotations
@@ -64,12 +66,22 @@ def descent_errors(env: TabletopEnv, task, state: np.ndarray) -> dict:
 def play(env: TabletopEnv, task, act) -> dict:
     """Play `act(obs, t)` for the task's budget; what happened, with the descent errors at the first close."""
     obs = env.reset(task.layout, task.allowed_region)
+    pieces = list(task.designated)
+    start = env.object_positions()[pieces, :2].mean(axis=0)
     descent = None
     for t in range(task.steps):
         obs = env.step(act(obs, t))
         if descent is None and env.reflex_closed:
             descent = {"step": t, **descent_errors(env, task, obs.state)}
-    return {**evaluate(env.object_positions(), task), "tool_grasped": env.tool_lifted, "descent": descent}
+    moved = 100 * float(np.linalg.norm(env.object_positions()[pieces, :2].mean(axis=0) - start))
+    return {**evaluate(env.object_positions(), task), "tool_grasped": env.tool_lifted, "descent": descent, "moved_cm": moved}
+
+
+def sweep_summary(results: list[dict]) -> dict:
+    """How far the samples that grasped the tool moved the pieces' centroid: the median, and the share over 3 cm."""
+    moved = [r["moved_cm"] for r in results if r["tool_grasped"]]
+    return {"moved_cm_grasped": round(float(np.median(moved)), 2) if moved else None,
+            "moved_3cm_grasped": round(float(np.mean(np.array(moved) > 3)), 3) if moved else None}
 
 
 def descent_summary(results: list[dict]) -> dict:
@@ -101,7 +113,7 @@ def oracle_best_of_m(policy, task, samples: int, seed: int, env: TabletopEnv, te
     return {"best_distance_cm": best["mean_distance_cm"], "best_success": best["success"],
             "sample_success": float(np.mean([r["success"] for r in results])),
             "grasp_rate": float(np.mean([r["tool_grasped"] for r in results])),
-            "mean_distance_cm": float(np.mean([r["mean_distance_cm"] for r in results])),
+            "mean_distance_cm": float(np.mean([r["mean_distance_cm"] for r in results])), **sweep_summary(results),
             "descent": descent_summary(results),
             "descent_grasped": descent_summary([r for r in results if r["tool_grasped"]])}
 
@@ -147,7 +159,7 @@ def imitator_best_of_m(task, samples: int, seed: int, env: TabletopEnv) -> dict:
     return {"best_distance_cm": best["mean_distance_cm"], "best_success": best["success"],
             "sample_success": float(np.mean([r["success"] for r in results])),
             "grasp_rate": float(np.mean([r["tool_grasped"] for r in results])),
-            "mean_distance_cm": float(np.mean([r["mean_distance_cm"] for r in results]))}
+            "mean_distance_cm": float(np.mean([r["mean_distance_cm"] for r in results])), **sweep_summary(results)}
 
 
 def main() -> None:
@@ -196,6 +208,9 @@ def main() -> None:
     report["oracle_best_of_m_success"] = round(float(np.mean([r["best_success"] for r in rows])), 3)
     report["mean_sample_distance_cm"] = round(float(np.mean([r["mean_distance_cm"] for r in rows])), 2)
     report["sample_success"] = round(float(np.mean([r["sample_success"] for r in rows])), 3)
+    for key in ("moved_cm_grasped", "moved_3cm_grasped"):  # over the tasks where some sample grasped
+        values = [r[key] for r in rows if r[key] is not None]
+        report[key] = round(float(np.median(values)), 3) if values else None
     for key in ("across_cm", "past_end_cm", "yaw_off_deg", "descended") if policy is not None else ():
         report[f"descent_{key}"] = round(float(np.median([r["descent"][key] for r in rows if r["descent"][key] is not None])), 2)
         if args.demos:

@@ -430,7 +430,8 @@ TRAINABLE = {"proposal": "the action proposal model g_theta (MDN over action seq
 
 
 # Options of one model only: refused with another (the dataclass of each trainer holds the defaults)
-PROPOSAL_ONLY = ("components", "window", "shift", "grasp_weight", "pose_input", "conv_kernel", "init_from")
+PROPOSAL_ONLY = ("components", "window", "shift", "grasp_weight", "pose_input", "points_input", "conv_kernel",
+                 "init_from")
 PREDICTOR_ONLY = ("preset", "loss", "change_weight", "transforms", "push", "warmup", "track_weight", "track_points",
                   "track_tools", "track_balance")
 DEFAULT = " (default: the trainer config's, recorded in train_info.json)"
@@ -451,6 +452,8 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
                                                            "demo's grasp point from the first frame (0 = the paper's model)."),
               pose_input: Optional[bool] = typer.Option(None, "--pose-input", help="proposal/imitation: feed every later LSTM step "
                                                         "the commanded pose, s_1 plus the actions so far (not in the paper)."),
+              points_input: Optional[bool] = typer.Option(None, "--points-input", help="proposal/imitation: feed every later LSTM "
+                                                          "step the first frame's feature points (not in the paper)."),
               conv_kernel: Optional[int] = typer.Option(None, help="proposal/imitation: kernel size of the image encoder's three convs "
                                                         "(the paper's 3)."),
               preset: Optional[str] = typer.Option(None, help="predictor: size preset, paper, lean or tiny."),
@@ -478,7 +481,7 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
     from gvf.pipelines.training import parse_dataset_arg
 
     options = dict(components=components, window=window, shift=shift, grasp_weight=grasp_weight, pose_input=pose_input,
-                   conv_kernel=conv_kernel, init_from=init_from, preset=preset, loss=loss, change_weight=change_weight,
+                   points_input=points_input, conv_kernel=conv_kernel, init_from=init_from, preset=preset, loss=loss, change_weight=change_weight,
                    transforms=transforms, push=push, warmup=warmup, track_weight=track_weight, track_points=track_points,
                    track_tools=track_tools, track_balance=track_balance)
     try:

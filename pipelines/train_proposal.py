@@ -70,6 +70,8 @@ class TrainConfig:
     pose_input: bool = False
     """Feed every later LSTM step the commanded pose, s_1 plus the actions so far (policies/proposal.py); False = the
     paper's model."""
+    points_input: bool = False
+    """Feed every later LSTM step the first frame's feature points (policies/proposal.py); False = the paper's model."""
     shift: int = 0
     """Random-shift augmentation (DrQ): each training image padded by this many pixels (edge copied) and cropped
     back at a random offset; 0 = none. The actions are not shifted: they move the hand relative to what it sees."""
@@ -214,7 +216,7 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
     config_cls, policy_cls = (ImitationConfig, ImitationPolicy) if cfg.kind == "imitation" else (ProposalConfig, ProposalPolicy)
     pconf = config_cls(device=device, image_shape=(3, h, w), state_dim=episodes.state.shape[1], action_dim=episodes.action.shape[1],
                        horizon=cfg.horizon, num_components=cfg.num_components, grasp_weight=cfg.grasp_weight, pose_input=cfg.pose_input,
-                       conv_kernel=cfg.conv_kernel, push_to_hub=False)
+                       points_input=cfg.points_input, conv_kernel=cfg.conv_kernel, push_to_hub=False)
     grasp = grasp_labels(episodes) if cfg.grasp_weight > 0 else None
     policy = policy_cls(pconf).to(device)
     policy.set_normalization(episodes.stats)
@@ -224,7 +226,7 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
             "datasets": episodes.fingerprints, "world": episodes.world, "train_episodes": int(len(train_set.starts)), "val_episodes": int(len(val.starts)),
             "steps": cfg.steps, "batch_size": cfg.batch_size, "num_components": cfg.num_components, "horizon": cfg.horizon,
             "shift": cfg.shift, "grasp_weight": cfg.grasp_weight, "pose_input": cfg.pose_input,
-            "conv_kernel": cfg.conv_kernel}
+            "points_input": cfg.points_input, "conv_kernel": cfg.conv_kernel}
 
     parts: dict = {}  # the last step's loss terms: the NLL apart from the auxiliary loss
 

@@ -21,6 +21,10 @@ s_1 plus the sum of the actions so far (x, y, z, yaw), so an open-loop sample kn
 integrating its own actions in the LSTM. It is computed from s_1 and the actions alone, the same in training
 and in sampling: the open-loop rollout needs no observation.
 
+Optional, not in the paper (`points_input`): every later LSTM step also reads the first frame's feature points, so
+where the pieces and the tool lie need not survive in the LSTM's memory from the first step to the sweep, 10-20
+steps later (it is still the first frame: the open-loop rollout needs no observation either).
+
 Everything runs in normalised units (state and action standardised with the dataset's statistics, kept
 as buffers so a checkpoint is self-contained). The head returns a torch.distributions object.
 """
@@ -67,6 +71,7 @@ class ProposalConfig(PreTrainedConfig):
         goal_conditioned: also encode the goal image (the imitation baseline).
         grasp_weight: weight of the auxiliary grasp-point loss (module docstring); 0 = the paper's model.
         pose_input: feed the commanded pose (s_1 + the actions so far) to every later LSTM step (module docstring).
+        points_input: feed the first frame's feature points to every later LSTM step (module docstring).
         lr: Adam learning rate.
     """
 
@@ -83,6 +88,7 @@ class ProposalConfig(PreTrainedConfig):
     goal_conditioned: bool = False
     grasp_weight: float = 0.0
     pose_input: bool = False
+    points_input: bool = False
     lr: float = 1e-3
     normalization_mapping: dict[str, NormalizationMode] = field(default_factory=lambda: {
         "VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.MEAN_STD, "ACTION": NormalizationMode.MEAN_STD})
@@ -213,7 +219,9 @@ class ProposalPolicy(PreTrainedPolicy):
         self.encoder = ImageEncoder(cfg.conv_channels, cfg.conv_kernel)
         n_points = 2 * cfg.conv_channels * (2 if cfg.goal_conditioned else 1)
         self.g_e = nn.Linear(n_points + cfg.state_dim, cfg.embed_dim)
-        self.g_a = nn.Linear(cfg.action_dim * (2 if cfg.pose_input else 1), cfg.embed_dim)  # a_{t-1} (and the pose)
+        # g_a reads a_{t-1}, with pose_input the commanded pose, with points_input the first frame's feature points.
+        step_inputs = cfg.action_dim * (2 if cfg.pose_input else 1) + (n_points if cfg.points_input else 0)
+        self.g_a = nn.Linear(step_inputs, cfg.embed_dim)
         self.lstm = nn.LSTMCell(cfg.embed_dim, cfg.hidden_dim)
         k, a = cfg.num_components, cfg.action_dim
         self.head = nn.Linear(cfg.hidden_dim, k + 2 * k * a)  # logits, means, log-stds
@@ -239,7 +247,7 @@ class ProposalPolicy(PreTrainedPolicy):
         """Mean negative log-likelihood per action step of batch[ACTION_KEY] (B, T, A) given the first frame,
         plus grasp_weight x the grasp-point error where the batch carries GRASP_KEY labels."""
         points, hc = self.encode(batch)
-        dists = self.unroll(batch, hc)
+        dists = self.unroll(batch, hc, points)
         actions = self.norm.action(batch[ACTION_KEY])  # (B, T, A)
         nll = -torch.stack([d.log_prob(actions[:, t]) for t, d in enumerate(dists)], dim=1)  # (B, T)
         # log|det| of the standardisation: NLL in the units of the data, comparable across models.
@@ -299,14 +307,17 @@ class ProposalPolicy(PreTrainedPolicy):
     def initial_state(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         return self.encode(batch)[1]
 
-    def step(self, prev_action: Tensor, hc: tuple[Tensor, Tensor], temperature: float = 1.0, pose: Tensor | None = None):
+    def step(self, prev_action: Tensor, hc: tuple[Tensor, Tensor], temperature: float = 1.0, pose: Tensor | None = None,
+             points: Tensor | None = None):
         """One LSTM step on g_a(a_{t-1}) (normalised units; with pose_input, also the commanded pose (B, A) in
-        data units) -> (mixture over a_t, new state)."""
+        data units; with points_input, also the first frame's feature points (B, 2C)) -> (mixture over a_t, new state)."""
+        inputs = [prev_action]
         if self.config.pose_input:
             a = prev_action.shape[-1]
-            pose = (pose - self.norm.state_mean[:a]) / self.norm.state_std[:a]
-            prev_action = torch.cat([prev_action, pose], dim=-1)  # (B, 2A)
-        h, c = self.lstm(F.relu(self.g_a(prev_action)), hc)
+            inputs.append((pose - self.norm.state_mean[:a]) / self.norm.state_std[:a])
+        if self.config.points_input:
+            inputs.append(points)
+        h, c = self.lstm(F.relu(self.g_a(torch.cat(inputs, dim=-1))), hc)
         return self.mixture(self.head(h), temperature), (h, c)
 
     def mixture(self, out: Tensor, temperature: float = 1.0) -> MixtureSameFamily:
@@ -321,10 +332,11 @@ class ProposalPolicy(PreTrainedPolicy):
 
     def distributions(self, batch: dict[str, Tensor]) -> list[MixtureSameFamily]:
         """Teacher-forced p(a_t | a_<t, I_1, s_1) for t = 1..T of batch[ACTION_KEY] (B, T, A)."""
-        return self.unroll(batch, self.initial_state(batch))
+        points, hc = self.encode(batch)
+        return self.unroll(batch, hc, points)
 
-    def unroll(self, batch: dict[str, Tensor], hc: tuple[Tensor, Tensor]) -> list[MixtureSameFamily]:
-        """The teacher-forced mixtures from the LSTM state after the first frame."""
+    def unroll(self, batch: dict[str, Tensor], hc: tuple[Tensor, Tensor], points: Tensor) -> list[MixtureSameFamily]:
+        """The teacher-forced mixtures from the LSTM state after the first frame (and its feature points)."""
         raw = batch[ACTION_KEY]  # (B, T, A) data units
         actions = self.norm.action(raw)
         # Commanded pose before step t: s_1 plus the actions before it (B, T, A).
@@ -332,7 +344,7 @@ class ProposalPolicy(PreTrainedPolicy):
         prev = torch.zeros_like(actions[:, 0])  # a_0 = 0 marks the start
         dists = []
         for t in range(actions.shape[1]):
-            dist, hc = self.step(prev, hc, pose=pose[:, t])
+            dist, hc = self.step(prev, hc, pose=pose[:, t], points=points)
             dists.append(dist)
             prev = actions[:, t]
         return dists
@@ -347,18 +359,19 @@ class ProposalPolicy(PreTrainedPolicy):
         eval mode (batch norm uses its running statistics).
         """
         horizon = horizon or self.config.horizon
-        h, c = self.initial_state(batch)
+        points, (h, c) = self.encode(batch)
         b, n = h.shape[0], h.shape[0] * num_samples
         if noise is None:
             noise = (torch.rand(n, horizon, generator=generator, device=h.device),
                      torch.randn(n, horizon, self.config.action_dim, generator=generator, device=h.device))
         uniform, normal = noise
         hc = (h.repeat_interleave(num_samples, 0), c.repeat_interleave(num_samples, 0))  # (B*M, H)
+        points = points.repeat_interleave(num_samples, 0)  # (B*M, 2C)
         prev = torch.zeros(n, self.config.action_dim, device=h.device)
         pose = batch[STATE_KEY][:, : self.config.action_dim].repeat_interleave(num_samples, 0)  # (B*M, A) commanded, data units
         out = []
         for t in range(horizon):
-            dist, hc = self.step(prev, hc, temperature, pose)
+            dist, hc = self.step(prev, hc, temperature, pose, points)
             prev = self._draw(dist, uniform[:, t], normal[:, t])  # (B*M, A)
             pose = pose + self.norm.unaction(prev)
             out.append(prev)

@@ -70,10 +70,11 @@ def test_batched_sampling_matches_single_rollouts():
     assert cold[0, :, 0].std() < hot[0, :, 0].std(), "a low temperature concentrates the samples"
 
 
-def test_pose_input_is_the_same_commanded_pose_in_sampling_and_in_training():
-    """Each later step reads s_1 + the actions so far: a noise-free one-component sample (every action the mean of its
-    step) must be the teacher-forced means of itself, and the pose must change what the model proposes."""
-    policy = make_policy(k=1, pose_input=True)
+@pytest.mark.parametrize("inputs", [dict(pose_input=True), dict(points_input=True), dict(pose_input=True, points_input=True)])
+def test_step_inputs_are_the_same_in_sampling_and_in_training(inputs):
+    """Each later step reads s_1 + the actions so far (pose_input) and the first frame's feature points (points_input):
+    a noise-free one-component sample (every action the mean of its step) must be the teacher-forced means of itself."""
+    policy = make_policy(k=1, **inputs)
     policy.norm.state_std.fill_(0.1)
     policy.norm.action_std.fill_(0.02)
     b = batch(b=2, t=6)
@@ -82,12 +83,22 @@ def test_pose_input_is_the_same_commanded_pose_in_sampling_and_in_training():
     sampled = policy.sample(b, 1, horizon=t, noise=zero)[:, 0]  # (B, T, A) data units
     means = torch.stack([d.component_distribution.base_dist.loc[:, 0] for d in policy.distributions({**b, "action": sampled})], 1)
     torch.testing.assert_close(policy.norm.unaction(means), sampled, rtol=1e-5, atol=1e-6)
-    # One step from the same LSTM state and previous action, with the pose 3 cm apart: another proposal.
-    hc, prev = policy.initial_state(b), torch.zeros(2, 4)
-    here = policy.step(prev, hc, pose=b["observation.state"][:, :4])[0].component_distribution.base_dist.loc
-    there = policy.step(prev, hc, pose=b["observation.state"][:, :4] + torch.tensor([0.03, 0, 0, 0]))[0].component_distribution.base_dist.loc
-    assert (here - there).abs().max() > 1e-3
-    assert policy.g_a.in_features == 8 and make_policy(k=1).g_a.in_features == 4
+    assert policy.g_a.in_features == 4 + 4 * inputs.get("pose_input", False) + 64 * inputs.get("points_input", False)
+
+
+def test_the_pose_and_the_feature_points_each_change_a_step():
+    """One step from the same LSTM state and previous action: with the pose 3 cm apart, or with the first frame's
+    feature points moved, another proposal; the paper's model has neither input."""
+    policy = make_policy(k=1, pose_input=True, points_input=True)
+    policy.norm.state_std.fill_(0.1)
+    b = batch(b=2, t=6)
+    points, hc = policy.encode(b)
+    pose, prev = b["observation.state"][:, :4], torch.zeros(2, 4)
+    mean = lambda **kw: policy.step(prev, hc, **{"pose": pose, "points": points, **kw})[0].component_distribution.base_dist.loc
+    here = mean()
+    assert (here - mean(pose=pose + torch.tensor([0.03, 0, 0, 0]))).abs().max() > 1e-3
+    assert (here - mean(points=points + 0.2)).abs().max() > 1e-3
+    assert make_policy(k=1).g_a.in_features == 4
     with pytest.raises(ValueError, match="action_dim .* must be <= state_dim"):
         ProposalConfig(pose_input=True, state_dim=3, action_dim=4, push_to_hub=False)
 
@@ -167,12 +178,12 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     bad = run_gvf("train", "predictor", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pose-input", check=False)
     assert bad.returncode == 2 and "--pose-input is not an option of gvf train predictor" in bad.stderr
     info = json.loads(run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "shifted", "--steps", 3,
-                              "--batch-size", 4, "--shift", 4, "--grasp-weight", 1, "--pose-input", "--conv-kernel", 5,
-                              "--json").stdout)
+                              "--batch-size", 4, "--shift", 4, "--grasp-weight", 1, "--pose-input", "--points-input",
+                              "--conv-kernel", 5, "--json").stdout)
     assert info["shift"] == 4 and info["grasp_weight"] == 1 and np.isfinite(info["val_nll"])
-    assert info["pose_input"] is True and info["conv_kernel"] == 5
+    assert info["pose_input"] is True and info["points_input"] is True and info["conv_kernel"] == 5
     reloaded = load_model(tmp_path / "shifted", PROPOSERS)
-    assert reloaded.config.pose_input and reloaded.encoder.convs[0].kernel_size == (5, 5)
+    assert reloaded.config.pose_input and reloaded.config.points_input and reloaded.encoder.convs[0].kernel_size == (5, 5)
     assert info["grasp_point_cm"] > 0 and info["grasp_point_cm_constant"] > 0, "the held-out demo's grasp point, read and guessed"
 
 
