@@ -29,7 +29,7 @@ from gvf_data.dataset import open_dataset
 from gvf_data.seeds import stream
 from gvf.pipelines.training import (Episodes, check_output, fit, images_tensor, is_main_process, load_episodes, resolve_device,
                                 save_final, split_episodes)
-from gvf.policies.proposal import GRASP_KEY, ImitationConfig, ImitationPolicy, ProposalConfig, ProposalPolicy
+from gvf.policies.proposal import GRASP_KEY, PAD_KEY, ImitationConfig, ImitationPolicy, ProposalConfig, ProposalPolicy
 
 
 @dataclass(frozen=True)
@@ -117,11 +117,14 @@ def grasp_labels(ep: Episodes, drop: float = 0.01) -> np.ndarray:
 
 def window_batch(ep: Episodes, t0: np.ndarray, last: np.ndarray, horizon: int, goal: bool, device: str,
                  grasp: np.ndarray | None = None) -> dict:
-    """Windows starting at frames t0 (B,): first frame and state, `horizon` actions, and frame `last` as the goal
-    (and the grasp_labels row of each first frame, if given)."""
+    """Windows starting at frames t0 (B,): first frame and state, `horizon` actions, and frame `last` (the episode's
+    last) as the goal (and the grasp_labels row of each first frame, if given). A window that runs past `last` repeats
+    its last action there, as LeRobot pads, and marks those steps in PAD_KEY so the NLL leaves them out."""
     idx = t0[:, None] + np.arange(horizon)[None]  # (B, T)
+    pad = idx > last[:, None]  # (B, T)
+    idx = np.minimum(idx, last[:, None])
     out = {IMAGE_KEY: images_tensor(ep.images[t0], device), STATE_KEY: torch.as_tensor(ep.state[t0], device=device),
-           ACTION_KEY: torch.as_tensor(ep.action[idx], device=device)}
+           ACTION_KEY: torch.as_tensor(ep.action[idx], device=device), PAD_KEY: torch.as_tensor(pad, device=device)}
     if goal:
         out[GOAL_KEY] = images_tensor(ep.images[last], device)
     if grasp is not None:
@@ -140,9 +143,10 @@ def random_shift(images: torch.Tensor, pad: int, rng: np.random.Generator) -> to
 
 def sample_windows(ep: Episodes, rng: np.random.Generator, batch: int, horizon: int, goal: bool, device: str,
                    grasp: np.ndarray | None = None) -> dict:
-    """A batch of random windows; the goal image is the last frame of the window's episode."""
+    """A batch of random windows; the goal image is the last frame of the window's episode. An episode shorter than
+    the window gives the window from its first frame, padded (window_batch): every demo is learnt whole."""
     e = rng.integers(len(ep.starts), size=batch)
-    t0 = ep.starts[e] + (rng.random(batch) * (ep.ends[e] - ep.starts[e] - horizon + 1)).astype(int)
+    t0 = ep.starts[e] + (rng.random(batch) * np.maximum(1, ep.ends[e] - ep.starts[e] - horizon + 1)).astype(int)
     return window_batch(ep, t0, ep.ends[e] - 1, horizon, goal, device, grasp)
 
 
@@ -172,16 +176,18 @@ def grasp_point_errors(policy, ep: Episodes, grasp: np.ndarray, device: str) -> 
 
 @torch.no_grad()
 def validation_nll(policy, ep: Episodes, horizon: int, goal: bool, device: str, batch: int = 128) -> float:
-    """Mean NLL per action step over every window of the held-out episodes (nats, data units)."""
+    """Mean NLL per action step over every window of the held-out episodes (nats, data units; an episode shorter than
+    the window gives one, padded)."""
     policy.eval()
-    starts = np.concatenate([np.arange(s, e - horizon + 1) for s, e in zip(ep.starts, ep.ends)])
-    ends = np.concatenate([np.full(e - horizon + 1 - s, e) for s, e in zip(ep.starts, ep.ends)])
+    starts = np.concatenate([np.arange(s, max(s, e - horizon) + 1) for s, e in zip(ep.starts, ep.ends)])
+    ends = np.concatenate([np.full(max(s, e - horizon) + 1 - s, e) for s, e in zip(ep.starts, ep.ends)])
     total, count = 0.0, 0
     for k in range(0, len(starts), batch):
-        t0 = starts[k:k + batch]
-        loss, _ = policy(window_batch(ep, t0, ends[k:k + batch] - 1, horizon, goal, device))
-        total += loss.item() * len(t0)
-        count += len(t0)
+        windows = window_batch(ep, starts[k:k + batch], ends[k:k + batch] - 1, horizon, goal, device)
+        loss, _ = policy(windows)
+        real = int((~windows[PAD_KEY]).sum())
+        total += loss.item() * real
+        count += real
     policy.train()
     return total / count
 
@@ -210,7 +216,7 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
     check_output(cfg.out, cfg.resume)
     torch.manual_seed(cfg.seed)
     rng = stream(cfg.seed, "train")
-    episodes = load_episodes(cfg.datasets, cfg.horizon)
+    episodes = load_episodes(cfg.datasets, 1)  # every episode gives windows: one shorter than the window is padded
     train_set, val = split_episodes(episodes, cfg.val_fraction, cfg.seed)
     h, w = episodes.images.shape[1:3]
     config_cls, policy_cls = (ImitationConfig, ImitationPolicy) if cfg.kind == "imitation" else (ProposalConfig, ProposalPolicy)

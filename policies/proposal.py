@@ -49,6 +49,7 @@ from gvf_data.constants import ACTION_KEY, GOAL_KEY, IMAGE_KEY, STATE_KEY
 from gvf.policies.normalize import Standardizer
 
 GRASP_KEY = "grasp_target"  # (B, 3) training label: fingertips' x, y, yaw at the demo's first grasp (NaN: none)
+PAD_KEY = "action_is_pad"  # (B, T) True where a window runs past its episode's end (LeRobot's name): left out of the NLL
 GRASP_DIM = 4  # the head's output: standardised x, y, cos 2 yaw, sin 2 yaw
 
 
@@ -244,15 +245,20 @@ class ProposalPolicy(PreTrainedPolicy):
         self.norm.set(stats)
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
-        """Mean negative log-likelihood per action step of batch[ACTION_KEY] (B, T, A) given the first frame,
-        plus grasp_weight x the grasp-point error where the batch carries GRASP_KEY labels."""
+        """Mean negative log-likelihood per action step of batch[ACTION_KEY] (B, T, A) given the first frame (over the
+        steps that are not padding, where the batch carries PAD_KEY), plus grasp_weight x the grasp-point error where
+        the batch carries GRASP_KEY labels."""
         points, hc = self.encode(batch)
         dists = self.unroll(batch, hc, points)
         actions = self.norm.action(batch[ACTION_KEY])  # (B, T, A)
         nll = -torch.stack([d.log_prob(actions[:, t]) for t, d in enumerate(dists)], dim=1)  # (B, T)
         # log|det| of the standardisation: NLL in the units of the data, comparable across models.
         nll = nll + torch.log(self.norm.action_std).sum()
-        loss = nll.mean()
+        if PAD_KEY in batch:  # the padded steps follow the real ones: causal, so they change no real step's NLL
+            real = (~batch[PAD_KEY]).float()  # (B, T)
+            loss = (nll * real).sum() / real.sum().clamp_min(1.0)
+        else:
+            loss = nll.mean()
         out = {"nll": loss.item()}
         if self.config.grasp_weight > 0 and GRASP_KEY in batch:
             target = batch[GRASP_KEY]

@@ -13,9 +13,10 @@ import torch
 from conftest import GVF, collect_json, run_gvf
 from gvf_data.constants import IMAGE_KEY
 from gvf_data.dataset import episode_infos, open_dataset
-from gvf.pipelines.train_proposal import load_episodes, sample_windows, validation_nll
+from gvf.pipelines.train_proposal import load_episodes, sample_windows, validation_nll, window_batch
+from gvf.pipelines.training import images_tensor
 from gvf.policies.factory import PROPOSERS, load_model
-from gvf.policies.proposal import ProposalConfig, ProposalPolicy
+from gvf.policies.proposal import PAD_KEY, ProposalConfig, ProposalPolicy
 
 
 def make_policy(k=3, seed=0, **kw):
@@ -131,6 +132,37 @@ def test_overfits_a_tiny_demo_set(tiny_demo_dataset):
         opt.step()
     after = validation_nll(policy, ep, 10, False, "cpu")
     assert after < before - 4.0 and after < -8.0, (before, after)
+
+
+def test_a_window_longer_than_its_episode_is_padded_and_masked(tiny_demo_dataset):
+    """Every demo is learnt whole: a window past the episode's end repeats its last action there, marks those steps as
+    padding, and the NLL is exactly that of the real steps (the padding, after them, cannot change them: causal)."""
+    ep = load_episodes((tiny_demo_dataset,), 1)
+    lengths = ep.ends - ep.starts
+    horizon = int(lengths.max()) + 5  # longer than every episode
+    policy = make_policy(k=3)
+    policy.set_normalization(ep.stats)
+    sampled = sample_windows(ep, np.random.default_rng(0), 6, horizon, False, "cpu")
+    firsts = images_tensor(ep.images[ep.starts], "cpu")  # (E, 3, H, W)
+    assert all((firsts == img).flatten(1).all(1).any() for img in sampled[IMAGE_KEY]), "such a window starts at the first frame"
+    k = min(6, len(ep.starts))
+    windows = window_batch(ep, ep.starts[:k], ep.ends[:k] - 1, horizon, False, "cpu")
+    pad = windows[PAD_KEY].numpy()  # (B, T)
+    for i in range(k):
+        n, s = int(lengths[i]), int(ep.starts[i])
+        assert not pad[i, :n].any() and pad[i, n:].all()
+        np.testing.assert_array_equal(windows["action"][i, :n].numpy(), ep.action[s:s + n])
+        np.testing.assert_array_equal(windows["action"][i, n:].numpy(), np.repeat(ep.action[s + n - 1][None], horizon - n, 0))
+    loss, _ = policy(windows)
+    dists = policy.distributions(windows)
+    a = policy.norm.action(windows["action"])
+    nll = -torch.stack([d.log_prob(a[:, t]) for t, d in enumerate(dists)], 1) + torch.log(policy.norm.action_std).sum()
+    real = ~windows[PAD_KEY]
+    assert loss.item() == pytest.approx(nll[real].mean().item(), rel=1e-6)
+    one = {key: v[:1, : int(real[0].sum())] if key in ("action", PAD_KEY) else v[:1] for key, v in windows.items()}  # unpadded
+    first = -torch.stack([d.log_prob(policy.norm.action(one["action"])[:, t]) for t, d in enumerate(policy.distributions(one))], 1)
+    torch.testing.assert_close(first[0] + torch.log(policy.norm.action_std).sum(), nll[0, real[0]], rtol=1e-5, atol=1e-5)
+    assert np.isfinite(validation_nll(policy, ep, horizon, False, "cpu"))
 
 
 def test_checkpoint_round_trip_gives_identical_outputs(tmp_path):
