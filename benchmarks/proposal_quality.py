@@ -73,8 +73,9 @@ def play(env: TabletopEnv, task, act) -> dict:
         obs = env.step(act(obs, t))
         if descent is None and env.reflex_closed:
             descent = {"step": t, **descent_errors(env, task, obs.state)}
-    moved = 100 * float(np.linalg.norm(env.object_positions()[pieces, :2].mean(axis=0) - start))
-    return {**evaluate(env.object_positions(), task), "tool_grasped": env.tool_lifted, "descent": descent, "moved_cm": moved}
+    end = env.object_positions()
+    moved = 100 * float(np.linalg.norm(end[pieces, :2].mean(axis=0) - start))
+    return {**evaluate(end, task), "tool_grasped": env.tool_lifted, "descent": descent, "moved_cm": moved}
 
 
 def sweep_summary(results: list[dict]) -> dict:

@@ -141,12 +141,18 @@ def random_shift(images: torch.Tensor, pad: int, rng: np.random.Generator) -> to
     return torch.stack([padded[i, :, dy[i]:dy[i] + h, dx[i]:dx[i] + w] for i in range(b)])
 
 
+def window_counts(ep: Episodes, horizon: int) -> np.ndarray:
+    """(E,) how many windows each episode starts: one per frame that leaves `horizon` actions, and one (padded) for an
+    episode shorter than the window."""
+    return np.maximum(1, ep.ends - ep.starts - horizon + 1)
+
+
 def sample_windows(ep: Episodes, rng: np.random.Generator, batch: int, horizon: int, goal: bool, device: str,
                    grasp: np.ndarray | None = None) -> dict:
     """A batch of random windows; the goal image is the last frame of the window's episode. An episode shorter than
     the window gives the window from its first frame, padded (window_batch): every demo is learnt whole."""
     e = rng.integers(len(ep.starts), size=batch)
-    t0 = ep.starts[e] + (rng.random(batch) * np.maximum(1, ep.ends[e] - ep.starts[e] - horizon + 1)).astype(int)
+    t0 = ep.starts[e] + (rng.random(batch) * window_counts(ep, horizon)[e]).astype(int)
     return window_batch(ep, t0, ep.ends[e] - 1, horizon, goal, device, grasp)
 
 
@@ -179,8 +185,9 @@ def validation_nll(policy, ep: Episodes, horizon: int, goal: bool, device: str, 
     """Mean NLL per action step over every window of the held-out episodes (nats, data units; an episode shorter than
     the window gives one, padded)."""
     policy.eval()
-    starts = np.concatenate([np.arange(s, max(s, e - horizon) + 1) for s, e in zip(ep.starts, ep.ends)])
-    ends = np.concatenate([np.full(max(s, e - horizon) + 1 - s, e) for s, e in zip(ep.starts, ep.ends)])
+    counts = window_counts(ep, horizon)
+    starts = np.concatenate([np.arange(s, s + n) for s, n in zip(ep.starts, counts)])
+    ends = np.repeat(ep.ends, counts)
     total, count = 0.0, 0
     for k in range(0, len(starts), batch):
         windows = window_batch(ep, starts[k:k + batch], ends[k:k + batch] - 1, horizon, goal, device)

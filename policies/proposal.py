@@ -310,9 +310,6 @@ class ProposalPolicy(PreTrainedPolicy):
         embed = F.relu(self.g_e(torch.cat([points, state], dim=-1)))  # (B, embed)
         return points, self.lstm(embed)
 
-    def initial_state(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
-        return self.encode(batch)[1]
-
     def step(self, prev_action: Tensor, hc: tuple[Tensor, Tensor], temperature: float = 1.0, pose: Tensor | None = None,
              points: Tensor | None = None):
         """One LSTM step on g_a(a_{t-1}) (normalised units; with pose_input, also the commanded pose (B, A) in
