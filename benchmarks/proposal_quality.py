@@ -17,7 +17,9 @@
   across the handle's axis, how far past the handle's ends along it, and the yaw off the axis (mod 180 deg);
   the same for the scripted demonstrator on the same tasks as the reference (`--demos N`, 0 to skip).
 - where sweeps fail: how far the designated pieces' centroid moved in the samples that grasped the tool (median, and
-  the share that moved it over 3 cm), beside the same for the goal-blind demonstrator (`--imitator`).
+  the share that moved it over 3 cm), beside the same for the goal-blind demonstrator (`--imitator`); and which way:
+  the share of all samples that moved it over 3 cm towards the task's goals (within 30 deg, `aimed_moved`), and how
+  alike the headings of the samples that moved it are (`heading_alike`, the mean resultant length: 1 all one way).
 """
 
 from __future__ import annotations
@@ -35,8 +37,8 @@ import numpy as np
 import torch
 
 from gvf_data.env import TabletopEnv
-from gvf_data.layouts import footprint, rects_overlap
-from gvf_data.tasks import _inside, _strip, evaluate, get_family, suite
+from gvf_data.layouts import footprint, grip_yaw_gap, rects_overlap
+from gvf_data.tasks import evaluate, get_family, inside, strip, suite
 from gvf.policies.factory import PROPOSERS, load_model
 from gvf.policies.proposal import observation_batch
 
@@ -58,9 +60,8 @@ def descent_errors(env: TabletopEnv, task, state: np.ndarray) -> dict:
     _, centre, axis, half = handle_frame(env, task)
     rel = state[:2] - centre
     along, across = float(rel @ axis), float(rel @ np.array([-axis[1], axis[0]]))
-    yaw_off = (state[3] - np.arctan2(axis[1], axis[0])) % np.pi
     return {"across_cm": 100 * abs(across), "past_end_cm": 100 * max(0.0, abs(along) - half),
-            "yaw_off_deg": float(np.degrees(min(yaw_off, np.pi - yaw_off)))}
+            "yaw_off_deg": float(np.degrees(grip_yaw_gap(state[3], np.arctan2(axis[1], axis[0]))))}
 
 
 def play(env: TabletopEnv, task, act) -> dict:
@@ -74,15 +75,40 @@ def play(env: TabletopEnv, task, act) -> dict:
         if descent is None and env.reflex_closed:
             descent = {"step": t, **descent_errors(env, task, obs.state)}
     end = env.object_positions()
-    moved = 100 * float(np.linalg.norm(end[pieces, :2].mean(axis=0) - start))
-    return {**evaluate(end, task), "tool_grasped": env.tool_lifted, "descent": descent, "moved_cm": moved}
+    shift = end[pieces, :2].mean(axis=0) - start  # (2,) the pieces' centroid, start to end
+    wanted = np.asarray(task.goals).mean(axis=0) - start  # (2,) where the goals lie from it
+    heading = float(np.arctan2(shift[1], shift[0]))
+    aim_off = abs((heading - np.arctan2(wanted[1], wanted[0]) + np.pi) % (2 * np.pi) - np.pi)
+    return {**evaluate(end, task), "tool_grasped": env.tool_lifted, "descent": descent,
+            "moved_cm": 100 * float(np.linalg.norm(shift)), "heading": heading, "aim_off_deg": float(np.degrees(aim_off))}
+
+
+MOVED_CM, AIMED_DEG = 3.0, 30.0  # a sample "moved" the pile past 3 cm; it "aimed" within 30 deg of the goals
 
 
 def sweep_summary(results: list[dict]) -> dict:
-    """How far the samples that grasped the tool moved the pieces' centroid: the median, and the share over 3 cm."""
+    """Where the samples moved the pieces' centroid. Of the samples that grasped the tool: the median distance and
+    the share over 3 cm. Of all samples: the share that moved it over 3 cm towards the goals (within 30 deg), and
+    how alike the directions of those that moved it over 3 cm are (the mean resultant length of their headings:
+    1 all one way, near 0 spread all round, as goal-blind samples of a scene whose goals vary should be)."""
     moved = [r["moved_cm"] for r in results if r["tool_grasped"]]
+    movers = [r for r in results if r["moved_cm"] > MOVED_CM]
+    headings = np.array([r["heading"] for r in movers])
     return {"moved_cm_grasped": round(float(np.median(moved)), 2) if moved else None,
-            "moved_3cm_grasped": round(float(np.mean(np.array(moved) > 3)), 3) if moved else None}
+            "moved_3cm_grasped": round(float(np.mean(np.array(moved) > MOVED_CM)), 3) if moved else None,
+            "moved_3cm": round(len(movers) / max(1, len(results)), 3),
+            "aimed_moved": round(sum(r["aim_off_deg"] <= AIMED_DEG for r in movers) / max(1, len(results)), 3),
+            "heading_alike": round(float(np.hypot(np.cos(headings).mean(), np.sin(headings).mean())), 3)
+            if len(movers) > 1 else None}
+
+
+def best_of_m(results: list[dict]) -> dict:
+    """M samples played on one task: the best by privileged cost (the oracle ranking), and what the M did."""
+    best = min(results, key=lambda r: r["mean_distance_cm"])
+    return {"best_distance_cm": best["mean_distance_cm"], "best_success": best["success"],
+            "sample_success": float(np.mean([r["success"] for r in results])),
+            "grasp_rate": float(np.mean([r["tool_grasped"] for r in results])),
+            "mean_distance_cm": float(np.mean([r["mean_distance_cm"] for r in results])), **sweep_summary(results)}
 
 
 def descent_summary(results: list[dict]) -> dict:
@@ -110,12 +136,7 @@ def oracle_best_of_m(policy, task, samples: int, seed: int, env: TabletopEnv, te
     seqs = policy.sample(observation_batch(obs.image, obs.state), samples, horizon=task.steps, temperature=temperature,
                          generator=torch.Generator().manual_seed(seed))[0].numpy()
     results = [play(env, task, lambda obs, t: seq[t]) for seq in seqs]  # (T, A) each, played open loop
-    best = min(results, key=lambda r: r["mean_distance_cm"])
-    return {"best_distance_cm": best["mean_distance_cm"], "best_success": best["success"],
-            "sample_success": float(np.mean([r["success"] for r in results])),
-            "grasp_rate": float(np.mean([r["tool_grasped"] for r in results])),
-            "mean_distance_cm": float(np.mean([r["mean_distance_cm"] for r in results])), **sweep_summary(results),
-            "descent": descent_summary(results),
+    return {**best_of_m(results), "descent": descent_summary(results),
             "descent_grasped": descent_summary([r for r in results if r["tool_grasped"]])}
 
 
@@ -136,10 +157,10 @@ def goal_blind(task, rng: np.random.Generator, tries: int = 500):
         d = np.array([np.cos(angle), np.sin(angle)])
         distance = rng.uniform(0.07, 0.12) if not task.use_tool else rng.uniform(0.08, 0.14)
         goals = pos + d * distance
-        if not (_inside(goals, 0.02) and _inside(centre - d * 0.06, 0.0, ((-0.26, 0.26), (-0.2, 0.2)))):
+        if not (inside(goals, 0.02) and inside(centre - d * 0.06, 0.0, ((-0.26, 0.26), (-0.2, 0.2)))):
             continue
         half_spread = float(np.abs((pos - centre) @ np.array([-d[1], d[0]])).max())
-        corridor = _strip(centre - d * 0.05, centre + d * (distance + 0.02), half_spread + 0.03)
+        corridor = strip(centre - d * 0.05, centre + d * (distance + 0.02), half_spread + 0.03)
         if tool is not None and rects_overlap(footprint(tool.spec, tool.xy, tool.yaw, margin=0.01), corridor):
             continue
         return replace(task, goals=tuple(map(tuple, goals.round(4))), direction=tuple(d.round(6)))
@@ -156,11 +177,7 @@ def imitator_best_of_m(task, samples: int, seed: int, env: TabletopEnv) -> dict:
     for _ in range(samples):  # the demonstrator reads the env only when it acts: play's reset comes first
         demo = ScriptedDemonstrator(goal_blind(task, rng), env, rng)
         results.append(play(env, task, lambda obs, t: demo.act(obs)))  # scored against the task's own goals
-    best = min(results, key=lambda r: r["mean_distance_cm"])
-    return {"best_distance_cm": best["mean_distance_cm"], "best_success": best["success"],
-            "sample_success": float(np.mean([r["success"] for r in results])),
-            "grasp_rate": float(np.mean([r["tool_grasped"] for r in results])),
-            "mean_distance_cm": float(np.mean([r["mean_distance_cm"] for r in results])), **sweep_summary(results)}
+    return best_of_m(results)
 
 
 def main() -> None:
@@ -209,7 +226,7 @@ def main() -> None:
     report["oracle_best_of_m_success"] = round(float(np.mean([r["best_success"] for r in rows])), 3)
     report["mean_sample_distance_cm"] = round(float(np.mean([r["mean_distance_cm"] for r in rows])), 2)
     report["sample_success"] = round(float(np.mean([r["sample_success"] for r in rows])), 3)
-    for key in ("moved_cm_grasped", "moved_3cm_grasped"):  # over the tasks where some sample grasped
+    for key in ("moved_cm_grasped", "moved_3cm_grasped", "moved_3cm", "aimed_moved", "heading_alike"):  # where defined
         values = [r[key] for r in rows if r[key] is not None]
         report[key] = round(float(np.median(values)), 3) if values else None
     for key in ("across_cm", "past_end_cm", "yaw_off_deg", "descended") if policy is not None else ():

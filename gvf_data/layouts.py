@@ -95,6 +95,13 @@ def footprint(obj: ObjectSpec, xy, yaw: float, margin: float = 0.0) -> np.ndarra
     return corners @ np.array([[c, s], [-s, c]]) + np.asarray(xy)
 
 
+def grip_yaw_gap(a, b):
+    """Radians between two gripper yaws (scalars or arrays), in [0, pi/2]: a two-finger grip turned a half turn is
+    the same grip, so yaws are compared mod pi."""
+    gap = np.mod(np.asarray(a) - np.asarray(b), np.pi)
+    return np.minimum(gap, np.pi - gap)
+
+
 def rects_overlap(a: np.ndarray, b: np.ndarray) -> bool:
     """Separating-axis test for two convex quadrilaterals given as (4, 2) corners."""
     for poly in (a, b):

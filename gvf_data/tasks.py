@@ -103,7 +103,7 @@ def _unit(angle: float) -> np.ndarray:
     return np.array([math.cos(angle), math.sin(angle)])
 
 
-def _inside(points: np.ndarray, margin: float = 0.0, region=PLACE_REGION) -> bool:
+def inside(points: np.ndarray, margin: float = 0.0, region=PLACE_REGION) -> bool:
     (x0, x1), (y0, y1) = region
     p = np.asarray(points).reshape(-1, 2)
     return bool(np.all((p[:, 0] >= x0 + margin) & (p[:, 0] <= x1 - margin) & (p[:, 1] >= y0 + margin) & (p[:, 1] <= y1 - margin)))
@@ -162,17 +162,17 @@ def _draw_pile(family: Family, tool: ObjectSpec | None, rng: np.random.Generator
     distance = rng.uniform(0.07, 0.12) if family.by_hand else rng.uniform(0.08, 0.14)
     goal_centre = centre + d * distance
     goals = pos + d * distance  # the pile moved as it is: each crumb's goal keeps its place in the pile
-    if not (_inside(pos, 0.02) and _inside(goals, 0.02)):
+    if not (inside(pos, 0.02) and inside(goals, 0.02)):
         return None
     # The tool needs room behind the pile to be put down: keep that strip on the table too.
-    if tool is not None and not family.by_hand and not _inside(centre - d * 0.06, 0.0, ((-0.26, 0.26), (-0.2, 0.2))):
+    if tool is not None and not family.by_hand and not inside(centre - d * 0.06, 0.0, ((-0.26, 0.26), (-0.2, 0.2))):
         return None
     hand_pieces = min(hand_pieces, n)
     pieces = _pieces(rng, hand_pieces, "cube") + _pieces(rng, n - hand_pieces, "crumb")
     placed = [Placement(p, (float(x), float(y)), float(rng.uniform(-math.pi, math.pi))) for p, (x, y) in zip(pieces, pos)]
     rects = [footprint(p.spec, p.xy, p.yaw, margin=0.005) for p in placed]
     # The swept corridor (pile to goal, plus the strip behind) stays free of the tool.
-    corridor = _strip(centre - d * 0.05, goal_centre + d * 0.02, half_spread + 0.03)
+    corridor = strip(centre - d * 0.05, goal_centre + d * 0.02, half_spread + 0.03)
     objects = []
     if tool is not None:
         spot = _place_tool(rng, tool, rects + [corridor], ((-0.24, 0.24), (-0.19, 0.19)))
@@ -205,7 +205,7 @@ def _draw_pull(family: Family, tool: ObjectSpec | None, rng: np.random.Generator
     goal = np.array([x_obj + rng.uniform(-0.02, 0.02), y_max - rng.uniform(0.03, 0.07)])
     piece = _pieces(rng, 1)[0]
     placed = Placement(piece, (x_obj, y_obj), float(rng.uniform(-math.pi, math.pi)))
-    corridor = _strip(np.array([x_obj, y_obj + 0.05]), goal - [0, 0.03], 0.09)
+    corridor = strip(np.array([x_obj, y_obj + 0.05]), goal - [0, 0.03], 0.09)
     region = ((-0.24, 0.24), (-0.2, y_max - 0.02))
     spot = _place_tool(rng, tool, [footprint(piece, placed.xy, placed.yaw, 0.005), corridor], region)
     if spot is None:
@@ -215,7 +215,7 @@ def _draw_pull(family: Family, tool: ObjectSpec | None, rng: np.random.Generator
     return TaskInstance(family.name, layout, (1,), (tuple(goal.round(4)),), (0.0, -1.0), allowed, 30, True)
 
 
-def _strip(a: np.ndarray, b: np.ndarray, half_width: float) -> np.ndarray:
+def strip(a: np.ndarray, b: np.ndarray, half_width: float) -> np.ndarray:
     """(4, 2) corners of the rectangle of half-width `half_width` around the segment a-b."""
     d = (b - a) / max(np.linalg.norm(b - a), 1e-9)
     n = np.array([-d[1], d[0]]) * half_width
@@ -228,7 +228,7 @@ def _place_tool(rng, tool: ObjectSpec, keep_out: list[np.ndarray], region=PLACE_
         yaw = float(rng.uniform(-math.pi, math.pi))
         xy = (float(rng.uniform(x0, x1)), float(rng.uniform(y0, y1)))
         rect = footprint(tool, xy, yaw, margin=0.01)
-        if _inside(rect, 0.0, region) and not any(rects_overlap(rect, k) for k in keep_out):
+        if inside(rect, 0.0, region) and not any(rects_overlap(rect, k) for k in keep_out):
             return Placement(tool, xy, yaw)
     return None
 

@@ -26,6 +26,7 @@ import torch
 from gvf_data.card import package_versions
 from gvf_data.constants import ACTION_KEY, GOAL_KEY, IMAGE_KEY, STATE_KEY
 from gvf_data.dataset import open_dataset
+from gvf_data.layouts import grip_yaw_gap
 from gvf_data.seeds import stream
 from gvf.pipelines.training import (Episodes, check_output, fit, images_tensor, is_main_process, load_episodes, resolve_device,
                                 save_final, split_episodes)
@@ -168,9 +169,8 @@ def grasp_point_errors(policy, ep: Episodes, grasp: np.ndarray, device: str) -> 
     policy.train()
 
     def errors(guess: np.ndarray) -> tuple[float, float]:  # median cm, median degrees (mod 180)
-        yaw = (guess[:, 2] - grasp[t0, 2]) % np.pi
         return (round(float(np.median(100 * np.linalg.norm(guess[:, :2] - grasp[t0, :2], axis=-1))), 2),
-                round(float(np.degrees(np.median(np.minimum(yaw, np.pi - yaw)))), 1))
+                round(float(np.degrees(np.median(grip_yaw_gap(guess[:, 2], grasp[t0, 2])))), 1))
 
     # Reference: one guess for every episode, the mean point and the circular mean of the doubled yaw.
     labelled = grasp[~np.isnan(grasp[:, 0])]

@@ -8,8 +8,9 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
-from proposal_quality import goal_blind  # noqa: E402
+from proposal_quality import goal_blind, play, sweep_summary  # noqa: E402
 from ranking_diagnosis import auc, diagnose  # noqa: E402
+from gvf_data.env import TabletopEnv  # noqa: E402
 from gvf_data.tasks import get_family, get_task  # noqa: E402
 
 
@@ -34,6 +35,35 @@ def test_goal_blind_goals_are_drawn_as_the_demos_draw_them():
     for _ in range(20):
         (gx, gy), = goal_blind(hook, rng).goals
         assert abs(gx - piece[0]) <= 0.02 + 1e-4 and y_max - 0.07 - 1e-4 <= gy <= y_max - 0.03 + 1e-4
+
+
+def test_the_demonstrator_moves_the_pile_towards_its_goals_and_the_summary_says_which_way():
+    """Played by the scripted demonstrator, a sweep moves the pile over 3 cm within 30 deg of the goals; the summary
+    counts samples aimed at the goals, and tells samples all one way (heading_alike 1) from samples spread all round."""
+    from gvf.pipelines.demonstrator import ScriptedDemonstrator
+
+    task = get_task("seen_sweep_t_rake").instance()
+    env = TabletopEnv()
+    try:
+        demo = ScriptedDemonstrator(task, env, np.random.default_rng(0))
+        played = play(env, task, lambda obs, t: demo.act(obs))
+    finally:
+        env.close()
+    assert played["tool_grasped"] and played["moved_cm"] > 3 and played["aim_off_deg"] < 30, played
+    start = np.array([task.layout.objects[i].xy for i in task.designated]).mean(0)  # as laid out, before settling
+    dx, dy = np.asarray(task.goals).mean(0) - start
+    off = np.angle(np.exp(1j * (played["heading"] - np.arctan2(dy, dx))))  # wrapped to (-pi, pi]
+    assert abs(off) == pytest.approx(np.radians(played["aim_off_deg"]), abs=0.02)
+
+    def sample(heading_deg, aim_off_deg, moved=6.0, grasped=True):
+        return {"tool_grasped": grasped, "moved_cm": moved, "heading": np.radians(heading_deg), "aim_off_deg": aim_off_deg}
+
+    one_way = sweep_summary([sample(40, 10), sample(40, 10), sample(40, 10), sample(0, 50, moved=1.0)])
+    assert one_way["moved_3cm"] == 0.75 and one_way["aimed_moved"] == 0.75 and one_way["heading_alike"] == pytest.approx(1.0)
+    spread = sweep_summary([sample(a, abs(a - 90) % 360) for a in (0, 90, 180, 270)] + [sample(0, 0, grasped=False, moved=0.5)])
+    assert spread["heading_alike"] == pytest.approx(0.0, abs=1e-9) and spread["aimed_moved"] == 0.2
+    assert spread["moved_3cm_grasped"] == 1.0 and spread["moved_3cm"] == 0.8
+    assert sweep_summary([sample(0, 0, moved=1.0)])["heading_alike"] is None  # no two movers, no spread to tell
 
 
 def test_auc_is_one_for_a_perfect_score_half_for_ties_and_none_for_one_class():

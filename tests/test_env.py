@@ -5,7 +5,7 @@ import pytest
 
 from gvf_data import tools
 from gvf_data.env import EnvConfig, TabletopEnv
-from gvf_data.layouts import LayoutSampler, episode_rng, footprint, place_objects, rects_overlap
+from gvf_data.layouts import LayoutSampler, episode_rng, footprint, grip_yaw_gap, place_objects, rects_overlap
 from gvf_data.scene import Layout, Placement
 
 
@@ -64,6 +64,14 @@ def test_placements_do_not_overlap():
     assert not any(rects_overlap(a, b) for i, a in enumerate(rects) for b in rects[i + 1:])
     square = np.array([[0, 0], [1, 0], [1, 1], [0, 1.0]])
     assert rects_overlap(square, square + 0.5) and not rects_overlap(square, square + [1.5, 0])
+
+
+def test_a_grip_turned_a_half_turn_is_the_same_grip():
+    assert grip_yaw_gap(0.3, 0.3 + np.pi) == pytest.approx(0.0, abs=1e-12)
+    assert grip_yaw_gap(0.1, -0.1) == pytest.approx(0.2)
+    assert grip_yaw_gap(np.pi - 0.1, 0.1) == pytest.approx(0.2)  # across the wrap, not the long way round
+    gaps = grip_yaw_gap(np.linspace(-7, 7, 101), 0.5)
+    assert gaps.shape == (101,) and gaps.min() >= 0 and gaps.max() <= np.pi / 2 + 1e-12
 
 
 def test_same_layout_and_actions_give_identical_frames():

@@ -3,13 +3,18 @@ Playwright loads the served viewer, connects to the recording, draws the episode
 layout, and logs no errors to the console. The machine is offline, so requests to other hosts (Rerun's telemetry,
 web fonts, the examples manifest) are refused at once and the errors they cause are told apart from the viewer's own.
 
-The viewer and the browser each run in their own process group with a deadline, and are killed with everything
-they started when it passes: a wedged Chromium or Playwright driver fails this test, it never stalls the suite.
+The viewer and the browser each run with a deadline, and are killed with everything they started when it passes or
+the test is interrupted: a wedged Chromium or Playwright driver fails this test, it never stalls the suite. Chromium
+starts in a session of its own and its crash handler leaves it (re-parented), out of reach of a process-group kill, so
+the browser side makes itself the subreaper of what it starts (orphans stay below it) and the kill walks /proc's
+parent links. Output goes to files, not pipes, so a process that outlives the kill cannot block the read. The browser
+runs at a lower priority, so it takes the cores the suite's other tests leave idle rather than starving them.
 Run as a script (`python test_web_viewer.py URL R,G,B`), this file is the browser side: it prints what it saw as JSON.
 """
 
 from __future__ import annotations
 
+import ctypes
 import json
 import os
 import queue
@@ -18,6 +23,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -29,7 +35,50 @@ CHROMIUM = Path("/usr/bin/chromium")
 LOCAL = {"localhost", "127.0.0.1"}
 # What a refused request to another host prints (and nothing else may be an error)
 OFFLINE = re.compile(r"Failed to load resource: net::ERR_FAILED|TypeError: Failed to fetch|Failed to load examples")
-BROWSER_SECONDS = 420  # the browser side's deadline: it takes ~40 s here, ~80 s with both cores busy
+BROWSER_SECONDS = 480  # the browser side's deadline: it takes ~40 s here, ~110 s with both cores busy
+DRAW_SECONDS = 300  # the wasm viewer compiles its shaders on the CPU: tens of seconds, minutes on a busy machine
+SHOT_MS = 90_000  # one screenshot of the software-rasterised page: seconds, over 30 s on a loaded machine
+PR_SET_CHILD_SUBREAPER = 36  # prctl(2)
+
+
+def parents() -> dict[int, int]:
+    """pid -> parent pid of every process, from /proc (the name field may hold spaces and parentheses)."""
+    found = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():  # /proc/self, /proc/meminfo, ...
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:  # it ended while listed
+            continue
+        found[int(entry.name)] = int(stat[stat.rindex(")") + 2:].split()[1])
+    return found
+
+
+def kill_tree(pid: int) -> None:
+    """SIGKILL `pid` and every process below it. Each round stops the whole tree first, so nothing forks or is
+    re-parented between the walk and the kill; a second round catches what a race let through."""
+    assert pid != os.getpid(), "kill_tree kills what is below this process, never itself"
+    for _ in range(2):
+        links, tree, todo = parents(), set(), [pid]
+        while todo:
+            p = todo.pop()
+            if p not in tree and (p == pid or p in links):
+                tree.add(p)
+                todo.extend(child for child, parent in links.items() if parent == p)
+        for sig in (signal.SIGSTOP, signal.SIGKILL):
+            for p in tree:
+                try:
+                    os.kill(p, sig)
+                except ProcessLookupError:
+                    pass
+
+
+def kill_descendants() -> None:
+    """Kill everything below this process (not itself): what Chromium leaves behind when it closes."""
+    links = parents()
+    for child in [c for c, parent in links.items() if parent == os.getpid()]:
+        kill_tree(child)
 
 
 def share_of(png: bytes, colour: np.ndarray, tol: int = 10) -> float:
@@ -41,16 +90,18 @@ def share_of(png: bytes, colour: np.ndarray, tol: int = 10) -> float:
 
 def browse(url: str, colour: np.ndarray) -> dict:
     """Open `url` in headless Chromium; wait (up to 300 s) until `colour` covers 1 % of the page; collect the console."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
     from playwright.sync_api import sync_playwright
 
     console, refused, shown = [], [], 0.0
     with sync_playwright() as pw:
         # --disable-dev-shm-usage: a container's /dev/shm is often 64 MB, too small for the wasm viewer's tab
         browser = pw.chromium.launch(executable_path=str(CHROMIUM), timeout=60_000,
-                                     args=["--no-sandbox", "--disable-dev-shm-usage", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
+                                     args=["--no-sandbox", "--disable-dev-shm-usage", "--use-angle=swiftshader",
+                                           "--enable-unsafe-swiftshader", "--disable-crash-reporter"])
         try:
-            page = browser.new_page(viewport={"width": 1600, "height": 1000})
-            page.set_default_timeout(30_000)
+            page = browser.new_page(viewport={"width": 1280, "height": 800})
+            page.set_default_timeout(60_000)
 
             def offline(route):
                 if urlparse(route.request.url).hostname in LOCAL:
@@ -63,10 +114,13 @@ def browse(url: str, colour: np.ndarray) -> dict:
             page.on("console", lambda m: console.append((m.type, m.text)))
             page.on("pageerror", lambda e: console.append(("pageerror", str(e))))
             page.goto(url)
-            deadline = time.time() + 300  # the wasm viewer compiles its shaders on the CPU: tens of seconds, more on a busy machine
+            deadline = time.time() + DRAW_SECONDS
             while time.time() < deadline and shown < 0.01:
                 page.wait_for_timeout(5000)
-                shown = share_of(page.screenshot(), colour)
+                try:
+                    shown = share_of(page.screenshot(timeout=SHOT_MS), colour)
+                except PlaywrightTimeout:  # a page too busy to be captured has not drawn yet
+                    pass
             page.wait_for_timeout(5000)  # errors logged while the views settle count too
         finally:
             browser.close()
@@ -74,7 +128,12 @@ def browse(url: str, colour: np.ndarray) -> dict:
 
 
 if __name__ == "__main__":
-    print(json.dumps(browse(sys.argv[1], np.array([float(c) for c in sys.argv[2].split(",")]))))
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0)  # orphans of Chromium stay below us
+    os.nice(10)  # the suite's other tests come first
+    try:
+        print(json.dumps(browse(sys.argv[1], np.array([float(c) for c in sys.argv[2].split(",")]))))
+    finally:
+        kill_descendants()
     sys.exit(0)
 
 import pytest  # noqa: E402 (the browser side above needs none of the test's imports)
@@ -115,16 +174,22 @@ def printed_url(proc: subprocess.Popen, timeout: float) -> str:
     pytest.fail(f"gvf view printed no address in {timeout:.0f} s:\n" + "".join(printed))
 
 
-def run_group(args: list[str], timeout: float) -> subprocess.CompletedProcess:
-    """Run `args` in a new process group; past `timeout` kill the group (and whatever it started) and fail."""
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    try:
-        out, err = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        out, err = proc.communicate()
-        pytest.fail(f"{' '.join(args[:2])} did not finish in {timeout:.0f} s; killed:\n{err[-3000:]}")
-    return subprocess.CompletedProcess(args, proc.returncode, out, err)
+def run_bounded(args: list[str], timeout: float) -> subprocess.CompletedProcess:
+    """Run `args`; past `timeout`, or if the test is interrupted, kill it with whatever it started (and fail)."""
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen(args, stdout=out, stderr=err, text=True, start_new_session=True)
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            kill_tree(proc.pid)
+            proc.wait(timeout=30)
+            err.seek(0)
+            pytest.fail(f"{' '.join(args[:2])} did not finish in {timeout:.0f} s; killed:\n{err.read()[-3000:]}")
+        except BaseException:  # pytest-timeout or ^C: nothing of it may outlive the test
+            kill_tree(proc.pid)
+            raise
+        out.seek(0), err.seek(0)
+        return subprocess.CompletedProcess(args, proc.returncode, out.read(), err.read())
 
 
 @pytest.mark.timeout(BROWSER_SECONDS + 240)  # every wait below is bounded; this is the backstop
@@ -139,9 +204,9 @@ def test_served_viewer_loads_the_episode_in_headless_chromium(small_random_datas
         url = printed_url(proc, timeout=240)
         assert f"localhost:{port}/?url=" in url and str(grpc_port) in url  # the bare port would open Rerun's welcome screen
         colour = table_colour(small_random_dataset, 0)
-        browser = run_group([sys.executable, __file__, url, ",".join(map(str, colour))], BROWSER_SECONDS)
+        browser = run_bounded([sys.executable, __file__, url, ",".join(map(str, colour))], BROWSER_SECONDS)
     finally:
-        os.killpg(proc.pid, signal.SIGKILL)  # the viewer's servers with it; nothing of it is checked after this
+        kill_tree(proc.pid)  # the viewer's servers with it; nothing of it is checked after this
         proc.wait(timeout=30)
     assert browser.returncode == 0, browser.stderr[-3000:]
     seen = json.loads(browser.stdout.strip().splitlines()[-1])
@@ -153,3 +218,48 @@ def test_served_viewer_loads_the_episode_in_headless_chromium(small_random_datas
     errors = [text for kind, text in seen["console"] if kind in ("error", "pageerror") and not OFFLINE.search(text)]
     assert not errors, errors
     assert all(urlparse(u).hostname not in LOCAL for u in seen["refused"])
+
+
+ORPHANING = """
+import ctypes, os, time
+ctypes.CDLL(None).prctl(36, 1, 0, 0, 0)  # a subreaper, as the browser side
+if os.fork() == 0:  # a child that starts a session of its own (as Playwright starts Chromium) ...
+    os.setsid()
+    orphan = os.fork()
+    if orphan == 0:  # ... and a grandchild that it leaves behind (as Chromium's crash handler)
+        time.sleep(600)
+    else:
+        print(orphan, flush=True)
+        os._exit(0)
+time.sleep(600)
+"""
+
+
+def state(pid: int) -> str | None:
+    """A process's state letter from /proc (R, S, T, Z, ...); None once it is gone."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    return stat[stat.rindex(")") + 2:].split()[0]
+
+
+def test_kill_tree_reaches_an_orphan_in_a_session_of_its_own():
+    proc = subprocess.Popen([sys.executable, "-c", ORPHANING], stdout=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        orphan = int(proc.stdout.readline())
+        deadline = time.time() + 30
+        while parents().get(orphan) != proc.pid and time.time() < deadline:  # its parent has exited
+            time.sleep(0.1)
+        assert parents()[orphan] == proc.pid  # re-parented to the subreaper, not to init
+        assert os.getsid(orphan) != os.getpgid(proc.pid)  # a process-group kill would miss it
+        kill_tree(proc.pid)
+        proc.wait(timeout=30)
+        assert proc.returncode == -signal.SIGKILL
+        deadline = time.time() + 30
+        while state(orphan) not in ("Z", None) and time.time() < deadline:
+            time.sleep(0.1)
+        assert state(orphan) in ("Z", None)  # killed: gone, or a zombie until init reaps it
+    finally:
+        if proc.poll() is None:
+            kill_tree(proc.pid)
