@@ -431,7 +431,7 @@ TRAINABLE = {"proposal": "the action proposal model g_theta (MDN over action seq
 
 # Options of one model only: refused with another (the dataclass of each trainer holds the defaults)
 PROPOSAL_ONLY = ("components", "window", "shift", "grasp_weight", "pose_input", "points_input", "conv_kernel",
-                 "init_from")
+                 "point_temperature", "init_from")
 PREDICTOR_ONLY = ("preset", "loss", "change_weight", "transforms", "push", "warmup", "track_weight", "track_points",
                   "track_tools", "track_balance")
 DEFAULT = " (default: the trainer config's, recorded in train_info.json)"
@@ -456,6 +456,8 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
                                                           "step the first frame's feature points (not in the paper)."),
               conv_kernel: Optional[int] = typer.Option(None, help="proposal/imitation: kernel size of the image encoder's three convs "
                                                         "(the paper's 3)."),
+              point_temperature: Optional[bool] = typer.Option(None, "--point-temperature", help="proposal/imitation: learn the "
+                                                               "spatial soft-argmax's temperature (default: fixed at 1)."),
               preset: Optional[str] = typer.Option(None, help="predictor: size preset, paper, lean or tiny."),
               loss: Optional[str] = typer.Option(None, help="predictor: image loss, l1 or l2."),
               change_weight: Optional[float] = typer.Option(None, help="predictor: extra image-loss weight on the pixels that change "
@@ -481,7 +483,7 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
     from gvf.pipelines.training import parse_dataset_arg
 
     options = dict(components=components, window=window, shift=shift, grasp_weight=grasp_weight, pose_input=pose_input,
-                   points_input=points_input, conv_kernel=conv_kernel, init_from=init_from, preset=preset, loss=loss, change_weight=change_weight,
+                   points_input=points_input, conv_kernel=conv_kernel, point_temperature=point_temperature, init_from=init_from, preset=preset, loss=loss, change_weight=change_weight,
                    transforms=transforms, push=push, warmup=warmup, track_weight=track_weight, track_points=track_points,
                    track_tools=track_tools, track_balance=track_balance)
     try:

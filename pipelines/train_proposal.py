@@ -73,6 +73,8 @@ class TrainConfig:
     paper's model."""
     points_input: bool = False
     """Feed every later LSTM step the first frame's feature points (policies/proposal.py); False = the paper's model."""
+    point_temperature: bool = False
+    """Learn the spatial soft-argmax's temperature (policies/proposal.py); False = a fixed 1."""
     shift: int = 0
     """Random-shift augmentation (DrQ): each training image padded by this many pixels (edge copied) and cropped
     back at a random offset; 0 = none. The actions are not shifted: they move the hand relative to what it sees."""
@@ -181,6 +183,22 @@ def grasp_point_errors(policy, ep: Episodes, grasp: np.ndarray, device: str) -> 
 
 
 @torch.no_grad()
+def point_spread(policy, ep: Episodes, device: str) -> dict:
+    """How sharp the feature points are on the held-out episodes' first frames: the median over frames and channels of
+    each soft-argmax's effective number of positions (exp of its entropy; 1 = one pixel, H*W = uniform), and the
+    learned temperature where there is one."""
+    policy.eval()
+    encoder = policy.encoder
+    attention = encoder.points.attention(encoder.convs(images_tensor(ep.images[ep.starts], device)))  # (E, C, H*W)
+    policy.train()
+    entropy = -(attention * attention.clamp_min(1e-12).log()).sum(-1)  # (E, C)
+    out = {"point_spread_positions": round(float(entropy.exp().median()), 1), "point_spread_of": int(attention.shape[-1])}
+    if encoder.points.log_temperature is not None:
+        out["point_temperature_value"] = round(float(encoder.points.log_temperature.exp()), 4)
+    return out
+
+
+@torch.no_grad()
 def validation_nll(policy, ep: Episodes, horizon: int, goal: bool, device: str, batch: int = 128) -> float:
     """Mean NLL per action step over every window of the held-out episodes (nats, data units; an episode shorter than
     the window gives one, padded)."""
@@ -229,7 +247,8 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
     config_cls, policy_cls = (ImitationConfig, ImitationPolicy) if cfg.kind == "imitation" else (ProposalConfig, ProposalPolicy)
     pconf = config_cls(device=device, image_shape=(3, h, w), state_dim=episodes.state.shape[1], action_dim=episodes.action.shape[1],
                        horizon=cfg.horizon, num_components=cfg.num_components, grasp_weight=cfg.grasp_weight, pose_input=cfg.pose_input,
-                       points_input=cfg.points_input, conv_kernel=cfg.conv_kernel, push_to_hub=False)
+                       points_input=cfg.points_input, conv_kernel=cfg.conv_kernel, point_temperature=cfg.point_temperature,
+                       push_to_hub=False)
     grasp = grasp_labels(episodes) if cfg.grasp_weight > 0 else None
     policy = policy_cls(pconf).to(device)
     policy.set_normalization(episodes.stats)
@@ -239,7 +258,7 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
             "datasets": episodes.fingerprints, "world": episodes.world, "train_episodes": int(len(train_set.starts)), "val_episodes": int(len(val.starts)),
             "steps": cfg.steps, "batch_size": cfg.batch_size, "num_components": cfg.num_components, "horizon": cfg.horizon,
             "shift": cfg.shift, "grasp_weight": cfg.grasp_weight, "pose_input": cfg.pose_input,
-            "points_input": cfg.points_input, "conv_kernel": cfg.conv_kernel}
+            "points_input": cfg.points_input, "conv_kernel": cfg.conv_kernel, "point_temperature": cfg.point_temperature}
 
     parts: dict = {}  # the last step's loss terms: the NLL apart from the auxiliary loss
 
@@ -260,5 +279,6 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
     info["val_nll"] = round(validation_nll(policy, val, cfg.horizon, pconf.goal_conditioned, device), 4)
     if grasp is not None:
         info.update(grasp_point_errors(policy, val, grasp, device))
+    info.update(point_spread(policy, val, device))
     save_final(Path(cfg.out), policy, info)
     return info

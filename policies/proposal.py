@@ -25,6 +25,11 @@ Optional, not in the paper (`points_input`): every later LSTM step also reads th
 where the pieces and the tool lie need not survive in the LSTM's memory from the first step to the sweep, 10-20
 steps later (it is still the first frame: the open-loop rollout needs no observation either).
 
+Optional (`point_temperature`): the spatial soft-argmax divides the feature maps by a learned temperature (one
+scalar, started at 1), as Levine et al. (2016) learn theirs; the paper does not say. After batch norm and ReLU the
+maps are O(1) over 48 x 64 positions, so each softmax spreads over much of the image and its expected position is
+pulled towards the centre; a learned temperature can sharpen every point at once, faster than the batch norms' scales.
+
 Everything runs in normalised units (state and action standardised with the dataset's statistics, kept
 as buffers so a checkpoint is self-contained). The head returns a torch.distributions object.
 """
@@ -73,6 +78,7 @@ class ProposalConfig(PreTrainedConfig):
         grasp_weight: weight of the auxiliary grasp-point loss (module docstring); 0 = the paper's model.
         pose_input: feed the commanded pose (s_1 + the actions so far) to every later LSTM step (module docstring).
         points_input: feed the first frame's feature points to every later LSTM step (module docstring).
+        point_temperature: learn the spatial soft-argmax's temperature (module docstring); False = a fixed 1.
         lr: Adam learning rate.
     """
 
@@ -90,6 +96,7 @@ class ProposalConfig(PreTrainedConfig):
     grasp_weight: float = 0.0
     pose_input: bool = False
     points_input: bool = False
+    point_temperature: bool = False
     lr: float = 1e-3
     normalization_mapping: dict[str, NormalizationMode] = field(default_factory=lambda: {
         "VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.MEAN_STD, "ACTION": NormalizationMode.MEAN_STD})
@@ -179,11 +186,23 @@ class ChunkAgent:
 
 
 class SpatialSoftArgmax(nn.Module):
-    """(B, C, H, W) feature maps -> (B, 2C) expected (x, y) of each channel's softmax, in [-1, 1]."""
+    """(B, C, H, W) feature maps -> (B, 2C) expected (x, y) of each channel's softmax, in [-1, 1]; with
+    `learn_temperature` the maps are divided by a learned temperature first (a log-scalar, started at 1)."""
+
+    def __init__(self, learn_temperature: bool = False):
+        super().__init__()
+        # Only then a parameter: checkpoints of the paper's model keep their exact parameters.
+        self.log_temperature = nn.Parameter(torch.zeros(())) if learn_temperature else None
+
+    def attention(self, x: Tensor) -> Tensor:
+        """(B, C, H, W) -> (B, C, H*W): each channel's softmax over the positions."""
+        if self.log_temperature is not None:
+            x = x / self.log_temperature.exp()
+        return F.softmax(x.flatten(2), dim=-1)
 
     def forward(self, x: Tensor) -> Tensor:
         b, c, h, w = x.shape
-        attention = F.softmax(x.flatten(2), dim=-1)  # (B, C, H*W)
+        attention = self.attention(x)  # (B, C, H*W)
         ys = torch.linspace(-1, 1, h, device=x.device, dtype=x.dtype)
         xs = torch.linspace(-1, 1, w, device=x.device, dtype=x.dtype)
         grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")  # (H, W) each
@@ -195,14 +214,14 @@ class SpatialSoftArgmax(nn.Module):
 class ImageEncoder(nn.Module):
     """Three k x k convs (the paper's 3x3, 32 filters, batch norm, ReLU), then spatial soft-argmax feature points."""
 
-    def __init__(self, channels: int, kernel: int = 3):
+    def __init__(self, channels: int, kernel: int = 3, learn_temperature: bool = False):
         super().__init__()
         layers, c_in = [], 3
         for _ in range(3):
             layers += [nn.Conv2d(c_in, channels, kernel, padding=kernel // 2), nn.BatchNorm2d(channels), nn.ReLU()]
             c_in = channels
         self.convs = nn.Sequential(*layers)
-        self.points = SpatialSoftArgmax()
+        self.points = SpatialSoftArgmax(learn_temperature)
 
     def forward(self, image: Tensor) -> Tensor:
         return self.points(self.convs(image))  # (B, 2 * channels)
@@ -217,7 +236,7 @@ class ProposalPolicy(PreTrainedPolicy):
     def __init__(self, config: ProposalConfig, **kwargs):
         super().__init__(config)
         cfg = config
-        self.encoder = ImageEncoder(cfg.conv_channels, cfg.conv_kernel)
+        self.encoder = ImageEncoder(cfg.conv_channels, cfg.conv_kernel, cfg.point_temperature)
         n_points = 2 * cfg.conv_channels * (2 if cfg.goal_conditioned else 1)
         self.g_e = nn.Linear(n_points + cfg.state_dim, cfg.embed_dim)
         # g_a reads a_{t-1}, with pose_input the commanded pose, with points_input the first frame's feature points.

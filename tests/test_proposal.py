@@ -117,6 +117,22 @@ def test_the_encoder_sees_three_half_kernels_around_each_pixel(kernel):
     assert rows.min() == 24 - reach and rows.max() == 24 + reach and cols.min() == 32 - reach and cols.max() == 32 + reach
 
 
+def test_a_learned_temperature_starts_as_the_fixed_soft_argmax_and_sharpens_it_towards_the_peak():
+    fixed, learned = make_policy(k=1), make_policy(k=1, point_temperature=True)
+    assert fixed.encoder.points.log_temperature is None and "encoder.points.log_temperature" not in fixed.state_dict()
+    image = torch.rand(2, 3, 48, 64, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(learned.encoder(image), fixed.encoder(image))  # same weights, temperature 1: the same points
+    maps = torch.zeros(1, 1, 48, 64)
+    maps[0, 0, 12, 48] = 3.0  # one peak, of the size batch norm + ReLU give, at x = 48 of 0..63, y = 12 of 0..47
+    peak = torch.tensor([2 * 48 / 63 - 1, 2 * 12 / 47 - 1])
+    soft = learned.encoder.points(maps)[0]
+    assert (soft - peak).abs().min() > 0.3  # temperature 1: the flat rest of the map pulls the point to the centre
+    with torch.no_grad():
+        learned.encoder.points.log_temperature.fill_(np.log(0.2))
+    torch.testing.assert_close(learned.encoder.points(maps)[0], peak, atol=1e-3, rtol=0)
+    assert learned.encoder.points.log_temperature in set(learned.get_optim_params())  # trained with the rest
+
+
 def test_overfits_a_tiny_demo_set(tiny_demo_dataset):
     ep = load_episodes((tiny_demo_dataset,), 10)
     policy = make_policy(k=5)
@@ -211,11 +227,13 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     assert bad.returncode == 2 and "--pose-input is not an option of gvf train predictor" in bad.stderr
     info = json.loads(run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "shifted", "--steps", 3,
                               "--batch-size", 4, "--shift", 4, "--grasp-weight", 1, "--pose-input", "--points-input",
-                              "--conv-kernel", 5, "--json").stdout)
+                              "--conv-kernel", 5, "--point-temperature", "--json").stdout)
     assert info["shift"] == 4 and info["grasp_weight"] == 1 and np.isfinite(info["val_nll"])
-    assert info["pose_input"] is True and info["points_input"] is True and info["conv_kernel"] == 5
+    assert info["pose_input"] is True and info["points_input"] is True and info["conv_kernel"] == 5 and info["point_temperature"] is True
     reloaded = load_model(tmp_path / "shifted", PROPOSERS)
     assert reloaded.config.pose_input and reloaded.config.points_input and reloaded.encoder.convs[0].kernel_size == (5, 5)
+    assert reloaded.config.point_temperature and reloaded.encoder.points.log_temperature.item() != 0  # trained, then reloaded
+    assert 1 <= info["point_spread_positions"] <= info["point_spread_of"] == 48 * 64 and info["point_temperature_value"] > 0
     assert info["grasp_point_cm"] > 0 and info["grasp_point_cm_constant"] > 0, "the held-out demo's grasp point, read and guessed"
 
 
