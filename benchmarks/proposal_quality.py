@@ -1,7 +1,7 @@
 """Quality of a trained proposal model, for diagnosis (privileged: nothing here is a method).
 
     .venv/bin/python benchmarks/proposal_quality.py --policy OUT [--compare OUT1] [--samples 16] [--suite seen]
-        [--temperature 1.0] [--out FILE.json]
+        [--temperature 1.0] [--mode-temperature T] [--out FILE.json]
 
 - held-out NLL of --policy next to --compare (e.g. the 1-component model trained the same way);
 - open loop: for each task of the suite, M sequences of the task's step budget are sampled from the first
@@ -131,10 +131,11 @@ def demo_reference(task, env: TabletopEnv, demos: int, seed: int) -> dict:
     return {"grasp_rate": float(np.mean([r["tool_grasped"] for r in results])), **descent_summary(results)}
 
 
-def oracle_best_of_m(policy, task, samples: int, seed: int, env: TabletopEnv, temperature: float = 1.0) -> dict:
+def oracle_best_of_m(policy, task, samples: int, seed: int, env: TabletopEnv, temperature: float = 1.0,
+                     mode_temperature: float | None = None) -> dict:
     obs = env.reset(task.layout, task.allowed_region)
     seqs = policy.sample(observation_batch(obs.image, obs.state), samples, horizon=task.steps, temperature=temperature,
-                         generator=torch.Generator().manual_seed(seed))[0].numpy()
+                         mode_temperature=mode_temperature, generator=torch.Generator().manual_seed(seed))[0].numpy()
     results = [play(env, task, lambda obs, t: seq[t]) for seq in seqs]  # (T, A) each, played open loop
     return {**best_of_m(results), "descent": descent_summary(results),
             "descent_grasped": descent_summary([r for r in results if r["tool_grasped"]])}
@@ -189,6 +190,8 @@ def main() -> None:
     parser.add_argument("--suite", default="seen")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--temperature", type=float, default=1.0, help="the proposal's sampling temperature")
+    parser.add_argument("--mode-temperature", type=float, default=None,
+                        help="the temperature of the mixture's weights alone (default: --temperature's)")
     parser.add_argument("--out", default=None, help="also write the report here")
     parser.add_argument("--demos", type=int, default=4, help="scripted demos per task for the descent reference (0: none)")
     args = parser.parse_args()
@@ -199,6 +202,8 @@ def main() -> None:
               "policy": args.policy or "goal-blind demonstrator", "samples": args.samples, "suite": args.suite}
     if args.policy:
         report["temperature"] = args.temperature
+        if args.mode_temperature is not None:
+            report["mode_temperature"] = args.mode_temperature
     for key, path in (("policy", args.policy), ("compare", args.compare)):
         info_path = os.path.join(path, "train_info.json") if path else None
         if info_path and os.path.exists(info_path):  # a checkpoint's pretrained_model/ has none: no held-out NLL yet
@@ -215,7 +220,8 @@ def main() -> None:
         if policy is None:
             rows.append({"task": spec.name, **imitator_best_of_m(task, args.samples, args.seed + k, env)})
             continue
-        row = {"task": spec.name, **oracle_best_of_m(policy, task, args.samples, args.seed + k, env, args.temperature)}
+        row = {"task": spec.name, **oracle_best_of_m(policy, task, args.samples, args.seed + k, env, args.temperature,
+                                                           args.mode_temperature)}
         if args.demos:
             row["demo"] = demo_reference(task, env, args.demos, args.seed + k)
         rows.append(row)

@@ -330,7 +330,7 @@ class ProposalPolicy(PreTrainedPolicy):
         return points, self.lstm(embed)
 
     def step(self, prev_action: Tensor, hc: tuple[Tensor, Tensor], temperature: float = 1.0, pose: Tensor | None = None,
-             points: Tensor | None = None):
+             points: Tensor | None = None, mode_temperature: float | None = None):
         """One LSTM step on g_a(a_{t-1}) (normalised units; with pose_input, also the commanded pose (B, A) in
         data units; with points_input, also the first frame's feature points (B, 2C)) -> (mixture over a_t, new state)."""
         inputs = [prev_action]
@@ -340,15 +340,17 @@ class ProposalPolicy(PreTrainedPolicy):
         if self.config.points_input:
             inputs.append(points)
         h, c = self.lstm(F.relu(self.g_a(torch.cat(inputs, dim=-1))), hc)
-        return self.mixture(self.head(h), temperature), (h, c)
+        return self.mixture(self.head(h), temperature, mode_temperature), (h, c)
 
-    def mixture(self, out: Tensor, temperature: float = 1.0) -> MixtureSameFamily:
+    def mixture(self, out: Tensor, temperature: float = 1.0, mode_temperature: float | None = None) -> MixtureSameFamily:
         """Head output (B, K + 2KA) -> a mixture of K diagonal Gaussians over the normalised action."""
         k, a = self.config.num_components, self.config.action_dim
         logits, mean, log_std = out.split([k, k * a, k * a], dim=-1)
         std = F.softplus(log_std.reshape(-1, k, a)) + self.config.min_std
         # Temperature: sharper (<1) or flatter (>1) component weights and widths; 1 is the model itself.
-        weights = Categorical(logits=logits / temperature)
+        # mode_temperature, where given, sets the weights' apart: 1 keeps the demos' spread over modes (a push's
+        # direction) while the widths are sharpened (how precisely each mode is followed).
+        weights = Categorical(logits=logits / (temperature if mode_temperature is None else mode_temperature))
         components = Independent(Normal(mean.reshape(-1, k, a), std * temperature**0.5), 1)
         return MixtureSameFamily(weights, components)
 
@@ -373,8 +375,10 @@ class ProposalPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def sample(self, batch: dict[str, Tensor], num_samples: int, horizon: int | None = None, temperature: float = 1.0,
-               generator: torch.Generator | None = None, noise: tuple[Tensor, Tensor] | None = None) -> Tensor:
-        """(B, M, T, A) action sequences (data units): M samples per observation in one batched rollout.
+               generator: torch.Generator | None = None, noise: tuple[Tensor, Tensor] | None = None,
+               mode_temperature: float | None = None) -> Tensor:
+        """(B, M, T, A) action sequences (data units): M samples per observation in one batched rollout; `temperature`
+        scales the component weights and widths alike, unless `mode_temperature` sets the weights' (see mixture).
 
         All randomness is drawn up front, `noise` = (uniform (B*M, T) for the component, normal (B*M, T, A)),
         so sample m of a batch equals a single rollout given the m-th slice of the same noise. Call in
@@ -393,7 +397,7 @@ class ProposalPolicy(PreTrainedPolicy):
         pose = batch[STATE_KEY][:, : self.config.action_dim].repeat_interleave(num_samples, 0)  # (B*M, A) commanded, data units
         out = []
         for t in range(horizon):
-            dist, hc = self.step(prev, hc, temperature, pose, points)
+            dist, hc = self.step(prev, hc, temperature, pose, points, mode_temperature)
             prev = self._draw(dist, uniform[:, t], normal[:, t])  # (B*M, A)
             pose = pose + self.norm.unaction(prev)
             out.append(prev)

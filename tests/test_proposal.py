@@ -71,6 +71,23 @@ def test_batched_sampling_matches_single_rollouts():
     assert cold[0, :, 0].std() < hot[0, :, 0].std(), "a low temperature concentrates the samples"
 
 
+def test_a_mode_temperature_sets_the_weights_apart_from_the_widths():
+    policy = make_policy(k=4)
+    out = torch.randn(3, 4 + 2 * 4 * 4, generator=torch.Generator().manual_seed(0))
+    both, split = policy.mixture(out, 0.5), policy.mixture(out, 0.5, mode_temperature=1.0)
+    model = policy.mixture(out)
+    torch.testing.assert_close(split.mixture_distribution.probs, model.mixture_distribution.probs)  # the model's weights
+    torch.testing.assert_close(split.component_distribution.stddev, both.component_distribution.stddev)  # widths at 0.5
+    assert not torch.allclose(both.mixture_distribution.probs, model.mixture_distribution.probs)
+    torch.testing.assert_close(policy.mixture(out, 0.5, mode_temperature=0.5).log_prob(out[:, :4]), both.log_prob(out[:, :4]))
+    b, g = batch(b=1), torch.Generator().manual_seed(2)
+    noise = (torch.rand(5, 10, generator=g), torch.randn(5, 10, 4, generator=g))
+    assert torch.equal(policy.sample(b, 5, temperature=0.5, noise=noise),
+                       policy.sample(b, 5, temperature=0.5, mode_temperature=0.5, noise=noise))
+    assert not torch.equal(policy.sample(b, 5, temperature=0.5, noise=noise),
+                           policy.sample(b, 5, temperature=0.5, mode_temperature=2.0, noise=noise))
+
+
 @pytest.mark.parametrize("inputs", [dict(pose_input=True), dict(points_input=True), dict(pose_input=True, points_input=True)])
 def test_step_inputs_are_the_same_in_sampling_and_in_training(inputs):
     """Each later step reads s_1 + the actions so far (pose_input) and the first frame's feature points (points_input):
