@@ -41,17 +41,22 @@ SHOT_MS = 90_000  # one screenshot of the software-rasterised page: seconds, ove
 PR_SET_CHILD_SUBREAPER = 36  # prctl(2)
 
 
+def stat_fields(pid: int) -> list[str] | None:
+    """The fields of /proc/PID/stat after the name (state, parent pid, ...); None once the process is gone.
+    The name, in parentheses, may hold spaces and parentheses itself: the fields start after the last ')'."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    return stat[stat.rindex(")") + 2:].split()
+
+
 def parents() -> dict[int, int]:
-    """pid -> parent pid of every process, from /proc (the name field may hold spaces and parentheses)."""
+    """pid -> parent pid of every process, from /proc."""
     found = {}
     for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():  # /proc/self, /proc/meminfo, ...
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-        except OSError:  # it ended while listed
-            continue
-        found[int(entry.name)] = int(stat[stat.rindex(")") + 2:].split()[1])
+        if entry.name.isdigit() and (fields := stat_fields(int(entry.name))) is not None:  # not /proc/self; not ended
+            found[int(entry.name)] = int(fields[1])
     return found
 
 
@@ -220,9 +225,9 @@ def test_served_viewer_loads_the_episode_in_headless_chromium(small_random_datas
     assert all(urlparse(u).hostname not in LOCAL for u in seen["refused"])
 
 
-ORPHANING = """
+ORPHANING = f"""
 import ctypes, os, time
-ctypes.CDLL(None).prctl(36, 1, 0, 0, 0)  # a subreaper, as the browser side
+ctypes.CDLL(None).prctl({PR_SET_CHILD_SUBREAPER}, 1, 0, 0, 0)  # a subreaper, as the browser side
 if os.fork() == 0:  # a child that starts a session of its own (as Playwright starts Chromium) ...
     os.setsid()
     orphan = os.fork()
@@ -237,11 +242,8 @@ time.sleep(600)
 
 def state(pid: int) -> str | None:
     """A process's state letter from /proc (R, S, T, Z, ...); None once it is gone."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return None
-    return stat[stat.rindex(")") + 2:].split()[0]
+    fields = stat_fields(pid)
+    return fields[0] if fields else None
 
 
 def test_kill_tree_reaches_an_orphan_in_a_session_of_its_own():
