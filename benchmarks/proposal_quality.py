@@ -198,6 +198,9 @@ def main() -> None:
     t0 = time.time()
     if (args.policy is None) == (not args.imitator):
         parser.error("give --policy PATH (a proposal) or --imitator (the goal-blind demonstrator), not both")
+    for name, value in (("--temperature", args.temperature), ("--mode-temperature", args.mode_temperature)):
+        if value is not None and not value > 0:
+            parser.error(f"{name} must be positive (1 = the model itself), got {value}")
     report = {"command": " ".join(["benchmarks/proposal_quality.py", *sys.argv[1:]]),
               "policy": args.policy or "goal-blind demonstrator", "samples": args.samples, "suite": args.suite}
     if args.policy:
