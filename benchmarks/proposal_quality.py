@@ -12,7 +12,8 @@
   goals are drawn per episode (a push direction all round, 8-14 cm; a hook's piece pulled back into reach), so for a
   task's first frame the best such a proposal can do is the demonstrator itself aiming at goals drawn as the demos
   draw them for that scene (`goal_blind`); the best of M of those, scored against the task's own goals, is what the
-  demos' spread of modes leaves to the oracle ranking.
+  demos' spread of modes leaves to the oracle ranking. `--demo-source demo_steady` plays the steady demonstrator (its
+  incidental choices fixed) here and in the descent reference.
 - where grasps fail: at each sample's first descent (the step the reflex closes) the fingertips' distance
   across the handle's axis, how far past the handle's ends along it, and the yaw off the axis (mod 180 deg);
   the same for the scripted demonstrator on the same tasks as the reference (`--demos N`, 0 to skip).
@@ -41,6 +42,7 @@ from gvf_data.layouts import footprint, grip_yaw_gap, rects_overlap
 from gvf_data.tasks import evaluate, get_family, inside, strip, suite
 from gvf.policies.factory import PROPOSERS, load_model
 from gvf.policies.proposal import observation_batch
+from gvf.pipelines.sources import SOURCES, get_source
 
 
 def handle_frame(env: TabletopEnv, task) -> tuple[int, np.ndarray, np.ndarray, float]:
@@ -120,13 +122,13 @@ def descent_summary(results: list[dict]) -> dict:
     return out
 
 
-def demo_reference(task, env: TabletopEnv, demos: int, seed: int) -> dict:
+def demo_reference(task, env: TabletopEnv, demos: int, seed: int, config=None) -> dict:
     """The scripted demonstrator on the task: its grasps and descent errors (the tolerance that worked)."""
     from gvf.pipelines.demonstrator import ScriptedDemonstrator
 
     results = []
     for j in range(demos):  # the demonstrator reads the env only when it acts: play's reset comes first
-        demo = ScriptedDemonstrator(task, env, np.random.default_rng(seed * 1000 + j))
+        demo = ScriptedDemonstrator(task, env, np.random.default_rng(seed * 1000 + j), config)
         results.append(play(env, task, lambda obs, t: demo.act(obs)))
     return {"grasp_rate": float(np.mean([r["tool_grasped"] for r in results])), **descent_summary(results)}
 
@@ -168,7 +170,7 @@ def goal_blind(task, rng: np.random.Generator, tries: int = 500):
     raise RuntimeError(f"no goal of the demos' kind fits {task.family} task's scene")
 
 
-def imitator_best_of_m(task, samples: int, seed: int, env: TabletopEnv) -> dict:
+def imitator_best_of_m(task, samples: int, seed: int, env: TabletopEnv, config=None) -> dict:
     """M demonstrations of the task's scene, each aimed at goals drawn as the demos draw them (goal_blind), scored
     against the task's own goals: the best of M by privileged cost, and how often one sample alone solves the task."""
     from gvf.pipelines.demonstrator import ScriptedDemonstrator
@@ -176,7 +178,7 @@ def imitator_best_of_m(task, samples: int, seed: int, env: TabletopEnv) -> dict:
     rng = np.random.default_rng(seed)
     results = []
     for _ in range(samples):  # the demonstrator reads the env only when it acts: play's reset comes first
-        demo = ScriptedDemonstrator(goal_blind(task, rng), env, rng)
+        demo = ScriptedDemonstrator(goal_blind(task, rng), env, rng, config)
         results.append(play(env, task, lambda obs, t: demo.act(obs)))  # scored against the task's own goals
     return best_of_m(results)
 
@@ -194,6 +196,8 @@ def main() -> None:
                         help="the temperature of the mixture's weights alone (default: --temperature's)")
     parser.add_argument("--out", default=None, help="also write the report here")
     parser.add_argument("--demos", type=int, default=4, help="scripted demos per task for the descent reference (0: none)")
+    parser.add_argument("--demo-source", default="demo",
+                        help="the registered demo source whose demonstrator --imitator and the descent reference play")
     args = parser.parse_args()
     t0 = time.time()
     if (args.policy is None) == (not args.imitator):
@@ -201,8 +205,17 @@ def main() -> None:
     for name, value in (("--temperature", args.temperature), ("--mode-temperature", args.mode_temperature)):
         if value is not None and not value > 0:
             parser.error(f"{name} must be positive (1 = the model itself), got {value}")
+    try:
+        demo_config = get_source(args.demo_source).demo
+    except KeyError as e:
+        parser.error(str(e.args[0]))
+    if demo_config is None:
+        parser.error(f"--demo-source {args.demo_source} is not a scripted demonstrator; give one of: "
+                     f"{', '.join(name for name, source in SOURCES.items() if source.demo is not None)}")
     report = {"command": " ".join(["benchmarks/proposal_quality.py", *sys.argv[1:]]),
               "policy": args.policy or "goal-blind demonstrator", "samples": args.samples, "suite": args.suite}
+    if args.demo_source != "demo":
+        report["demo_source"] = args.demo_source
     if args.policy:
         report["temperature"] = args.temperature
         if args.mode_temperature is not None:
@@ -221,12 +234,12 @@ def main() -> None:
         if not task.use_tool:
             continue
         if policy is None:
-            rows.append({"task": spec.name, **imitator_best_of_m(task, args.samples, args.seed + k, env)})
+            rows.append({"task": spec.name, **imitator_best_of_m(task, args.samples, args.seed + k, env, demo_config)})
             continue
         row = {"task": spec.name, **oracle_best_of_m(policy, task, args.samples, args.seed + k, env, args.temperature,
                                                            args.mode_temperature)}
         if args.demos:
-            row["demo"] = demo_reference(task, env, args.demos, args.seed + k)
+            row["demo"] = demo_reference(task, env, args.demos, args.seed + k, demo_config)
         rows.append(row)
     env.close()
     report["tasks"] = rows

@@ -109,7 +109,7 @@ class CollectConfig:
         if get_source(self.source).needs_model != (self.policy is not None):
             raise ValueError(f"--policy CKPT is {'required' if get_source(self.source).needs_model else 'only for --source proposal'}"
                              f" (got --source {self.source}{' --policy ' + str(self.policy) if self.policy else ''})")
-        if self.source in ("demo", "proposal") and self.objects != "tools":
+        if get_source(self.source).goal_camera and self.objects != "tools":
             raise ValueError(f"--objects does not apply to --source {self.source}: it uses task scenes (a tool and pieces)")
 
 

@@ -43,6 +43,10 @@ class DemoConfig:
     """Standard deviation of the noise on dyaw (rad)."""
     grasp_spread: float = 0.4
     """Grasp points spread over this fraction of the handle's half-length around its centre."""
+    pull_grasp: tuple[float, float] = (0.3, 0.7)
+    """Range of a pulling grasp's point, as a fraction of the handle's half-length towards its end away from the head."""
+    face_temperature: float = 0.7
+    """Softness (rad) of the choice of working face and grasp yaw by how far the hand turns; 0 takes the cheapest."""
     detour: float = 0.6
     """Probability of carrying the tool around the left or right of the pile instead of straight."""
     min_steps: int = 24
@@ -53,6 +57,21 @@ class DemoConfig:
             raise ValueError("speed ranges must be (low, high) with 0 < low <= high <= 0.05 m per step (the action limit)")
         if self.carry_height <= 0.04:
             raise ValueError("carry_height must clear the 3.2 cm pieces: > 0.04 m")
+        if not (0 <= self.grasp_spread <= 1 and 0 <= self.pull_grasp[0] <= self.pull_grasp[1] <= 1):
+            raise ValueError("grasp_spread and the pull_grasp range (low, high) must lie in [0, 1] of the handle's half-length")
+        if self.face_temperature < 0 or not 0 <= self.detour <= 1:
+            raise ValueError("face_temperature must be >= 0 (0: the cheapest face) and detour a probability in [0, 1]")
+
+    @classmethod
+    def steady(cls) -> "DemoConfig":
+        """The same plan with its incidental choices fixed: what is left to vary is what the scene asks for.
+
+        The grasp is at the handle's centre (a pull's halfway to its end), the face and grasp yaw are the ones the
+        hand turns least to, the tool is carried straight, at one speed. Still drawn per demo: the push direction
+        and distance (the goals), the gap behind the pile, a pulled piece's side of the hook, the action noise.
+        """
+        return cls(speed=(0.0425, 0.0425), push_speed=(0.028, 0.028), grasp_spread=0.0, pull_grasp=(0.5, 0.5),
+                   face_temperature=0.0, detour=0.0)
 
 
 @dataclass
@@ -193,7 +212,7 @@ class ScriptedDemonstrator:
         axis = axis / np.linalg.norm(axis)
         half = handle.half_extent()[:2] @ np.abs(axis)
         # Pulling reaches farthest grasping near the handle's end away from the head.
-        u = self.rng.uniform(0.3, 0.7) if pulling else self.rng.uniform(-cfg.grasp_spread, cfg.grasp_spread)
+        u = self.rng.uniform(*cfg.pull_grasp) if pulling else self.rng.uniform(-cfg.grasp_spread, cfg.grasp_spread)
         if pulling and axis[0] < 0:
             u = -u
         grasp_local = np.asarray(handle.pos[:2]) + axis * u * max(half - 0.015, 0.0)
@@ -216,7 +235,8 @@ class ScriptedDemonstrator:
                 hand_push = _wrap(tool_yaw - (t_yaw - g))
                 options.append((name, face, g))
                 costs.append(abs(g - self._hand()[3]) + abs(hand_push - g))
-        p = np.exp(-(np.asarray(costs) - min(costs)) / 0.7)
+        costs = np.asarray(costs) - min(costs)
+        p = np.exp(-costs / cfg.face_temperature) if cfg.face_temperature > 0 else (costs == 0).astype(float)
         name, face, g = options[self.rng.choice(len(options), p=p / p.sum())]
         contact = self._contact(tool, face, pulling)
         side = self.rng.choice([-1.0, 0.0, 1.0], p=[cfg.detour / 2, 1 - cfg.detour, cfg.detour / 2])

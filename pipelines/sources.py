@@ -53,6 +53,8 @@ class Source:
     """Acts with a trained model given by --policy CKPT."""
     goal_camera: bool = False
     """Episodes have a task: record its goal image as the camera observation.images.goal."""
+    demo: DemoConfig | None = None
+    """How the scripted demonstrator moves, for the sources that are one."""
 
 
 def _random_setup(rng, pool, objects) -> Setting:
@@ -78,6 +80,19 @@ def _demo_task_string(setting: Setting, objects: str) -> str:
     return get_family(setting.task.family).task_string(setting.task)  # the family words it (Family.task_string)
 
 
+def _demo_source(name: str, description: str, config: DemoConfig) -> Source:
+    """A source of scripted demonstrations that move as `config` says."""
+    return Source(
+        name, description, _demo_setup,
+        lambda rng, env, setting, model: ScriptedDemonstrator(setting.task, env, rng, config),
+        _demo_task_string,
+        min_steps=config.min_steps,
+        keep_only_successes=True,
+        goal_camera=True,
+        demo=config,
+    )
+
+
 SOURCES: dict[str, Source] = {
     "random": Source(
         "random",
@@ -90,7 +105,7 @@ SOURCES: dict[str, Source] = {
         lambda rng, env, setting, model: RandomPolicy(RandomPolicyConfig(), rng),
         lambda setting, objects: f"random interaction with {objects} on the table",
     ),
-    "demo": Source(
+    "demo": _demo_source(
         "demo",
         "Teleop-style demonstrations of tool use (a scripted stand-in for the paper's kinesthetic teaching, "
         "with privileged state): approach the tool's handle, descend so the grasp reflex closes, lift, carry "
@@ -103,12 +118,17 @@ SOURCES: dict[str, Source] = {
         "along the handle, speed and noise. These modes are far apart in action space (e.g. a detour of +-5 "
         "to 9 cm, yaw targets pi apart), so a unimodal policy averaging them would carry the tool through "
         "the pile or turn it halfway; `meta/gvf_episodes.jsonl` records each demo's choices.",
-        _demo_setup,
-        lambda rng, env, setting, model: ScriptedDemonstrator(setting.task, env, rng),
-        _demo_task_string,
-        min_steps=DemoConfig().min_steps,
-        keep_only_successes=True,
-        goal_camera=True,
+        DemoConfig(),
+    ),
+    "demo_steady": _demo_source(
+        "demo_steady",
+        "The same scripted demonstrations of tool use as the `demo` source, with their incidental choices fixed "
+        "(`DemoConfig.steady`): the handle is grasped at its centre (a hook halfway to its end), the working face "
+        "and the grasp's way round are the ones the hand turns least to, the tool is carried straight over the "
+        "pile, at one speed. What still varies is what the scene asks for: the push direction and distance (the "
+        "per-episode goals), the gap left behind the pile, the side of a hook a pulled piece is met on, and the "
+        "Gaussian noise on every action. Only successful demos are kept unless --keep-failures.",
+        DemoConfig.steady(),
     ),
     "proposal": Source(
         "proposal",

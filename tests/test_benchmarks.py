@@ -150,3 +150,15 @@ def test_the_diagnosis_measures_a_map_that_stays_put_as_no_motion():
     row = diagnose(_StillPredictor(), case)
     assert row["moved"] == 0.25 and row["false_motion_px"] == 0.0 and row["predicted_motion_px"] == 0.0
     assert row["true_motion_px"] == 3.0 and row["detection_auc"] == 0.5  # it cannot tell the mover apart
+
+
+def test_the_imitator_plays_a_registered_demonstrator_and_names_the_valid_ones():
+    """`--demo-source` takes the demonstrator of a registered demo source; a source that is no demonstrator, or no
+    source at all, is refused naming the valid ones, before anything runs."""
+    import subprocess
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "proposal_quality.py"
+    for bad, said in (("random", "is not a scripted demonstrator; give one of: demo, demo_steady"),
+                      ("nope", "unknown source 'nope'; valid sources: random, demo, demo_steady, proposal")):
+        out = subprocess.run([sys.executable, str(script), "--imitator", "--demo-source", bad], capture_output=True, text=True)
+        assert out.returncode == 2 and said in out.stderr, out.stderr

@@ -75,6 +75,46 @@ def test_demonstrator_succeeds_on_train_tools(tool):
     assert all(r["tool_grasped"] for r in results), "every tool demo grasps its tool"
 
 
+def test_the_steady_demonstrator_fixes_its_incidental_choices_and_still_succeeds():
+    """`demo_steady`: the grasp at the handle's centre (a pull's halfway out), no detour, one speed, the face the hand
+    turns least to; only what the scene asks for still varies. Real physics, the same scenes as the varied source."""
+    from gvf.pipelines.demonstrator import DemoConfig, ScriptedDemonstrator
+    from gvf.pipelines.sources import get_source
+
+    steady = get_source("demo_steady").demo
+    assert steady == DemoConfig.steady() and get_source("demo").demo == DemoConfig()
+    env = TabletopEnv()
+    runs = []
+    for k in range(6):
+        family = ("sweep", "hook")[k % 2]
+        task = draw_task(family, tools.get_object("l_hook_18_right"), np.random.default_rng([12, k]))
+        demo = ScriptedDemonstrator(task, env, np.random.default_rng(k), steady)
+        obs = env.reset(task.layout, task.allowed_region)
+        for _ in range(task.steps):
+            obs = env.step(demo.act(obs))
+        runs.append((family, demo.choices, demo.speed, evaluate(env.object_positions(), task)["success"]))
+    env.close()
+    assert all(c["detour"] == 0.0 and speed == 0.0425 for _, c, speed, _ in runs)
+    assert {c["grasp_u"] for f, c, _, _ in runs if f == "sweep"} == {0.0}
+    assert {abs(c["grasp_u"]) for f, c, _, _ in runs if f == "hook"} == {0.5}
+    assert sum(ok for *_, ok in runs) >= 4, runs
+    # The cheapest face is the only choice: the same scene gives the same face and the same grasp whatever the seed.
+    task = draw_task("sweep", tools.get_object("t_rake_14"), np.random.default_rng(5))
+    env = TabletopEnv()
+    chosen = set()
+    for seed in range(4):
+        env.reset(task.layout, task.allowed_region)
+        demo = ScriptedDemonstrator(task, env, np.random.default_rng(seed), steady)
+        demo.act(None)
+        chosen.add((demo.choices["face"], demo.choices["grasp_u"]))
+    env.close()
+    assert len(chosen) == 1, chosen
+    with pytest.raises(ValueError, match="face_temperature"):
+        DemoConfig(face_temperature=-1.0)
+    with pytest.raises(ValueError, match="pull_grasp"):
+        DemoConfig(pull_grasp=(0.7, 0.3))
+
+
 def test_every_suite_task_resets_deterministically_and_is_solved():
     specs = suite("all")
     assert len([t for t in specs if t.split == "seen"]) == 10 and len([t for t in specs if t.split == "novel"]) == 10
