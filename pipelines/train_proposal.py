@@ -75,6 +75,9 @@ class TrainConfig:
     """Feed every later LSTM step the first frame's feature points (policies/proposal.py); False = the paper's model."""
     point_temperature: bool = False
     """Learn the spatial soft-argmax's temperature (policies/proposal.py); False = a fixed 1."""
+    plan_modes: int = 1
+    """Sequence-level modes drawn once per sequence, trained by the exact marginal likelihood (policies/proposal.py);
+    1 = the paper's model."""
     shift: int = 0
     """Random-shift augmentation (DrQ): each training image padded by this many pixels (edge copied) and cropped
     back at a random offset; 0 = none. The actions are not shifted: they move the hand relative to what it sees."""
@@ -100,6 +103,8 @@ class TrainConfig:
             raise ValueError(f"--grasp-weight must be >= 0 (0 = none), got {self.grasp_weight}")
         if self.conv_kernel < 1 or self.conv_kernel % 2 == 0:
             raise ValueError(f"--conv-kernel must be an odd number of pixels (3 in the paper), got {self.conv_kernel}")
+        if not 1 <= self.plan_modes <= 64:
+            raise ValueError(f"--plan-modes must be 1 (none) to 64 sequence-level modes, got {self.plan_modes}")
         if self.init_from is not None and self.conv_kernel != 3:
             raise ValueError(f"--init-from loads VGG-16's 3x3 filters: it needs --conv-kernel 3, got {self.conv_kernel}")
 
@@ -248,7 +253,7 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
     pconf = config_cls(device=device, image_shape=(3, h, w), state_dim=episodes.state.shape[1], action_dim=episodes.action.shape[1],
                        horizon=cfg.horizon, num_components=cfg.num_components, grasp_weight=cfg.grasp_weight, pose_input=cfg.pose_input,
                        points_input=cfg.points_input, conv_kernel=cfg.conv_kernel, point_temperature=cfg.point_temperature,
-                       push_to_hub=False)
+                       plan_modes=cfg.plan_modes, push_to_hub=False)
     grasp = grasp_labels(episodes) if cfg.grasp_weight > 0 else None
     policy = policy_cls(pconf).to(device)
     policy.set_normalization(episodes.stats)
@@ -258,7 +263,8 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
             "datasets": episodes.fingerprints, "world": episodes.world, "train_episodes": int(len(train_set.starts)), "val_episodes": int(len(val.starts)),
             "steps": cfg.steps, "batch_size": cfg.batch_size, "num_components": cfg.num_components, "horizon": cfg.horizon,
             "shift": cfg.shift, "grasp_weight": cfg.grasp_weight, "pose_input": cfg.pose_input,
-            "points_input": cfg.points_input, "conv_kernel": cfg.conv_kernel, "point_temperature": cfg.point_temperature}
+            "points_input": cfg.points_input, "conv_kernel": cfg.conv_kernel, "point_temperature": cfg.point_temperature,
+            "plan_modes": cfg.plan_modes}
 
     parts: dict = {}  # the last step's loss terms: the NLL apart from the auxiliary loss
 

@@ -30,6 +30,16 @@ scalar, started at 1), as Levine et al. (2016) learn theirs; the paper does not 
 maps are O(1) over 48 x 64 positions, so each softmax spreads over much of the image and its expected position is
 pulled towards the centre; a learned temperature can sharpen every point at once, faster than the batch norms' scales.
 
+Optional, not in the paper (`plan_modes` Z > 1): a sequence-level mode z in 1..Z, drawn once per sequence from
+p(z | I_1, s_1), whose learned embedding is added to the LSTM's first input, so
+
+    p(a_1..T | I_1, s_1) = sum_z p(z | I_1, s_1) prod_t p(a_t | a_<t, I_1, s_1, z)
+
+is trained by its exact likelihood (the T-step likelihoods of all Z modes, log-sum-exp). The per-step mixture can
+switch modes between steps: an open-loop sample may carry the tool behind the pile for one push and then push
+another way. A mode drawn once commits the whole sequence to one demo-like plan (a push direction, a face), as
+the latent of a CVAE or ACT's style variable does, but with a discrete z the likelihood needs no bound.
+
 Everything runs in normalised units (state and action standardised with the dataset's statistics, kept
 as buffers so a checkpoint is self-contained). The head returns a torch.distributions object.
 """
@@ -79,6 +89,7 @@ class ProposalConfig(PreTrainedConfig):
         pose_input: feed the commanded pose (s_1 + the actions so far) to every later LSTM step (module docstring).
         points_input: feed the first frame's feature points to every later LSTM step (module docstring).
         point_temperature: learn the spatial soft-argmax's temperature (module docstring); False = a fixed 1.
+        plan_modes: sequence-level modes Z drawn once per sequence (module docstring); 1 = the paper's model.
         lr: Adam learning rate.
     """
 
@@ -97,6 +108,7 @@ class ProposalConfig(PreTrainedConfig):
     pose_input: bool = False
     points_input: bool = False
     point_temperature: bool = False
+    plan_modes: int = 1
     lr: float = 1e-3
     normalization_mapping: dict[str, NormalizationMode] = field(default_factory=lambda: {
         "VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.MEAN_STD, "ACTION": NormalizationMode.MEAN_STD})
@@ -105,6 +117,8 @@ class ProposalConfig(PreTrainedConfig):
         super().__post_init__()
         if self.num_components < 1:
             raise ValueError(f"num_components must be >= 1, got {self.num_components}")
+        if self.plan_modes < 1:
+            raise ValueError(f"plan_modes must be >= 1 (1 = no sequence-level mode), got {self.plan_modes}")
         if self.horizon < 1:
             raise ValueError(f"horizon must be >= 1 step, got {self.horizon}")
         if len(self.image_shape) != 3 or self.image_shape[0] != 3:
@@ -247,6 +261,9 @@ class ProposalPolicy(PreTrainedPolicy):
         self.head = nn.Linear(cfg.hidden_dim, k + 2 * k * a)  # logits, means, log-stds
         if cfg.grasp_weight > 0:  # only then: checkpoints of the paper's model keep their exact parameters
             self.grasp_head = nn.Linear(2 * cfg.conv_channels, GRASP_DIM)
+        if cfg.plan_modes > 1:  # p(z | I_1, s_1) from the first embedding, and each mode's offset to it
+            self.mode_head = nn.Linear(cfg.embed_dim, cfg.plan_modes)
+            self.mode_embed = nn.Embedding(cfg.plan_modes, cfg.embed_dim)
         self.norm = Standardizer(cfg.state_dim, cfg.action_dim)  # set from the dataset by the trainer
         self.reset()
 
@@ -267,17 +284,22 @@ class ProposalPolicy(PreTrainedPolicy):
         """Mean negative log-likelihood per action step of batch[ACTION_KEY] (B, T, A) given the first frame (over the
         steps that are not padding, where the batch carries PAD_KEY), plus grasp_weight x the grasp-point error where
         the batch carries GRASP_KEY labels."""
-        points, hc = self.encode(batch)
-        dists = self.unroll(batch, hc, points)
+        points, embed = self.encode(batch)
         actions = self.norm.action(batch[ACTION_KEY])  # (B, T, A)
-        nll = -torch.stack([d.log_prob(actions[:, t]) for t, d in enumerate(dists)], dim=1)  # (B, T)
-        # log|det| of the standardisation: NLL in the units of the data, comparable across models.
+        b, z = actions.shape[0], self.config.plan_modes
+        # Every mode's teacher-forced rollout in one batch of B*Z (mode-major: row m*B + i is mode m of window i).
+        rows = {k: v.repeat(z, *[1] * (v.dim() - 1)) for k, v in batch.items() if k in (ACTION_KEY, STATE_KEY)}
+        dists = self.unroll(rows, self.start(embed.repeat(z, 1), torch.arange(z, device=embed.device).repeat_interleave(b)), points.repeat(z, 1))
+        # NLL (B*Z, T) with the log|det| of the standardisation: in the units of the data, comparable across models.
+        nll = -torch.stack([d.log_prob(actions.repeat(z, 1, 1)[:, t]) for t, d in enumerate(dists)], dim=1)
         nll = nll + torch.log(self.norm.action_std).sum()
-        if PAD_KEY in batch:  # the padded steps follow the real ones: causal, so they change no real step's NLL
-            real = (~batch[PAD_KEY]).float()  # (B, T)
+        # The padded steps follow the real ones: causal, so they change no real step's NLL; they are left out.
+        real = (~batch[PAD_KEY]).float() if PAD_KEY in batch else torch.ones_like(nll[:b])  # (B, T)
+        if z == 1:
             loss = (nll * real).sum() / real.sum().clamp_min(1.0)
-        else:
-            loss = nll.mean()
+        else:  # the exact marginal over the modes, -log sum_z p(z) p(a_1..T | z), per real step
+            seq = -(nll.reshape(z, b, -1) * real).sum(-1) + self.mode_prior(embed).log_softmax(-1).T  # (Z, B)
+            loss = -torch.logsumexp(seq, dim=0).sum() / real.sum().clamp_min(1.0)
         out = {"nll": loss.item()}
         if self.config.grasp_weight > 0 and GRASP_KEY in batch:
             target = batch[GRASP_KEY]
@@ -318,16 +340,25 @@ class ProposalPolicy(PreTrainedPolicy):
 
     # ---- the model ---------------------------------------------------------------------------------
 
-    def encode(self, batch: dict[str, Tensor]) -> tuple[Tensor, tuple[Tensor, Tensor]]:
-        """(feature points (B, 2C, or 4C with the goal's), (h_0, c_0) = LSTM(g_e(I_1, s_1), 0));
+    def encode(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """(feature points (B, 2C, or 4C with the goal's), g_e(I_1, s_1) (B, embed));
         images (B, 3, H, W) in [0, 1], state (B, S)."""
         points = [self.encoder(batch[IMAGE_KEY])]
         if self.config.goal_conditioned:
             points.append(self.encoder(batch[GOAL_KEY]))
         points = torch.cat(points, dim=-1)
         state = self.norm.state(batch[STATE_KEY])
-        embed = F.relu(self.g_e(torch.cat([points, state], dim=-1)))  # (B, embed)
-        return points, self.lstm(embed)
+        return points, F.relu(self.g_e(torch.cat([points, state], dim=-1)))
+
+    def mode_prior(self, embed: Tensor) -> Tensor:
+        """(B, Z) logits of p(z | I_1, s_1)."""
+        return self.mode_head(embed)
+
+    def start(self, embed: Tensor, mode: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """(h_0, c_0) = LSTM(g_e(I_1, s_1) [+ the embedding of mode z (B,)], 0): the first step, whose output is discarded."""
+        if self.config.plan_modes > 1:
+            embed = embed + self.mode_embed(mode)
+        return self.lstm(embed)
 
     def step(self, prev_action: Tensor, hc: tuple[Tensor, Tensor], temperature: float = 1.0, pose: Tensor | None = None,
              points: Tensor | None = None, mode_temperature: float | None = None):
@@ -354,10 +385,12 @@ class ProposalPolicy(PreTrainedPolicy):
         components = Independent(Normal(mean.reshape(-1, k, a), std * temperature**0.5), 1)
         return MixtureSameFamily(weights, components)
 
-    def distributions(self, batch: dict[str, Tensor]) -> list[MixtureSameFamily]:
-        """Teacher-forced p(a_t | a_<t, I_1, s_1) for t = 1..T of batch[ACTION_KEY] (B, T, A)."""
-        points, hc = self.encode(batch)
-        return self.unroll(batch, hc, points)
+    def distributions(self, batch: dict[str, Tensor], mode: Tensor | None = None) -> list[MixtureSameFamily]:
+        """Teacher-forced p(a_t | a_<t, I_1, s_1 [, z = mode (B,)]) for t = 1..T of batch[ACTION_KEY] (B, T, A)."""
+        points, embed = self.encode(batch)
+        if mode is None and self.config.plan_modes > 1:
+            raise ValueError("a model with plan_modes > 1 has one distribution per mode: give mode (B,)")
+        return self.unroll(batch, self.start(embed, mode), points)
 
     def unroll(self, batch: dict[str, Tensor], hc: tuple[Tensor, Tensor], points: Tensor) -> list[MixtureSameFamily]:
         """The teacher-forced mixtures from the LSTM state after the first frame (and its feature points)."""
@@ -381,19 +414,28 @@ class ProposalPolicy(PreTrainedPolicy):
         scales the component weights and widths alike, unless `mode_temperature` sets the weights' (see mixture).
 
         All randomness is drawn up front, `noise` = (uniform (B*M, T) for the component, normal (B*M, T, A)),
-        so sample m of a batch equals a single rollout given the m-th slice of the same noise. Call in
+        so sample m of a batch equals a single rollout given the m-th slice of the same noise; with plan_modes > 1
+        the uniform has one more column, T + 1, whose last entry draws the sequence's mode. Call in
         eval mode (batch norm uses its running statistics).
         """
         horizon = horizon or self.config.horizon
-        points, (h, c) = self.encode(batch)
-        b, n = h.shape[0], h.shape[0] * num_samples
-        if noise is None:
-            noise = (torch.rand(n, horizon, generator=generator, device=h.device),
-                     torch.randn(n, horizon, self.config.action_dim, generator=generator, device=h.device))
+        points, embed = self.encode(batch)
+        b, n, modes = embed.shape[0], embed.shape[0] * num_samples, self.config.plan_modes > 1
+        if noise is None:  # (the same stream as before plan_modes existed, for a model without them)
+            noise = (torch.rand(n, horizon + modes, generator=generator, device=embed.device),
+                     torch.randn(n, horizon, self.config.action_dim, generator=generator, device=embed.device))
         uniform, normal = noise
-        hc = (h.repeat_interleave(num_samples, 0), c.repeat_interleave(num_samples, 0))  # (B*M, H)
+        if uniform.shape[1] != horizon + modes:
+            raise ValueError(f"noise: the uniform needs {horizon + modes} columns (the horizon{' and the mode' if modes else ''}), "
+                             f"got {uniform.shape[1]}")
+        if modes:  # one mode per sequence, by inverse CDF of p(z | I_1, s_1) at the temperature of the mixture weights
+            embed = embed.repeat_interleave(num_samples, 0)  # (B*M, embed)
+            logits = self.mode_prior(embed) / (temperature if mode_temperature is None else mode_temperature)
+            hc = self.start(embed, self._pick(logits.softmax(-1), uniform[:, horizon]))  # (B*M, H) each
+        else:
+            hc = tuple(x.repeat_interleave(num_samples, 0) for x in self.start(embed))  # (B*M, H) each
         points = points.repeat_interleave(num_samples, 0)  # (B*M, 2C)
-        prev = torch.zeros(n, self.config.action_dim, device=h.device)
+        prev = torch.zeros(n, self.config.action_dim, device=embed.device)
         pose = batch[STATE_KEY][:, : self.config.action_dim].repeat_interleave(num_samples, 0)  # (B*M, A) commanded, data units
         out = []
         for t in range(horizon):
@@ -405,10 +447,15 @@ class ProposalPolicy(PreTrainedPolicy):
         return actions.reshape(b, num_samples, horizon, -1)
 
     @staticmethod
-    def _draw(dist: MixtureSameFamily, uniform: Tensor, normal: Tensor) -> Tensor:
+    def _pick(probs: Tensor, uniform: Tensor) -> Tensor:
+        """(N,) indices drawn from probs (N, K) by inverse CDF of uniform (N,)."""
+        cdf = probs.cumsum(-1)  # (N, K)
+        return torch.searchsorted(cdf, uniform[:, None].contiguous()).clamp_max(cdf.shape[-1] - 1).squeeze(-1)
+
+    @classmethod
+    def _draw(cls, dist: MixtureSameFamily, uniform: Tensor, normal: Tensor) -> Tensor:
         """A sample of the mixture from given noise: component by inverse CDF, then mean + std * normal."""
-        cdf = dist.mixture_distribution.probs.cumsum(-1)  # (N, K)
-        k = torch.searchsorted(cdf, uniform[:, None].contiguous()).clamp_max(cdf.shape[-1] - 1).squeeze(-1)  # (N,)
+        k = cls._pick(dist.mixture_distribution.probs, uniform)  # (N,)
         comp = dist.component_distribution.base_dist
         rows = torch.arange(len(k), device=k.device)
         return comp.loc[rows, k] + comp.scale[rows, k] * normal

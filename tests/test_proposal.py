@@ -88,6 +88,50 @@ def test_a_mode_temperature_sets_the_weights_apart_from_the_widths():
                            policy.sample(b, 5, temperature=0.5, mode_temperature=2.0, noise=noise))
 
 
+def test_plan_modes_train_the_exact_marginal_and_each_sample_keeps_one_mode():
+    """With Z sequence-level modes the NLL is -log sum_z p(z | I_1, s_1) prod_t p(a_t | a_<t, z) per real step (checked
+    against each mode's teacher-forced mixtures, padding left out); a sample draws its mode once, from the last column
+    of its uniform noise, and keeps it for the whole sequence; the paper's model has no mode parameters."""
+    z, t = 3, 6
+    policy = make_policy(k=2, plan_modes=z)
+    b = {**batch(b=4, t=t), PAD_KEY: torch.zeros(4, t, dtype=torch.bool)}
+    b[PAD_KEY][1, 4:] = True  # window 1 ran past its episode's end after 4 steps
+    real = (~b[PAD_KEY]).float()
+    a = policy.norm.action(b["action"])
+    prior = policy.mode_prior(policy.encode(b)[1]).log_softmax(-1)  # (B, Z)
+    per_mode = []
+    for m in range(z):
+        dists = policy.distributions(b, mode=torch.full((4,), m))
+        log_p = torch.stack([d.log_prob(a[:, s]) for s, d in enumerate(dists)], 1) - torch.log(policy.norm.action_std).sum()
+        per_mode.append((log_p * real).sum(-1) + prior[:, m])  # (B,)
+    manual = -torch.logsumexp(torch.stack(per_mode), 0).sum() / real.sum()
+    loss, out = policy(b)
+    assert loss.item() == pytest.approx(manual.item(), rel=1e-5) and out["nll"] == pytest.approx(loss.item())
+    with pytest.raises(ValueError, match="give mode"):
+        policy.distributions(b)
+    # Sampling: the noise contract holds with the mode's column; a prior that is sure of mode 2 plays mode 2's
+    # embedding, whatever the rest of the table holds.
+    one, g = batch(b=1, t=t), torch.Generator().manual_seed(4)
+    noise = (torch.rand(5, t + 1, generator=g), torch.randn(5, t, 4, generator=g))
+    many = policy.sample(one, 5, horizon=t, noise=noise)[0]
+    for k in range(5):
+        torch.testing.assert_close(many[k], policy.sample(one, 1, horizon=t, noise=(noise[0][k:k + 1], noise[1][k:k + 1]))[0, 0])
+    with torch.no_grad():
+        policy.mode_head.bias.copy_(torch.tensor([0.0, 0.0, 100.0]))
+        sure = policy.sample(one, 5, horizon=t, noise=noise)
+        policy.mode_head.bias.copy_(torch.tensor([100.0, 0.0, 0.0]))
+        other = policy.sample(one, 5, horizon=t, noise=noise)
+        policy.mode_embed.weight[:] = policy.mode_embed.weight[2].clone()
+        policy.mode_head.bias.zero_()
+        torch.testing.assert_close(policy.sample(one, 5, horizon=t, noise=noise), sure)  # every row mode 2's: the same samples
+    assert not torch.allclose(sure, other)
+    with pytest.raises(ValueError, match="needs 7 columns"):
+        policy.sample(one, 5, horizon=t, noise=(noise[0][:, :t], noise[1]))
+    assert not any("mode" in name for name in make_policy(k=2).state_dict())
+    with pytest.raises(ValueError, match="plan_modes must be >= 1"):
+        ProposalConfig(plan_modes=0, push_to_hub=False)
+
+
 @pytest.mark.parametrize("inputs", [dict(pose_input=True), dict(points_input=True), dict(pose_input=True, points_input=True)])
 def test_step_inputs_are_the_same_in_sampling_and_in_training(inputs):
     """Each later step reads s_1 + the actions so far (pose_input) and the first frame's feature points (points_input):
@@ -110,7 +154,8 @@ def test_the_pose_and_the_feature_points_each_change_a_step():
     policy = make_policy(k=1, pose_input=True, points_input=True)
     policy.norm.state_std.fill_(0.1)
     b = batch(b=2, t=6)
-    points, hc = policy.encode(b)
+    points, embed = policy.encode(b)
+    hc = policy.start(embed)
     pose, prev = b["observation.state"][:, :4], torch.zeros(2, 4)
     mean = lambda **kw: policy.step(prev, hc, **{"pose": pose, "points": points, **kw})[0].component_distribution.base_dist.loc
     here = mean()
@@ -240,16 +285,19 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     assert bad.returncode == 2 and "--preset, --track-tools are not an option of gvf train proposal" in bad.stderr and not (tmp_path / "x").exists()
     bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--conv-kernel", 4, check=False)
     assert bad.returncode == 2 and "--conv-kernel must be an odd number of pixels" in bad.stderr and not (tmp_path / "x").exists()
+    bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--plan-modes", 0, check=False)
+    assert bad.returncode == 2 and "--plan-modes must be 1 (none) to 64" in bad.stderr and not (tmp_path / "x").exists()
     bad = run_gvf("train", "predictor", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pose-input", check=False)
     assert bad.returncode == 2 and "--pose-input is not an option of gvf train predictor" in bad.stderr
     info = json.loads(run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "shifted", "--steps", 3,
                               "--batch-size", 4, "--shift", 4, "--grasp-weight", 1, "--pose-input", "--points-input",
-                              "--conv-kernel", 5, "--point-temperature", "--json").stdout)
-    assert info["shift"] == 4 and info["grasp_weight"] == 1 and np.isfinite(info["val_nll"])
+                              "--conv-kernel", 5, "--point-temperature", "--plan-modes", 3, "--json").stdout)
+    assert info["shift"] == 4 and info["plan_modes"] == 3 and info["grasp_weight"] == 1 and np.isfinite(info["val_nll"])
     assert info["pose_input"] is True and info["points_input"] is True and info["conv_kernel"] == 5 and info["point_temperature"] is True
     reloaded = load_model(tmp_path / "shifted", PROPOSERS)
     assert reloaded.config.pose_input and reloaded.config.points_input and reloaded.encoder.convs[0].kernel_size == (5, 5)
     assert reloaded.config.point_temperature and reloaded.encoder.points.log_temperature.item() != 0  # trained, then reloaded
+    assert reloaded.config.plan_modes == 3 and reloaded.mode_embed.weight.shape == (3, 50)
     assert 1 <= info["point_spread_positions"] <= info["point_spread_of"] == 48 * 64 and info["point_temperature_value"] > 0
     assert info["grasp_point_cm"] > 0 and info["grasp_point_cm_constant"] > 0, "the held-out demo's grasp point, read and guessed"
 
