@@ -289,9 +289,11 @@ class ProposalPolicy(PreTrainedPolicy):
         b, z = actions.shape[0], self.config.plan_modes
         # Every mode's teacher-forced rollout in one batch of B*Z (mode-major: row m*B + i is mode m of window i).
         rows = {k: v.repeat(z, *[1] * (v.dim() - 1)) for k, v in batch.items() if k in (ACTION_KEY, STATE_KEY)}
-        dists = self.unroll(rows, self.start(embed.repeat(z, 1), torch.arange(z, device=embed.device).repeat_interleave(b)), points.repeat(z, 1))
+        modes = torch.arange(z, device=embed.device).repeat_interleave(b)  # (B*Z,)
+        dists = self.unroll(rows, self.start(embed.repeat(z, 1), modes), points.repeat(z, 1))
+        targets = actions.repeat(z, 1, 1)  # (B*Z, T, A)
         # NLL (B*Z, T) with the log|det| of the standardisation: in the units of the data, comparable across models.
-        nll = -torch.stack([d.log_prob(actions.repeat(z, 1, 1)[:, t]) for t, d in enumerate(dists)], dim=1)
+        nll = -torch.stack([d.log_prob(targets[:, t]) for t, d in enumerate(dists)], dim=1)
         nll = nll + torch.log(self.norm.action_std).sum()
         # The padded steps follow the real ones: causal, so they change no real step's NLL; they are left out.
         real = (~batch[PAD_KEY]).float() if PAD_KEY in batch else torch.ones_like(nll[:b])  # (B, T)
@@ -387,9 +389,9 @@ class ProposalPolicy(PreTrainedPolicy):
 
     def distributions(self, batch: dict[str, Tensor], mode: Tensor | None = None) -> list[MixtureSameFamily]:
         """Teacher-forced p(a_t | a_<t, I_1, s_1 [, z = mode (B,)]) for t = 1..T of batch[ACTION_KEY] (B, T, A)."""
-        points, embed = self.encode(batch)
         if mode is None and self.config.plan_modes > 1:
             raise ValueError("a model with plan_modes > 1 has one distribution per mode: give mode (B,)")
+        points, embed = self.encode(batch)
         return self.unroll(batch, self.start(embed, mode), points)
 
     def unroll(self, batch: dict[str, Tensor], hc: tuple[Tensor, Tensor], points: Tensor) -> list[MixtureSameFamily]:
