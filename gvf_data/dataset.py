@@ -1,12 +1,13 @@
-"""Crash-safe LeRobot v3.0 datasets: a per-episode journal, published in batches with LeRobot's own writer.
+"""Crash-safe LeRobot v3.0 datasets: a per-episode journal, published in batches as LeRobot's files.
 
 LeRobot's writer keeps its parquet files open until `finalize()`; a process killed before that leaves
 every episode of the session unreadable (seen with lerobot 0.4.4 and 0.6.1; huggingface/lerobot#2495). So a collection
 commits each finished episode on its own to `ROOT/.gvf/episodes/episode_NNNNNN.npz` (temp file, fsync,
 `os.replace`: an episode file is either complete or absent). Every `publish_every` episodes (and at the end) the
-committed episodes that follow the published ones without a gap are *published*: appended by LeRobot's own writer
-(`LeRobotDataset.create`, or `LeRobotDataset.resume` once there is a dataset; add_frame / save_episode / finalize)
-to a staging copy of ROOT's dataset (`ROOT/.gvf/merge`: `meta/` copied, the data and video files hard-linked: a
+committed episodes that follow the published ones without a gap are *published*: appended (image datasets by
+gvf_data/episode_writer.py, which writes LeRobot's files from whole episodes with LeRobot's own metadata writer and
+stats, 14x faster than LeRobot's frame-by-frame writer; video datasets by LeRobot's writer: `LeRobotDataset.create`
+or `.resume`, add_frame / save_episode / finalize) to a staging copy of ROOT's dataset (`ROOT/.gvf/merge`: `meta/` copied, the data and video files hard-linked: a
 resumed writer starts new files and never rewrites old ones), which is then moved into ROOT; their journal
 files are then deleted, so at the end ROOT holds the LeRobot files and little else. A dataset is therefore
 readable by `LeRobotDataset` while it grows, one batch at a time, and a batch costs what its own episodes cost.
@@ -45,6 +46,7 @@ from gvf_data.env import EnvConfig
 INFO_FILE = "meta/gvf_episodes.jsonl"
 PUBLISH_EVERY = 50  # episodes per batch that becomes readable while a dataset grows
 LEROBOT_DIRS = ("meta", "data", "videos", "images")  # what LeRobot writes under a dataset root
+ROBOT_TYPE = "gvf_cartesian_gripper"  # LeRobot's robot_type of every gvf dataset
 
 
 class DatasetError(RuntimeError):
@@ -69,11 +71,34 @@ class EpisodeRecord:
     """Per-episode facts (JSON-serialisable): tools, families, split, seed, source, grasped, ..."""
     goal: np.ndarray | None = None
     """(H, W, 3) uint8 goal image of a task episode (stored once, written as the goal camera of every frame)."""
+    png: list[bytes] | None = None
+    """The camera frames PNG-encoded, once they are (the journal holds them so: the worker that simulated the
+    episode encodes them, and the LeRobot files take the same bytes)."""
 
     def __post_init__(self):
         t = len(self.images)
         if t == 0 or not all(len(a) == t for a in (self.state, self.action, self.env_state)):
             raise ValueError("an episode needs T >= 1 frames and the same T for images, state, action and env_state")
+        if self.png is not None and len(self.png) != t:
+            raise ValueError(f"an episode of {t} frames needs {t} PNG frames, got {len(self.png)}")
+
+
+def png(image: np.ndarray) -> bytes:
+    """(H, W, 3) uint8 RGB -> PNG bytes (lossless). OpenCV's default settings: 4x faster than LeRobot's PIL at level
+    6 and about a third larger (2.7 against 2.0 kB a frame here)."""
+    import cv2
+
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(image[..., ::-1]))  # OpenCV writes BGR
+    if not ok:
+        raise RuntimeError(f"OpenCV could not PNG-encode an image of shape {image.shape}")
+    return buf.tobytes()
+
+
+def unpng(data: bytes) -> np.ndarray:
+    """PNG bytes -> (H, W, 3) uint8 RGB."""
+    import cv2
+
+    return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
 
 
 def features(env_config: EnvConfig, use_videos: bool, goal_camera: bool = False) -> dict:
@@ -190,18 +215,27 @@ class EpisodeJournal:
         self.recover()
 
     def commit(self, index: int, record: EpisodeRecord) -> None:
+        """Episode `index` into the journal: its frames as the PNG bytes the LeRobot files will hold (encoded here,
+        in the process that simulated it), the rest as arrays."""
+        frames = record.png if record.png is not None else [png(image) for image in record.images]
         buf = io.BytesIO()
         goal = {} if record.goal is None else {"goal": record.goal}
-        np.savez_compressed(buf, images=record.images, state=record.state, action=record.action,
-                            env_state=record.env_state, task=np.array(record.task),
-                            info=np.array(json.dumps(_jsonable(record.info))), **goal)
+        np.savez(buf, png=np.frombuffer(b"".join(frames), np.uint8), png_sizes=np.array([len(f) for f in frames]),
+                 state=record.state, action=record.action, env_state=record.env_state, task=np.array(record.task),
+                 info=np.array(json.dumps(_jsonable(record.info))), **goal)
         write_atomic(self.episodes_dir / f"episode_{index:06d}.npz", buf.getvalue())
         (self.dir / "complete.json").unlink(missing_ok=True)  # the LeRobot files no longer cover the journal
 
     def load(self, index: int) -> EpisodeRecord:
         with np.load(self.episodes_dir / f"episode_{index:06d}.npz") as z:
-            return EpisodeRecord(z["images"], z["state"], z["action"], z["env_state"], str(z["task"]), json.loads(str(z["info"])),
-                                 z["goal"] if "goal" in z.files else None)
+            if "png" in z.files:
+                blob, ends = z["png"].tobytes(), np.cumsum(z["png_sizes"])
+                frames = [blob[a:b] for a, b in zip(np.concatenate([[0], ends[:-1]]), ends)]
+                images = np.stack([unpng(f) for f in frames])
+            else:  # committed by an older gvf (the frames as a compressed array)
+                frames, images = None, z["images"]
+            return EpisodeRecord(images, z["state"], z["action"], z["env_state"], str(z["task"]), json.loads(str(z["info"])),
+                                 z["goal"] if "goal" in z.files else None, frames)
 
     def infos(self, n: int) -> list[dict]:
         """Per-episode facts of episodes 0..n-1: the published ones' from ROOT, the others' from the small 'info'
@@ -222,8 +256,8 @@ class EpisodeJournal:
     def publish(self, upto: int, repo_id: str, fps: int, feature_spec: dict, use_videos: bool) -> None:
         """Append the committed episodes published..upto-1 (no gap among them) to the LeRobot dataset in ROOT.
 
-        LeRobot's own writer appends them (`LeRobotDataset.resume`, which starts new data and episode files and never
-        rewrites old ones) to a staging copy of ROOT's dataset: `meta/` copied (small), `data/` and `videos/` hard
+        `write_lerobot` appends them (resuming the dataset: new data and episode files, old ones never rewritten) to a
+        staging copy of ROOT's dataset: `meta/` copied (small), `data/` and `videos/` hard
         links to ROOT's files. So a batch costs what its own episodes cost, whatever the dataset's size."""
         self.recover()
         start = self.published()
@@ -270,9 +304,30 @@ class EpisodeJournal:
         write_atomic(self.dir / "complete.json", json.dumps({"episodes": n}).encode())
 
 
-def write_lerobot(out: Path, episodes, repo_id: str, fps: int, feature_spec: dict, use_videos: bool, resume: bool = False) -> None:
-    """`episodes` ((index, EpisodeRecord), ...) written with LeRobot's own writer as a new LeRobot dataset at `out`, or
-    (resume) appended to the one there; their facts go to INFO_FILE."""
+def write_lerobot(out: Path, episodes, repo_id: str, fps: int, feature_spec: dict, use_videos: bool, resume: bool = False,
+                  file_mb: int | None = None) -> None:
+    """`episodes` ((index, EpisodeRecord), ...) written as a new LeRobot dataset at `out`, or (resume) appended to the
+    one there; their facts go to INFO_FILE. Image datasets: gvf_data/episode_writer.py (the same files, written from
+    the episodes in memory); video datasets: LeRobot's writer (`write_with_lerobot_writer`). `file_mb`: LeRobot's
+    `data_files_size_in_mb` of a new dataset (None: LeRobot's default)."""
+    if use_videos:
+        return write_with_lerobot_writer(out, episodes, repo_id, fps, feature_spec, use_videos, resume, file_mb)
+    from gvf_data.episode_writer import EpisodeWriter
+
+    if not resume:
+        shutil.rmtree(out, ignore_errors=True)
+    writer = EpisodeWriter(out, repo_id, fps, feature_spec, ROBOT_TYPE, resume, file_mb)
+    infos = []
+    for index, ep in episodes:
+        writer.add(ep)
+        infos.append({"episode_index": index, **ep.info})
+    writer.finalize()
+    _append_infos(out, infos)
+
+
+def write_with_lerobot_writer(out: Path, episodes, repo_id: str, fps: int, feature_spec: dict, use_videos: bool,
+                              resume: bool = False, file_mb: int | None = None) -> None:
+    """`write_lerobot` through LeRobot's own frame-by-frame writer (add_frame / save_episode / finalize)."""
     import datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -282,7 +337,7 @@ def write_lerobot(out: Path, episodes, repo_id: str, fps: int, feature_spec: dic
     else:
         shutil.rmtree(out, ignore_errors=True)
         ds = LeRobotDataset.create(repo_id, fps, feature_spec, root=out, use_videos=use_videos, video_backend="pyav",
-                                   robot_type="gvf_cartesian_gripper")
+                                   robot_type=ROBOT_TYPE, data_files_size_in_mb=file_mb)
     datasets.disable_progress_bars()  # again: LeRobot's loaders switch them back on when they finish
     infos = []
     for index, ep in episodes:
@@ -293,6 +348,10 @@ def write_lerobot(out: Path, episodes, repo_id: str, fps: int, feature_spec: dic
         ds.save_episode()
         infos.append({"episode_index": index, **ep.info})
     ds.finalize()
+    _append_infos(out, infos)
+
+
+def _append_infos(out: Path, infos: list[dict]) -> None:
     with open(out / INFO_FILE, "a") as f:
         f.write("".join(json.dumps(info) + "\n" for info in infos))
 

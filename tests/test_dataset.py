@@ -171,3 +171,18 @@ def test_a_publication_killed_while_moving_its_files_in_is_finished_by_the_next_
     collect(tmp_path / "whole", episodes=4, seed=3)
     assert all(np.array_equal(x, y) for x, y in zip(frames(root), frames(tmp_path / "whole")))
     assert not (root / ".gvf" / "publishing.json").exists() and not list(root.rglob("*.npz"))
+
+
+def test_the_journal_holds_the_frames_as_png_and_still_reads_an_older_gvfs_arrays(tmp_path):
+    rec = simulated(tmp_path / "ds", 0, seed=6)
+    journal = EpisodeJournal(tmp_path / "ds", {"source": "random"})
+    journal.start()
+    journal.commit(0, rec)
+    back = journal.load(0)
+    assert np.array_equal(back.images, rec.images) and len(back.png) == len(rec.images)
+    assert all(p[:8] == b"\x89PNG\r\n\x1a\n" for p in back.png)
+    # an episode committed by an older gvf: the frames as a compressed array, no PNG
+    np.savez_compressed(journal.episodes_dir / "episode_000001.npz", images=rec.images, state=rec.state, action=rec.action,
+                        env_state=rec.env_state, task=np.array(rec.task), info=np.array(json.dumps(rec.info)))
+    old = journal.load(1)
+    assert old.png is None and np.array_equal(old.images, rec.images) and old.info == back.info
