@@ -188,7 +188,7 @@ class EpisodeWriter:
         meta.save_episode_tasks([episode.task])
         columns = {
             IMAGE_KEY: episode.images, STATE_KEY: episode.state, ACTION_KEY: episode.action, ENV_KEY: episode.env_state,
-            "timestamp": (np.arange(t) / meta.fps).astype(np.float32), "frame_index": np.arange(t),
+            "timestamp": np.arange(t) / meta.fps, "frame_index": np.arange(t),  # float64 for the stats, as LeRobot's
             "episode_index": np.full(t, index), "index": np.arange(start, start + t),
             "task_index": np.full(t, meta.get_task_index(episode.task)),
         }

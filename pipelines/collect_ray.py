@@ -32,7 +32,12 @@ class EpisodeWorker:
         self.env = TabletopEnv(self.collection.env_config)
 
     def episode(self, index: int):
-        return self.collection.episode(self.env, index)
+        """Episode `index`, its frames PNG-encoded here (the actors share the encoding, not the driver)."""
+        from gvf_data.dataset import png
+
+        record = self.collection.episode(self.env, index)
+        record.png = [png(image) for image in record.images]
+        return record
 
 
 def simulate_on_ray(collection: Collection, todo: list[int], committed: Callable[[int], None]) -> None:

@@ -52,10 +52,12 @@ def test_the_same_episodes_read_back_as_from_lerobots_writer(tmp_path, source):
     same_frames(a, b)
     frames = [(a[i]["observation.images.front"].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8) for i in range(len(a))]
     assert np.array_equal(np.stack(frames), np.concatenate([r.images for r in records])), "PNG is lossless"
-    # LeRobot's own metadata: the episodes table (per-episode stats included) is equal column by column ...
-    assert a.meta.episodes.column_names == b.meta.episodes.column_names
-    for column in b.meta.episodes.column_names:
-        assert a.meta.episodes[column] == b.meta.episodes[column], column
+    # LeRobot's own metadata: the episodes table (the per-episode stats included) is equal column by column ...
+    table = lambda root: pq.read_table(root / "meta/episodes").to_pydict()
+    episodes_a, episodes_b = table(ours), table(theirs)
+    assert list(episodes_a) == list(episodes_b) and any(c.startswith("stats/") for c in episodes_b)
+    for column in episodes_b:
+        assert episodes_a[column] == episodes_b[column], column
     # ... and so are info, tasks and the file layout (a resumed dataset starts new files), and the schema
     assert json.loads((ours / "meta/info.json").read_text()) == json.loads((theirs / "meta/info.json").read_text())
     assert a.meta.tasks.equals(b.meta.tasks)
@@ -63,10 +65,7 @@ def test_the_same_episodes_read_back_as_from_lerobots_writer(tmp_path, source):
     assert files(ours) == files(theirs) and "data/chunk-000/file-001.parquet" in files(ours)
     assert pq.read_schema(ours / "data/chunk-000/file-000.parquet") == pq.read_schema(theirs / "data/chunk-000/file-000.parquet")
     stats_a, stats_b = (json.loads((r / "meta/stats.json").read_text()) for r in (ours, theirs))
-    assert stats_a.keys() == stats_b.keys()
-    for key in stats_b:
-        for stat in stats_b[key]:
-            assert np.allclose(stats_a[key][stat], stats_b[key][stat], rtol=1e-6, atol=1e-9), (key, stat)
+    assert stats_a == stats_b, "the dataset's stats, aggregated episode by episode alike"
     if source == "demo":  # every frame of an episode shows its own goal
         last = int(a.meta.episodes["dataset_to_index"][-1]) - 1
         for i, record in ((0, records[0]), (last, records[-1])):
