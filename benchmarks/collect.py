@@ -3,12 +3,14 @@
     .venv/bin/python benchmarks/collect.py [--episodes 20] [--steps 30] [--objects tools] [--source random] [--video]
                                            [--workers 1,2] [--publish-every 50] [--out FILE.json]
 
-1. raw: the same episodes (same settings, same policy) stepped and rendered in memory, nothing written;
+1. raw: the same episodes (same settings, same policy) stepped and rendered in memory, nothing written; measured
+   before and after each collection, and each collection's ratio taken against the mean of the two (this
+   machine's speed drifts by 20-30 % between minutes);
 2. collect with each --workers count and each --publish-every batch size (0: all at the end, as one batch):
    `Collection.run()` end to end: simulate, commit each episode to the journal, publish the batches to the
-   LeRobot files (LeRobot's writer, appending to a staging copy) and write the card.
-Prints frames/s of each, their ratio to raw (per worker: the cost of crash safety, LeRobot's writer and the
-workers' start-up), the speed-up of N workers over 1, and the seconds spent publishing (all batches, and the
+   LeRobot files (gvf's writer for images, LeRobot's for video, appending to a staging copy) and write the card.
+Prints frames/s of each, their ratio to raw (per worker: the cost of crash safety, the PNG encoding, the writer
+and the workers' start-up), the speed-up of N workers over 1, and the seconds spent publishing (all batches, and the
 last one: what is left to wait for once the last episode is simulated). Run it on an otherwise idle machine.
 """
 
@@ -53,7 +55,7 @@ def main() -> None:
     t0 = time.perf_counter()
     import lerobot.datasets.lerobot_dataset  # noqa: F401  a fixed start-up cost, reported on its own
     startup = time.perf_counter() - t0
-    rows = []
+    rows, after = [], None
     with tempfile.TemporaryDirectory() as tmp:
         for batch in batches:
             for n in counts:
@@ -61,8 +63,7 @@ def main() -> None:
                                     objects=args.objects, use_videos=args.video, workers=n, publish_every=batch,
                                     command="benchmarks/collect.py")
                 collection = Collection(cfg)
-                if not rows:
-                    raw = raw_fps(collection, args.episodes)
+                before = raw_fps(collection, args.episodes) if after is None else after
                 publish, seconds = collection.journal.publish, []
 
                 def timed(*a, publish=publish, seconds=seconds, journal=collection.journal):
@@ -75,17 +76,21 @@ def main() -> None:
                 t0 = time.perf_counter()
                 summary = collection.run()
                 fps = summary.frames / (time.perf_counter() - t0)
+                after = raw_fps(collection, args.episodes)  # this machine's speed drifts: raw before and after each run
+                raw = (before + after) / 2
                 base = next((r["fps"] for r in rows if r["workers"] == 1 and r["publish_every"] == batch), None)
-                rows.append({"workers": n, "publish_every": batch, "fps": round(fps, 1), "ratio_to_raw_per_worker": round(fps / raw / n, 3),
+                rows.append({"workers": n, "publish_every": batch, "fps": round(fps, 1), "raw_fps": round(raw, 1), "ratio_to_raw_per_worker": round(fps / raw / n, 3),
                              "speedup_over_1": round(fps / base, 3) if base else None, "publish_s": round(sum(seconds), 2),
                              "last_publish_s": round(seconds[-1], 2) if seconds else 0.0})
     result = {"source": args.source, "episodes": args.episodes, "steps": args.steps, "objects": args.objects,
               "storage": "video" if args.video else "images", "cores": os.cpu_count(), "lerobot_import_s": round(startup, 2),
-              "raw_step_render_fps": round(raw, 1), "collect": rows}
-    print(f"raw step+render (one process): {raw:.1f} frames/s; plus {startup:.1f} s once to import lerobot")
+              "raw_step_render_fps": round(sum(r["raw_fps"] for r in rows) / len(rows), 1), "collect": rows}
+    print(f"raw step+render (one process, mean of the runs before and after each row): {result['raw_step_render_fps']:.1f} "
+          f"frames/s; plus {startup:.1f} s once to import lerobot")
     for row in result["collect"]:
         speed = f", {row['speedup_over_1']:.2f}x one worker" if row["speedup_over_1"] else ""
-        print(f"gvf collect --workers {row['workers']} --publish-every {row['publish_every']}: {row['fps']:.1f} frames/s, "
+        print(f"gvf collect --workers {row['workers']} --publish-every {row['publish_every']}: {row['fps']:.1f} frames/s "
+              f"(raw {row['raw_fps']:.1f}), "
               f"{row['ratio_to_raw_per_worker']:.2f} of raw per worker{speed}; publishing {row['publish_s']:.1f} s, "
               f"the last batch {row['last_publish_s']:.1f} s")
     print(json.dumps(result))

@@ -94,13 +94,6 @@ def png(image: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def unpng(data: bytes) -> np.ndarray:
-    """PNG bytes -> (H, W, 3) uint8 RGB."""
-    import cv2
-
-    return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
-
-
 def features(env_config: EnvConfig, use_videos: bool, goal_camera: bool = False) -> dict:
     """LeRobot feature spec of a gvf dataset (with the goal as a second camera for task sources)."""
     scene = env_config.scene
@@ -216,25 +209,24 @@ class EpisodeJournal:
 
     def commit(self, index: int, record: EpisodeRecord) -> None:
         """Episode `index` into the journal: its frames as the PNG bytes the LeRobot files will hold (encoded here,
-        in the process that simulated it), the rest as arrays."""
+        in the process that simulated it) and as raw pixels (for the stats: decoding them costs the publisher more
+        than reading 0.3 MB), the rest as arrays. Uncompressed: the journal only holds episodes until they are published."""
         frames = record.png if record.png is not None else [png(image) for image in record.images]
         buf = io.BytesIO()
         goal = {} if record.goal is None else {"goal": record.goal}
         np.savez(buf, png=np.frombuffer(b"".join(frames), np.uint8), png_sizes=np.array([len(f) for f in frames]),
-                 state=record.state, action=record.action, env_state=record.env_state, task=np.array(record.task),
-                 info=np.array(json.dumps(_jsonable(record.info))), **goal)
+                 images=record.images, state=record.state, action=record.action, env_state=record.env_state,
+                 task=np.array(record.task), info=np.array(json.dumps(_jsonable(record.info))), **goal)
         write_atomic(self.episodes_dir / f"episode_{index:06d}.npz", buf.getvalue())
         (self.dir / "complete.json").unlink(missing_ok=True)  # the LeRobot files no longer cover the journal
 
     def load(self, index: int) -> EpisodeRecord:
         with np.load(self.episodes_dir / f"episode_{index:06d}.npz") as z:
+            frames = None  # committed by an older gvf: the frames as a compressed array only
             if "png" in z.files:
                 blob, ends = z["png"].tobytes(), np.cumsum(z["png_sizes"])
                 frames = [blob[a:b] for a, b in zip(np.concatenate([[0], ends[:-1]]), ends)]
-                images = np.stack([unpng(f) for f in frames])
-            else:  # committed by an older gvf (the frames as a compressed array)
-                frames, images = None, z["images"]
-            return EpisodeRecord(images, z["state"], z["action"], z["env_state"], str(z["task"]), json.loads(str(z["info"])),
+            return EpisodeRecord(z["images"], z["state"], z["action"], z["env_state"], str(z["task"]), json.loads(str(z["info"])),
                                  z["goal"] if "goal" in z.files else None, frames)
 
     def infos(self, n: int) -> list[dict]:

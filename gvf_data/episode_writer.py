@@ -66,7 +66,12 @@ def feature_stats(array: np.ndarray, axis, keepdims: bool) -> dict[str, np.ndarr
     else:
         values, weights = np.sort(batch, axis=0), np.ones((n, d), dtype=np.int64)  # (N, D)
         lo, hi = values[0], values[-1]
-    mean, mean_sq = batch.mean(axis=0), (batch ** 2).mean(axis=0)  # as LeRobot sums them (the rounding too)
+    if reshaped.dtype == np.uint8:  # LeRobot's float32 means over (N, 3) pixels add row after row: so do per-channel
+        columns = np.ascontiguousarray(batch.T)  # cumulative sums, the same roundings, 3x faster
+        mean = np.array([np.cumsum(c)[-1] for c in columns]) / np.float32(n)
+        mean_sq = np.array([np.cumsum(c * c)[-1] for c in columns]) / np.float32(n)
+    else:
+        mean, mean_sq = batch.mean(axis=0), (batch ** 2).mean(axis=0)  # as LeRobot computes them
     stats = {"min": lo, "max": hi, "mean": mean, "std": np.sqrt(np.maximum(0, mean_sq - mean ** 2)),
              "count": np.array([sample_count])}
     reached = np.cumsum(weights, axis=0)  # samples <= values[k]

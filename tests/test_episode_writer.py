@@ -93,7 +93,8 @@ def lerobot_cases():
     pixels[:, 0] = 7  # a constant channel
     scene = np.zeros((27, 3, 48, 64), np.uint8)
     scene[:, :, 10:20] = 200
-    return [(state, 0, False), (np.arange(100, 127), 0, True), ((np.arange(27) / 5).astype(np.float32), 0, True),
+    bright = (245 + rng.random((30, 3, 48, 64)) * 10).astype(np.uint8)  # float32 sums past 2^24: rounded as LeRobot's
+    return [(bright, (0, 2, 3), True), (state, 0, False), (np.arange(100, 127), 0, True), ((np.arange(27) / 5).astype(np.float32), 0, True),
             (np.full(27, 3), 0, True), (np.array([1.0, 2.0], np.float32), 0, True), (state[:1], 0, False),
             (pixels, (0, 2, 3), True), (scene, (0, 2, 3), True)]
 
