@@ -211,18 +211,20 @@ class EpisodeJournal:
         """Episode `index` into the journal: its frames as the PNG bytes the LeRobot files will hold (encoded here,
         in the process that simulated it) and as raw pixels (for the stats: decoding them costs the publisher more
         than reading 0.3 MB), the rest as arrays. Uncompressed: the journal only holds episodes until they are published."""
-        frames = record.png if record.png is not None else [png(image) for image in record.images]
+        encoded = {}
+        if not self.manifest.get("use_videos"):  # (video datasets are encoded by LeRobot's writer)
+            frames = record.png if record.png is not None else [png(image) for image in record.images]
+            encoded = {"png": np.frombuffer(b"".join(frames), np.uint8), "png_sizes": np.array([len(f) for f in frames])}
         buf = io.BytesIO()
         goal = {} if record.goal is None else {"goal": record.goal}
-        np.savez(buf, png=np.frombuffer(b"".join(frames), np.uint8), png_sizes=np.array([len(f) for f in frames]),
-                 images=record.images, state=record.state, action=record.action, env_state=record.env_state,
+        np.savez(buf, **encoded, images=record.images, state=record.state, action=record.action, env_state=record.env_state,
                  task=np.array(record.task), info=np.array(json.dumps(_jsonable(record.info))), **goal)
         write_atomic(self.episodes_dir / f"episode_{index:06d}.npz", buf.getvalue())
         (self.dir / "complete.json").unlink(missing_ok=True)  # the LeRobot files no longer cover the journal
 
     def load(self, index: int) -> EpisodeRecord:
         with np.load(self.episodes_dir / f"episode_{index:06d}.npz") as z:
-            frames = None  # committed by an older gvf: the frames as a compressed array only
+            frames = None  # a video dataset's, or an older gvf's (the frames as a compressed array only)
             if "png" in z.files:
                 blob, ends = z["png"].tobytes(), np.cumsum(z["png_sizes"])
                 frames = [blob[a:b] for a, b in zip(np.concatenate([[0], ends[:-1]]), ends)]

@@ -54,9 +54,10 @@ def feature_stats(array: np.ndarray, axis, keepdims: bool) -> dict[str, np.ndarr
     is the bin of the sample that reaches its target count, and the counts below the bin's two edges give the
     interpolation. Min, max, mean and std are computed exactly as LeRobot computes them (float32, one batch)."""
     reshaped, sample_count = _prepare_array_for_stats(array, axis)  # (N, D)
-    if reshaped.shape[0] < 2:  # LeRobot's own special case (no quantiles)
-        return get_feature_stats(array, axis, keepdims)
     batch = reshaped.astype(np.result_type(reshaped.dtype, np.float32), copy=False)
+    if reshaped.ndim != 2 or reshaped.shape[0] < 2 or not np.isfinite(batch).all() \
+            or not np.isfinite(batch ** 2).all():  # LeRobot's own special cases (no quantiles; NaN and inf) and
+        return get_feature_stats(array, axis, keepdims)  # shapes gvf never has: LeRobot's own function
     n, d = batch.shape
     if reshaped.dtype == np.uint8:  # pixels: the 256 values and how often each occurs, per channel
         values = np.broadcast_to(np.arange(256, dtype=batch.dtype)[:, None], (256, d))
@@ -66,7 +67,7 @@ def feature_stats(array: np.ndarray, axis, keepdims: bool) -> dict[str, np.ndarr
     else:
         values, weights = np.sort(batch, axis=0), np.ones((n, d), dtype=np.int64)  # (N, D)
         lo, hi = values[0], values[-1]
-    if reshaped.dtype == np.uint8:  # LeRobot's float32 means over (N, 3) pixels add row after row: so do per-channel
+    if reshaped.dtype == np.uint8 and d > 1:  # LeRobot's float32 means over (N, 3) pixels add row after row: so do per-channel
         columns = np.ascontiguousarray(batch.T)  # cumulative sums, the same roundings, 3x faster
         mean = np.array([np.cumsum(c)[-1] for c in columns]) / np.float32(n)
         mean_sq = np.array([np.cumsum(c * c)[-1] for c in columns]) / np.float32(n)
@@ -77,10 +78,10 @@ def feature_stats(array: np.ndarray, axis, keepdims: bool) -> dict[str, np.ndarr
     reached = np.cumsum(weights, axis=0)  # samples <= values[k]
     start, stop = lo - 1e-10, hi + 1e-10
     flat = start == stop  # a constant dimension: all its edges are the one value
-    # LeRobot's bin edges, (D, BINS + 1). One np.linspace over all dimensions rounds like the per-dimension calls
-    # only while no dimension is flat (a zero step switches linspace to another formula for all of them).
-    edges = np.linspace(start, np.where(flat, start + 1, stop), BINS + 1, axis=1)
-    edges[flat] = start[flat, None]
+    # LeRobot's bin edges, (D, BINS + 1). One np.linspace over several dimensions rounds like the per-dimension calls
+    # only while none of them is flat (a zero step switches linspace to another formula for all of them).
+    edges = np.repeat(start[:, None], BINS + 1, axis=1)
+    edges[~flat] = np.linspace(start[~flat], stop[~flat], BINS + 1, axis=1)
     cols = np.arange(d)
 
     def below(e: np.ndarray) -> np.ndarray:  # (Q, D) edges -> how many samples lie below each
@@ -124,7 +125,8 @@ class BatchMetadata(LeRobotDatasetMetadata):
       re-serialised cost 8 ms an episode here, the time to simulate two frames). Nothing reads them before then: a
       batch is published only once it is finalized.
     - a resumed dataset loads only the last row of its episodes table (where to continue), not every episodes file
-      through `datasets` (0.3-0.7 s a batch here, growing with each batch the dataset holds)."""
+      through `datasets` (0.3-0.7 s a batch here, growing with each batch the dataset holds). So `episodes` holds that
+      row only: this is a writer's view; read a dataset with LeRobotDataset."""
 
     def _load_metadata(self) -> None:
         self.info = load_info(self.root)
@@ -142,6 +144,7 @@ class BatchMetadata(LeRobotDatasetMetadata):
                      episode_metadata: dict) -> None:
         """LeRobot's `save_episode` (lerobot 0.6.1) less its two file writes: the episode's row of the episodes table
         (buffered by LeRobot), the counts in `info`, the running stats."""
+        self._written = True
         self._save_episode_metadata({"episode_index": episode_index, "tasks": episode_tasks, "length": episode_length,
                                      **episode_metadata, **flatten_dict({"stats": episode_stats})})
         self.info.total_episodes += 1
@@ -151,7 +154,7 @@ class BatchMetadata(LeRobotDatasetMetadata):
         self.stats = aggregate_stats([self.stats, episode_stats]) if self.stats is not None else episode_stats
 
     def finalize(self) -> None:
-        if not getattr(self, "_finalized", False):
+        if getattr(self, "_written", False) and not getattr(self, "_finalized", False):  # (also from __del__)
             write_info(self.info, self.root)
             if self.stats is not None:
                 write_stats(self.stats, self.root)

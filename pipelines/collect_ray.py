@@ -36,7 +36,8 @@ class EpisodeWorker:
         from gvf_data.dataset import png
 
         record = self.collection.episode(self.env, index)
-        record.png = [png(image) for image in record.images]
+        if not self.collection.cfg.use_videos:  # (video datasets are encoded by LeRobot's writer)
+            record.png = [png(image) for image in record.images]
         return record
 
 

@@ -94,7 +94,11 @@ def lerobot_cases():
     scene = np.zeros((27, 3, 48, 64), np.uint8)
     scene[:, :, 10:20] = 200
     bright = (245 + rng.random((30, 3, 48, 64)) * 10).astype(np.uint8)  # float32 sums past 2^24: rounded as LeRobot's
-    return [(bright, (0, 2, 3), True), (state, 0, False), (np.arange(100, 127), 0, True), ((np.arange(27) / 5).astype(np.float32), 0, True),
+    big = state[:, :3].copy()
+    big[:, 1] = 3e7  # a constant beyond float32's unit spacing next to varying dimensions
+    odd = state[:, :2].copy()
+    odd[4, 0], odd[7, 1] = np.nan, np.inf  # LeRobot's own function answers for these
+    return [(bright, (0, 2, 3), True), (pixels[:, :1], (0, 2, 3), True), (big, 0, False), (odd, 0, False), (state, 0, False), (np.arange(100, 127), 0, True), ((np.arange(27) / 5).astype(np.float32), 0, True),
             (np.full(27, 3), 0, True), (np.array([1.0, 2.0], np.float32), 0, True), (state[:1], 0, False),
             (pixels, (0, 2, 3), True), (scene, (0, 2, 3), True)]
 
@@ -106,7 +110,7 @@ def test_stats_equal_lerobots_bit_for_bit(case):
     assert ours.keys() == theirs.keys()
     for key in theirs:
         assert ours[key].dtype == theirs[key].dtype and ours[key].shape == theirs[key].shape, key
-        assert np.array_equal(ours[key], theirs[key]), key
+        assert np.array_equal(ours[key], theirs[key], equal_nan=True), key
 
 
 def test_stats_equal_lerobots_on_random_columns():
