@@ -299,29 +299,39 @@ class EpisodeJournal:
 
 
 def write_lerobot(out: Path, episodes, repo_id: str, fps: int, feature_spec: dict, use_videos: bool, resume: bool = False,
-                  file_mb: int | None = None) -> None:
+                  file_mb: int | None = None, frame_by_frame: bool = False) -> None:
     """`episodes` ((index, EpisodeRecord), ...) written as a new LeRobot dataset at `out`, or (resume) appended to the
     one there; their facts go to INFO_FILE. Image datasets: gvf_data/episode_writer.py (the same files, written from
-    the episodes in memory); video datasets: LeRobot's writer (`write_with_lerobot_writer`). `file_mb`: LeRobot's
-    `data_files_size_in_mb` of a new dataset (None: LeRobot's default)."""
-    if use_videos:
-        return write_with_lerobot_writer(out, episodes, repo_id, fps, feature_spec, use_videos, resume, file_mb)
-    from gvf_data.episode_writer import EpisodeWriter
-
+    the episodes in memory); video datasets, or any with `frame_by_frame` (the reference the tests compare against):
+    LeRobot's own writer. `file_mb`: LeRobot's `data_files_size_in_mb` of a new dataset (None: LeRobot's default)."""
     if not resume:
         shutil.rmtree(out, ignore_errors=True)
-    writer = EpisodeWriter(out, repo_id, fps, feature_spec, ROBOT_TYPE, resume, file_mb)
     infos = []
-    for index, ep in episodes:
+
+    def records():
+        for index, ep in episodes:
+            infos.append({"episode_index": index, **ep.info})
+            yield ep
+
+    write = _write_frame_by_frame if use_videos or frame_by_frame else _write_whole_episodes
+    write(out, records(), repo_id, fps, feature_spec, use_videos, resume, file_mb)
+    with open(out / INFO_FILE, "a") as f:
+        f.write("".join(json.dumps(info) + "\n" for info in infos))
+
+
+def _write_whole_episodes(out: Path, records, repo_id: str, fps: int, feature_spec: dict, use_videos: bool,
+                          resume: bool, file_mb: int | None) -> None:
+    from gvf_data.episode_writer import EpisodeWriter
+
+    writer = EpisodeWriter(out, repo_id, fps, feature_spec, ROBOT_TYPE, resume, file_mb)
+    for ep in records:
         writer.add(ep)
-        infos.append({"episode_index": index, **ep.info})
     writer.finalize()
-    _append_infos(out, infos)
 
 
-def write_with_lerobot_writer(out: Path, episodes, repo_id: str, fps: int, feature_spec: dict, use_videos: bool,
-                              resume: bool = False, file_mb: int | None = None) -> None:
-    """`write_lerobot` through LeRobot's own frame-by-frame writer (add_frame / save_episode / finalize)."""
+def _write_frame_by_frame(out: Path, records, repo_id: str, fps: int, feature_spec: dict, use_videos: bool,
+                          resume: bool, file_mb: int | None) -> None:
+    """LeRobot's own writer: add_frame / save_episode / finalize."""
     import datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -329,25 +339,16 @@ def write_with_lerobot_writer(out: Path, episodes, repo_id: str, fps: int, featu
     if resume:
         ds = LeRobotDataset.resume(repo_id, root=out, video_backend="pyav")
     else:
-        shutil.rmtree(out, ignore_errors=True)
         ds = LeRobotDataset.create(repo_id, fps, feature_spec, root=out, use_videos=use_videos, video_backend="pyav",
                                    robot_type=ROBOT_TYPE, data_files_size_in_mb=file_mb)
     datasets.disable_progress_bars()  # again: LeRobot's loaders switch them back on when they finish
-    infos = []
-    for index, ep in episodes:
+    for ep in records:
         goal = {GOAL_KEY: ep.goal} if GOAL_KEY in feature_spec else {}
         for t in range(len(ep.images)):
             ds.add_frame({IMAGE_KEY: ep.images[t], STATE_KEY: ep.state[t], ACTION_KEY: ep.action[t],
                           ENV_KEY: ep.env_state[t], "task": ep.task, **goal})
         ds.save_episode()
-        infos.append({"episode_index": index, **ep.info})
     ds.finalize()
-    _append_infos(out, infos)
-
-
-def _append_infos(out: Path, infos: list[dict]) -> None:
-    with open(out / INFO_FILE, "a") as f:
-        f.write("".join(json.dumps(info) + "\n" for info in infos))
 
 
 def _link_or_copy(src: str, dst: str) -> None:

@@ -55,11 +55,13 @@ def feature_stats(array: np.ndarray, axis, keepdims: bool) -> dict[str, np.ndarr
     interpolation. Min, max, mean and std are computed exactly as LeRobot computes them (float32, one batch)."""
     reshaped, sample_count = _prepare_array_for_stats(array, axis)  # (N, D)
     batch = reshaped.astype(np.result_type(reshaped.dtype, np.float32), copy=False)
-    if reshaped.ndim != 2 or reshaped.shape[0] < 2 or not np.isfinite(batch).all() \
-            or not np.isfinite(batch ** 2).all():  # LeRobot's own special cases (no quantiles; NaN and inf) and
-        return get_feature_stats(array, axis, keepdims)  # shapes gvf never has: LeRobot's own function
-    n, d = batch.shape
-    if reshaped.dtype == np.uint8:  # pixels: the 256 values and how often each occurs, per channel
+    floats = np.issubdtype(reshaped.dtype, np.floating)  # (integers, pixels among them, are finite and square finitely)
+    if reshaped.ndim != 2 or reshaped.shape[0] < 2 or floats and not (np.isfinite(batch).all()
+                                                                     and np.isfinite(batch ** 2).all()):
+        return get_feature_stats(array, axis, keepdims)  # LeRobot's special cases (no quantiles; NaN, inf) and shapes
+    n, d = batch.shape  # gvf never has: LeRobot's own function
+    pixels = reshaped.dtype == np.uint8
+    if pixels:  # the 256 values and how often each occurs, per channel
         values = np.broadcast_to(np.arange(256, dtype=batch.dtype)[:, None], (256, d))
         weights = np.stack([np.bincount(reshaped[:, c], minlength=256) for c in range(d)], axis=1)  # (256, D)
         seen = weights > 0  # min and max from the counts: a reduction over (N, 3) pixels is slow
@@ -67,7 +69,7 @@ def feature_stats(array: np.ndarray, axis, keepdims: bool) -> dict[str, np.ndarr
     else:
         values, weights = np.sort(batch, axis=0), np.ones((n, d), dtype=np.int64)  # (N, D)
         lo, hi = values[0], values[-1]
-    if reshaped.dtype == np.uint8 and d > 1:  # LeRobot's float32 means over (N, 3) pixels add row after row: so do per-channel
+    if pixels and d > 1:  # LeRobot's float32 means over (N, 3) pixels add row after row: so do per-channel
         columns = np.ascontiguousarray(batch.T)  # cumulative sums, the same roundings, 3x faster
         mean = np.array([np.cumsum(c)[-1] for c in columns]) / np.float32(n)
         mean_sq = np.array([np.cumsum(c * c)[-1] for c in columns]) / np.float32(n)
@@ -177,8 +179,8 @@ class EpisodeWriter:
             self.meta = BatchMetadata.create(repo_id, fps, feature_spec, robot_type=robot_type, root=root,
                                              use_videos=False, data_files_size_in_mb=file_mb)
         self.root = Path(root)
-        self.hf_features = get_hf_features_from_features(self.meta.features)
-        self.schema = self.hf_features.arrow_schema  # with the `datasets` features LeRobot's reader expects
+        # LeRobot's schema, with the `datasets` features its reader expects in the parquet metadata
+        self.schema = get_hf_features_from_features(self.meta.features).arrow_schema
         self._pq_writer: pq.ParquetWriter | None = None
         self._file_start = self.meta.total_frames  # first frame of the data file being written
         if self.meta.total_episodes > 0:  # resumed: a new data file after the last episode's

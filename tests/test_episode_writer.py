@@ -7,7 +7,7 @@ import pyarrow.parquet as pq
 import pytest
 from lerobot.datasets.compute_stats import get_feature_stats
 
-from gvf_data.dataset import open_dataset, write_lerobot, write_with_lerobot_writer
+from gvf_data.dataset import open_dataset, write_lerobot
 from gvf_data.env import TabletopEnv
 from gvf_data.episode_writer import feature_stats
 from gvf.pipelines.collect import Collection, CollectConfig
@@ -27,11 +27,12 @@ def episodes(tmp_path, source: str, n: int, steps: int = 10):
 def write_both(tmp_path, maker, records, split: int, file_mb=None):
     """The records written by both writers, in two publications (the second resumes the dataset)."""
     roots = {}
-    for name, write in (("gvf", write_lerobot), ("lerobot", write_with_lerobot_writer)):
+    for name, frame_by_frame in (("gvf", False), ("lerobot", True)):
         root = roots[name] = tmp_path / name
-        write(root, enumerate(records[:split]), "local/x", maker.fps, maker.features, False, file_mb=file_mb)
-        write(root, ((split + i, r) for i, r in enumerate(records[split:])), "local/x", maker.fps, maker.features,
-              False, resume=True)
+        write_lerobot(root, enumerate(records[:split]), "local/x", maker.fps, maker.features, False, file_mb=file_mb,
+                      frame_by_frame=frame_by_frame)
+        write_lerobot(root, ((split + i, r) for i, r in enumerate(records[split:])), "local/x", maker.fps,
+                      maker.features, False, resume=True, frame_by_frame=frame_by_frame)
     return roots["gvf"], roots["lerobot"]
 
 
