@@ -1,7 +1,7 @@
 """Quality of a trained proposal model, for diagnosis (privileged: nothing here is a method).
 
     .venv/bin/python benchmarks/proposal_quality.py --policy OUT [--compare OUT1] [--samples 16] [--suite seen]
-        [--temperature 1.0] [--mode-temperature T] [--out FILE.json]
+        [--temperature 1.0] [--mode-temperature T] [--after-grasp E [--prefixes 2]] [--out FILE.json]
 
 - held-out NLL of --policy next to --compare (e.g. the 1-component model trained the same way);
 - open loop: for each task of the suite, M sequences of the task's step budget are sampled from the first
@@ -17,6 +17,9 @@
 - where grasps fail: at each sample's first descent (the step the reflex closes) the fingertips' distance
   across the handle's axis, how far past the handle's ends along it, and the yaw off the axis (mod 180 deg);
   the same for the scripted demonstrator on the same tasks as the reference (`--demos N`, 0 to skip).
+- `--after-grasp E`: how the model goes on from a demo's start. Goal-blind demos of each scene are cut E steps after
+  their first close, and the M samples continue each cut (`demo_prefix_continuations`), beside the demos' own
+  continuations: whether the model fails before its grasp or after it, with the grasp given.
 - where sweeps fail: how far the designated pieces' centroid moved in the samples that grasped the tool (median, and
   the share that moved it over 3 cm), beside the same for the goal-blind demonstrator (`--imitator`); and which way:
   the share of all samples that moved it over 3 cm towards the task's goals (within 30 deg, `aimed_moved`), and how
@@ -143,6 +146,40 @@ def oracle_best_of_m(policy, task, samples: int, seed: int, env: TabletopEnv, te
             "descent_grasped": descent_summary([r for r in results if r["tool_grasped"]])}
 
 
+def demo_prefix_continuations(policy, task, samples: int, seed: int, env: TabletopEnv, after: int, prefixes: int = 2,
+                              temperature: float = 1.0, mode_temperature: float | None = None, config=None) -> dict:
+    """How the model goes on from a demo's start: `prefixes` goal-blind demos of the task's scene (goal_blind), each cut
+    `after` steps after its first close (0: the step the reflex closed on included), and M samples that continue each
+    cut (the prefix fed to the model as in training: `sample(prefix=)`), played in the simulator from the same start.
+    Beside it, what the demos themselves did: the demonstrator's own continuation of the same prefixes."""
+    from gvf.pipelines.demonstrator import ScriptedDemonstrator
+
+    rng = np.random.default_rng(seed)
+    results, demos = [], []
+    for j in range(prefixes):
+        demo, taken = ScriptedDemonstrator(goal_blind(task, rng), env, rng, config), []
+
+        def act(obs, t):
+            taken.append(demo.act(obs))
+            return taken[-1]
+
+        demos.append(play(env, task, act))
+        if demos[-1]["descent"] is None:  # a demo that never closed has no grasp to continue from
+            continue
+        cut = min(task.steps - 1, demos[-1]["descent"]["step"] + 1 + after)
+        obs = env.reset(task.layout, task.allowed_region)
+        prefix = torch.as_tensor(np.array(taken[:cut]))[None]  # (1, P, A)
+        seqs = policy.sample(observation_batch(obs.image, obs.state), samples, horizon=task.steps - cut, temperature=temperature,
+                             mode_temperature=mode_temperature, prefix=prefix,
+                             generator=torch.Generator().manual_seed(seed * 100 + j))[0].numpy()
+        for seq in seqs:
+            actions = np.concatenate([prefix[0].numpy(), seq])  # (T, A)
+            results.append(play(env, task, lambda obs, t: actions[t]))
+    if not results:
+        raise RuntimeError(f"no demo of {task.family} task's scene closed its hand: nothing to continue")
+    return {**best_of_m(results), "demo": sweep_summary(demos), "demo_sample_success": float(np.mean([d["success"] for d in demos]))}
+
+
 def goal_blind(task, rng: np.random.Generator, tries: int = 500):
     """The task's scene with goals drawn as the demonstrations draw them (tasks._draw_pile / _draw_pull): what a demo of
     this very scene could have been asked to do. Pile: a direction all round and 8-14 cm (7-12 by hand), the pile moved
@@ -198,10 +235,17 @@ def main() -> None:
     parser.add_argument("--demos", type=int, default=4, help="scripted demos per task for the descent reference (0: none)")
     parser.add_argument("--demo-source", default="demo",
                         help="the registered demo source whose demonstrator --imitator and the descent reference play")
+    parser.add_argument("--after-grasp", type=int, default=None,
+                        help="continue goal-blind demos cut this many steps after their first close, instead of sampling "
+                             "from the first frame (demo_prefix_continuations)")
+    parser.add_argument("--prefixes", type=int, default=2, help="demos per task to continue, with --after-grasp")
     args = parser.parse_args()
     t0 = time.time()
     if (args.policy is None) == (not args.imitator):
         parser.error("give --policy PATH (a proposal) or --imitator (the goal-blind demonstrator), not both")
+    if args.after_grasp is not None and (args.imitator or args.after_grasp < 0 or args.prefixes < 1):
+        parser.error(f"--after-grasp continues a --policy's samples from demo prefixes: it needs --policy, --after-grasp >= 0 "
+                     f"and --prefixes >= 1, got --after-grasp {args.after_grasp}, --prefixes {args.prefixes}")
     for name, value in (("--temperature", args.temperature), ("--mode-temperature", args.mode_temperature)):
         if value is not None and not value > 0:
             parser.error(f"{name} must be positive (1 = the model itself), got {value}")
@@ -216,6 +260,8 @@ def main() -> None:
               "policy": args.policy or "goal-blind demonstrator", "samples": args.samples, "suite": args.suite}
     if args.demo_source != "demo":
         report["demo_source"] = args.demo_source
+    if args.after_grasp is not None:
+        report.update(after_grasp=args.after_grasp, prefixes=args.prefixes)
     if args.policy:
         report["temperature"] = args.temperature
         if args.mode_temperature is not None:
@@ -236,6 +282,11 @@ def main() -> None:
         if policy is None:
             rows.append({"task": spec.name, **imitator_best_of_m(task, args.samples, args.seed + k, env, demo_config)})
             continue
+        if args.after_grasp is not None:
+            rows.append({"task": spec.name, **demo_prefix_continuations(
+                policy, task, args.samples, args.seed + k, env, args.after_grasp, args.prefixes, args.temperature,
+                args.mode_temperature, demo_config)})
+            continue
         row = {"task": spec.name, **oracle_best_of_m(policy, task, args.samples, args.seed + k, env, args.temperature,
                                                            args.mode_temperature)}
         if args.demos:
@@ -251,7 +302,11 @@ def main() -> None:
     for key in ("moved_cm_grasped", "moved_3cm_grasped", "moved_3cm", "aimed_moved", "heading_alike"):  # where defined
         values = [r[key] for r in rows if r[key] is not None]
         report[key] = round(float(np.median(values)), 3) if values else None
-    for key in ("across_cm", "past_end_cm", "yaw_off_deg", "descended") if policy is not None else ():
+    if args.after_grasp is not None:  # the demos' own continuations of the same prefixes
+        for key in ("moved_3cm", "aimed_moved"):
+            report[f"demo_{key}"] = round(float(np.median([r["demo"][key] for r in rows])), 3)
+        report["demo_sample_success"] = round(float(np.mean([r["demo_sample_success"] for r in rows])), 3)
+    for key in ("across_cm", "past_end_cm", "yaw_off_deg", "descended") if policy is not None and args.after_grasp is None else ():
         report[f"descent_{key}"] = round(float(np.median([r["descent"][key] for r in rows if r["descent"][key] is not None])), 2)
         if args.demos:
             report[f"demo_descent_{key}"] = round(float(np.median([r["demo"][key] for r in rows if r["demo"][key] is not None])), 2)

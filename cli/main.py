@@ -54,7 +54,7 @@ def _sink(save, web, web_port, grpc_port):
 
 @app.command()
 def collect(
-    source: str = typer.Option(..., help="Data source: random, demo, demo_steady or proposal."),
+    source: str = typer.Option(..., help="Data source: random, demo, demo_steady, demo_dart or proposal."),
     episodes: int = typer.Option(..., help="Episodes the dataset holds at the end (a rerun resumes)."),
     root: Path = typer.Option(..., help="Dataset directory."),
     seed: int = typer.Option(0, help="Episode i depends only on (seed, i)."),

@@ -16,7 +16,10 @@ STATE_KEY = "observation.state"
 ENV_KEY = "observation.environment_state"
 """Privileged: the grasp flags and every object's pose (for metrics and tracked points, never a model's input)."""
 ACTION_KEY = "action"
-"""The commanded action (ACTION_NAMES)."""
+"""The commanded action (ACTION_NAMES): what the robot was sent."""
+INTENDED_KEY = "intended_action"
+"""Demonstrations with injected noise (DART): the demonstrator's own choice, before the noise that made `action`. Not
+named `action.*`: LeRobot makes every such key an output of its stock policies."""
 
 STATE_NAMES = ("x", "y", "z", "yaw", "opening")
 ACTION_NAMES = ("dx", "dy", "dz", "dyaw")

@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gvf_data.constants import ACTION_KEY, ACTION_NAMES, ENV_KEY, GOAL_KEY, IMAGE_KEY, STATE_KEY, STATE_NAMES
+from gvf_data.constants import ACTION_KEY, ACTION_NAMES, ENV_KEY, GOAL_KEY, IMAGE_KEY, INTENDED_KEY, STATE_KEY, STATE_NAMES
 from gvf_data.env import EnvConfig
 INFO_FILE = "meta/gvf_episodes.jsonl"
 PUBLISH_EVERY = 50  # episodes per batch that becomes readable while a dataset grows
@@ -74,11 +74,15 @@ class EpisodeRecord:
     png: list[bytes] | None = None
     """The camera frames PNG-encoded, once they are (the journal holds them so: the worker that simulated the
     episode encodes them, and the LeRobot files take the same bytes)."""
+    intended: np.ndarray | None = None
+    """(T, 4) float32 the demonstrator's intended actions, where noise was injected into what it executed (DART)."""
 
     def __post_init__(self):
         t = len(self.images)
         if t == 0 or not all(len(a) == t for a in (self.state, self.action, self.env_state)):
             raise ValueError("an episode needs T >= 1 frames and the same T for images, state, action and env_state")
+        if self.intended is not None and len(self.intended) != t:
+            raise ValueError(f"an episode of {t} frames needs {t} intended actions, got {len(self.intended)}")
         if self.png is not None and len(self.png) != t:
             raise ValueError(f"an episode of {t} frames needs {t} PNG frames, got {len(self.png)}")
 
@@ -94,8 +98,9 @@ def png(image: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def features(env_config: EnvConfig, use_videos: bool, goal_camera: bool = False) -> dict:
-    """LeRobot feature spec of a gvf dataset (with the goal as a second camera for task sources)."""
+def features(env_config: EnvConfig, use_videos: bool, goal_camera: bool = False, intended: bool = False) -> dict:
+    """LeRobot feature spec of a gvf dataset (with the goal as a second camera for task sources, and the intended
+    actions beside the executed ones for sources that inject noise)."""
     scene = env_config.scene
     camera = {"dtype": "video" if use_videos else "image", "shape": (scene.height, scene.width, 3),
               "names": ["height", "width", "channels"]}
@@ -104,6 +109,7 @@ def features(env_config: EnvConfig, use_videos: bool, goal_camera: bool = False)
         **({GOAL_KEY: dict(camera)} if goal_camera else {}),
         STATE_KEY: {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": list(STATE_NAMES)},
         ACTION_KEY: {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": list(ACTION_NAMES)},
+        **({INTENDED_KEY: {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": list(ACTION_NAMES)}} if intended else {}),
         ENV_KEY: {"dtype": "float32", "shape": (len(env_config.env_state_names),), "names": env_config.env_state_names},
     }
 
@@ -216,9 +222,9 @@ class EpisodeJournal:
             frames = record.png if record.png is not None else [png(image) for image in record.images]
             encoded = {"png": np.frombuffer(b"".join(frames), np.uint8), "png_sizes": np.array([len(f) for f in frames])}
         buf = io.BytesIO()
-        goal = {} if record.goal is None else {"goal": record.goal}
+        optional = {key: value for key, value in (("goal", record.goal), ("intended", record.intended)) if value is not None}
         np.savez(buf, **encoded, images=record.images, state=record.state, action=record.action, env_state=record.env_state,
-                 task=np.array(record.task), info=np.array(json.dumps(_jsonable(record.info))), **goal)
+                 task=np.array(record.task), info=np.array(json.dumps(_jsonable(record.info))), **optional)
         write_atomic(self.episodes_dir / f"episode_{index:06d}.npz", buf.getvalue())
         (self.dir / "complete.json").unlink(missing_ok=True)  # the LeRobot files no longer cover the journal
 
@@ -229,7 +235,8 @@ class EpisodeJournal:
                 blob, ends = z["png"].tobytes(), np.cumsum(z["png_sizes"])
                 frames = [blob[a:b] for a, b in zip(np.concatenate([[0], ends[:-1]]), ends)]
             return EpisodeRecord(z["images"], z["state"], z["action"], z["env_state"], str(z["task"]), json.loads(str(z["info"])),
-                                 z["goal"] if "goal" in z.files else None, frames)
+                                 z["goal"] if "goal" in z.files else None, frames,
+                                 z["intended"] if "intended" in z.files else None)
 
     def infos(self, n: int) -> list[dict]:
         """Per-episode facts of episodes 0..n-1: the published ones' from ROOT, the others' from the small 'info'
@@ -345,8 +352,9 @@ def _write_frame_by_frame(out: Path, records, repo_id: str, fps: int, feature_sp
     for ep in records:
         goal = {GOAL_KEY: ep.goal} if GOAL_KEY in feature_spec else {}
         for t in range(len(ep.images)):
+            intended = {INTENDED_KEY: ep.intended[t]} if INTENDED_KEY in feature_spec else {}
             ds.add_frame({IMAGE_KEY: ep.images[t], STATE_KEY: ep.state[t], ACTION_KEY: ep.action[t],
-                          ENV_KEY: ep.env_state[t], "task": ep.task, **goal})
+                          ENV_KEY: ep.env_state[t], "task": ep.task, **goal, **intended})
         ds.save_episode()
     ds.finalize()
 

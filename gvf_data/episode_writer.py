@@ -35,7 +35,7 @@ from lerobot.datasets.io_utils import get_file_size_in_mb, load_info, load_stats
 from lerobot.datasets.utils import EPISODES_DIR, check_version_compatibility, update_chunk_file_indices
 from lerobot.utils.utils import flatten_dict
 
-from gvf_data.constants import ACTION_KEY, ENV_KEY, GOAL_KEY, IMAGE_KEY, STATE_KEY
+from gvf_data.constants import ACTION_KEY, ENV_KEY, GOAL_KEY, IMAGE_KEY, INTENDED_KEY, STATE_KEY
 from gvf_data.dataset import png
 
 
@@ -204,6 +204,8 @@ class EpisodeWriter:
         }
         if GOAL_KEY in meta.features:  # the goal camera: one picture, every frame
             columns[GOAL_KEY] = np.broadcast_to(episode.goal, episode.images.shape)
+        if INTENDED_KEY in meta.features:
+            columns[INTENDED_KEY] = episode.intended
         columns = {key: columns[key] for key in meta.features}  # LeRobot's column (and stats) order
         images = [key for key, ft in meta.features.items() if ft["dtype"] == "image"]
         stats = episode_stats(columns, meta.features)

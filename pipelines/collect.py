@@ -145,7 +145,7 @@ class Collection:
         custom: list[ObjectSpec] = [load_tool_spec(p) for p in cfg.tool_specs]
         self.tool_pool = resolve_tools(cfg.tools, custom)
         self.env_config = EnvConfig(scene=SceneConfig(height=cfg.height, width=cfg.width))
-        self.features = features(self.env_config, cfg.use_videos, self.source.goal_camera)
+        self.features = features(self.env_config, cfg.use_videos, self.source.goal_camera, self.source.records_intended)
         self.fps = round(self.env_config.control_hz)
         self.repo_id = cfg.repo_id or f"local/{Path(cfg.root).resolve().name}"
         # Everything that shapes the episodes: a root made with other values is refused.
@@ -279,11 +279,13 @@ class Collection:
         obs = env.reset(setting.layout, setting.allowed_region)
         goal = goal_image(setting.task, env) if source.goal_camera else None  # the goal a stock policy can read
         policy = source.policy(rng, env, setting, self.model)
-        frames = {"images": [], "state": [], "action": [], "env_state": []}
+        frames = {"images": [], "state": [], "action": [], "env_state": [], "intended": []}
         for t in range(cfg.steps):
             action = np.asarray(policy.act(obs), dtype=np.float32)
             for key, value in (("images", obs.image), ("state", obs.state), ("action", action), ("env_state", obs.env_state)):
                 frames[key].append(value)
+            if source.records_intended:
+                frames["intended"].append(policy.intended)
             obs = env.step(action)
             if source.min_steps and getattr(policy, "done", False) and t + 1 >= source.min_steps:
                 break
@@ -300,7 +302,8 @@ class Collection:
             info["task"] = task_info(env, setting.task)
             info["choices"] = {k: v for k, v in getattr(policy, "choices", {}).items() if isinstance(v, (int, float, str))}
         return EpisodeRecord(np.stack(frames["images"]), np.stack(frames["state"]), np.stack(frames["action"]),
-                             np.stack(frames["env_state"]), source.task_string(setting, cfg.objects), info, goal)
+                             np.stack(frames["env_state"]), source.task_string(setting, cfg.objects), info, goal,
+                             intended=np.stack(frames["intended"]) if source.records_intended else None)
 
 
 def task_info(env: TabletopEnv, task) -> dict:

@@ -11,6 +11,8 @@ The plan: approach the handle, descend (the reflex closes), lift, carry the tool
 lower it, sweep / scrape / wipe / hook them to the goal, lift away. A push task (one piece) is done by
 hand: close the fingers on the table first, then push the piece with them.
 Waypoints are computed when reached, from the state at that moment (a person watches what they do).
+With DART noise (`DemoConfig.dart`, the `demo_dart` source) what is executed is perturbed after the choice, and the
+choice is recorded as the label: the next step corrects the perturbation, as a person nudged off course would.
 """
 
 from __future__ import annotations
@@ -51,6 +53,13 @@ class DemoConfig:
     """Probability of carrying the tool around the left or right of the pile instead of straight."""
     min_steps: int = 24
     """Demonstrations last at least this many steps (the paper: 24 to 30): the hand hovers once done."""
+    dart_noise: float = 0.0
+    """DART (Laskey et al. 2017): standard deviation (m) of noise added to dx, dy, dz of what is executed, after the
+    demonstrator chose its action (its `intended` one, the label), on the steps that travel at full speed (not the
+    last step onto a waypoint: a grasp or a push's end stays precise). The next step corrects it, so the demos show
+    how to come back onto the plan from where an imperfect imitator's own actions lead. 0 = none."""
+    dart_yaw_noise: float = 0.0
+    """The same for dyaw (rad)."""
 
     def __post_init__(self):
         if not (0 < self.speed[0] <= self.speed[1] <= 0.05 and 0 < self.push_speed[0] <= self.push_speed[1] <= 0.05):
@@ -61,6 +70,19 @@ class DemoConfig:
             raise ValueError("grasp_spread and the pull_grasp range (low, high) must lie in [0, 1] of the handle's half-length")
         if self.face_temperature < 0 or not 0 <= self.detour <= 1:
             raise ValueError("face_temperature must be >= 0 (0: the cheapest face) and detour a probability in [0, 1]")
+        if not (0 <= self.dart_noise <= 0.02 and 0 <= self.dart_yaw_noise <= 0.2):
+            raise ValueError(f"dart_noise must be in [0, 0.02] m and dart_yaw_noise in [0, 0.2] rad (0: none), got "
+                             f"{self.dart_noise} and {self.dart_yaw_noise}")
+
+    @property
+    def injects_noise(self) -> bool:
+        """Whether what is executed differs from what the demonstrator intends (DART)."""
+        return self.dart_noise > 0 or self.dart_yaw_noise > 0
+
+    @classmethod
+    def dart(cls) -> "DemoConfig":
+        """The default demonstrator with DART noise on its travel steps: about a third of a step's length."""
+        return cls(dart_noise=0.01, dart_yaw_noise=0.1)
 
     @classmethod
     def steady(cls) -> "DemoConfig":
@@ -102,6 +124,7 @@ class ScriptedDemonstrator:
         self.speed = float(rng.uniform(*self.cfg.speed))
         self.push_speed = float(rng.uniform(*self.cfg.push_speed))
         self.choices: dict = {}  # what this demo decided (recorded with the episode)
+        self.intended: np.ndarray | None = None  # the last action as chosen, before DART noise (None: none injected)
         self.reset()
 
     def reset(self) -> None:
@@ -131,7 +154,7 @@ class ScriptedDemonstrator:
                 self._wp, self._wp_steps = next(self._plan, None), 0
                 if self._wp is None:
                     self.done = True
-                    return np.concatenate([self.rng.normal(0, self.cfg.noise / 2, 3), [0.0]]).astype(np.float32)
+                    return self._execute(np.concatenate([self.rng.normal(0, self.cfg.noise / 2, 3), [0.0]]).astype(np.float32))
                 if self._reached():
                     continue
             break
@@ -139,12 +162,24 @@ class ScriptedDemonstrator:
         delta = self._wp.target - self.env.target
         delta[3] = self._wp.target[3] - self.env.target[3]  # no wrap: the yaw joint lives in [-pi, pi]
         dist = np.linalg.norm(delta[:3])
-        if dist > self._wp.speed:
+        travelling = dist > self._wp.speed
+        if travelling:
             delta[:3] *= self._wp.speed / dist
         delta[3] = np.clip(delta[3], -0.35, 0.35)
         delta[:3] += self.rng.normal(0, self.cfg.noise, 3)
         delta[3] += self.rng.normal(0, self.cfg.yaw_noise)
-        return delta.astype(np.float32)
+        return self._execute(delta.astype(np.float32), travelling)
+
+    def _execute(self, intended: np.ndarray, travelling: bool = False) -> np.ndarray:
+        """What is sent to the robot: the intended action, plus DART noise on travel steps (clipped as the env clips)."""
+        if not self.cfg.injects_noise:
+            return intended
+        self.intended = intended
+        if not travelling:  # (drawn only then: a demo without travel steps draws as one without DART)
+            return intended.copy()
+        noise = np.concatenate([self.rng.normal(0, self.cfg.dart_noise, 3), [self.rng.normal(0, self.cfg.dart_yaw_noise)]])
+        limit = np.asarray(self.env.config.max_delta)
+        return np.clip(intended + noise, -limit, limit).astype(np.float32)
 
     def _reached(self) -> bool:
         err = self._wp.target - self._hand()

@@ -56,6 +56,11 @@ class Source:
     demo: DemoConfig | None = None
     """How the scripted demonstrator moves, for the sources that are one."""
 
+    @property
+    def records_intended(self) -> bool:
+        """Its episodes carry the demonstrator's intended actions beside the executed ones (INTENDED_KEY)."""
+        return self.demo is not None and self.demo.injects_noise
+
 
 def _random_setup(rng, pool, objects) -> Setting:
     return Setting(LayoutSampler(objects, tuple(pool)).sample(rng))
@@ -129,6 +134,16 @@ SOURCES: dict[str, Source] = {
         "per-episode goals), the gap left behind the pile, the side of a hook a pulled piece is met on, and the "
         "Gaussian noise on every action. Only successful demos are kept unless --keep-failures.",
         DemoConfig.steady(),
+    ),
+    "demo_dart": _demo_source(
+        "demo_dart",
+        "The same scripted demonstrations of tool use as the `demo` source, with DART noise (Laskey et al. 2017, "
+        "`DemoConfig.dart`): on every step that travels at full speed, Gaussian noise (1 cm on dx, dy, dz, 0.1 rad on "
+        "dyaw) is added to what is executed after the demonstrator chose its action, and the next step corrects it. "
+        "`action` is what was executed (what moved the world), `intended_action` the demonstrator's choice (the label "
+        "an imitator learns, so that it learns to come back onto the plan). The last step onto each waypoint is not "
+        "perturbed, so grasps and pushes end where the plan says. Only successful demos are kept unless --keep-failures.",
+        DemoConfig.dart(),
     ),
     "proposal": Source(
         "proposal",

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from gvf_data.card import package_versions
-from gvf_data.constants import ACTION_KEY, GOAL_KEY, IMAGE_KEY, STATE_KEY
+from gvf_data.constants import ACTION_KEY, GOAL_KEY, IMAGE_KEY, INTENDED_KEY, STATE_KEY
 from gvf_data.dataset import open_dataset
 from gvf_data.layouts import grip_yaw_gap
 from gvf_data.seeds import stream
@@ -133,6 +133,8 @@ def window_batch(ep: Episodes, t0: np.ndarray, last: np.ndarray, horizon: int, g
     idx = np.minimum(idx, last[:, None])
     out = {IMAGE_KEY: images_tensor(ep.images[t0], device), STATE_KEY: torch.as_tensor(ep.state[t0], device=device),
            ACTION_KEY: torch.as_tensor(ep.action[idx], device=device), PAD_KEY: torch.as_tensor(pad, device=device)}
+    if ep.intended is not None:  # DART demos: the labels are what the demonstrator intended, the inputs what it executed
+        out[INTENDED_KEY] = torch.as_tensor(ep.intended[idx], device=device)
     if goal:
         out[GOAL_KEY] = images_tensor(ep.images[last], device)
     if grasp is not None:

@@ -21,14 +21,14 @@ import hashlib
 import json
 import os
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 import torch
 
-from gvf_data.constants import ACTION_KEY, ENV_KEY, IMAGE_KEY, STATE_KEY
+from gvf_data.constants import ACTION_KEY, ENV_KEY, IMAGE_KEY, INTENDED_KEY, STATE_KEY
 from gvf_data.dataset import DatasetError, dataset_world, open_dataset, write_atomic
 from gvf_data.env import world_differences
 from gvf_data.seeds import stream
@@ -97,14 +97,17 @@ class Episodes:
     fingerprints: list[dict]
     world: dict | None = None
     """The world (EnvConfig record) the datasets were simulated in; None where none of them recorded it."""
+    intended: np.ndarray | None = None
+    """(N, A) the demonstrator's intended actions (INTENDED_KEY) where noise was injected into the executed `action`
+    (DART demos), `action` itself elsewhere; None where no dataset has them."""
 
     def held_out(self) -> list[list]:
         """[[dataset root, episode index], ...]: recorded so evaluation can find the held-out episodes again."""
         return [[self.fingerprints[s]["root"], int(i)] for s, i in zip(self.source, self.index)]
 
     def subset(self, episodes: np.ndarray) -> "Episodes":
-        return Episodes(self.images, self.state, self.action, self.env_state, self.starts[episodes], self.ends[episodes], self.source[episodes],
-                        self.index[episodes], self.stats, self.fingerprints)
+        return replace(self, starts=self.starts[episodes], ends=self.ends[episodes], source=self.source[episodes],
+                       index=self.index[episodes])
 
     def draw(self, rng: np.random.Generator, n: int, weights: tuple[float, ...] | None = None) -> np.ndarray:
         """n episode indices: a dataset by `weights` (per root; None = by episode count), then an episode in it."""
@@ -145,6 +148,7 @@ def load_episodes(roots: tuple[Path, ...], min_length: int) -> Episodes:
     """
     world = common_world(roots)  # before decoding: frames of two image sizes would not even stack
     images, state, action, env_state, starts, ends, source, index, offset = [], [], [], [], [], [], [], [], 0
+    intended = []  # per dataset: its intended actions, or its executed ones where it has none
     for k, root in enumerate(roots):
         ds = open_dataset(root)
         if ds.meta.video_keys:  # videos decode through LeRobot's reader, frame by frame
@@ -152,12 +156,14 @@ def load_episodes(roots: tuple[Path, ...], min_length: int) -> Episodes:
             cols = {IMAGE_KEY: np.stack([(it[IMAGE_KEY].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8) for it in items]),
                     STATE_KEY: np.stack([it[STATE_KEY].numpy() for it in items]),
                     ACTION_KEY: np.stack([it[ACTION_KEY].numpy() for it in items]),
-                    ENV_KEY: np.stack([it[ENV_KEY].numpy() for it in items])}
+                    ENV_KEY: np.stack([it[ENV_KEY].numpy() for it in items]),
+                    **({INTENDED_KEY: np.stack([it[INTENDED_KEY].numpy() for it in items])} if INTENDED_KEY in ds.meta.features else {})}
         else:
             cols = ds.hf_dataset.with_format("numpy")[:]
         images.append(cols[IMAGE_KEY])
         state.append(cols[STATE_KEY])
         action.append(cols[ACTION_KEY])
+        intended.append(cols[INTENDED_KEY] if INTENDED_KEY in ds.meta.features else None)
         env_state.append(cols[ENV_KEY])
         for e in range(ds.num_episodes):
             lo, hi = int(ds.meta.episodes["dataset_from_index"][e]), int(ds.meta.episodes["dataset_to_index"][e])
@@ -173,8 +179,9 @@ def load_episodes(roots: tuple[Path, ...], min_length: int) -> Episodes:
     # Normalisation from the data itself (all datasets together), in LeRobot's stats layout.
     stats = {k: {"mean": v.mean(0).tolist(), "std": v.std(0).tolist()} for k, v in
              ((STATE_KEY, state_all), (ACTION_KEY, action_all))}
+    labels = None if all(i is None for i in intended) else np.concatenate([a if i is None else i for a, i in zip(action, intended)])
     return Episodes(np.concatenate(images), state_all, action_all, np.concatenate(env_state), np.array(starts), np.array(ends), np.array(source),
-                    np.array(index), stats, [fingerprint(r) for r in roots], world)
+                    np.array(index), stats, [fingerprint(r) for r in roots], world, labels)
 
 
 def common_world(roots: tuple[Path, ...]) -> dict | None:

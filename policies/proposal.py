@@ -60,7 +60,7 @@ from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
 from lerobot.optim.optimizers import AdamConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
 
-from gvf_data.constants import ACTION_KEY, GOAL_KEY, IMAGE_KEY, STATE_KEY
+from gvf_data.constants import ACTION_KEY, GOAL_KEY, IMAGE_KEY, INTENDED_KEY, STATE_KEY
 from gvf.policies.normalize import Standardizer
 
 GRASP_KEY = "grasp_target"  # (B, 3) training label: fingertips' x, y, yaw at the demo's first grasp (NaN: none)
@@ -281,11 +281,13 @@ class ProposalPolicy(PreTrainedPolicy):
         self.norm.set(stats)
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
-        """Mean negative log-likelihood per action step of batch[ACTION_KEY] (B, T, A) given the first frame (over the
+        """Mean negative log-likelihood per action step of batch[ACTION_KEY] (B, T, A), or of batch[INTENDED_KEY] where it
+        has one (DART demos: the demonstrator's choice after the executed actions before it), given the first frame (over the
         steps that are not padding, where the batch carries PAD_KEY), plus grasp_weight x the grasp-point error where
         the batch carries GRASP_KEY labels."""
         points, embed = self.encode(batch)
-        actions = self.norm.action(batch[ACTION_KEY])  # (B, T, A)
+        # The labels: the executed actions, or with DART demos what the demonstrator intended (the inputs stay executed).
+        actions = self.norm.action(batch.get(INTENDED_KEY, batch[ACTION_KEY]))  # (B, T, A)
         b, z = actions.shape[0], self.config.plan_modes
         # Every mode's teacher-forced rollout in one batch of B*Z (mode-major: row m*B + i is mode m of window i).
         rows = {k: v.repeat(z, *[1] * (v.dim() - 1)) for k, v in batch.items() if k in (ACTION_KEY, STATE_KEY)}
@@ -411,9 +413,11 @@ class ProposalPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def sample(self, batch: dict[str, Tensor], num_samples: int, horizon: int | None = None, temperature: float = 1.0,
                generator: torch.Generator | None = None, noise: tuple[Tensor, Tensor] | None = None,
-               mode_temperature: float | None = None) -> Tensor:
+               mode_temperature: float | None = None, prefix: Tensor | None = None) -> Tensor:
         """(B, M, T, A) action sequences (data units): M samples per observation in one batched rollout; `temperature`
         scales the component weights and widths alike, unless `mode_temperature` sets the weights' (see mixture).
+        `prefix` (B, P, A), data units: actions already taken from the first frame, fed as in training before the M
+        samples continue them (the T steps are the ones after it; for diagnosis: how a model goes on from a demo's start).
 
         All randomness is drawn up front, `noise` = (uniform (B*M, T) for the component, normal (B*M, T, A)),
         so sample m of a batch equals a single rollout given the m-th slice of the same noise; with plan_modes > 1
@@ -439,6 +443,9 @@ class ProposalPolicy(PreTrainedPolicy):
         points = points.repeat_interleave(num_samples, 0)  # (B*M, 2C)
         prev = torch.zeros(n, self.config.action_dim, device=embed.device)
         pose = batch[STATE_KEY][:, : self.config.action_dim].repeat_interleave(num_samples, 0)  # (B*M, A) commanded, data units
+        for taken in (prefix.repeat_interleave(num_samples, 0).unbind(1) if prefix is not None else ()):  # (B*M, A) each
+            _, hc = self.step(prev, hc, pose=pose, points=points)
+            prev, pose = self.norm.action(taken), pose + taken
         out = []
         for t in range(horizon):
             dist, hc = self.step(prev, hc, temperature, pose, points, mode_temperature)

@@ -8,7 +8,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
-from proposal_quality import goal_blind, play, sweep_summary  # noqa: E402
+from proposal_quality import demo_prefix_continuations, goal_blind, imitator_best_of_m, play, sweep_summary  # noqa: E402
 from ranking_diagnosis import auc, diagnose  # noqa: E402
 from gvf_data.env import TabletopEnv  # noqa: E402
 from gvf_data.tasks import get_family, get_task  # noqa: E402
@@ -64,6 +64,29 @@ def test_the_demonstrator_moves_the_pile_towards_its_goals_and_the_summary_says_
     assert spread["heading_alike"] == pytest.approx(0.0, abs=1e-9) and spread["aimed_moved"] == 0.2
     assert spread["moved_3cm_grasped"] == 1.0 and spread["moved_3cm"] == 0.8
     assert sweep_summary([sample(0, 0, moved=1.0)])["heading_alike"] is None  # no two movers, no spread to tell
+
+
+def test_samples_continue_the_demos_own_prefixes_from_the_same_start():
+    """--after-grasp: the demos cut after their grasp are the goal-blind demonstrator's own (the imitator's first draws at
+    the same seed), replayed exactly up to the cut before a real (untrained) proposal continues them."""
+    import torch
+    from gvf.policies.proposal import ProposalConfig, ProposalPolicy
+
+    torch.manual_seed(0)
+    policy = ProposalPolicy(ProposalConfig(device="cpu", num_components=2, pose_input=True, push_to_hub=False)).eval()
+    task = get_task("seen_hook_t_rake").instance()
+    env = TabletopEnv()
+    try:
+        # Cut at the last step: each continuation is its demo but for the last action.
+        whole = demo_prefix_continuations(policy, task, samples=3, seed=4, env=env, after=100, prefixes=2)
+        out = demo_prefix_continuations(policy, task, samples=3, seed=4, env=env, after=0, prefixes=2)
+        demos = imitator_best_of_m(task, 2, 4, env)
+    finally:
+        env.close()
+    assert out["demo"] == {k: demos[k] for k in out["demo"]} and out["demo_sample_success"] == demos["sample_success"]
+    assert whole["demo"] == out["demo"] and out["demo"]["moved_3cm"] == 1.0 and demos["sample_success"] == 1.0
+    assert whole["grasp_rate"] == 1.0 and whole["moved_3cm"] == 1.0
+    assert out["sample_success"] < 1.0, "an untrained model does not go on as the demos do"
 
 
 def test_auc_is_one_for_a_perfect_score_half_for_ties_and_none_for_one_class():
@@ -158,7 +181,7 @@ def test_the_imitator_plays_a_registered_demonstrator_and_names_the_valid_ones()
     import subprocess
 
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "proposal_quality.py"
-    for bad, said in (("random", "is not a scripted demonstrator; give one of: demo, demo_steady"),
-                      ("nope", "unknown source 'nope'; valid sources: random, demo, demo_steady, proposal")):
+    for bad, said in (("random", "is not a scripted demonstrator; give one of: demo, demo_steady, demo_dart"),
+                      ("nope", "unknown source 'nope'; valid sources: random, demo, demo_steady, demo_dart, proposal")):
         out = subprocess.run([sys.executable, str(script), "--imitator", "--demo-source", bad], capture_output=True, text=True)
         assert out.returncode == 2 and said in out.stderr, out.stderr

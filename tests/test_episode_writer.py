@@ -45,7 +45,8 @@ def same_frames(a, b) -> None:
             assert (x[key] == y[key]).all() if hasattr(x[key], "shape") else x[key] == y[key], (i, key)
 
 
-@pytest.mark.parametrize("source", ["random", "demo"])  # demo: a task source, with the goal as a second camera
+# demo: a task source, with the goal as a second camera; demo_dart: with the intended actions beside the executed ones
+@pytest.mark.parametrize("source", ["random", "demo", "demo_dart"])
 def test_the_same_episodes_read_back_as_from_lerobots_writer(tmp_path, source):
     maker, records = episodes(tmp_path, source, 4)
     ours, theirs = write_both(tmp_path, maker, records, split=2)
@@ -67,7 +68,14 @@ def test_the_same_episodes_read_back_as_from_lerobots_writer(tmp_path, source):
     assert pq.read_schema(ours / "data/chunk-000/file-000.parquet") == pq.read_schema(theirs / "data/chunk-000/file-000.parquet")
     stats_a, stats_b = (json.loads((r / "meta/stats.json").read_text()) for r in (ours, theirs))
     assert stats_a == stats_b, "the dataset's stats, aggregated episode by episode alike"
-    if source == "demo":  # every frame of an episode shows its own goal
+    if source == "demo_dart":  # the demonstrator's choices, read back beside what it executed
+        column = lambda key: np.stack([a[i][key].numpy() for i in range(len(a))])
+        intended, executed = column("intended_action"), column("action")
+        assert np.array_equal(intended, np.concatenate([r.intended for r in records]))
+        assert np.array_equal(executed, np.concatenate([r.action for r in records]))
+        assert 0.2 < (intended != executed).any(axis=1).mean() < 1.0, "perturbed on the travel steps only"
+        assert a.meta.features["intended_action"]["names"] == ["dx", "dy", "dz", "dyaw"]
+    if source != "random":  # every frame of an episode shows its own goal
         last = int(a.meta.episodes["dataset_to_index"][-1]) - 1
         for i, record in ((0, records[0]), (last, records[-1])):
             goal = (a[i]["observation.images.goal"].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from conftest import GVF, collect_json, run_gvf
-from gvf_data.constants import IMAGE_KEY
+from gvf_data.constants import IMAGE_KEY, INTENDED_KEY
 from gvf_data.dataset import episode_infos, open_dataset
 from gvf.pipelines.train_proposal import load_episodes, sample_windows, validation_nll, window_batch
 from gvf.pipelines.training import images_tensor
@@ -51,6 +51,53 @@ def test_forward_nll_is_the_teacher_forced_sum():
     a = (b["action"] - policy.norm.action_mean) / policy.norm.action_std
     manual = -torch.stack([d.log_prob(a[:, t]) for t, d in enumerate(dists)], 1).mean() + torch.log(policy.norm.action_std).sum()
     assert loss.item() == pytest.approx(manual.item(), rel=1e-6) and out["nll"] == pytest.approx(loss.item())
+
+
+def test_a_prefix_is_fed_as_in_training_and_the_samples_continue_it():
+    """sample(prefix=...) teacher-forces the given actions, then each sample draws from the mixtures that training's
+    unroll gives after the prefix and the samples before it (same noise, same draws)."""
+    policy = make_policy(pose_input=True, points_input=True)
+    b = batch(b=1, t=6)
+    prefix, m = b["action"][:, :4], 3
+    g = torch.Generator().manual_seed(4)
+    noise = (torch.rand(m, 2, generator=g), torch.randn(m, 2, 4, generator=g))
+    seqs = policy.sample(b, m, horizon=2, noise=noise, prefix=prefix)[0]  # (M, 2, A)
+    assert not torch.allclose(seqs[0], seqs[1])
+    for i in range(m):
+        dists = policy.distributions({**b, "action": torch.cat([prefix, seqs[i:i + 1]], 1)})  # teacher-forced, 6 steps
+        for t in range(2):
+            drawn = policy.norm.unaction(policy._draw(dists[4 + t], noise[0][i:i + 1, t], noise[1][i:i + 1, t]))
+            torch.testing.assert_close(seqs[i, t], drawn[0], atol=1e-6, rtol=1e-5)
+
+
+def test_dart_labels_are_the_intended_actions_after_the_executed_ones():
+    """With INTENDED_KEY (DART demos) the NLL scores the demonstrator's intended actions, each given the executed actions
+    (and so the commanded pose) before it: the inputs a sample's own actions are at sampling time."""
+    policy = make_policy(pose_input=True)
+    b = batch()
+    intended = b["action"] + 0.01 * torch.randn(b["action"].shape, generator=torch.Generator().manual_seed(1))
+    loss, _ = policy({**b, INTENDED_KEY: intended})
+    dists = policy.distributions(b)  # teacher-forced on the executed actions
+    a = (intended - policy.norm.action_mean) / policy.norm.action_std
+    manual = -torch.stack([d.log_prob(a[:, t]) for t, d in enumerate(dists)], 1).mean() + torch.log(policy.norm.action_std).sum()
+    assert loss.item() == pytest.approx(manual.item(), rel=1e-6)
+    assert abs(loss.item() - policy(b)[0].item()) > 1e-4, "the labels changed the NLL"
+
+
+def test_dart_demos_train_on_their_intended_actions(tmp_path):
+    """A DART dataset's windows carry the intended actions as labels beside the executed ones; a plain demo dataset's
+    episodes label themselves with what they executed when the two are trained together."""
+    dart, plain = tmp_path / "dart", tmp_path / "plain"
+    collect_json("--source", "demo_dart", "--episodes", 2, "--root", dart, "--seed", 1)
+    collect_json("--source", "demo", "--episodes", 1, "--root", plain, "--seed", 1)
+    ep = load_episodes((dart, plain), min_length=10)
+    n_dart = int(ep.ends[ep.source == 0].max())
+    assert (ep.intended[:n_dart] != ep.action[:n_dart]).any(axis=1).mean() > 0.2
+    assert np.array_equal(ep.intended[n_dart:], ep.action[n_dart:])
+    out = window_batch(ep, ep.starts[:1], ep.ends[:1] - 1, 10, False, "cpu")
+    np.testing.assert_array_equal(out[INTENDED_KEY][0].numpy(), ep.intended[ep.starts[0]:ep.starts[0] + 10])
+    np.testing.assert_array_equal(out["action"][0].numpy(), ep.action[ep.starts[0]:ep.starts[0] + 10])
+    assert load_episodes((plain,), min_length=10).intended is None
 
 
 def test_batched_sampling_matches_single_rollouts():

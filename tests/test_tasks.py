@@ -115,6 +115,49 @@ def test_the_steady_demonstrator_fixes_its_incidental_choices_and_still_succeeds
         DemoConfig(pull_grasp=(0.7, 0.3))
 
 
+def test_the_dart_demonstrator_perturbs_its_travel_steps_labels_its_own_choice_and_still_succeeds():
+    """`demo_dart`: noise is added to what is executed on the steps that travel at full speed, after the choice (the
+    label); the next choice corrects it, so the demos still grasp and succeed. Real physics."""
+    from gvf.pipelines.demonstrator import DemoConfig, ScriptedDemonstrator
+    from gvf.pipelines.sources import get_source
+
+    dart = get_source("demo_dart").demo
+    assert dart == DemoConfig.dart() and get_source("demo_dart").records_intended
+    assert not get_source("demo").records_intended and not DemoConfig().injects_noise
+    env = TabletopEnv()
+    limit = np.asarray(env.config.max_delta)
+    runs, gaps = [], []
+    for k in range(6):
+        family = ("sweep", "hook")[k % 2]
+        task = draw_task(family, tools.get_object("l_hook_18_right"), np.random.default_rng([12, k]))
+        demo = ScriptedDemonstrator(task, env, np.random.default_rng(k), dart)
+        obs = env.reset(task.layout, task.allowed_region)
+        for _ in range(task.steps):
+            action = demo.act(obs)
+            if np.any(action != demo.intended):
+                assert np.all(np.abs(action) <= limit + 1e-7), "a perturbed action is clipped as the env clips it"
+            gaps.append(action - demo.intended)
+            obs = env.step(action)
+        runs.append((env.tool_lifted, evaluate(env.object_positions(), task)["success"]))
+    env.close()
+    gaps = np.array(gaps)
+    perturbed = np.abs(gaps).sum(1) > 0
+    assert 0.3 < perturbed.mean() < 0.9, "the travel steps are perturbed, the last step onto a waypoint is not"
+    assert np.all(gaps[~perturbed] == 0)
+    assert 0.007 < gaps[perturbed, :3].std() < 0.012 and 0.07 < gaps[perturbed, 3].std() < 0.12
+    assert all(grasped for grasped, _ in runs) and sum(ok for _, ok in runs) >= 4, runs
+    # Without DART the demonstrator's stream and actions are as before: it executes what it chose.
+    task = draw_task("sweep", tools.get_object("t_rake_14"), np.random.default_rng(5))
+    env = TabletopEnv()
+    obs = env.reset(task.layout, task.allowed_region)
+    demo = ScriptedDemonstrator(task, env, np.random.default_rng(0))
+    demo.act(obs)
+    assert demo.intended is None
+    env.close()
+    with pytest.raises(ValueError, match="dart_noise must be in"):
+        DemoConfig(dart_noise=-0.01)
+
+
 def test_every_suite_task_resets_deterministically_and_is_solved():
     specs = suite("all")
     assert len([t for t in specs if t.split == "seen"]) == 10 and len([t for t in specs if t.split == "novel"]) == 10
