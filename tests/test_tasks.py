@@ -75,6 +75,27 @@ def test_demonstrator_succeeds_on_train_tools(tool):
     assert all(r["tool_grasped"] for r in results), "every tool demo grasps its tool"
 
 
+def hook_tool_demos(config, on_action=None) -> list[tuple]:
+    """Six demos with the L-hook (sweep and hook scenes alternately), real physics: (family, the demonstrator, whether
+    the tool was lifted, success) each; `on_action(demo, action)` sees every action before it is executed."""
+    from gvf.pipelines.demonstrator import ScriptedDemonstrator
+
+    env, runs = TabletopEnv(), []
+    for k in range(6):
+        family = ("sweep", "hook")[k % 2]
+        task = draw_task(family, tools.get_object("l_hook_18_right"), np.random.default_rng([12, k]))
+        demo = ScriptedDemonstrator(task, env, np.random.default_rng(k), config)
+        obs = env.reset(task.layout, task.allowed_region)
+        for _ in range(task.steps):
+            action = demo.act(obs)
+            if on_action is not None:
+                on_action(demo, action)
+            obs = env.step(action)
+        runs.append((family, demo, env.tool_lifted, evaluate(env.object_positions(), task)["success"]))
+    env.close()
+    return runs
+
+
 def test_the_steady_demonstrator_fixes_its_incidental_choices_and_still_succeeds():
     """`demo_steady`: the grasp at the handle's centre (a pull's halfway out), no detour, one speed, the face the hand
     turns least to; only what the scene asks for still varies. Real physics, the same scenes as the varied source."""
@@ -83,17 +104,7 @@ def test_the_steady_demonstrator_fixes_its_incidental_choices_and_still_succeeds
 
     steady = get_source("demo_steady").demo
     assert steady == DemoConfig.steady() and get_source("demo").demo == DemoConfig()
-    env = TabletopEnv()
-    runs = []
-    for k in range(6):
-        family = ("sweep", "hook")[k % 2]
-        task = draw_task(family, tools.get_object("l_hook_18_right"), np.random.default_rng([12, k]))
-        demo = ScriptedDemonstrator(task, env, np.random.default_rng(k), steady)
-        obs = env.reset(task.layout, task.allowed_region)
-        for _ in range(task.steps):
-            obs = env.step(demo.act(obs))
-        runs.append((family, demo.choices, demo.speed, evaluate(env.object_positions(), task)["success"]))
-    env.close()
+    runs = [(family, demo.choices, demo.speed, success) for family, demo, _, success in hook_tool_demos(steady)]
     assert all(c["detour"] == 0.0 and speed == 0.0425 for _, c, speed, _ in runs)
     assert {c["grasp_u"] for f, c, _, _ in runs if f == "sweep"} == {0.0}
     assert {abs(c["grasp_u"]) for f, c, _, _ in runs if f == "hook"} == {0.5}
@@ -124,22 +135,15 @@ def test_the_dart_demonstrator_perturbs_its_travel_steps_labels_its_own_choice_a
     dart = get_source("demo_dart").demo
     assert dart == DemoConfig.dart() and get_source("demo_dart").records_intended
     assert not get_source("demo").records_intended and not DemoConfig().injects_noise
-    env = TabletopEnv()
-    limit = np.asarray(env.config.max_delta)
-    runs, gaps = [], []
-    for k in range(6):
-        family = ("sweep", "hook")[k % 2]
-        task = draw_task(family, tools.get_object("l_hook_18_right"), np.random.default_rng([12, k]))
-        demo = ScriptedDemonstrator(task, env, np.random.default_rng(k), dart)
-        obs = env.reset(task.layout, task.allowed_region)
-        for _ in range(task.steps):
-            action = demo.act(obs)
-            if np.any(action != demo.intended):
-                assert np.all(np.abs(action) <= limit + 1e-7), "a perturbed action is clipped as the env clips it"
-            gaps.append(action - demo.intended)
-            obs = env.step(action)
-        runs.append((env.tool_lifted, evaluate(env.object_positions(), task)["success"]))
-    env.close()
+    limit = np.asarray(EnvConfig().max_delta)
+    gaps = []
+
+    def check(demo, action):
+        if np.any(action != demo.intended):
+            assert np.all(np.abs(action) <= limit + 1e-7), "a perturbed action is clipped as the env clips it"
+        gaps.append(action - demo.intended)
+
+    runs = [(grasped, success) for _, _, grasped, success in hook_tool_demos(dart, check)]
     gaps = np.array(gaps)
     perturbed = np.abs(gaps).sum(1) > 0
     assert 0.3 < perturbed.mean() < 0.9, "the travel steps are perturbed, the last step onto a waypoint is not"
