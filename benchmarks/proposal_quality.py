@@ -1,7 +1,7 @@
 """Quality of a trained proposal model, for diagnosis (privileged: nothing here is a method).
 
     .venv/bin/python benchmarks/proposal_quality.py --policy OUT [--compare OUT1] [--samples 16] [--suite seen]
-        [--temperature 1.0] [--mode-temperature T] [--after-grasp E [--prefixes 2]] [--out FILE.json]
+        [--temperature 1.0] [--mode-temperature T] [--replan-every K | --after-grasp E [--prefixes 2]] [--out FILE.json]
 
 - held-out NLL of --policy next to --compare (e.g. the 1-component model trained the same way);
 - open loop: for each task of the suite, M sequences of the task's step budget are sampled from the first
@@ -17,6 +17,8 @@
 - where grasps fail: at each sample's first descent (the step the reflex closes) the fingertips' distance
   across the handle's axis, how far past the handle's ends along it, and the yaw off the axis (mod 180 deg);
   the same for the scripted demonstrator on the same tasks as the reference (`--demos N`, 0 to skip).
+- `--replan-every K`: the M samples in closed loop instead, each re-sampled (one sequence of K actions) from the frame
+  it has reached every K steps, as the planner's replans and on-policy collection re-condition the model.
 - `--after-grasp E`: how the model goes on from a demo's start. Goal-blind demos of each scene are cut E steps after
   their first close, and the M samples continue each cut (`demo_prefix_continuations`), beside the demos' own
   continuations: whether the model fails before its grasp or after it, with the grasp given.
@@ -137,11 +139,18 @@ def demo_reference(task, env: TabletopEnv, demos: int, seed: int, config=None) -
 
 
 def oracle_best_of_m(policy, task, samples: int, seed: int, env: TabletopEnv, temperature: float = 1.0,
-                     mode_temperature: float | None = None) -> dict:
-    obs = env.reset(task.layout, task.allowed_region)
-    seqs = policy.sample(observation_batch(obs.image, obs.state), samples, horizon=task.steps, temperature=temperature,
-                         mode_temperature=mode_temperature, generator=torch.Generator().manual_seed(seed))[0].numpy()
-    results = [play(env, task, lambda obs, t: seq[t]) for seq in seqs]  # (T, A) each, played open loop
+                     mode_temperature: float | None = None, replan_every: int | None = None) -> dict:
+    """M samples played in the simulator, the best by privileged cost. Open loop: M sequences of the task's budget from
+    the first frame. With `replan_every` K: M closed-loop rollouts, each drawing its next K actions from the frame it
+    has reached every K steps (as the planner's replans and on-policy collection do), each with its own stream."""
+    if replan_every:
+        results = [play(env, task, closed_loop(policy, replan_every, temperature, mode_temperature, seed * 1000 + m))
+                   for m in range(samples)]
+    else:
+        obs = env.reset(task.layout, task.allowed_region)
+        seqs = policy.sample(observation_batch(obs.image, obs.state), samples, horizon=task.steps, temperature=temperature,
+                             mode_temperature=mode_temperature, generator=torch.Generator().manual_seed(seed))[0].numpy()
+        results = [play(env, task, lambda obs, t: seq[t]) for seq in seqs]  # (T, A) each, played open loop
     return {**best_of_m(results), "descent": descent_summary(results),
             "descent_grasped": descent_summary([r for r in results if r["tool_grasped"]])}
 
@@ -178,6 +187,18 @@ def demo_prefix_continuations(policy, task, samples: int, seed: int, env: Tablet
     if not results:
         raise RuntimeError(f"no demo of {task.family} task's scene closed its hand: nothing to continue")
     return {**best_of_m(results), "demo": sweep_summary(demos), "demo_sample_success": float(np.mean([d["success"] for d in demos]))}
+
+
+def closed_loop(policy, every: int, temperature: float, mode_temperature: float | None, seed: int):
+    """`act(obs, t)` of one closed-loop rollout: every `every` steps, one sequence of `every` actions from the frame reached."""
+    generator, chunk = torch.Generator().manual_seed(seed), []
+
+    def act(obs, t):
+        if t % every == 0:
+            chunk[:] = policy.sample(observation_batch(obs.image, obs.state), 1, horizon=every, temperature=temperature,
+                                     mode_temperature=mode_temperature, generator=generator)[0, 0].numpy()
+        return chunk[t % every]
+    return act
 
 
 def goal_blind(task, rng: np.random.Generator, tries: int = 500):
@@ -239,10 +260,15 @@ def main() -> None:
                         help="continue goal-blind demos cut this many steps after their first close, instead of sampling "
                              "from the first frame (demo_prefix_continuations)")
     parser.add_argument("--prefixes", type=int, default=2, help="demos per task to continue, with --after-grasp")
+    parser.add_argument("--replan-every", type=int, default=None,
+                        help="closed loop: each sample draws its next K actions from the frame it reached every K steps")
     args = parser.parse_args()
     t0 = time.time()
     if (args.policy is None) == (not args.imitator):
         parser.error("give --policy PATH (a proposal) or --imitator (the goal-blind demonstrator), not both")
+    if args.replan_every is not None and (args.imitator or args.after_grasp is not None or args.replan_every < 1):
+        parser.error(f"--replan-every K plays a --policy's samples in closed loop from the first frame: it needs --policy, "
+                     f"K >= 1 and no --after-grasp, got {args.replan_every}")
     if args.after_grasp is not None and (args.imitator or args.after_grasp < 0 or args.prefixes < 1):
         parser.error(f"--after-grasp continues a --policy's samples from demo prefixes: it needs --policy, --after-grasp >= 0 "
                      f"and --prefixes >= 1, got --after-grasp {args.after_grasp}, --prefixes {args.prefixes}")
@@ -262,6 +288,8 @@ def main() -> None:
         report["demo_source"] = args.demo_source
     if args.after_grasp is not None:
         report.update(after_grasp=args.after_grasp, prefixes=args.prefixes)
+    if args.replan_every is not None:
+        report["replan_every"] = args.replan_every
     if args.policy:
         report["temperature"] = args.temperature
         if args.mode_temperature is not None:
@@ -288,7 +316,7 @@ def main() -> None:
                 args.mode_temperature, demo_config)})
             continue
         row = {"task": spec.name, **oracle_best_of_m(policy, task, args.samples, args.seed + k, env, args.temperature,
-                                                           args.mode_temperature)}
+                                                           args.mode_temperature, args.replan_every)}
         if args.demos:
             row["demo"] = demo_reference(task, env, args.demos, args.seed + k, demo_config)
         rows.append(row)

@@ -78,6 +78,10 @@ class TrainConfig:
     plan_modes: int = 1
     """Sequence-level modes drawn once per sequence, trained by the exact marginal likelihood (policies/proposal.py);
     1 = the paper's model."""
+    every_start: bool = False
+    """Windows start at every frame of a demo (those near its end padded), not only where `horizon` actions follow: so the
+    model learns to go on from any frame, as the planner's replans and on-policy collection condition it; with a window
+    as long as a demo, the default starts only in its first few frames."""
     shift: int = 0
     """Random-shift augmentation (DrQ): each training image padded by this many pixels (edge copied) and cropped
     back at a random offset; 0 = none. The actions are not shifted: they move the hand relative to what it sees."""
@@ -151,18 +155,21 @@ def random_shift(images: torch.Tensor, pad: int, rng: np.random.Generator) -> to
     return torch.stack([padded[i, :, dy[i]:dy[i] + h, dx[i]:dx[i] + w] for i in range(b)])
 
 
-def window_counts(ep: Episodes, horizon: int) -> np.ndarray:
+def window_counts(ep: Episodes, horizon: int, every_start: bool = False) -> np.ndarray:
     """(E,) how many windows each episode starts: one per frame that leaves `horizon` actions, and one (padded) for an
-    episode shorter than the window."""
+    episode shorter than the window; with `every_start`, one per frame (those near the end padded)."""
+    if every_start:
+        return ep.ends - ep.starts
     return np.maximum(1, ep.ends - ep.starts - horizon + 1)
 
 
 def sample_windows(ep: Episodes, rng: np.random.Generator, batch: int, horizon: int, goal: bool, device: str,
-                   grasp: np.ndarray | None = None) -> dict:
+                   grasp: np.ndarray | None = None, every_start: bool = False) -> dict:
     """A batch of random windows; the goal image is the last frame of the window's episode. An episode shorter than
-    the window gives the window from its first frame, padded (window_batch): every demo is learnt whole."""
+    the window gives the window from its first frame, padded (window_batch): every demo is learnt whole. With
+    `every_start` a window may start at any frame (window_counts)."""
     e = rng.integers(len(ep.starts), size=batch)
-    t0 = ep.starts[e] + (rng.random(batch) * window_counts(ep, horizon)[e]).astype(int)
+    t0 = ep.starts[e] + (rng.random(batch) * window_counts(ep, horizon, every_start)[e]).astype(int)
     return window_batch(ep, t0, ep.ends[e] - 1, horizon, goal, device, grasp)
 
 
@@ -206,11 +213,12 @@ def point_spread(policy, ep: Episodes, device: str) -> dict:
 
 
 @torch.no_grad()
-def validation_nll(policy, ep: Episodes, horizon: int, goal: bool, device: str, batch: int = 128) -> float:
+def validation_nll(policy, ep: Episodes, horizon: int, goal: bool, device: str, batch: int = 128,
+                   every_start: bool = False) -> float:
     """Mean NLL per action step over every window of the held-out episodes (nats, data units; an episode shorter than
-    the window gives one, padded)."""
+    the window gives one, padded; with `every_start`, the windows training drew from)."""
     policy.eval()
-    counts = window_counts(ep, horizon)
+    counts = window_counts(ep, horizon, every_start)
     starts = np.concatenate([np.arange(s, s + n) for s, n in zip(ep.starts, counts)])
     ends = np.repeat(ep.ends, counts)
     total, count = 0.0, 0
@@ -266,12 +274,12 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
             "steps": cfg.steps, "batch_size": cfg.batch_size, "num_components": cfg.num_components, "horizon": cfg.horizon,
             "shift": cfg.shift, "grasp_weight": cfg.grasp_weight, "pose_input": cfg.pose_input,
             "points_input": cfg.points_input, "conv_kernel": cfg.conv_kernel, "point_temperature": cfg.point_temperature,
-            "plan_modes": cfg.plan_modes}
+            "plan_modes": cfg.plan_modes, "every_start": cfg.every_start}
 
     parts: dict = {}  # the last step's loss terms: the NLL apart from the auxiliary loss
 
     def loss_fn(step: int):
-        batch = sample_windows(train_set, rng, cfg.batch_size, cfg.horizon, pconf.goal_conditioned, device, grasp)
+        batch = sample_windows(train_set, rng, cfg.batch_size, cfg.horizon, pconf.goal_conditioned, device, grasp, cfg.every_start)
         if cfg.shift:
             for key in (IMAGE_KEY, GOAL_KEY):
                 if key in batch:
@@ -284,7 +292,7 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
     if not is_main_process(device):  # the first process scores and writes the final model
         return info
     info["train_nll"] = round(parts.get("nll", last), 4)
-    info["val_nll"] = round(validation_nll(policy, val, cfg.horizon, pconf.goal_conditioned, device), 4)
+    info["val_nll"] = round(validation_nll(policy, val, cfg.horizon, pconf.goal_conditioned, device, every_start=cfg.every_start), 4)
     if grasp is not None:
         info.update(grasp_point_errors(policy, val, grasp, device))
     info.update(point_spread(policy, val, device))

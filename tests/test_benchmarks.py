@@ -8,7 +8,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
-from proposal_quality import demo_prefix_continuations, goal_blind, imitator_best_of_m, play, sweep_summary  # noqa: E402
+from proposal_quality import closed_loop, demo_prefix_continuations, goal_blind, imitator_best_of_m, play, sweep_summary  # noqa: E402
 from ranking_diagnosis import auc, diagnose  # noqa: E402
 from gvf_data.env import TabletopEnv  # noqa: E402
 from gvf_data.tasks import get_family, get_task  # noqa: E402
@@ -87,6 +87,33 @@ def test_samples_continue_the_demos_own_prefixes_from_the_same_start():
     assert whole["demo"] == out["demo"] and out["demo"]["moved_3cm"] == 1.0 and demos["sample_success"] == 1.0
     assert whole["grasp_rate"] == 1.0 and whole["moved_3cm"] == 1.0
     assert out["sample_success"] < 1.0, "an untrained model does not go on as the demos do"
+
+
+def test_a_closed_loop_sample_draws_its_next_chunk_from_the_frame_it_reached():
+    """--replan-every K: every K steps one sequence of K actions is drawn from the frame reached, from the rollout's own
+    stream: the same as sampling those frames by hand with one generator."""
+    import torch
+    from gvf.policies.proposal import ProposalConfig, ProposalPolicy, observation_batch
+
+    torch.manual_seed(0)
+    policy = ProposalPolicy(ProposalConfig(device="cpu", num_components=2, pose_input=True, push_to_hub=False)).eval()
+    task = get_task("seen_sweep_brush").instance()
+    env = TabletopEnv()
+    try:
+        act, seen, played = closed_loop(policy, 3, 0.5, None, seed=7), [], []
+        obs = env.reset(task.layout, task.allowed_region)
+        for t in range(7):
+            seen.append(obs)
+            played.append(act(obs, t))
+            obs = env.step(played[-1])
+    finally:
+        env.close()
+    g = torch.Generator().manual_seed(7)
+    for start in (0, 3, 6):
+        chunk = policy.sample(observation_batch(seen[start].image, seen[start].state), 1, horizon=3, temperature=0.5,
+                              generator=g)[0, 0].numpy()
+        np.testing.assert_array_equal(np.array(played[start:start + 3]), chunk[: len(played[start:start + 3])])
+    assert not np.allclose(played[0], played[3])
 
 
 def test_auc_is_one_for_a_perfect_score_half_for_ties_and_none_for_one_class():

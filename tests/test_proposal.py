@@ -13,7 +13,7 @@ import torch
 from conftest import GVF, collect_json, run_gvf
 from gvf_data.constants import IMAGE_KEY, INTENDED_KEY
 from gvf_data.dataset import episode_infos, open_dataset
-from gvf.pipelines.train_proposal import load_episodes, sample_windows, validation_nll, window_batch
+from gvf.pipelines.train_proposal import load_episodes, sample_windows, validation_nll, window_batch, window_counts
 from gvf.pipelines.training import images_tensor
 from gvf.policies.factory import PROPOSERS, load_model
 from gvf.policies.proposal import PAD_KEY, ProposalConfig, ProposalPolicy
@@ -288,6 +288,27 @@ def test_a_window_longer_than_its_episode_is_padded_and_masked(tiny_demo_dataset
     first = -torch.stack([d.log_prob(policy.norm.action(one["action"])[:, t]) for t, d in enumerate(policy.distributions(one))], 1)
     torch.testing.assert_close(first[0] + torch.log(policy.norm.action_std).sum(), nll[0, real[0]], rtol=1e-5, atol=1e-5)
     assert np.isfinite(validation_nll(policy, ep, horizon, False, "cpu"))
+
+
+def test_every_start_draws_windows_from_every_frame_and_pads_the_late_ones(tiny_demo_dataset):
+    """--every-start: a window may start at any frame of a demo (the late ones padded past its end), where by default a
+    window as long as the demo starts only at its first frame; the held-out NLL is taken over the same windows."""
+    ep = load_episodes((tiny_demo_dataset,), 1)
+    lengths = ep.ends - ep.starts
+    horizon = int(lengths.min()) - 2  # about a whole demo: 1-3 starts each by default
+    np.testing.assert_array_equal(window_counts(ep, horizon), lengths - horizon + 1)
+    np.testing.assert_array_equal(window_counts(ep, horizon, every_start=True), lengths)
+    rng = np.random.default_rng(0)
+    frame_of = lambda b: [int(np.flatnonzero((images_tensor(ep.images, "cpu") == img).flatten(1).all(1))[0]) for img in b[IMAGE_KEY]]
+    default = frame_of(sample_windows(ep, rng, 64, horizon, False, "cpu"))
+    every = frame_of(sample_windows(ep, rng, 64, horizon, False, "cpu", every_start=True))
+    offset = lambda frames: [f - int(ep.starts[np.searchsorted(ep.ends, f, side="right")]) for f in frames]
+    assert max(offset(default)) <= int(lengths.max() - horizon) and max(offset(every)) > int(lengths.max() - horizon)
+    late = window_batch(ep, ep.ends[:1] - 2, ep.ends[:1] - 1, horizon, False, "cpu")  # starts 2 frames before the end
+    assert late[PAD_KEY][0].tolist() == [False, False] + [True] * (horizon - 2)
+    policy = make_policy(k=3)
+    policy.set_normalization(ep.stats)
+    assert validation_nll(policy, ep, horizon, False, "cpu") != validation_nll(policy, ep, horizon, False, "cpu", every_start=True)
 
 
 def test_checkpoint_round_trip_gives_identical_outputs(tmp_path):
