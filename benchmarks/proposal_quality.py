@@ -160,7 +160,8 @@ def demo_prefix_continuations(policy, task, samples: int, seed: int, env: Tablet
     """How the model goes on from a demo's start: `prefixes` goal-blind demos of the task's scene (goal_blind), each cut
     `after` steps after its first close (0: the step the reflex closed on included), and M samples that continue each
     cut (the prefix fed to the model as in training: `sample(prefix=)`), played in the simulator from the same start.
-    Beside it, what the demos themselves did: the demonstrator's own continuation of the same prefixes."""
+    Beside it, what the demos themselves did: the demonstrator's own continuation of the same prefixes (a demo that
+    never closed its hand is left out of both)."""
     from gvf.pipelines.demonstrator import ScriptedDemonstrator
 
     rng = np.random.default_rng(seed)
@@ -172,10 +173,11 @@ def demo_prefix_continuations(policy, task, samples: int, seed: int, env: Tablet
             taken.append(demo.act(obs))
             return taken[-1]
 
-        demos.append(play(env, task, act))
-        if demos[-1]["descent"] is None:  # a demo that never closed has no grasp to continue from
+        played = play(env, task, act)
+        if played["descent"] is None:  # a demo that never closed has no grasp to continue from: left out of both
             continue
-        cut = min(task.steps - 1, demos[-1]["descent"]["step"] + 1 + after)
+        demos.append(played)
+        cut = min(task.steps - 1, played["descent"]["step"] + 1 + after)
         obs = env.reset(task.layout, task.allowed_region)
         prefix = torch.as_tensor(np.array(taken[:cut]))[None]  # (1, P, A)
         seqs = policy.sample(observation_batch(obs.image, obs.state), samples, horizon=task.steps - cut, temperature=temperature,
@@ -186,7 +188,8 @@ def demo_prefix_continuations(policy, task, samples: int, seed: int, env: Tablet
             results.append(play(env, task, lambda obs, t: actions[t]))
     if not results:
         raise RuntimeError(f"no demo of {task.family} task's scene closed its hand: nothing to continue")
-    return {**best_of_m(results), "demo": sweep_summary(demos), "demo_sample_success": float(np.mean([d["success"] for d in demos]))}
+    return {**best_of_m(results), "demo": sweep_summary(demos), "demo_sample_success": float(np.mean([d["success"] for d in demos])),
+            "prefixes_continued": len(demos)}
 
 
 def closed_loop(policy, every: int, temperature: float, mode_temperature: float | None, seed: int):

@@ -425,6 +425,9 @@ class ProposalPolicy(PreTrainedPolicy):
         eval mode (batch norm uses its running statistics).
         """
         horizon = horizon or self.config.horizon
+        if prefix is not None and self.config.plan_modes > 1:  # its mode would be drawn blind to the prefix
+            raise ValueError("sample(prefix=) needs a model without plan modes: the mode is drawn from the first frame alone, "
+                             "before the prefix, so it could contradict what the prefix did")
         points, embed = self.encode(batch)
         b, n, modes = embed.shape[0], embed.shape[0] * num_samples, self.config.plan_modes > 1
         if noise is None:  # (the same stream as before plan_modes existed, for a model without them)
@@ -443,7 +446,7 @@ class ProposalPolicy(PreTrainedPolicy):
         points = points.repeat_interleave(num_samples, 0)  # (B*M, 2C)
         prev = torch.zeros(n, self.config.action_dim, device=embed.device)
         pose = batch[STATE_KEY][:, : self.config.action_dim].repeat_interleave(num_samples, 0)  # (B*M, A) commanded, data units
-        for taken in (prefix.repeat_interleave(num_samples, 0).unbind(1) if prefix is not None else ()):  # (B*M, A) each
+        for taken in (prefix.to(embed.device).repeat_interleave(num_samples, 0).unbind(1) if prefix is not None else ()):  # (B*M, A) each
             _, hc = self.step(prev, hc, pose=pose, points=points)
             prev, pose = self.norm.action(taken), pose + taken
         out = []

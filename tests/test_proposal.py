@@ -63,6 +63,8 @@ def test_a_prefix_is_fed_as_in_training_and_the_samples_continue_it():
     noise = (torch.rand(m, 2, generator=g), torch.randn(m, 2, 4, generator=g))
     seqs = policy.sample(b, m, horizon=2, noise=noise, prefix=prefix)[0]  # (M, 2, A)
     assert not torch.allclose(seqs[0], seqs[1])
+    with pytest.raises(ValueError, match="without plan modes"):
+        make_policy(plan_modes=2).sample(b, m, horizon=2, prefix=prefix)
     for i in range(m):
         dists = policy.distributions({**b, "action": torch.cat([prefix, seqs[i:i + 1]], 1)})  # teacher-forced, 6 steps
         for t in range(2):

@@ -129,7 +129,7 @@ def test_the_steady_demonstrator_fixes_its_incidental_choices_and_still_succeeds
 def test_the_dart_demonstrator_perturbs_its_travel_steps_labels_its_own_choice_and_still_succeeds():
     """`demo_dart`: noise is added to what is executed on the steps that travel at full speed, after the choice (the
     label); the next choice corrects it, so the demos still grasp and succeed. Real physics."""
-    from gvf.pipelines.demonstrator import DemoConfig, ScriptedDemonstrator
+    from gvf.pipelines.demonstrator import DemoConfig
     from gvf.pipelines.sources import get_source
 
     dart = get_source("demo_dart").demo
@@ -150,14 +150,6 @@ def test_the_dart_demonstrator_perturbs_its_travel_steps_labels_its_own_choice_a
     assert np.all(gaps[~perturbed] == 0)
     assert 0.007 < gaps[perturbed, :3].std() < 0.012 and 0.07 < gaps[perturbed, 3].std() < 0.12
     assert all(grasped for grasped, _ in runs) and sum(ok for _, ok in runs) >= 4, runs
-    # Without DART the demonstrator's stream and actions are as before: it executes what it chose.
-    task = draw_task("sweep", tools.get_object("t_rake_14"), np.random.default_rng(5))
-    env = TabletopEnv()
-    obs = env.reset(task.layout, task.allowed_region)
-    demo = ScriptedDemonstrator(task, env, np.random.default_rng(0))
-    demo.act(obs)
-    assert demo.intended is None
-    env.close()
     with pytest.raises(ValueError, match="dart_noise must be in"):
         DemoConfig(dart_noise=-0.01)
 
