@@ -179,12 +179,12 @@ def demo_prefix_continuations(policy, task, samples: int, seed: int, env: Tablet
         demos.append(played)
         cut = min(task.steps - 1, played["descent"]["step"] + 1 + after)
         obs = env.reset(task.layout, task.allowed_region)
-        prefix = torch.as_tensor(np.array(taken[:cut]))[None]  # (1, P, A)
+        prefix = np.array(taken[:cut])  # (P, A)
         seqs = policy.sample(observation_batch(obs.image, obs.state), samples, horizon=task.steps - cut, temperature=temperature,
-                             mode_temperature=mode_temperature, prefix=prefix,
+                             mode_temperature=mode_temperature, prefix=torch.as_tensor(prefix)[None],
                              generator=torch.Generator().manual_seed(seed * 100 + j))[0].numpy()
         for seq in seqs:
-            actions = np.concatenate([prefix[0].numpy(), seq])  # (T, A)
+            actions = np.concatenate([prefix, seq])  # (T, A)
             results.append(play(env, task, lambda obs, t: actions[t]))
     if not results:
         raise RuntimeError(f"no demo of {task.family} task's scene closed its hand: nothing to continue")

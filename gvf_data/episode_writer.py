@@ -56,8 +56,8 @@ def feature_stats(array: np.ndarray, axis, keepdims: bool) -> dict[str, np.ndarr
     reshaped, sample_count = _prepare_array_for_stats(array, axis)  # (N, D)
     batch = reshaped.astype(np.result_type(reshaped.dtype, np.float32), copy=False)
     floats = np.issubdtype(reshaped.dtype, np.floating)  # (integers, pixels among them, are finite and square finitely)
-    if reshaped.ndim != 2 or reshaped.shape[0] < 2 or floats and not (np.isfinite(batch).all()
-                                                                     and np.isfinite(batch ** 2).all()):
+    # A NaN or inf squares to itself, so finite squares mean finite values whose squares do not overflow float32 either.
+    if reshaped.ndim != 2 or reshaped.shape[0] < 2 or floats and not np.isfinite(batch ** 2).all():
         return get_feature_stats(array, axis, keepdims)  # LeRobot's special cases (no quantiles; NaN, inf) and shapes
     n, d = batch.shape  # gvf never has: LeRobot's own function
     pixels = reshaped.dtype == np.uint8
