@@ -430,7 +430,7 @@ TRAINABLE = {"proposal": "the action proposal model g_theta (MDN over action seq
 
 
 # Options of one model only: refused with another (the dataclass of each trainer holds the defaults)
-PROPOSAL_ONLY = ("components", "window", "shift", "grasp_weight", "pose_input", "points_input", "conv_kernel",
+PROPOSAL_ONLY = ("components", "window", "shift", "grasp_weight", "pile_weight", "pose_input", "points_input", "conv_kernel",
                  "point_temperature", "plan_modes", "every_start", "init_from")
 PREDICTOR_ONLY = ("preset", "loss", "change_weight", "transforms", "push", "warmup", "track_weight", "track_points",
                   "track_tools", "track_balance")
@@ -450,6 +450,8 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
               shift: Optional[int] = typer.Option(None, help="proposal/imitation: random-shift augmentation (DrQ), pixels of padding; 0 = none."),
               grasp_weight: Optional[float] = typer.Option(None, help="proposal/imitation: weight of the auxiliary loss that reads the "
                                                            "demo's grasp point from the first frame (0 = the paper's model)."),
+              pile_weight: Optional[float] = typer.Option(None, help="proposal/imitation: weight of the auxiliary loss that reads from "
+                                                          "the first frame where the pieces the demo moves lie (0 = the paper's model)."),
               pose_input: Optional[bool] = typer.Option(None, "--pose-input", help="proposal/imitation: feed every later LSTM step "
                                                         "the commanded pose, s_1 plus the actions so far (not in the paper)."),
               points_input: Optional[bool] = typer.Option(None, "--points-input", help="proposal/imitation: feed every later LSTM "
@@ -486,8 +488,9 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
     """Train a model: proposal or imitation (on demonstrations), or the video predictor (on any mix of data)."""
     from gvf.pipelines.training import parse_dataset_arg
 
-    options = dict(components=components, window=window, shift=shift, grasp_weight=grasp_weight, pose_input=pose_input,
-                   points_input=points_input, conv_kernel=conv_kernel, point_temperature=point_temperature, plan_modes=plan_modes,
+    options = dict(components=components, window=window, shift=shift, grasp_weight=grasp_weight, pile_weight=pile_weight,
+                   pose_input=pose_input, points_input=points_input, conv_kernel=conv_kernel, point_temperature=point_temperature,
+                   plan_modes=plan_modes,
                    every_start=every_start, init_from=init_from, preset=preset, loss=loss, change_weight=change_weight,
                    transforms=transforms, push=push, warmup=warmup, track_weight=track_weight, track_points=track_points,
                    track_tools=track_tools, track_balance=track_balance)
@@ -520,7 +523,7 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
             mine = {names.get(k, k): options[k] for k in PROPOSAL_ONLY if options[k] is not None}
             cfg = TrainConfig(datasets=tuple(p for p, _ in pairs), out=out, kind=model, **given, **mine, seed=seed, device=device,
                               resume=resume)
-            label = "loss" if cfg.grasp_weight else "nll"  # with the auxiliary loss the bar shows the sum
+            label = "loss" if cfg.grasp_weight or cfg.pile_weight else "nll"  # with the auxiliary loss the bar shows the sum
         kwargs = {}
         if model == "predictor":
             kwargs["announce"] = lambda sp: err.print(

@@ -26,11 +26,12 @@ import torch
 from gvf_data.card import package_versions
 from gvf_data.constants import ACTION_KEY, GOAL_KEY, IMAGE_KEY, INTENDED_KEY, STATE_KEY
 from gvf_data.dataset import open_dataset
+from gvf_data.env import N_FLAGS, SLOT_FIELDS, EnvConfig
 from gvf_data.layouts import grip_yaw_gap
 from gvf_data.seeds import stream
 from gvf.pipelines.training import (Episodes, check_output, fit, images_tensor, is_main_process, load_episodes, resolve_device,
                                 save_final, split_episodes)
-from gvf.policies.proposal import GRASP_KEY, PAD_KEY, ImitationConfig, ImitationPolicy, ProposalConfig, ProposalPolicy
+from gvf.policies.proposal import GRASP_KEY, PAD_KEY, PILE_KEY, ImitationConfig, ImitationPolicy, ProposalConfig, ProposalPolicy
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,9 @@ class TrainConfig:
     grasp_weight: float = 0.0
     """Weight of the auxiliary grasp-point loss (policies/proposal.py): the first frame's feature points predict where
     the demo's fingertips first close; 0 = the paper's model."""
+    pile_weight: float = 0.0
+    """Weight of the auxiliary pile-position loss (policies/proposal.py): the first frame's feature points predict where the
+    pieces the demo moves lie (a training label from the privileged object poses, never an input); 0 = the paper's model."""
     conv_kernel: int = 3
     """Kernel size of the image encoder's three convs (the paper's 3)."""
     pose_input: bool = False
@@ -105,6 +109,8 @@ class TrainConfig:
             raise ValueError(f"--shift must be 0 (none) to 16 pixels, got {self.shift}")
         if not self.grasp_weight >= 0:
             raise ValueError(f"--grasp-weight must be >= 0 (0 = none), got {self.grasp_weight}")
+        if not self.pile_weight >= 0:
+            raise ValueError(f"--pile-weight must be >= 0 (0 = none), got {self.pile_weight}")
         if self.conv_kernel < 1 or self.conv_kernel % 2 == 0:
             raise ValueError(f"--conv-kernel must be an odd number of pixels (3 in the paper), got {self.conv_kernel}")
         if not 1 <= self.plan_modes <= 64:
@@ -127,10 +133,25 @@ def grasp_labels(ep: Episodes, drop: float = 0.01) -> np.ndarray:
     return labels
 
 
+def pile_labels(ep: Episodes, moved: float = 0.02) -> np.ndarray:
+    """(N, 2) per frame: x, y of the centroid of the pieces (household items, not tools) that the frame's episode moves
+    more than `moved` (m, first frame to last), where they lie in that frame; NaN in episodes that move none.
+    From the privileged object poses, as a training label only (the model never reads them)."""
+    tools = (ep.world or {}).get("max_tools", EnvConfig().max_tools)
+    slots = ep.env_state[:, N_FLAGS:].reshape(len(ep.env_state), -1, len(SLOT_FIELDS))[:, tools:]  # (N, items, fields)
+    present, xy = slots[..., 0] > 0.5, slots[..., 1:3]
+    labels = np.full((len(ep.env_state), 2), np.nan, dtype=np.float32)
+    for s, e in zip(ep.starts, ep.ends):
+        pieces = present[s] & (np.linalg.norm(xy[e - 1] - xy[s], axis=-1) > moved)  # (items,)
+        if pieces.any():
+            labels[s:e] = xy[s:e, pieces].mean(1)
+    return labels
+
+
 def window_batch(ep: Episodes, t0: np.ndarray, last: np.ndarray, horizon: int, goal: bool, device: str,
-                 grasp: np.ndarray | None = None) -> dict:
+                 grasp: np.ndarray | None = None, pile: np.ndarray | None = None) -> dict:
     """Windows starting at frames t0 (B,): first frame and state, `horizon` actions, and frame `last` (the episode's
-    last) as the goal (and the grasp_labels row of each first frame, if given). A window that runs past `last` repeats
+    last) as the goal (and the grasp_labels and pile_labels rows of each first frame, if given). A window that runs past `last` repeats
     its last action there, as LeRobot pads, and marks those steps in PAD_KEY so the NLL leaves them out."""
     idx = t0[:, None] + np.arange(horizon)[None]  # (B, T)
     pad = idx > last[:, None]  # (B, T)
@@ -143,6 +164,8 @@ def window_batch(ep: Episodes, t0: np.ndarray, last: np.ndarray, horizon: int, g
         out[GOAL_KEY] = images_tensor(ep.images[last], device)
     if grasp is not None:
         out[GRASP_KEY] = torch.as_tensor(grasp[t0], device=device)
+    if pile is not None:
+        out[PILE_KEY] = torch.as_tensor(pile[t0], device=device)
     return out
 
 
@@ -164,13 +187,13 @@ def window_counts(ep: Episodes, horizon: int, every_start: bool = False) -> np.n
 
 
 def sample_windows(ep: Episodes, rng: np.random.Generator, batch: int, horizon: int, goal: bool, device: str,
-                   grasp: np.ndarray | None = None, every_start: bool = False) -> dict:
+                   grasp: np.ndarray | None = None, every_start: bool = False, pile: np.ndarray | None = None) -> dict:
     """A batch of random windows; the goal image is the last frame of the window's episode. An episode shorter than
     the window gives the window from its first frame, padded (window_batch): every demo is learnt whole. With
     `every_start` a window may start at any frame (window_counts)."""
     e = rng.integers(len(ep.starts), size=batch)
     t0 = ep.starts[e] + (rng.random(batch) * window_counts(ep, horizon, every_start)[e]).astype(int)
-    return window_batch(ep, t0, ep.ends[e] - 1, horizon, goal, device, grasp)
+    return window_batch(ep, t0, ep.ends[e] - 1, horizon, goal, device, grasp, pile)
 
 
 @torch.no_grad()
@@ -194,6 +217,21 @@ def grasp_point_errors(policy, ep: Episodes, grasp: np.ndarray, device: str) -> 
     constant = np.broadcast_to(np.r_[labelled[:, :2].mean(0), mean_yaw], pred.shape)
     (cm, deg), (cm0, deg0) = errors(pred), errors(constant)
     return {"grasp_point_cm": cm, "grasp_yaw_deg": deg, "grasp_point_cm_constant": cm0, "grasp_yaw_deg_constant": deg0}
+
+
+@torch.no_grad()
+def pile_point_errors(policy, ep: Episodes, pile: np.ndarray, device: str) -> dict:
+    """The auxiliary pile head on each held-out episode's first frame against where its demo's moved pieces lay: median
+    distance (cm), and that of one constant guess for every episode (the mean label)."""
+    t0 = ep.starts[~np.isnan(pile[ep.starts, 0])]
+    if not len(t0):
+        return {}
+    policy.eval()
+    pred = policy.predict_pile({IMAGE_KEY: images_tensor(ep.images[t0], device)}).cpu().numpy()  # (E, 2)
+    policy.train()
+    constant = np.nanmean(pile, axis=0)
+    return {"pile_point_cm": round(float(np.median(100 * np.linalg.norm(pred - pile[t0], axis=-1))), 2),
+            "pile_point_cm_constant": round(float(np.median(100 * np.linalg.norm(constant - pile[t0], axis=-1))), 2)}
 
 
 @torch.no_grad()
@@ -261,10 +299,11 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
     h, w = episodes.images.shape[1:3]
     config_cls, policy_cls = (ImitationConfig, ImitationPolicy) if cfg.kind == "imitation" else (ProposalConfig, ProposalPolicy)
     pconf = config_cls(device=device, image_shape=(3, h, w), state_dim=episodes.state.shape[1], action_dim=episodes.action.shape[1],
-                       horizon=cfg.horizon, num_components=cfg.num_components, grasp_weight=cfg.grasp_weight, pose_input=cfg.pose_input,
+                       horizon=cfg.horizon, num_components=cfg.num_components, grasp_weight=cfg.grasp_weight, pile_weight=cfg.pile_weight, pose_input=cfg.pose_input,
                        points_input=cfg.points_input, conv_kernel=cfg.conv_kernel, point_temperature=cfg.point_temperature,
                        plan_modes=cfg.plan_modes, push_to_hub=False)
     grasp = grasp_labels(episodes) if cfg.grasp_weight > 0 else None
+    pile = pile_labels(episodes) if cfg.pile_weight > 0 else None
     policy = policy_cls(pconf).to(device)
     policy.set_normalization(episodes.stats)
     if cfg.init_from is not None:
@@ -272,14 +311,14 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
     info = {"kind": cfg.kind, "command": cfg.command, "seed": cfg.seed, "versions": package_versions(), "device": device,
             "datasets": episodes.fingerprints, "world": episodes.world, "train_episodes": int(len(train_set.starts)), "val_episodes": int(len(val.starts)),
             "steps": cfg.steps, "batch_size": cfg.batch_size, "num_components": cfg.num_components, "horizon": cfg.horizon,
-            "shift": cfg.shift, "grasp_weight": cfg.grasp_weight, "pose_input": cfg.pose_input,
+            "shift": cfg.shift, "grasp_weight": cfg.grasp_weight, "pile_weight": cfg.pile_weight, "pose_input": cfg.pose_input,
             "points_input": cfg.points_input, "conv_kernel": cfg.conv_kernel, "point_temperature": cfg.point_temperature,
             "plan_modes": cfg.plan_modes, "every_start": cfg.every_start}
 
     parts: dict = {}  # the last step's loss terms: the NLL apart from the auxiliary loss
 
     def loss_fn(step: int):
-        batch = sample_windows(train_set, rng, cfg.batch_size, cfg.horizon, pconf.goal_conditioned, device, grasp, cfg.every_start)
+        batch = sample_windows(train_set, rng, cfg.batch_size, cfg.horizon, pconf.goal_conditioned, device, grasp, cfg.every_start, pile)
         if cfg.shift:
             for key in (IMAGE_KEY, GOAL_KEY):
                 if key in batch:
@@ -295,6 +334,8 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
     info["val_nll"] = round(validation_nll(policy, val, cfg.horizon, pconf.goal_conditioned, device, every_start=cfg.every_start), 4)
     if grasp is not None:
         info.update(grasp_point_errors(policy, val, grasp, device))
+    if pile is not None:
+        info.update(pile_point_errors(policy, val, pile, device))
     info.update(point_spread(policy, val, device))
     save_final(Path(cfg.out), policy, info)
     return info

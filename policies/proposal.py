@@ -66,6 +66,7 @@ from gvf.policies.normalize import Standardizer
 GRASP_KEY = "grasp_target"  # (B, 3) training label: fingertips' x, y, yaw at the demo's first grasp (NaN: none)
 PAD_KEY = "action_is_pad"  # (B, T) True where a window runs past its episode's end (LeRobot's name): left out of the NLL
 GRASP_DIM = 4  # the head's output: standardised x, y, cos 2 yaw, sin 2 yaw
+PILE_KEY = "pile_target"  # (B, 2) training label: x, y of the centroid of the pieces the demo moves (NaN: none moved)
 
 
 @PreTrainedConfig.register_subclass("gvf_proposal")
@@ -86,6 +87,7 @@ class ProposalConfig(PreTrainedConfig):
         min_std: floor on each component's standard deviation (normalised units).
         goal_conditioned: also encode the goal image (the imitation baseline).
         grasp_weight: weight of the auxiliary grasp-point loss (module docstring); 0 = the paper's model.
+        pile_weight: weight of the auxiliary pile-position loss (module docstring); 0 = the paper's model.
         pose_input: feed the commanded pose (s_1 + the actions so far) to every later LSTM step (module docstring).
         points_input: feed the first frame's feature points to every later LSTM step (module docstring).
         point_temperature: learn the spatial soft-argmax's temperature (module docstring); False = a fixed 1.
@@ -105,6 +107,7 @@ class ProposalConfig(PreTrainedConfig):
     min_std: float = 0.01
     goal_conditioned: bool = False
     grasp_weight: float = 0.0
+    pile_weight: float = 0.0
     pose_input: bool = False
     points_input: bool = False
     point_temperature: bool = False
@@ -129,6 +132,8 @@ class ProposalConfig(PreTrainedConfig):
             raise ValueError("conv_channels, embed_dim, hidden_dim and min_std must be positive")
         if not self.grasp_weight >= 0:
             raise ValueError(f"grasp_weight must be >= 0 (0 = no auxiliary grasp-point loss), got {self.grasp_weight}")
+        if not self.pile_weight >= 0:
+            raise ValueError(f"pile_weight must be >= 0 (0 = no auxiliary pile-position loss), got {self.pile_weight}")
         if self.pose_input and self.action_dim > self.state_dim:
             raise ValueError(f"pose_input adds the actions to the state's first entries: action_dim ({self.action_dim}) must be "
                              f"<= state_dim ({self.state_dim})")
@@ -261,6 +266,8 @@ class ProposalPolicy(PreTrainedPolicy):
         self.head = nn.Linear(cfg.hidden_dim, k + 2 * k * a)  # logits, means, log-stds
         if cfg.grasp_weight > 0:  # only then: checkpoints of the paper's model keep their exact parameters
             self.grasp_head = nn.Linear(2 * cfg.conv_channels, GRASP_DIM)
+        if cfg.pile_weight > 0:
+            self.pile_head = nn.Linear(2 * cfg.conv_channels, 2)
         if cfg.plan_modes > 1:  # p(z | I_1, s_1) from the first embedding, and each mode's offset to it
             self.mode_head = nn.Linear(cfg.embed_dim, cfg.plan_modes)
             self.mode_embed = nn.Embedding(cfg.plan_modes, cfg.embed_dim)
@@ -283,8 +290,8 @@ class ProposalPolicy(PreTrainedPolicy):
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         """Mean negative log-likelihood per action step of batch[ACTION_KEY] (B, T, A), or of batch[INTENDED_KEY] where it
         has one (DART demos: the demonstrator's choice after the executed actions before it), given the first frame (over the
-        steps that are not padding, where the batch carries PAD_KEY), plus grasp_weight x the grasp-point error where
-        the batch carries GRASP_KEY labels."""
+        steps that are not padding, where the batch carries PAD_KEY), plus grasp_weight x the grasp-point error and
+        pile_weight x the pile-position error where the batch carries GRASP_KEY and PILE_KEY labels."""
         points, embed = self.encode(batch)
         # The labels: the executed actions, or with DART demos what the demonstrator intended (the inputs stay executed).
         actions = self.norm.action(batch.get(INTENDED_KEY, batch[ACTION_KEY]))  # (B, T, A)
@@ -305,20 +312,27 @@ class ProposalPolicy(PreTrainedPolicy):
             seq = -(nll.reshape(z, b, -1) * real).sum(-1) + self.mode_prior(embed).log_softmax(-1).T  # (Z, B)
             loss = -torch.logsumexp(seq, dim=0).sum() / real.sum().clamp_min(1.0)
         out = {"nll": loss.item()}
-        if self.config.grasp_weight > 0 and GRASP_KEY in batch:
-            target = batch[GRASP_KEY]
-            labelled = ~target.isnan().any(-1)  # (B,) NaN rows must not enter the graph: 0 * NaN is NaN in backward
-            if labelled.any():
-                grasp = self.grasp_error(points[labelled, : self.grasp_head.in_features], target[labelled]).mean()
-                loss = loss + self.config.grasp_weight * grasp
-                out["grasp"] = grasp.item()
+        image_points = points[:, : 2 * self.config.conv_channels]  # the first frame's (not the goal's): what the heads read
+        for name, weight, key, error in (("grasp", self.config.grasp_weight, GRASP_KEY, self.grasp_error),
+                                         ("pile", self.config.pile_weight, PILE_KEY, self.pile_error)):
+            if weight > 0 and key in batch:
+                target = batch[key]
+                labelled = ~target.isnan().any(-1)  # (B,) NaN rows must not enter the graph: 0 * NaN is NaN in backward
+                if labelled.any():
+                    term = error(image_points[labelled], target[labelled]).mean()
+                    loss = loss + weight * term
+                    out[name] = term.item()
         return loss, out
+
+    def _standard_xy(self, xy: Tensor) -> Tensor:
+        """(B, 2) table x, y (data units) standardised like the state's x, y."""
+        return (xy - self.norm.state_mean[:2]) / self.norm.state_std[:2]
 
     def grasp_error(self, points: Tensor, target: Tensor) -> Tensor:
         """Squared error (B,) of the predicted grasp point from the first frame's feature points (B, 2C) against
         target (B, 3) = the fingertips' x, y, yaw at the demo's first grasp (data units).
         x, y are standardised like the state, the yaw compared as (cos 2 yaw, sin 2 yaw)."""
-        xy = (target[:, :2] - self.norm.state_mean[:2]) / self.norm.state_std[:2]
+        xy = self._standard_xy(target[:, :2])
         yaw = 2 * target[:, 2:3]
         truth = torch.cat([xy, yaw.cos(), yaw.sin()], dim=-1)  # (B, GRASP_DIM)
         return (self.grasp_head(points) - truth).pow(2).sum(-1)
@@ -329,6 +343,16 @@ class ProposalPolicy(PreTrainedPolicy):
         pred = self.grasp_head(self.encoder(batch[IMAGE_KEY]))  # (B, GRASP_DIM)
         xy = pred[:, :2] * self.norm.state_std[:2] + self.norm.state_mean[:2]
         return torch.cat([xy, 0.5 * torch.atan2(pred[:, 3:4], pred[:, 2:3])], dim=-1)
+
+    def pile_error(self, points: Tensor, target: Tensor) -> Tensor:
+        """Squared error (B,) of the predicted pile centroid from the first frame's feature points (B, 2C) against
+        target (B, 2), its x, y (data units), both standardised like the state's x, y."""
+        return (self.pile_head(points) - self._standard_xy(target)).pow(2).sum(-1)
+
+    @torch.no_grad()
+    def predict_pile(self, batch: dict[str, Tensor]) -> Tensor:
+        """(B, 2) x, y (data units) of the pile centroid the auxiliary head reads from the first frame."""
+        return self.pile_head(self.encoder(batch[IMAGE_KEY])) * self.norm.state_std[:2] + self.norm.state_mean[:2]
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:

@@ -351,6 +351,8 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     assert bad.returncode == 2 and "--shift must be 0 (none) to 16 pixels" in bad.stderr and not (tmp_path / "x").exists()
     bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--grasp-weight", -1, check=False)
     assert bad.returncode == 2 and "--grasp-weight must be >= 0" in bad.stderr and not (tmp_path / "x").exists()
+    bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pile-weight", -1, check=False)
+    assert bad.returncode == 2 and "--pile-weight must be >= 0" in bad.stderr and not (tmp_path / "x").exists()
     bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--preset", "tiny", "--track-tools", check=False)
     assert bad.returncode == 2 and "--preset, --track-tools are not an option of gvf train proposal" in bad.stderr and not (tmp_path / "x").exists()
     bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--conv-kernel", 4, check=False)
@@ -360,7 +362,7 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     bad = run_gvf("train", "predictor", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pose-input", check=False)
     assert bad.returncode == 2 and "--pose-input is not an option of gvf train predictor" in bad.stderr
     info = json.loads(run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "shifted", "--steps", 3,
-                              "--batch-size", 4, "--shift", 4, "--grasp-weight", 1, "--pose-input", "--points-input",
+                              "--batch-size", 4, "--shift", 4, "--grasp-weight", 1, "--pile-weight", 1, "--pose-input", "--points-input",
                               "--conv-kernel", 5, "--point-temperature", "--plan-modes", 3, "--json").stdout)
     assert info["shift"] == 4 and info["plan_modes"] == 3 and info["grasp_weight"] == 1 and np.isfinite(info["val_nll"])
     assert info["pose_input"] is True and info["points_input"] is True and info["conv_kernel"] == 5 and info["point_temperature"] is True
@@ -370,6 +372,8 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     assert reloaded.config.plan_modes == 3 and reloaded.mode_embed.weight.shape == (3, 50)
     assert 1 <= info["point_spread_positions"] <= info["point_spread_of"] == 48 * 64 and info["point_temperature_value"] > 0
     assert info["grasp_point_cm"] > 0 and info["grasp_point_cm_constant"] > 0, "the held-out demo's grasp point, read and guessed"
+    assert info["pile_weight"] == 1 and info["pile_point_cm"] > 0 and info["pile_point_cm_constant"] > 0, "and its pile's"
+    assert reloaded.config.pile_weight == 1 and reloaded.pile_head.out_features == 2
 
 
 def test_random_shift_translates_each_image_by_its_own_offset_and_copies_the_edges():
@@ -490,24 +494,49 @@ def test_grasp_labels_are_the_state_at_the_first_close_up_to_it_and_none_after()
     assert np.isnan(labels[4:]).all(), "after the grasp the tool has moved, and an episode that never closes has no label"
 
 
-def test_the_grasp_head_learns_where_a_square_lies_and_nan_labels_never_reach_the_weights(tmp_path):
-    """The auxiliary head reads an object's place from the feature points; the yaw comes back modulo 180 degrees."""
-    policy = make_policy(grasp_weight=10.0, image_shape=(3, 24, 32), conv_channels=16, horizon=2).train()
+def test_pile_labels_are_where_the_moved_pieces_lie_and_none_where_none_moved():
+    from gvf_data.env import N_FLAGS, SLOT_FIELDS
+    from gvf.pipelines.train_proposal import pile_labels
+    from gvf.pipelines.training import Episodes
+
+    n, slots = 7, 2 + 3  # two tool slots, three item slots
+    env = np.zeros((n, slots, len(SLOT_FIELDS)), np.float32)
+    env[:, [0, 2, 3, 4], 0] = 1.0  # present: tool 0, items 0-2
+    env[:, 2, 1:3] = [0.1, 0.0]  # item 0 stays put
+    env[:, 3, 1:3] = [[0.0, 0.0], [0.01, 0.0], [0.02, 0.0], [0.05, 0.0], [0.2, 0.2], [0.2, 0.2], [0.2, 0.2]]  # moved in ep 0
+    env[:, 4, 1:3] = [[0.0, 0.1], [0.0, 0.1], [0.0, 0.13], [0.0, 0.15], [0.2, 0.2], [0.2, 0.2], [0.2, 0.2]]  # moved in ep 0
+    env[:, 0, 1] = np.arange(n)  # the tool moves in both: a tool is never a piece
+    ep = Episodes(np.zeros((n, 2, 2, 3), np.uint8), np.zeros((n, 5), np.float32), np.zeros((n, 4), np.float32),
+                  np.concatenate([np.zeros((n, N_FLAGS), np.float32), env.reshape(n, -1)], 1), np.array([0, 4]), np.array([4, 7]),
+                  np.zeros(2, int), np.arange(2), {}, [], world={"max_tools": 2})
+    labels = pile_labels(ep)
+    np.testing.assert_allclose(labels[:4], [[0.0, 0.05], [0.005, 0.05], [0.01, 0.065], [0.025, 0.075]], atol=1e-6)
+    assert np.isnan(labels[4:]).all(), "episode 1 moves no piece (the tool does not count)"
+
+
+@pytest.mark.parametrize("head", ["grasp", "pile"])
+def test_an_auxiliary_head_learns_where_a_square_lies_and_nan_labels_never_reach_the_weights(tmp_path, head):
+    """Each auxiliary head reads its own object's place from the feature points (the grasp head a red square, the pile
+    head a green one, both in the image); the grasp yaw comes back modulo 180 degrees."""
+    policy = make_policy(grasp_weight=10.0, pile_weight=10.0, image_shape=(3, 24, 32), conv_channels=16, horizon=2).train()
     rng = np.random.default_rng(0)
+    key = f"{head}_target"
 
     def squares(n):
-        images, target = torch.zeros(n, 3, 24, 32), torch.zeros(n, 3)
+        images, grasp, pile = torch.zeros(n, 3, 24, 32), torch.zeros(n, 3), torch.zeros(n, 2)
         for i in range(n):
-            y, x = rng.integers(2, 20), rng.integers(2, 28)
-            images[i, :, y:y + 3, x:x + 3] = 1.0
-            target[i] = torch.tensor([0.1 * (x - 15) / 13, 0.1 * (y - 11) / 9, 2.0])  # x, y in metres; yaw 2.0 rad
-        return {**batch(n, t=2), IMAGE_KEY: images, "grasp_target": target}
+            for channel, target in ((0, grasp), (1, pile)):
+                y, x = rng.integers(2, 20), rng.integers(2, 28)
+                images[i, channel, y:y + 3, x:x + 3] = 1.0
+                target[i, :2] = torch.tensor([0.1 * (x - 15) / 13, 0.1 * (y - 11) / 9])  # x, y in metres
+        grasp[:, 2] = 2.0  # yaw 2.0 rad
+        return {**batch(n, t=2), IMAGE_KEY: images, "grasp_target": grasp, "pile_target": pile}
 
     opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
-    for step in range(250):
+    for step in range(300):
         b = squares(16)
         if step % 2:
-            b["grasp_target"][::2] = float("nan")  # unlabelled rows
+            b[key][::2] = float("nan")  # unlabelled rows
         loss, parts = policy(b)
         opt.zero_grad()
         loss.backward()
@@ -515,15 +544,17 @@ def test_the_grasp_head_learns_where_a_square_lies_and_nan_labels_never_reach_th
         assert all(torch.isfinite(p.grad).all() for p in policy.parameters() if p.grad is not None)
     test = squares(64)
     policy.eval()
-    pred = policy.predict_grasp(test)
-    err = (pred[:, :2] - test["grasp_target"][:, :2]).norm(dim=-1).median()
-    spread = (test["grasp_target"][:, :2] - test["grasp_target"][:, :2].mean(0)).norm(dim=-1).median()
+    predict = policy.predict_grasp if head == "grasp" else policy.predict_pile
+    pred = predict(test)
+    err = (pred[:, :2] - test[key][:, :2]).norm(dim=-1).median()
+    spread = (test[key][:, :2] - test[key][:, :2].mean(0)).norm(dim=-1).median()
     assert err < 0.25 * spread, (err, spread)
-    assert torch.allclose(pred[:, 2], torch.full((64,), 2.0 - np.pi), atol=0.1), "2.0 rad is -1.14 modulo pi"
-    assert "grasp" in parts and parts["nll"] != loss.item()
+    if head == "grasp":
+        assert torch.allclose(pred[:, 2], torch.full((64,), 2.0 - np.pi), atol=0.1), "2.0 rad is -1.14 modulo pi"
+    assert {"grasp", "pile"} <= set(parts) and parts["nll"] != loss.item()
     policy.save_pretrained(tmp_path / "pm")
     loaded = load_model(tmp_path / "pm", PROPOSERS)
-    assert torch.equal(loaded.predict_grasp(test), pred), "the head is saved with the model"
-    assert not hasattr(make_policy(), "grasp_head"), "without the loss the model is the paper's, parameter for parameter"
-    with pytest.raises(ValueError, match="grasp_weight must be >= 0"):
-        make_policy(grasp_weight=-1.0)
+    assert torch.equal(predict.__func__(loaded, test), pred), "the head is saved with the model"
+    assert not hasattr(make_policy(), f"{head}_head"), "without the loss the model is the paper's, parameter for parameter"
+    with pytest.raises(ValueError, match=f"{head}_weight must be >= 0"):
+        make_policy(**{f"{head}_weight": -1.0})
