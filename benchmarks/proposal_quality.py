@@ -46,7 +46,7 @@ from gvf_data.env import TabletopEnv
 from gvf_data.layouts import footprint, grip_yaw_gap, rects_overlap
 from gvf_data.tasks import evaluate, get_family, inside, strip, suite
 from gvf.policies.factory import PROPOSERS, load_model
-from gvf.policies.proposal import observation_batch
+from gvf.policies.proposal import observation_batch, pixels_now
 from gvf.pipelines.sources import SOURCES, get_source
 
 
@@ -144,11 +144,12 @@ def oracle_best_of_m(policy, task, samples: int, seed: int, env: TabletopEnv, te
     the first frame. With `replan_every` K: M closed-loop rollouts, each drawing its next K actions from the frame it
     has reached every K steps (as the planner's replans and on-policy collection do), each with its own stream."""
     if replan_every:
-        results = [play(env, task, closed_loop(policy, replan_every, temperature, mode_temperature, seed * 1000 + m))
+        results = [play(env, task, closed_loop(policy, replan_every, temperature, mode_temperature, seed * 1000 + m, task, env))
                    for m in range(samples)]
     else:
         obs = env.reset(task.layout, task.allowed_region)
-        seqs = policy.sample(observation_batch(obs.image, obs.state), samples, horizon=task.steps, temperature=temperature,
+        seqs = policy.sample(observation_batch(obs.image, obs.state, pixels=pixels_now(policy, task, env)), samples,
+                             horizon=task.steps, temperature=temperature,
                              mode_temperature=mode_temperature, generator=torch.Generator().manual_seed(seed))[0].numpy()
         results = [play(env, task, lambda obs, t: seq[t]) for seq in seqs]  # (T, A) each, played open loop
     return {**best_of_m(results), "descent": descent_summary(results),
@@ -180,7 +181,8 @@ def demo_prefix_continuations(policy, task, samples: int, seed: int, env: Tablet
         cut = min(task.steps - 1, played["descent"]["step"] + 1 + after)
         obs = env.reset(task.layout, task.allowed_region)
         prefix = np.array(taken[:cut])  # (P, A)
-        seqs = policy.sample(observation_batch(obs.image, obs.state), samples, horizon=task.steps - cut, temperature=temperature,
+        seqs = policy.sample(observation_batch(obs.image, obs.state, pixels=pixels_now(policy, task, env)), samples,
+                             horizon=task.steps - cut, temperature=temperature,
                              mode_temperature=mode_temperature, prefix=torch.as_tensor(prefix)[None],
                              generator=torch.Generator().manual_seed(seed * 100 + j))[0].numpy()
         for seq in seqs:
@@ -192,13 +194,15 @@ def demo_prefix_continuations(policy, task, samples: int, seed: int, env: Tablet
             "prefixes_continued": len(demos)}
 
 
-def closed_loop(policy, every: int, temperature: float, mode_temperature: float | None, seed: int):
-    """`act(obs, t)` of one closed-loop rollout: every `every` steps, one sequence of `every` actions from the frame reached."""
+def closed_loop(policy, every: int, temperature: float, mode_temperature: float | None, seed: int, task, env):
+    """`act(obs, t)` of one closed-loop rollout of `task` in `env`: every `every` steps, one sequence of `every` actions
+    from the frame reached."""
     generator, chunk = torch.Generator().manual_seed(seed), []
 
     def act(obs, t):
         if t % every == 0:
-            chunk[:] = policy.sample(observation_batch(obs.image, obs.state), 1, horizon=every, temperature=temperature,
+            chunk[:] = policy.sample(observation_batch(obs.image, obs.state, pixels=pixels_now(policy, task, env)), 1,
+                                     horizon=every, temperature=temperature,
                                      mode_temperature=mode_temperature, generator=generator)[0, 0].numpy()
         return chunk[t % every]
     return act

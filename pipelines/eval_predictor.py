@@ -209,23 +209,24 @@ def ranking_situation(after: int | str) -> int | str:
     return steps
 
 
-def proposal_samples(proposal, obs, samples: int, horizon: int, seed: int, max_delta) -> np.ndarray:
-    """(samples, horizon, A) proposal action sequences from `obs`, clipped to the env's limits as it would clip them."""
+def proposal_samples(proposal, obs, samples: int, horizon: int, seed: int, max_delta, pixels=None) -> np.ndarray:
+    """(samples, horizon, A) proposal action sequences from `obs` (and the task's `pixels`, proposal.pixels_now, for a
+    model that reads them), clipped to the env's limits as it would clip them."""
     from gvf.policies.proposal import observation_batch
 
     device = next(proposal.parameters()).device
-    batch = {k: v.to(device) for k, v in observation_batch(obs.image, obs.state).items()}
+    batch = {k: v.to(device) for k, v in observation_batch(obs.image, obs.state, pixels=pixels).items()}
     gen = torch.Generator(device).manual_seed(seed)
     seqs = proposal.sample(batch, samples, horizon=horizon, generator=gen)[0].cpu().numpy()
     return np.clip(seqs, -np.asarray(max_delta), max_delta)
 
 
-def first_grasp(env, proposal, obs, seed: int, horizon: int, tries: int = 16) -> np.ndarray | None:
-    """The actions of the first of `tries` proposal samples from `obs` that lifts a tool, up to the step it does (the
-    situation a planner that grasped on the proposal alone replans from); None when none of them lifts one. The env
-    is left where it was."""
+def first_grasp(env, proposal, obs, seed: int, horizon: int, tries: int = 16, pixels=None) -> np.ndarray | None:
+    """The actions of the first of `tries` proposal samples from `obs` (and `pixels`, see proposal_samples) that lifts a
+    tool, up to the step it does (the situation a planner that grasped on the proposal alone replans from); None when
+    none of them lifts one. The env is left where it was."""
     # seed + 1: another stream than the ranked samples' (seed)
-    seqs = proposal_samples(proposal, obs, tries, horizon, seed + 1, env.config.max_delta)
+    seqs = proposal_samples(proposal, obs, tries, horizon, seed + 1, env.config.max_delta, pixels)
     start = env.snapshot()
     try:
         for seq in seqs:
@@ -251,6 +252,7 @@ def ranking_samples(proposal_path: Path, tasks: list, samples: int, horizon: int
     from gvf_data.tasks import task_pixels
     from gvf.pipelines.demonstrator import ScriptedDemonstrator
     from gvf.policies.oracle_predictor import SimOraclePredictor
+    from gvf.policies.proposal import pixels_now
 
     after = ranking_situation(after)
     proposal = load_model(proposal_path, PROPOSERS).eval()
@@ -264,7 +266,7 @@ def ranking_samples(proposal_path: Path, tasks: list, samples: int, horizon: int
             _, goals = task_pixels(task, camera)
             designated = lambda: camera.project(env.object_centres()[list(task.designated)])
             if after == GRASP:
-                plan = first_grasp(env, proposal, obs, seed, horizon)
+                plan = first_grasp(env, proposal, obs, seed, horizon, pixels=pixels_now(proposal, task, env))
                 if plan is None:
                     continue
                 act, steps = (lambda _obs, queue=iter(plan): next(queue)), len(plan)
@@ -275,7 +277,7 @@ def ranking_samples(proposal_path: Path, tasks: list, samples: int, horizon: int
                 actions.append(np.asarray(act(obs), np.float32))
                 obs = env.step(actions[-1])
                 frames.append(obs.image), states.append(obs.state), pixels.append(designated())
-            seqs = proposal_samples(proposal, obs, samples, horizon, seed, env.config.max_delta)
+            seqs = proposal_samples(proposal, obs, samples, horizon, seed, env.config.max_delta, pixels_now(proposal, task, env))
             oracle = SimOraclePredictor(env)
             oracle.set_context(PlanningContext.of_pixels(pixels[-1]))
             truth = oracle.predict(seqs, images=False)

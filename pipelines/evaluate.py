@@ -144,7 +144,7 @@ METHODS: dict[str, Method] = {m.name: m for m in [
            ("proposal", "predictor")),
     Method("vmpc", "visual MPC: Gaussian CEM with the learned video predictor", _mpc("predictor", False), ("predictor",)),
     Method("imitation", "goal-conditioned imitation: the proposal network given the goal image, sampled and executed",
-           lambda task, env, rng, models, record=False: chunk_agent(models.get("imitation"), rng, goal_image(task, env)), ("imitation",)),
+           lambda task, env, rng, models, record=False: chunk_agent(models.get("imitation"), rng, goal_image(task, env), task, env), ("imitation",)),
     Method("gvf-nodemo", "proposal-guided CEM with a predictor trained on random data only", _mpc("predictor_nodemo", True),
            ("proposal", "predictor_nodemo")),
     Method("oracle", "proposal-guided CEM with the sim-oracle predictor (perfect predictions)", _mpc(None, True), ("proposal",)),

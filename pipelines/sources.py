@@ -153,7 +153,7 @@ SOURCES: dict[str, Source] = {
         "kept, successful or not, so the video predictor sees what really happens when the proposed grasps "
         "miss (the paper's fix for over-optimistic predictions).",
         _demo_setup,
-        lambda rng, env, setting, model: chunk_agent(model, rng),
+        lambda rng, env, setting, model: chunk_agent(model, rng, task=setting.task, env=env),
         lambda setting, objects: "on-policy rollout of the action proposal model",
         needs_model=True,
         goal_camera=True,
@@ -161,11 +161,11 @@ SOURCES: dict[str, Source] = {
 }
 
 
-def chunk_agent(model, rng: np.random.Generator, goal_image: np.ndarray | None = None):
+def chunk_agent(model, rng: np.random.Generator, goal_image: np.ndarray | None = None, task=None, env=None):
     """The proposal model acting through its action queue (imported here: torch only when a model acts)."""
     from gvf.policies.proposal import ChunkAgent
 
-    return ChunkAgent(model, rng, goal_image)
+    return ChunkAgent(model, rng, goal_image, task, env)
 
 
 def get_source(name: str) -> Source:

@@ -25,13 +25,13 @@ import torch
 
 from gvf_data.card import package_versions
 from gvf_data.constants import ACTION_KEY, GOAL_KEY, IMAGE_KEY, INTENDED_KEY, STATE_KEY
-from gvf_data.dataset import open_dataset
+from gvf_data.dataset import DatasetError, episode_infos, open_dataset
 from gvf_data.env import N_FLAGS, SLOT_FIELDS, EnvConfig
 from gvf_data.layouts import grip_yaw_gap
 from gvf_data.seeds import stream
 from gvf.pipelines.training import (Episodes, check_output, fit, images_tensor, is_main_process, load_episodes, resolve_device,
                                 save_final, split_episodes)
-from gvf.policies.proposal import GRASP_KEY, PAD_KEY, PILE_KEY, ImitationConfig, ImitationPolicy, ProposalConfig, ProposalPolicy
+from gvf.policies.proposal import GRASP_KEY, PAD_KEY, PILE_KEY, PIXEL_INPUTS, PIXELS_KEY, pixel_coordinates, ImitationConfig, ImitationPolicy, ProposalConfig, ProposalPolicy
 
 
 @dataclass(frozen=True)
@@ -82,6 +82,9 @@ class TrainConfig:
     plan_modes: int = 1
     """Sequence-level modes drawn once per sequence, trained by the exact marginal likelihood (policies/proposal.py);
     1 = the paper's model."""
+    pixels_input: str = "none"
+    """The task's pixels the model reads beside the image (policies/proposal.py): none (the paper's model), designated
+    (where the pieces to move are) or task (and their goals)."""
     every_start: bool = False
     """Windows start at every frame of a demo (those near its end padded), not only where `horizon` actions follow: so the
     model learns to go on from any frame, as the planner's replans and on-policy collection condition it; with a window
@@ -115,6 +118,11 @@ class TrainConfig:
             raise ValueError(f"--conv-kernel must be an odd number of pixels (3 in the paper), got {self.conv_kernel}")
         if not 1 <= self.plan_modes <= 64:
             raise ValueError(f"--plan-modes must be 1 (none) to 64 sequence-level modes, got {self.plan_modes}")
+        if self.pixels_input not in PIXEL_INPUTS:
+            raise ValueError(f"--pixels-input must be one of {', '.join(PIXEL_INPUTS)}, got {self.pixels_input!r}")
+        if self.pixels_input != "none" and self.every_start:
+            raise ValueError("--pixels-input gives each demo's pixels at its start, which a window starting later would read stale: "
+                             "leave out --every-start")
         if self.init_from is not None and self.conv_kernel != 3:
             raise ValueError(f"--init-from loads VGG-16's 3x3 filters: it needs --conv-kernel 3, got {self.conv_kernel}")
 
@@ -148,10 +156,25 @@ def pile_labels(ep: Episodes, moved: float = 0.02) -> np.ndarray:
     return labels
 
 
+def pixel_inputs(ep: Episodes, mode: str, size: tuple[int, int]) -> np.ndarray:
+    """(N, P) per frame: the PIXELS_KEY input of its episode (pixels_input `mode`), the designated pixels' centroid [and
+    their goals'] as the demo's task recorded them at its start, in the soft-argmax's coordinates (an image of `size`)."""
+    infos = {root: episode_infos(root) for root in {f["root"] for f in ep.fingerprints}}
+    out = np.zeros((len(ep.state), PIXEL_INPUTS[mode]), dtype=np.float32)
+    for s, e, k, i in zip(ep.starts, ep.ends, ep.source, ep.index):
+        root = ep.fingerprints[k]["root"]
+        task = infos[root][i].get("task")
+        if task is None:
+            raise DatasetError(f"episode {i} of {root} records no task: --pixels-input needs demonstrations (gvf collect --source demo)")
+        parts = [task["designated_pixels"]] + ([task["goal_pixels"]] if mode == "task" else [])
+        out[s:e] = np.concatenate([pixel_coordinates(p, size).numpy() for p in parts])
+    return out
+
+
 def window_batch(ep: Episodes, t0: np.ndarray, last: np.ndarray, horizon: int, goal: bool, device: str,
-                 grasp: np.ndarray | None = None, pile: np.ndarray | None = None) -> dict:
+                 grasp: np.ndarray | None = None, pile: np.ndarray | None = None, pixels: np.ndarray | None = None) -> dict:
     """Windows starting at frames t0 (B,): first frame and state, `horizon` actions, and frame `last` (the episode's
-    last) as the goal (and the grasp_labels and pile_labels rows of each first frame, if given). A window that runs past `last` repeats
+    last) as the goal (and the grasp_labels, pile_labels and pixel_inputs rows of each first frame, if given). A window that runs past `last` repeats
     its last action there, as LeRobot pads, and marks those steps in PAD_KEY so the NLL leaves them out."""
     idx = t0[:, None] + np.arange(horizon)[None]  # (B, T)
     pad = idx > last[:, None]  # (B, T)
@@ -166,6 +189,8 @@ def window_batch(ep: Episodes, t0: np.ndarray, last: np.ndarray, horizon: int, g
         out[GRASP_KEY] = torch.as_tensor(grasp[t0], device=device)
     if pile is not None:
         out[PILE_KEY] = torch.as_tensor(pile[t0], device=device)
+    if pixels is not None:
+        out[PIXELS_KEY] = torch.as_tensor(pixels[t0], device=device)
     return out
 
 
@@ -187,13 +212,14 @@ def window_counts(ep: Episodes, horizon: int, every_start: bool = False) -> np.n
 
 
 def sample_windows(ep: Episodes, rng: np.random.Generator, batch: int, horizon: int, goal: bool, device: str,
-                   grasp: np.ndarray | None = None, every_start: bool = False, pile: np.ndarray | None = None) -> dict:
+                   grasp: np.ndarray | None = None, every_start: bool = False, pile: np.ndarray | None = None,
+                   pixels: np.ndarray | None = None) -> dict:
     """A batch of random windows; the goal image is the last frame of the window's episode. An episode shorter than
     the window gives the window from its first frame, padded (window_batch): every demo is learnt whole. With
     `every_start` a window may start at any frame (window_counts)."""
     e = rng.integers(len(ep.starts), size=batch)
     t0 = ep.starts[e] + (rng.random(batch) * window_counts(ep, horizon, every_start)[e]).astype(int)
-    return window_batch(ep, t0, ep.ends[e] - 1, horizon, goal, device, grasp, pile)
+    return window_batch(ep, t0, ep.ends[e] - 1, horizon, goal, device, grasp, pile, pixels)
 
 
 @torch.no_grad()
@@ -252,7 +278,7 @@ def point_spread(policy, ep: Episodes, device: str) -> dict:
 
 @torch.no_grad()
 def validation_nll(policy, ep: Episodes, horizon: int, goal: bool, device: str, batch: int = 128,
-                   every_start: bool = False) -> float:
+                   every_start: bool = False, pixels: np.ndarray | None = None) -> float:
     """Mean NLL per action step over every window of the held-out episodes (nats, data units; an episode shorter than
     the window gives one, padded; with `every_start`, the windows training drew from)."""
     policy.eval()
@@ -261,7 +287,7 @@ def validation_nll(policy, ep: Episodes, horizon: int, goal: bool, device: str, 
     ends = np.repeat(ep.ends, counts)
     total, count = 0.0, 0
     for k in range(0, len(starts), batch):
-        windows = window_batch(ep, starts[k:k + batch], ends[k:k + batch] - 1, horizon, goal, device)
+        windows = window_batch(ep, starts[k:k + batch], ends[k:k + batch] - 1, horizon, goal, device, pixels=pixels)
         loss, _ = policy(windows)
         real = int((~windows[PAD_KEY]).sum())
         total += loss.item() * real
@@ -301,9 +327,10 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
     pconf = config_cls(device=device, image_shape=(3, h, w), state_dim=episodes.state.shape[1], action_dim=episodes.action.shape[1],
                        horizon=cfg.horizon, num_components=cfg.num_components, grasp_weight=cfg.grasp_weight, pile_weight=cfg.pile_weight, pose_input=cfg.pose_input,
                        points_input=cfg.points_input, conv_kernel=cfg.conv_kernel, point_temperature=cfg.point_temperature,
-                       plan_modes=cfg.plan_modes, push_to_hub=False)
+                       plan_modes=cfg.plan_modes, pixels_input=cfg.pixels_input, push_to_hub=False)
     grasp = grasp_labels(episodes) if cfg.grasp_weight > 0 else None
     pile = pile_labels(episodes) if cfg.pile_weight > 0 else None
+    pixels = pixel_inputs(episodes, cfg.pixels_input, (h, w)) if cfg.pixels_input != "none" else None
     policy = policy_cls(pconf).to(device)
     policy.set_normalization(episodes.stats)
     if cfg.init_from is not None:
@@ -313,12 +340,13 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
             "steps": cfg.steps, "batch_size": cfg.batch_size, "num_components": cfg.num_components, "horizon": cfg.horizon,
             "shift": cfg.shift, "grasp_weight": cfg.grasp_weight, "pile_weight": cfg.pile_weight, "pose_input": cfg.pose_input,
             "points_input": cfg.points_input, "conv_kernel": cfg.conv_kernel, "point_temperature": cfg.point_temperature,
-            "plan_modes": cfg.plan_modes, "every_start": cfg.every_start}
+            "plan_modes": cfg.plan_modes, "every_start": cfg.every_start, "pixels_input": cfg.pixels_input}
 
     parts: dict = {}  # the last step's loss terms: the NLL apart from the auxiliary loss
 
     def loss_fn(step: int):
-        batch = sample_windows(train_set, rng, cfg.batch_size, cfg.horizon, pconf.goal_conditioned, device, grasp, cfg.every_start, pile)
+        batch = sample_windows(train_set, rng, cfg.batch_size, cfg.horizon, pconf.goal_conditioned, device, grasp, cfg.every_start, pile,
+                               pixels)
         if cfg.shift:
             for key in (IMAGE_KEY, GOAL_KEY):
                 if key in batch:
@@ -331,7 +359,8 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
     if not is_main_process(device):  # the first process scores and writes the final model
         return info
     info["train_nll"] = round(parts.get("nll", last), 4)
-    info["val_nll"] = round(validation_nll(policy, val, cfg.horizon, pconf.goal_conditioned, device, every_start=cfg.every_start), 4)
+    info["val_nll"] = round(validation_nll(policy, val, cfg.horizon, pconf.goal_conditioned, device, every_start=cfg.every_start,
+                                                    pixels=pixels), 4)
     if grasp is not None:
         info.update(grasp_point_errors(policy, val, grasp, device))
     if pile is not None:

@@ -109,7 +109,8 @@ class VisualMPC:
             from gvf.policies.proposal import observation_batch
 
             device = next(self.proposal.parameters()).device
-            batch = {k: v.to(device) for k, v in observation_batch(obs.image, obs.state).items()}
+            pixels = self.proposal.task_pixels(designated, self.goal_pixels)  # None for the paper's proposal
+            batch = {k: v.to(device) for k, v in observation_batch(obs.image, obs.state, pixels=pixels).items()}
             proposal = lambda n: self.proposal.sample(batch, n, horizon=self.cfg.cem.horizon, temperature=self.cfg.temperature,
                                                       generator=self.generator)[0].cpu().numpy()
         cost = lambda seqs: self.predictor.predict(seqs, images=False).cost(self.goal_pixels)

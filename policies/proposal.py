@@ -25,6 +25,12 @@ Optional, not in the paper (`points_input`): every later LSTM step also reads th
 where the pieces and the tool lie need not survive in the LSTM's memory from the first step to the sweep, 10-20
 steps later (it is still the first frame: the open-loop rollout needs no observation either).
 
+Optional, not in the paper (`pixels_input`): the task's designated pixels join the feature points as one more point, their
+centroid in the same [-1, 1] image coordinates ("designated"), and with "task" also their goals' centroid: the planner
+is given both at test time (the cost is the designated pixels' distance to their goals), and the proposal of the
+paper reads neither. With "designated" it stays goal-blind but need not find the pile in the image itself; with
+"task" it is told the push, as the imitation baseline is told it by the goal image.
+
 Optional (`point_temperature`): the spatial soft-argmax divides the feature maps by a learned temperature (one
 scalar, started at 1), as Levine et al. (2016) learn theirs; the paper does not say. After batch norm and ReLU the
 maps are O(1) over 48 x 64 positions, so each softmax spreads over much of the image and its expected position is
@@ -66,6 +72,8 @@ from gvf.policies.normalize import Standardizer
 GRASP_KEY = "grasp_target"  # (B, 3) training label: fingertips' x, y, yaw at the demo's first grasp (NaN: none)
 PAD_KEY = "action_is_pad"  # (B, T) True where a window runs past its episode's end (LeRobot's name): left out of the NLL
 GRASP_DIM = 4  # the head's output: standardised x, y, cos 2 yaw, sin 2 yaw
+PIXELS_KEY = "task_pixels"  # (B, P) the designated pixels' centroid [and their goals'] in [-1, 1] (pixels_input)
+PIXEL_INPUTS = {"none": 0, "designated": 2, "task": 4}  # pixels_input -> P, the numbers it adds to the feature points
 PILE_KEY = "pile_target"  # (B, 2) training label: x, y of the centroid of the pieces the demo moves (NaN: none moved)
 
 
@@ -92,6 +100,7 @@ class ProposalConfig(PreTrainedConfig):
         points_input: feed the first frame's feature points to every later LSTM step (module docstring).
         point_temperature: learn the spatial soft-argmax's temperature (module docstring); False = a fixed 1.
         plan_modes: sequence-level modes Z drawn once per sequence (module docstring); 1 = the paper's model.
+        pixels_input: none (the paper's model), designated, or task (designated and goal pixels; module docstring).
         lr: Adam learning rate.
     """
 
@@ -112,6 +121,7 @@ class ProposalConfig(PreTrainedConfig):
     points_input: bool = False
     point_temperature: bool = False
     plan_modes: int = 1
+    pixels_input: str = "none"
     lr: float = 1e-3
     normalization_mapping: dict[str, NormalizationMode] = field(default_factory=lambda: {
         "VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.MEAN_STD, "ACTION": NormalizationMode.MEAN_STD})
@@ -134,6 +144,8 @@ class ProposalConfig(PreTrainedConfig):
             raise ValueError(f"grasp_weight must be >= 0 (0 = no auxiliary grasp-point loss), got {self.grasp_weight}")
         if not self.pile_weight >= 0:
             raise ValueError(f"pile_weight must be >= 0 (0 = no auxiliary pile-position loss), got {self.pile_weight}")
+        if self.pixels_input not in PIXEL_INPUTS:
+            raise ValueError(f"pixels_input must be one of {', '.join(PIXEL_INPUTS)}, got {self.pixels_input!r}")
         if self.pose_input and self.action_dim > self.state_dim:
             raise ValueError(f"pose_input adds the actions to the state's first entries: action_dim ({self.action_dim}) must be "
                              f"<= state_dim ({self.state_dim})")
@@ -179,28 +191,56 @@ def image_batch(image) -> Tensor:
     return torch.as_tensor(image).permute(2, 0, 1)[None].float() / 255.0
 
 
-def observation_batch(image, state, goal: Tensor | None = None) -> dict[str, Tensor]:
-    """One env observation, (H, W, 3) uint8 image and (S,) state (and a goal image_batch), as a batch of one."""
+def observation_batch(image, state, goal: Tensor | None = None, pixels: Tensor | None = None) -> dict[str, Tensor]:
+    """One env observation, (H, W, 3) uint8 image and (S,) state (and a goal image_batch, and the task's pixels,
+    ProposalPolicy.task_pixels), as a batch of one."""
     batch = {IMAGE_KEY: image_batch(image), STATE_KEY: torch.as_tensor(state, dtype=torch.float32)[None]}
     if goal is not None:
         batch[GOAL_KEY] = goal
+    if pixels is not None:
+        batch[PIXELS_KEY] = pixels
     return batch
+
+
+def pixel_coordinates(pixels, size: tuple[int, int]) -> Tensor:
+    """(2,) the centroid of (K, 2) (column, row) pixels of an image of `size` (H, W), in the spatial soft-argmax's
+    coordinates: -1 at the first pixel's centre, 1 at the last's."""
+    h, w = size
+    x, y = np.asarray(pixels, dtype=np.float64).reshape(-1, 2).mean(0)
+    return torch.tensor([2 * x / (w - 1) - 1, 2 * y / (h - 1) - 1], dtype=torch.float32)
+
+
+def pixels_now(model: "ProposalPolicy", task, env) -> Tensor | None:
+    """The PIXELS_KEY input of `model` for `task` in `env` as it is now: the designated objects' pixels where they lie
+    (and their goals'); None for a model that reads none."""
+    if model.config.pixels_input == "none":
+        return None
+    from gvf_data.camera import Camera
+    from gvf_data.tasks import task_pixels
+
+    camera = Camera.from_model(env.model, env.config.scene.height, env.config.scene.width)
+    return model.task_pixels(camera.project(env.object_centres()[list(task.designated)]), task_pixels(task, camera)[1])
 
 
 class ChunkAgent:
     """Acts in the env with a proposal or imitation model through its `select_action` (ACT's action queue:
     sample a chunk from the current frame, and the goal image if the model takes one, play it out, repeat),
-    seeded from `rng` so a run depends only on its seed."""
+    seeded from `rng` so a run depends only on its seed. A model that reads the task's pixels needs `task` and `env`."""
 
-    def __init__(self, model: "ProposalPolicy", rng: np.random.Generator, goal_image: np.ndarray | None = None):
+    def __init__(self, model: "ProposalPolicy", rng: np.random.Generator, goal_image: np.ndarray | None = None,
+                 task=None, env=None):
         model.reset()  # a model serves many episodes: no chunk carries over
-        self.model = model
+        if model.config.pixels_input != "none" and (task is None or env is None):
+            raise ValueError(f"this model reads the task's pixels (pixels_input={model.config.pixels_input!r}): it can act "
+                             "only in a scene with a task")
+        self.model, self.task, self.env = model, task, env
         self.goal = None if goal_image is None else image_batch(goal_image)  # converted once, fed every step
         self.device = next(model.parameters()).device
         self.generator = torch.Generator(self.device).manual_seed(int(rng.integers(2**62)))
 
     def act(self, obs) -> np.ndarray:
-        batch = {k: v.to(self.device) for k, v in observation_batch(obs.image, obs.state, self.goal).items()}
+        pixels = pixels_now(self.model, self.task, self.env) if self.task is not None else None
+        batch = {k: v.to(self.device) for k, v in observation_batch(obs.image, obs.state, self.goal, pixels).items()}
         return self.model.select_action(batch, generator=self.generator)[0].cpu().numpy()
 
 
@@ -256,7 +296,8 @@ class ProposalPolicy(PreTrainedPolicy):
         super().__init__(config)
         cfg = config
         self.encoder = ImageEncoder(cfg.conv_channels, cfg.conv_kernel, cfg.point_temperature)
-        n_points = 2 * cfg.conv_channels * (2 if cfg.goal_conditioned else 1)
+        # The first frame's feature points (and the goal image's), and the task's pixels where the model reads them.
+        n_points = 2 * cfg.conv_channels * (2 if cfg.goal_conditioned else 1) + PIXEL_INPUTS[cfg.pixels_input]
         self.g_e = nn.Linear(n_points + cfg.state_dim, cfg.embed_dim)
         # g_a reads a_{t-1}, with pose_input the commanded pose, with points_input the first frame's feature points.
         step_inputs = cfg.action_dim * (2 if cfg.pose_input else 1) + (n_points if cfg.points_input else 0)
@@ -354,6 +395,16 @@ class ProposalPolicy(PreTrainedPolicy):
         """(B, 2) x, y (data units) of the pile centroid the auxiliary head reads from the first frame."""
         return self.pile_head(self.encoder(batch[IMAGE_KEY])) * self.norm.state_std[:2] + self.norm.state_mean[:2]
 
+    def task_pixels(self, designated: np.ndarray, goal: np.ndarray | None = None) -> Tensor | None:
+        """The PIXELS_KEY input (1, P) from the task's designated pixels (K, 2) and their goals (K, 2), (column, row)
+        camera pixels; None for a model that reads none (pixels_input="none")."""
+        if self.config.pixels_input == "none":
+            return None
+        if self.config.pixels_input == "task" and goal is None:
+            raise ValueError("this model reads the designated pixels' goals too (pixels_input='task'): give goal")
+        parts = [designated] + ([goal] if self.config.pixels_input == "task" else [])
+        return torch.cat([pixel_coordinates(p, self.config.image_shape[1:]) for p in parts])[None].to(self.norm.state_mean.device)
+
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """One sampled sequence (B, T, A) per batch element."""
@@ -369,11 +420,16 @@ class ProposalPolicy(PreTrainedPolicy):
     # ---- the model ---------------------------------------------------------------------------------
 
     def encode(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
-        """(feature points (B, 2C, or 4C with the goal's), g_e(I_1, s_1) (B, embed));
+        """(feature points (B, 2C, or 4C with the goal's, + P with the task's pixels), g_e(I_1, s_1) (B, embed));
         images (B, 3, H, W) in [0, 1], state (B, S)."""
         points = [self.encoder(batch[IMAGE_KEY])]
         if self.config.goal_conditioned:
             points.append(self.encoder(batch[GOAL_KEY]))
+        if self.config.pixels_input != "none":
+            if PIXELS_KEY not in batch:
+                raise KeyError(f"this model reads the task's pixels (pixels_input={self.config.pixels_input!r}): give the batch "
+                               f"{PIXELS_KEY!r}, observation_batch(..., pixels=model.task_pixels(designated, goal))")
+            points.append(batch[PIXELS_KEY])
         points = torch.cat(points, dim=-1)
         state = self.norm.state(batch[STATE_KEY])
         return points, F.relu(self.g_e(torch.cat([points, state], dim=-1)))

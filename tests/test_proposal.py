@@ -359,11 +359,17 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     assert bad.returncode == 2 and "--conv-kernel must be an odd number of pixels" in bad.stderr and not (tmp_path / "x").exists()
     bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--plan-modes", 0, check=False)
     assert bad.returncode == 2 and "--plan-modes must be 1 (none) to 64" in bad.stderr and not (tmp_path / "x").exists()
+    bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pixels-input", "goal", check=False)
+    assert bad.returncode == 2 and "--pixels-input must be one of none, designated, task" in bad.stderr and not (tmp_path / "x").exists()
+    bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pixels-input", "task",
+                  "--every-start", check=False)
+    assert bad.returncode == 2 and "leave out --every-start" in bad.stderr and not (tmp_path / "x").exists()
     bad = run_gvf("train", "predictor", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pose-input", check=False)
     assert bad.returncode == 2 and "--pose-input is not an option of gvf train predictor" in bad.stderr
     info = json.loads(run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "shifted", "--steps", 3,
                               "--batch-size", 4, "--shift", 4, "--grasp-weight", 1, "--pile-weight", 1, "--pose-input", "--points-input",
-                              "--conv-kernel", 5, "--point-temperature", "--plan-modes", 3, "--json").stdout)
+                              "--conv-kernel", 5, "--point-temperature", "--plan-modes", 3, "--pixels-input", "designated",
+                              "--json").stdout)
     assert info["shift"] == 4 and info["plan_modes"] == 3 and info["grasp_weight"] == 1 and np.isfinite(info["val_nll"])
     assert info["pose_input"] is True and info["points_input"] is True and info["conv_kernel"] == 5 and info["point_temperature"] is True
     reloaded = load_model(tmp_path / "shifted", PROPOSERS)
@@ -374,6 +380,7 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     assert info["grasp_point_cm"] > 0 and info["grasp_point_cm_constant"] > 0, "the held-out demo's grasp point, read and guessed"
     assert info["pile_weight"] == 1 and info["pile_point_cm"] > 0 and info["pile_point_cm_constant"] > 0, "and its pile's"
     assert reloaded.config.pile_weight == 1 and reloaded.pile_head.out_features == 2
+    assert info["pixels_input"] == reloaded.config.pixels_input == "designated"
 
 
 def test_random_shift_translates_each_image_by_its_own_offset_and_copies_the_edges():
@@ -425,6 +432,10 @@ def test_imitation_and_on_policy_collection(tiny_demo_dataset, tmp_path):
     collect_json("--source", "proposal", "--policy", prop, "--episodes", 2, "--steps", 12, "--root", tmp_path / "onp2")
     a, b = open_dataset(tmp_path / "onp"), open_dataset(tmp_path / "onp2")
     assert torch.equal(a[5]["action"], b[5]["action"]), "on-policy data are reproducible from the seed"
+    told = tmp_path / "told"  # a model that reads the task's pixels acts on-policy too: the scene's task gives them
+    run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", told, "--steps", 3, "--batch-size", 4, "--pixels-input", "task")
+    collect_json("--source", "proposal", "--policy", told, "--episodes", 1, "--steps", 12, "--root", tmp_path / "onp3")
+    assert np.isfinite(open_dataset(tmp_path / "onp3").hf_dataset.with_format("numpy")[:]["action"]).all()
     missing = run_gvf("collect", "--source", "proposal", "--episodes", 1, "--root", tmp_path / "z", check=False)
     assert missing.returncode == 2 and "--policy CKPT is required" in missing.stderr and not (tmp_path / "z").exists()
 
@@ -558,3 +569,69 @@ def test_an_auxiliary_head_learns_where_a_square_lies_and_nan_labels_never_reach
     assert not hasattr(make_policy(), f"{head}_head"), "without the loss the model is the paper's, parameter for parameter"
     with pytest.raises(ValueError, match=f"{head}_weight must be >= 0"):
         make_policy(**{f"{head}_weight": -1.0})
+
+
+def test_pixel_coordinates_are_the_soft_argmax_frame_and_a_task_pixels_model_needs_them():
+    from gvf.policies.proposal import PIXELS_KEY, pixel_coordinates
+
+    corners = pixel_coordinates([[0, 0], [63, 47]], (48, 64))
+    assert torch.allclose(corners, torch.zeros(2)), "the centroid of the two corner pixels is the image centre"
+    assert torch.allclose(pixel_coordinates([[63, 0]], (48, 64)), torch.tensor([1.0, -1.0]))
+    assert make_policy().task_pixels(np.zeros((3, 2))) is None, "the paper's model reads no pixels"
+    policy = make_policy(pixels_input="task")
+    with pytest.raises(ValueError, match="goals too"):
+        policy.task_pixels(np.zeros((3, 2)))
+    pixels = policy.task_pixels(np.array([[10.0, 5.0], [20.0, 15.0]]), np.array([[40.0, 30.0], [50.0, 40.0]]))
+    np.testing.assert_allclose(pixels.numpy(), [[2 * 15 / 63 - 1, 2 * 10 / 47 - 1, 2 * 45 / 63 - 1, 2 * 35 / 47 - 1]], rtol=1e-6)
+    b = batch(1)
+    with pytest.raises(KeyError, match="reads the task's pixels"):
+        policy.sample(b, 2)
+    noise = (torch.rand(4, 10), torch.randn(4, 10, 4))
+    one = policy.sample({**b, PIXELS_KEY: pixels}, 4, noise=noise)
+    other = policy.sample({**b, PIXELS_KEY: -pixels}, 4, noise=noise)
+    assert not torch.allclose(one, other), "the same noise, other pixels: other samples"
+    with pytest.raises(ValueError, match="pixels_input must be one of none, designated, task"):
+        make_policy(pixels_input="goal")
+
+
+def test_a_pixels_model_learns_to_go_where_the_designated_pixels_say():
+    """Blank images, so only the pixel input can tell: the first action is the designated centroid's coordinates."""
+    from gvf.policies.proposal import PIXELS_KEY
+
+    policy = make_policy(k=1, pixels_input="designated", horizon=2, points_input=True).train()
+    policy.set_normalization({"observation.state": {"mean": [0.0] * 5, "std": [1.0] * 5},
+                              "action": {"mean": [0.0] * 4, "std": [0.03] * 4}})
+    gen = torch.Generator().manual_seed(0)
+
+    def windows(n):
+        pixels = 2 * torch.rand(n, 2, generator=gen) - 1  # (B, 2) in [-1, 1]
+        action = torch.zeros(n, 2, 4)
+        action[:, :, :2] = 0.03 * pixels[:, None]  # both steps go towards the pixel
+        return {IMAGE_KEY: torch.zeros(n, 3, 48, 64), "observation.state": torch.zeros(n, 5), "action": action, PIXELS_KEY: pixels}
+
+    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    for _ in range(300):
+        loss, _ = policy(windows(32))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    policy.eval()
+    test = windows(16)
+    first = torch.stack([policy.sample({k: v[i:i + 1] for k, v in test.items()}, 8, temperature=0.01)[0, :, 0, :2].mean(0)
+                         for i in range(16)])  # (16, 2) the mean first step per window
+    err = (first - test["action"][:, 0, :2]).norm(dim=-1).median()
+    assert err < 0.2 * test["action"][:, 0, :2].norm(dim=-1).median(), err
+
+
+def test_pixel_inputs_are_each_demos_recorded_task_pixels(tiny_demo_dataset):
+    from gvf.pipelines.train_proposal import pixel_inputs
+    from gvf.policies.proposal import pixel_coordinates
+
+    ep = load_episodes((tiny_demo_dataset,), 1)
+    pixels = pixel_inputs(ep, "task", (48, 64))
+    for s, e, i in zip(ep.starts, ep.ends, ep.index):
+        task = episode_infos(tiny_demo_dataset)[i]["task"]
+        want = torch.cat([pixel_coordinates(task["designated_pixels"], (48, 64)), pixel_coordinates(task["goal_pixels"], (48, 64))])
+        np.testing.assert_allclose(pixels[s:e], np.tile(want.numpy(), (e - s, 1)), rtol=1e-6)
+    assert np.abs(pixels).max() <= 1 and np.ptp(pixels[ep.starts], axis=0).min() > 0, "in the image, and not all alike"
+    np.testing.assert_array_equal(pixel_inputs(ep, "designated", (48, 64)), pixels[:, :2])
