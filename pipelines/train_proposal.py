@@ -223,15 +223,25 @@ def sample_windows(ep: Episodes, rng: np.random.Generator, batch: int, horizon: 
 
 
 @torch.no_grad()
+def head_on_first_frames(predict, policy, ep: Episodes, labels: np.ndarray, device: str) -> tuple[np.ndarray, np.ndarray]:
+    """(the first frames of the episodes that have a label (E,), what `predict` (an auxiliary head) reads there (E, D)),
+    the policy in eval mode for it."""
+    t0 = ep.starts[~np.isnan(labels[ep.starts, 0])]
+    if not len(t0):
+        return t0, np.zeros((0, labels.shape[1]))
+    policy.eval()
+    pred = predict({IMAGE_KEY: images_tensor(ep.images[t0], device)}).cpu().numpy()
+    policy.train()
+    return t0, pred
+
+
+@torch.no_grad()
 def grasp_point_errors(policy, ep: Episodes, grasp: np.ndarray, device: str) -> dict:
     """The auxiliary head on each held-out episode's first frame against its demo's grasp: median distance (cm)
     and yaw error (degrees, mod 180)."""
-    t0 = ep.starts[~np.isnan(grasp[ep.starts, 0])]
+    t0, pred = head_on_first_frames(policy.predict_grasp, policy, ep, grasp, device)  # (E,), (E, 3)
     if not len(t0):
         return {}
-    policy.eval()
-    pred = policy.predict_grasp({IMAGE_KEY: images_tensor(ep.images[t0], device)}).cpu().numpy()  # (E, 3)
-    policy.train()
 
     def errors(guess: np.ndarray) -> tuple[float, float]:  # median cm, median degrees (mod 180)
         return (round(float(np.median(100 * np.linalg.norm(guess[:, :2] - grasp[t0, :2], axis=-1))), 2),
@@ -249,12 +259,9 @@ def grasp_point_errors(policy, ep: Episodes, grasp: np.ndarray, device: str) -> 
 def pile_point_errors(policy, ep: Episodes, pile: np.ndarray, device: str) -> dict:
     """The auxiliary pile head on each held-out episode's first frame against where its demo's moved pieces lay: median
     distance (cm), and that of one constant guess for every episode (the mean label)."""
-    t0 = ep.starts[~np.isnan(pile[ep.starts, 0])]
+    t0, pred = head_on_first_frames(policy.predict_pile, policy, ep, pile, device)  # (E,), (E, 2)
     if not len(t0):
         return {}
-    policy.eval()
-    pred = policy.predict_pile({IMAGE_KEY: images_tensor(ep.images[t0], device)}).cpu().numpy()  # (E, 2)
-    policy.train()
     constant = np.nanmean(pile, axis=0)
     return {"pile_point_cm": round(float(np.median(100 * np.linalg.norm(pred - pile[t0], axis=-1))), 2),
             "pile_point_cm_constant": round(float(np.median(100 * np.linalg.norm(constant - pile[t0], axis=-1))), 2)}
