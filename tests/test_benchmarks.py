@@ -93,24 +93,26 @@ def test_a_closed_loop_sample_draws_its_next_chunk_from_the_frame_it_reached():
     """--replan-every K: every K steps one sequence of K actions is drawn from the frame reached, from the rollout's own
     stream: the same as sampling those frames by hand with one generator."""
     import torch
-    from gvf.policies.proposal import ProposalConfig, ProposalPolicy, observation_batch
+    from gvf.policies.proposal import ProposalConfig, ProposalPolicy, observation_batch, pixels_now
 
-    torch.manual_seed(0)
-    policy = ProposalPolicy(ProposalConfig(device="cpu", num_components=2, pose_input=True, push_to_hub=False)).eval()
+    torch.manual_seed(0)  # a model that reads the task's pixels: each chunk reads them where the pieces lie then
+    policy = ProposalPolicy(ProposalConfig(device="cpu", num_components=2, pose_input=True, pixels_input="task",
+                                           push_to_hub=False)).eval()
     task = get_task("seen_sweep_brush").instance()
     env = TabletopEnv()
     try:
-        act, seen, played = closed_loop(policy, 3, 0.5, None, seed=7), [], []
+        act, seen, played = closed_loop(policy, 3, 0.5, None, 7, task, env), [], []
         obs = env.reset(task.layout, task.allowed_region)
         for t in range(7):
-            seen.append(obs)
+            seen.append((obs, pixels_now(policy, task, env)))
             played.append(act(obs, t))
             obs = env.step(played[-1])
     finally:
         env.close()
     g = torch.Generator().manual_seed(7)
     for start in (0, 3, 6):
-        chunk = policy.sample(observation_batch(seen[start].image, seen[start].state), 1, horizon=3, temperature=0.5,
+        frame, pixels = seen[start]
+        chunk = policy.sample(observation_batch(frame.image, frame.state, pixels=pixels), 1, horizon=3, temperature=0.5,
                               generator=g)[0, 0].numpy()
         np.testing.assert_array_equal(np.array(played[start:start + 3]), chunk[: len(played[start:start + 3])])
     assert not np.allclose(played[0], played[3])
