@@ -31,7 +31,8 @@ from gvf_data.layouts import grip_yaw_gap
 from gvf_data.seeds import stream
 from gvf.pipelines.training import (Episodes, check_output, fit, images_tensor, is_main_process, load_episodes, resolve_device,
                                 save_final, split_episodes)
-from gvf.policies.proposal import GRASP_KEY, PAD_KEY, PILE_KEY, PIXEL_INPUTS, PIXELS_KEY, pixel_coordinates, ImitationConfig, ImitationPolicy, ProposalConfig, ProposalPolicy
+from gvf.policies.proposal import (GRASP_KEY, PAD_KEY, PILE_KEY, PIXEL_INPUTS, PIXELS_KEY, ImitationConfig, ImitationPolicy,
+                                   ProposalConfig, ProposalPolicy, pixel_coordinates)
 
 
 @dataclass(frozen=True)
@@ -174,8 +175,9 @@ def pixel_inputs(ep: Episodes, mode: str, size: tuple[int, int]) -> np.ndarray:
 def window_batch(ep: Episodes, t0: np.ndarray, last: np.ndarray, horizon: int, goal: bool, device: str,
                  grasp: np.ndarray | None = None, pile: np.ndarray | None = None, pixels: np.ndarray | None = None) -> dict:
     """Windows starting at frames t0 (B,): first frame and state, `horizon` actions, and frame `last` (the episode's
-    last) as the goal (and the grasp_labels, pile_labels and pixel_inputs rows of each first frame, if given). A window that runs past `last` repeats
-    its last action there, as LeRobot pads, and marks those steps in PAD_KEY so the NLL leaves them out."""
+    last) as the goal (and the grasp_labels, pile_labels and pixel_inputs rows of each first frame, if given). A window
+    that runs past `last` repeats its last action there, as LeRobot pads, and marks those steps in PAD_KEY so the NLL
+    leaves them out."""
     idx = t0[:, None] + np.arange(horizon)[None]  # (B, T)
     pad = idx > last[:, None]  # (B, T)
     idx = np.minimum(idx, last[:, None])
@@ -332,7 +334,8 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
     h, w = episodes.images.shape[1:3]
     config_cls, policy_cls = (ImitationConfig, ImitationPolicy) if cfg.kind == "imitation" else (ProposalConfig, ProposalPolicy)
     pconf = config_cls(device=device, image_shape=(3, h, w), state_dim=episodes.state.shape[1], action_dim=episodes.action.shape[1],
-                       horizon=cfg.horizon, num_components=cfg.num_components, grasp_weight=cfg.grasp_weight, pile_weight=cfg.pile_weight, pose_input=cfg.pose_input,
+                       horizon=cfg.horizon, num_components=cfg.num_components, grasp_weight=cfg.grasp_weight, pile_weight=cfg.pile_weight,
+                       pose_input=cfg.pose_input,
                        points_input=cfg.points_input, conv_kernel=cfg.conv_kernel, point_temperature=cfg.point_temperature,
                        plan_modes=cfg.plan_modes, pixels_input=cfg.pixels_input, push_to_hub=False)
     grasp = grasp_labels(episodes) if cfg.grasp_weight > 0 else None
