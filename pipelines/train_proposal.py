@@ -173,11 +173,11 @@ def pixel_inputs(ep: Episodes, mode: str, size: tuple[int, int]) -> np.ndarray:
 
 
 def window_batch(ep: Episodes, t0: np.ndarray, last: np.ndarray, horizon: int, goal: bool, device: str,
-                 grasp: np.ndarray | None = None, pile: np.ndarray | None = None, pixels: np.ndarray | None = None) -> dict:
+                 rows: dict[str, np.ndarray] | None = None) -> dict:
     """Windows starting at frames t0 (B,): first frame and state, `horizon` actions, and frame `last` (the episode's
-    last) as the goal (and the grasp_labels, pile_labels and pixel_inputs rows of each first frame, if given). A window
-    that runs past `last` repeats its last action there, as LeRobot pads, and marks those steps in PAD_KEY so the NLL
-    leaves them out."""
+    last) as the goal; and each of `rows` (per-frame arrays by batch key: labels such as grasp_labels, inputs such as
+    pixel_inputs) at the first frame. A window that runs past `last` repeats its last action there, as LeRobot pads,
+    and marks those steps in PAD_KEY so the NLL leaves them out."""
     idx = t0[:, None] + np.arange(horizon)[None]  # (B, T)
     pad = idx > last[:, None]  # (B, T)
     idx = np.minimum(idx, last[:, None])
@@ -187,12 +187,8 @@ def window_batch(ep: Episodes, t0: np.ndarray, last: np.ndarray, horizon: int, g
         out[INTENDED_KEY] = torch.as_tensor(ep.intended[idx], device=device)
     if goal:
         out[GOAL_KEY] = images_tensor(ep.images[last], device)
-    if grasp is not None:
-        out[GRASP_KEY] = torch.as_tensor(grasp[t0], device=device)
-    if pile is not None:
-        out[PILE_KEY] = torch.as_tensor(pile[t0], device=device)
-    if pixels is not None:
-        out[PIXELS_KEY] = torch.as_tensor(pixels[t0], device=device)
+    for key, per_frame in (rows or {}).items():
+        out[key] = torch.as_tensor(per_frame[t0], device=device)
     return out
 
 
@@ -214,14 +210,13 @@ def window_counts(ep: Episodes, horizon: int, every_start: bool = False) -> np.n
 
 
 def sample_windows(ep: Episodes, rng: np.random.Generator, batch: int, horizon: int, goal: bool, device: str,
-                   grasp: np.ndarray | None = None, every_start: bool = False, pile: np.ndarray | None = None,
-                   pixels: np.ndarray | None = None) -> dict:
+                   every_start: bool = False, rows: dict[str, np.ndarray] | None = None) -> dict:
     """A batch of random windows; the goal image is the last frame of the window's episode. An episode shorter than
-    the window gives the window from its first frame, padded (window_batch): every demo is learnt whole. With
-    `every_start` a window may start at any frame (window_counts)."""
+    the window gives the window from its first frame, padded (window_batch, which also takes `rows`): every demo is
+    learnt whole. With `every_start` a window may start at any frame (window_counts)."""
     e = rng.integers(len(ep.starts), size=batch)
     t0 = ep.starts[e] + (rng.random(batch) * window_counts(ep, horizon, every_start)[e]).astype(int)
-    return window_batch(ep, t0, ep.ends[e] - 1, horizon, goal, device, grasp, pile, pixels)
+    return window_batch(ep, t0, ep.ends[e] - 1, horizon, goal, device, rows)
 
 
 @torch.no_grad()
@@ -287,16 +282,17 @@ def point_spread(policy, ep: Episodes, device: str) -> dict:
 
 @torch.no_grad()
 def validation_nll(policy, ep: Episodes, horizon: int, goal: bool, device: str, batch: int = 128,
-                   every_start: bool = False, pixels: np.ndarray | None = None) -> float:
+                   every_start: bool = False, inputs: dict[str, np.ndarray] | None = None) -> float:
     """Mean NLL per action step over every window of the held-out episodes (nats, data units; an episode shorter than
-    the window gives one, padded; with `every_start`, the windows training drew from)."""
+    the window gives one, padded; with `every_start`, the windows training drew from), given the model's per-frame
+    `inputs` beyond image and state (window_batch's rows; no auxiliary labels: the NLL alone)."""
     policy.eval()
     counts = window_counts(ep, horizon, every_start)
     starts = np.concatenate([np.arange(s, s + n) for s, n in zip(ep.starts, counts)])
     ends = np.repeat(ep.ends, counts)
     total, count = 0.0, 0
     for k in range(0, len(starts), batch):
-        windows = window_batch(ep, starts[k:k + batch], ends[k:k + batch] - 1, horizon, goal, device, pixels=pixels)
+        windows = window_batch(ep, starts[k:k + batch], ends[k:k + batch] - 1, horizon, goal, device, inputs)
         loss, _ = policy(windows)
         real = int((~windows[PAD_KEY]).sum())
         total += loss.item() * real
@@ -340,7 +336,8 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
                        plan_modes=cfg.plan_modes, pixels_input=cfg.pixels_input, push_to_hub=False)
     grasp = grasp_labels(episodes) if cfg.grasp_weight > 0 else None
     pile = pile_labels(episodes) if cfg.pile_weight > 0 else None
-    pixels = pixel_inputs(episodes, cfg.pixels_input, (h, w)) if cfg.pixels_input != "none" else None
+    inputs = {PIXELS_KEY: pixel_inputs(episodes, cfg.pixels_input, (h, w))} if cfg.pixels_input != "none" else {}
+    rows = {**inputs, **{k: v for k, v in ((GRASP_KEY, grasp), (PILE_KEY, pile)) if v is not None}}  # per frame, by batch key
     policy = policy_cls(pconf).to(device)
     policy.set_normalization(episodes.stats)
     if cfg.init_from is not None:
@@ -355,8 +352,7 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
     parts: dict = {}  # the last step's loss terms: the NLL apart from the auxiliary loss
 
     def loss_fn(step: int):
-        batch = sample_windows(train_set, rng, cfg.batch_size, cfg.horizon, pconf.goal_conditioned, device, grasp, cfg.every_start, pile,
-                               pixels)
+        batch = sample_windows(train_set, rng, cfg.batch_size, cfg.horizon, pconf.goal_conditioned, device, cfg.every_start, rows)
         if cfg.shift:
             for key in (IMAGE_KEY, GOAL_KEY):
                 if key in batch:
@@ -370,7 +366,7 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
         return info
     info["train_nll"] = round(parts.get("nll", last), 4)
     info["val_nll"] = round(validation_nll(policy, val, cfg.horizon, pconf.goal_conditioned, device, every_start=cfg.every_start,
-                                                    pixels=pixels), 4)
+                                           inputs=inputs), 4)
     if grasp is not None:
         info.update(grasp_point_errors(policy, val, grasp, device))
     if pile is not None:
