@@ -210,7 +210,7 @@ def ranking_situation(after: int | str) -> int | str:
 
 
 def proposal_samples(proposal, obs, samples: int, horizon: int, seed: int, max_delta, pixels=None) -> np.ndarray:
-    """(samples, horizon, A) proposal action sequences from `obs` (and the task's `pixels`, proposal.pixels_now, for a
+    """(samples, horizon, A) proposal action sequences from `obs` (and the task's `pixels`, proposal.task_pixels, for a
     model that reads them), clipped to the env's limits as it would clip them."""
     from gvf.policies.proposal import observation_batch
 
@@ -252,7 +252,6 @@ def ranking_samples(proposal_path: Path, tasks: list, samples: int, horizon: int
     from gvf_data.tasks import task_pixels
     from gvf.pipelines.demonstrator import ScriptedDemonstrator
     from gvf.policies.oracle_predictor import SimOraclePredictor
-    from gvf.policies.proposal import pixels_now
 
     after = ranking_situation(after)
     proposal = load_model(proposal_path, PROPOSERS).eval()
@@ -266,7 +265,7 @@ def ranking_samples(proposal_path: Path, tasks: list, samples: int, horizon: int
             _, goals = task_pixels(task, camera)
             designated = lambda: camera.project(env.object_centres()[list(task.designated)])
             if after == GRASP:
-                plan = first_grasp(env, proposal, obs, seed, horizon, pixels=pixels_now(proposal, task, env))
+                plan = first_grasp(env, proposal, obs, seed, horizon, pixels=proposal.task_pixels(designated(), goals))
                 if plan is None:
                     continue
                 act, steps = (lambda _obs, queue=iter(plan): next(queue)), len(plan)
@@ -277,7 +276,7 @@ def ranking_samples(proposal_path: Path, tasks: list, samples: int, horizon: int
                 actions.append(np.asarray(act(obs), np.float32))
                 obs = env.step(actions[-1])
                 frames.append(obs.image), states.append(obs.state), pixels.append(designated())
-            seqs = proposal_samples(proposal, obs, samples, horizon, seed, env.config.max_delta, pixels_now(proposal, task, env))
+            seqs = proposal_samples(proposal, obs, samples, horizon, seed, env.config.max_delta, proposal.task_pixels(pixels[-1], goals))
             oracle = SimOraclePredictor(env)
             oracle.set_context(PlanningContext.of_pixels(pixels[-1]))
             truth = oracle.predict(seqs, images=False)

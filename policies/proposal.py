@@ -210,15 +210,15 @@ def pixel_coordinates(pixels, size: tuple[int, int]) -> Tensor:
     return torch.tensor([2 * x / (w - 1) - 1, 2 * y / (h - 1) - 1], dtype=torch.float32)
 
 
-def pixels_now(model: "ProposalPolicy", task, env) -> Tensor | None:
+def pixels_now(model: "ProposalPolicy", task, env, camera=None) -> Tensor | None:
     """The PIXELS_KEY input of `model` for `task` in `env` as it is now: the designated objects' pixels where they lie
-    (and their goals'); None for a model that reads none."""
+    (and their goals'), seen by `camera` (default: the env's, built here); None for a model that reads none."""
     if model.config.pixels_input == "none":
         return None
     from gvf_data.camera import Camera
     from gvf_data.tasks import task_pixels
 
-    camera = Camera.from_model(env.model, env.config.scene.height, env.config.scene.width)
+    camera = camera or Camera.from_model(env.model, env.config.scene.height, env.config.scene.width)
     return model.task_pixels(camera.project(env.object_centres()[list(task.designated)]), task_pixels(task, camera)[1])
 
 
@@ -233,13 +233,19 @@ class ChunkAgent:
         if model.config.pixels_input != "none" and (task is None or env is None):
             raise ValueError(f"this model reads the task's pixels (pixels_input={model.config.pixels_input!r}): it can act "
                              "only in a scene with a task")
-        self.model, self.task, self.env = model, task, env
+        self.model, self.task, self.env, self.camera = model, task, env, None
+        if model.config.pixels_input != "none":  # built once: it costs about an env step
+            from gvf_data.camera import Camera
+
+            self.camera = Camera.from_model(env.model, env.config.scene.height, env.config.scene.width)
         self.goal = None if goal_image is None else image_batch(goal_image)  # converted once, fed every step
         self.device = next(model.parameters()).device
         self.generator = torch.Generator(self.device).manual_seed(int(rng.integers(2**62)))
 
     def act(self, obs) -> np.ndarray:
-        pixels = pixels_now(self.model, self.task, self.env) if self.task is not None else None
+        # The task's pixels only where select_action draws a chunk (its queue is empty): the others never read them.
+        drawing = self.camera is not None and not self.model._queue
+        pixels = pixels_now(self.model, self.task, self.env, self.camera) if drawing else None
         batch = {k: v.to(self.device) for k, v in observation_batch(obs.image, obs.state, self.goal, pixels).items()}
         return self.model.select_action(batch, generator=self.generator)[0].cpu().numpy()
 
