@@ -37,8 +37,8 @@ system-deps:
 $(STAMP): requirements.lock pyproject.toml | system-deps
 	@test -n "$(PYTHON312)" || { echo "no Python 3.12 found (lerobot 0.6 needs it); install one, e.g. with pyenv"; exit 1; }
 	test -x $(BIN)/python || $(PYTHON312) -m venv $(VENV)
-	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -r requirements.lock
+	$(BIN)/python -m pip install -q --no-cache-dir --upgrade pip
+	$(BIN)/python -m pip install -q --no-cache-dir -r requirements.lock
 	$(BIN)/python -m pip install -q --no-deps -e .
 	touch $(STAMP)
 
