@@ -26,7 +26,7 @@ import torch
 from gvf_data.card import package_versions
 from gvf_data.constants import ACTION_KEY, GOAL_KEY, IMAGE_KEY, INTENDED_KEY, STATE_KEY
 from gvf_data.dataset import DatasetError, episode_infos, open_dataset
-from gvf_data.env import N_FLAGS, SLOT_FIELDS, EnvConfig
+from gvf_data.env import EnvConfig, env_slots
 from gvf_data.layouts import grip_yaw_gap
 from gvf_data.seeds import stream
 from gvf.pipelines.training import (Episodes, check_output, fit, images_tensor, is_main_process, load_episodes, resolve_device,
@@ -90,6 +90,9 @@ class TrainConfig:
     """Windows start at every frame of a demo (those near its end padded), not only where `horizon` actions follow: so the
     model learns to go on from any frame, as the planner's replans and on-policy collection condition it; with a window
     as long as a demo, the default starts only in its first few frames."""
+    early_share: float = 0.0
+    """With `every_start`, the share of windows still drawn where a whole window follows (the default's starts, a demo's
+    first frames, which the open-loop samples from a first frame need); 0 = all from any frame."""
     shift: int = 0
     """Random-shift augmentation (DrQ): each training image padded by this many pixels (edge copied) and cropped
     back at a random offset; 0 = none. The actions are not shifted: they move the hand relative to what it sees."""
@@ -121,9 +124,10 @@ class TrainConfig:
             raise ValueError(f"--plan-modes must be 1 (none) to 64 sequence-level modes, got {self.plan_modes}")
         if self.pixels_input not in PIXEL_INPUTS:
             raise ValueError(f"--pixels-input must be one of {', '.join(PIXEL_INPUTS)}, got {self.pixels_input!r}")
-        if self.pixels_input != "none" and self.every_start:
-            raise ValueError("--pixels-input gives each demo's pixels at its start, which a window starting later would read stale: "
-                             "leave out --every-start")
+        if not 0 <= self.early_share < 1:
+            raise ValueError(f"--early-share must be in [0, 1) (the share of windows drawn as without --every-start), got {self.early_share}")
+        if self.early_share and not self.every_start:
+            raise ValueError(f"--early-share {self.early_share} mixes --every-start's windows with the default's: add --every-start")
         if self.init_from is not None and self.conv_kernel != 3:
             raise ValueError(f"--init-from loads VGG-16's 3x3 filters: it needs --conv-kernel 3, got {self.conv_kernel}")
 
@@ -147,7 +151,7 @@ def pile_labels(ep: Episodes, moved: float = 0.02) -> np.ndarray:
     more than `moved` (m, first frame to last), where they lie in that frame; NaN in episodes that move none.
     From the privileged object poses, as a training label only (the model never reads them)."""
     tools = (ep.world or {}).get("max_tools", EnvConfig().max_tools)
-    slots = ep.env_state[:, N_FLAGS:].reshape(len(ep.env_state), -1, len(SLOT_FIELDS))[:, tools:]  # (N, items, fields)
+    slots = env_slots(ep.env_state)[:, tools:]  # (N, items, fields)
     present, xy = slots[..., 0] > 0.5, slots[..., 1:3]
     labels = np.full((len(ep.env_state), 2), np.nan, dtype=np.float32)
     for s, e in zip(ep.starts, ep.ends):
@@ -158,17 +162,33 @@ def pile_labels(ep: Episodes, moved: float = 0.02) -> np.ndarray:
 
 
 def pixel_inputs(ep: Episodes, mode: str, size: tuple[int, int]) -> np.ndarray:
-    """(N, P) per frame: the PIXELS_KEY input of its episode (pixels_input `mode`), the designated pixels' centroid [and
-    their goals'] as the demo's task recorded them at its start, in the soft-argmax's coordinates (an image of `size`)."""
+    """(N, P) per frame: the PIXELS_KEY input (pixels_input `mode`) as the planner gives it at that frame: the designated
+    pieces' centroid where they lie then [and their goals' centroid, fixed per demo], in the soft-argmax's coordinates
+    (an image of `size`). The pieces are found by their recorded start points in the first frame's object slots and
+    followed through the episode's object poses (centres at their start height, as the task's points are), so a window
+    that starts late reads the pile as pushed so far."""
+    from gvf_data.camera import Camera
+
+    camera = Camera.for_scene(*size)
     infos = {root: episode_infos(root) for root in {f["root"] for f in ep.fingerprints}}
+    slots = env_slots(ep.env_state)  # (N, slots, fields): present, x, y, z, ...
     out = np.zeros((len(ep.state), PIXEL_INPUTS[mode]), dtype=np.float32)
     for s, e, k, i in zip(ep.starts, ep.ends, ep.source, ep.index):
         root = ep.fingerprints[k]["root"]
         task = infos[root][i].get("task")
         if task is None:
             raise DatasetError(f"episode {i} of {root} records no task: --pixels-input needs demonstrations (gvf collect --source demo)")
-        parts = [task["designated_pixels"]] + ([task["goal_pixels"]] if mode == "task" else [])
-        out[s:e] = np.concatenate([pixel_coordinates(p, size).numpy() for p in parts])
+        start = np.asarray(task["designated_world"])  # (K, 3)
+        gap = np.linalg.norm(slots[s, None, :, 1:3] - start[:, None, :2], axis=-1)  # (K, slots)
+        gap[:, slots[s, :, 0] < 0.5] = np.inf
+        piece = gap.argmin(1)  # (K,)
+        if gap[np.arange(len(piece)), piece].max() > 0.01:
+            raise DatasetError(f"episode {i} of {root}: a designated piece lies in no object slot of its first frame")
+        centres = np.concatenate([slots[s:e, piece, 1:3], np.broadcast_to(start[:, 2], (e - s, len(piece)))[..., None]], -1)
+        designated = np.stack([pixel_coordinates(camera.project(c), size).numpy() for c in centres])  # (T, 2)
+        out[s:e, :2] = designated
+        if mode == "task":
+            out[s:e, 2:] = pixel_coordinates(task["goal_pixels"], size).numpy()
     return out
 
 
@@ -210,12 +230,16 @@ def window_counts(ep: Episodes, horizon: int, every_start: bool = False) -> np.n
 
 
 def sample_windows(ep: Episodes, rng: np.random.Generator, batch: int, horizon: int, goal: bool, device: str,
-                   every_start: bool = False, rows: dict[str, np.ndarray] | None = None) -> dict:
+                   every_start: bool = False, rows: dict[str, np.ndarray] | None = None, early_share: float = 0.0) -> dict:
     """A batch of random windows; the goal image is the last frame of the window's episode. An episode shorter than
     the window gives the window from its first frame, padded (window_batch, which also takes `rows`): every demo is
-    learnt whole. With `every_start` a window may start at any frame (window_counts)."""
+    learnt whole. With `every_start` a window may start at any frame (window_counts), but for a share `early_share`
+    drawn as without it."""
     e = rng.integers(len(ep.starts), size=batch)
-    t0 = ep.starts[e] + (rng.random(batch) * window_counts(ep, horizon, every_start)[e]).astype(int)
+    counts = window_counts(ep, horizon, every_start)[e]
+    if every_start and early_share:
+        counts = np.where(rng.random(batch) < early_share, window_counts(ep, horizon)[e], counts)
+    t0 = ep.starts[e] + (rng.random(batch) * counts).astype(int)
     return window_batch(ep, t0, ep.ends[e] - 1, horizon, goal, device, rows)
 
 
@@ -347,12 +371,14 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
             "steps": cfg.steps, "batch_size": cfg.batch_size, "num_components": cfg.num_components, "horizon": cfg.horizon,
             "shift": cfg.shift, "grasp_weight": cfg.grasp_weight, "pile_weight": cfg.pile_weight, "pose_input": cfg.pose_input,
             "points_input": cfg.points_input, "conv_kernel": cfg.conv_kernel, "point_temperature": cfg.point_temperature,
-            "plan_modes": cfg.plan_modes, "every_start": cfg.every_start, "pixels_input": cfg.pixels_input}
+            "plan_modes": cfg.plan_modes, "every_start": cfg.every_start, "early_share": cfg.early_share,
+            "pixels_input": cfg.pixels_input}
 
     parts: dict = {}  # the last step's loss terms: the NLL apart from the auxiliary loss
 
     def loss_fn(step: int):
-        batch = sample_windows(train_set, rng, cfg.batch_size, cfg.horizon, pconf.goal_conditioned, device, cfg.every_start, rows)
+        batch = sample_windows(train_set, rng, cfg.batch_size, cfg.horizon, pconf.goal_conditioned, device, cfg.every_start, rows,
+                               cfg.early_share)
         if cfg.shift:
             for key in (IMAGE_KEY, GOAL_KEY):
                 if key in batch:

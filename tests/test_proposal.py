@@ -304,8 +304,14 @@ def test_every_start_draws_windows_from_every_frame_and_pads_the_late_ones(tiny_
     frame_of = lambda b: [int(np.flatnonzero((images_tensor(ep.images, "cpu") == img).flatten(1).all(1))[0]) for img in b[IMAGE_KEY]]
     default = frame_of(sample_windows(ep, rng, 64, horizon, False, "cpu"))
     every = frame_of(sample_windows(ep, rng, 64, horizon, False, "cpu", every_start=True))
-    offset = lambda frames: [f - int(ep.starts[np.searchsorted(ep.ends, f, side="right")]) for f in frames]
+    mixed = frame_of(sample_windows(ep, rng, 400, horizon, False, "cpu", every_start=True, early_share=0.5))
+    offset = lambda frames: np.array([f - int(ep.starts[np.searchsorted(ep.ends, f, side="right")]) for f in frames])
     assert max(offset(default)) <= int(lengths.max() - horizon) and max(offset(every)) > int(lengths.max() - horizon)
+    # --early-share 0.5: half drawn as by default, the rest uniform over every frame (a few of those early too)
+    length_of = lambda frames: np.array([int(lengths[np.searchsorted(ep.ends, f, side="right")]) for f in frames])
+    early = np.mean(offset(mixed) <= length_of(mixed) - horizon)
+    want = 0.5 + 0.5 * np.mean((lengths - horizon + 1) / lengths)
+    assert abs(early - want) < 4 * np.sqrt(want * (1 - want) / 400), (early, want)
     late = window_batch(ep, ep.ends[:1] - 2, ep.ends[:1] - 1, horizon, False, "cpu")  # starts 2 frames before the end
     assert late[PAD_KEY][0].tolist() == [False, False] + [True] * (horizon - 2)
     policy = make_policy(k=3)
@@ -361,9 +367,11 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     assert bad.returncode == 2 and "--plan-modes must be 1 (none) to 64" in bad.stderr and not (tmp_path / "x").exists()
     bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pixels-input", "goal", check=False)
     assert bad.returncode == 2 and "--pixels-input must be one of none, designated, task" in bad.stderr and not (tmp_path / "x").exists()
-    bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pixels-input", "task",
-                  "--every-start", check=False)
-    assert bad.returncode == 2 and "leave out --every-start" in bad.stderr and not (tmp_path / "x").exists()
+    bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--early-share", 0.5, check=False)
+    assert bad.returncode == 2 and "add --every-start" in bad.stderr and not (tmp_path / "x").exists()
+    bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--every-start", "--early-share", 1,
+                  check=False)
+    assert bad.returncode == 2 and "--early-share must be in [0, 1)" in bad.stderr and not (tmp_path / "x").exists()
     bad = run_gvf("train", "predictor", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pose-input", check=False)
     assert bad.returncode == 2 and "--pose-input is not an option of gvf train predictor" in bad.stderr
     info = json.loads(run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "shifted", "--steps", 3,
@@ -623,7 +631,9 @@ def test_a_pixels_model_learns_to_go_where_the_designated_pixels_say():
     assert err < 0.2 * test["action"][:, 0, :2].norm(dim=-1).median(), err
 
 
-def test_pixel_inputs_are_each_demos_recorded_task_pixels(tiny_demo_dataset):
+def test_pixel_inputs_follow_the_designated_pieces_through_each_demo(tiny_demo_dataset):
+    """The task's pixels as the planner gives them at each frame: the designated pieces' centroid where they lie then
+    (at the first frame, the pixels the demo's task recorded), moving towards the goals' centroid, which stays put."""
     from gvf.pipelines.train_proposal import pixel_inputs
     from gvf.policies.proposal import pixel_coordinates
 
@@ -631,7 +641,13 @@ def test_pixel_inputs_are_each_demos_recorded_task_pixels(tiny_demo_dataset):
     pixels = pixel_inputs(ep, "task", (48, 64))
     for s, e, i in zip(ep.starts, ep.ends, ep.index):
         task = episode_infos(tiny_demo_dataset)[i]["task"]
-        want = torch.cat([pixel_coordinates(task["designated_pixels"], (48, 64)), pixel_coordinates(task["goal_pixels"], (48, 64))])
-        np.testing.assert_allclose(pixels[s:e], np.tile(want.numpy(), (e - s, 1)), rtol=1e-6)
+        assert task["success"], "the fixture's demos solve their tasks"
+        start, goal = (pixel_coordinates(task[k], (48, 64)).numpy() for k in ("designated_pixels", "goal_pixels"))
+        np.testing.assert_allclose(pixels[s, :2], start, atol=1e-3)  # the recorded pixels are rounded to 0.01 px
+        np.testing.assert_allclose(pixels[s:e, 2:], np.tile(goal, (e - s, 1)), rtol=1e-6)
+        gap = np.linalg.norm(pixels[s:e, :2] - goal, axis=-1)  # (T,) designated centroid to goal centroid
+        assert gap[-1] < 0.6 * gap[0], f"episode {i}: the pieces were pushed towards their goals ({gap[0]:.3f} -> {gap[-1]:.3f})"
     assert np.abs(pixels).max() <= 1 and np.ptp(pixels[ep.starts], axis=0).min() > 0, "in the image, and not all alike"
     np.testing.assert_array_equal(pixel_inputs(ep, "designated", (48, 64)), pixels[:, :2])
+
+
