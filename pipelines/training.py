@@ -140,6 +140,18 @@ def same_datasets(a: list[dict], b: list[dict]) -> bool:
     return resolved(a) == resolved(b)
 
 
+# What a resumed run may change: the record of how and where it runs (and what it measured there), and what follows
+# from its length (the predictor's sampling schedule and warm-up), not what it trains.
+RESUMABLE = ("command", "versions", "device", "steps", "saves", "resumed_from", "processes", "speed", "datasets",
+             "schedule_k", "warmup_steps")
+
+
+def changed_settings(saved: dict, now: dict) -> list[str]:
+    """'name: was -> now' for each training setting recorded in both `saved` and `now` (two train_info records) that
+    differs, beyond RESUMABLE (the datasets are compared apart, by same_datasets)."""
+    return [f"{k}: {saved[k]!r} -> {now[k]!r}" for k in now if k in saved and k not in RESUMABLE and saved[k] != now[k]]
+
+
 def load_episodes(roots: tuple[Path, ...], min_length: int) -> Episodes:
     """Decode every frame of the datasets once; episodes shorter than `min_length` are skipped.
 
@@ -264,7 +276,7 @@ def fit(policy, out: Path, steps: int, save_every: int, rng: np.random.Generator
     """Optimise `loss_fn(step)` with the config's Adam preset; returns the last loss (the mean over processes).
 
     `info` is saved with every checkpoint (its "saves" counts them); on resume the model, optimizer and
-    both RNGs come back from the last checkpoint, and its info must name the same datasets.
+    both RNGs come back from the last checkpoint, and its info must name the same datasets and settings.
     """
     from safetensors.torch import load_model
 
@@ -281,6 +293,10 @@ def fit(policy, out: Path, steps: int, save_every: int, rng: np.random.Generator
         state = torch.load(ckpt / "training_state.pt", map_location=policy.config.device, weights_only=False)
         if not same_datasets(state["info"]["datasets"], info["datasets"]):
             raise DatasetError(f"--resume: {out} was trained on other data ({state['info']['datasets']})")
+        changed = changed_settings(state["info"], info)
+        if changed:
+            raise DatasetError(f"--resume: {out} was trained with other settings ({'; '.join(changed)}): give the options it was "
+                               "started with (its train_info.json records them), or choose another --out")
         load_model(policy, str(ckpt / "pretrained_model" / "model.safetensors"), device=str(policy.config.device))
         optimizer.load_state_dict(state["optimizer"])
         rng.bit_generator.state = state["numpy_rng"]

@@ -344,6 +344,10 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     assert (out / "pretrained_model" / "model.safetensors").exists()
     again = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", out, "--steps", 6, check=False)
     assert again.returncode == 2 and "--resume" in again.stderr
+    changed = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", out, "--steps", 9, "--save-every", 3,
+                      "--batch-size", 4, "--window", 12, "--resume", check=False)
+    assert changed.returncode == 2 and "other settings (horizon: 10 -> 12)" in changed.stderr, changed.stderr
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["000003", "000006"], "nothing written by the refusal"
     info = json.loads(run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", out, "--steps", 9,
                               "--save-every", 3, "--batch-size", 4, "--resume", "--json").stdout)
     assert info["resumed_from"] == 6 and info["saves"] == 3
