@@ -446,6 +446,25 @@ def task_pixels(task: TaskInstance, camera) -> tuple[np.ndarray, np.ndarray]:
     return camera.project(start), camera.project(goal)
 
 
+def designated_track(env_states: np.ndarray, designated_world, camera) -> np.ndarray:
+    """(T, K, 2) pixels of a recorded episode's K designated pieces in each of its T frames (environment states, from
+    the first): each piece is the object slot that lies at its recorded start point (`designated_world`, (K, 3), the
+    task's `designated_world`) in the first frame, followed through the poses; its centre kept at its start height, as
+    the task's points are. ValueError if a start point lies in no slot."""
+    from gvf_data.env import env_slots
+
+    slots = env_slots(env_states)  # (T, slots, fields): present, x, y, z, ...
+    start = np.asarray(designated_world, dtype=np.float64).reshape(-1, 3)  # (K, 3)
+    gap = np.linalg.norm(slots[0, None, :, 1:3] - start[:, None, :2], axis=-1)  # (K, slots)
+    gap[:, slots[0, :, 0] < 0.5] = np.inf
+    piece = gap.argmin(1)  # (K,)
+    if gap[np.arange(len(piece)), piece].max() > 0.01:
+        raise ValueError("a designated piece lies in no object slot of the episode's first frame")
+    t, k = len(slots), len(piece)
+    centres = np.concatenate([slots[:, piece, 1:3], np.broadcast_to(start[:, 2], (t, k))[..., None]], -1)  # (T, K, 3)
+    return camera.project(centres.reshape(-1, 3)).reshape(t, k, 2)
+
+
 def parse_pixel(text: str, height: int, width: int, what: str) -> tuple[float, float]:
     """'X,Y' (column, row) -> a pixel inside the image, or ValueError saying what is valid."""
     try:

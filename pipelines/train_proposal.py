@@ -28,6 +28,7 @@ from gvf_data.constants import ACTION_KEY, GOAL_KEY, IMAGE_KEY, INTENDED_KEY, ST
 from gvf_data.dataset import DatasetError, episode_infos, open_dataset
 from gvf_data.env import EnvConfig, env_slots
 from gvf_data.layouts import grip_yaw_gap
+from gvf_data.tasks import designated_track
 from gvf_data.seeds import stream
 from gvf.pipelines.training import (Episodes, check_output, fit, images_tensor, is_main_process, load_episodes, resolve_device,
                                 save_final, split_episodes)
@@ -163,30 +164,24 @@ def pile_labels(ep: Episodes, moved: float = 0.02) -> np.ndarray:
 
 def pixel_inputs(ep: Episodes, mode: str, size: tuple[int, int]) -> np.ndarray:
     """(N, P) per frame: the PIXELS_KEY input (pixels_input `mode`) as the planner gives it at that frame: the designated
-    pieces' centroid where they lie then [and their goals' centroid, fixed per demo], in the soft-argmax's coordinates
-    (an image of `size`). The pieces are found by their recorded start points in the first frame's object slots and
-    followed through the episode's object poses (centres at their start height, as the task's points are), so a window
-    that starts late reads the pile as pushed so far."""
+    pieces' centroid where they lie then (tasks.designated_track: found by their recorded start points, followed through
+    the episode's object poses) [and their goals' centroid, fixed per demo], in the soft-argmax's coordinates (an image
+    of `size`). So a window that starts late reads the pile as pushed so far."""
     from gvf_data.camera import Camera
 
     camera = Camera.for_scene(*size)
     infos = {root: episode_infos(root) for root in {f["root"] for f in ep.fingerprints}}
-    slots = env_slots(ep.env_state)  # (N, slots, fields): present, x, y, z, ...
     out = np.zeros((len(ep.state), PIXEL_INPUTS[mode]), dtype=np.float32)
     for s, e, k, i in zip(ep.starts, ep.ends, ep.source, ep.index):
         root = ep.fingerprints[k]["root"]
         task = infos[root][i].get("task")
         if task is None:
             raise DatasetError(f"episode {i} of {root} records no task: --pixels-input needs demonstrations (gvf collect --source demo)")
-        start = np.asarray(task["designated_world"])  # (K, 3)
-        gap = np.linalg.norm(slots[s, None, :, 1:3] - start[:, None, :2], axis=-1)  # (K, slots)
-        gap[:, slots[s, :, 0] < 0.5] = np.inf
-        piece = gap.argmin(1)  # (K,)
-        if gap[np.arange(len(piece)), piece].max() > 0.01:
-            raise DatasetError(f"episode {i} of {root}: a designated piece lies in no object slot of its first frame")
-        centres = np.concatenate([slots[s:e, piece, 1:3], np.broadcast_to(start[:, 2], (e - s, len(piece)))[..., None]], -1)
-        designated = np.stack([pixel_coordinates(camera.project(c), size).numpy() for c in centres])  # (T, 2)
-        out[s:e, :2] = designated
+        try:
+            track = designated_track(ep.env_state[s:e], task["designated_world"], camera)  # (T, K, 2)
+        except ValueError as err:
+            raise DatasetError(f"episode {i} of {root}: {err}") from None
+        out[s:e, :2] = np.stack([pixel_coordinates(uv, size).numpy() for uv in track])
         if mode == "task":
             out[s:e, 2:] = pixel_coordinates(task["goal_pixels"], size).numpy()
     return out

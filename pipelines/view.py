@@ -3,7 +3,9 @@
 Same entity paths and timelines as `lerobot-dataset-viz` (`frame_index`, `timestamp`; the camera under its
 feature key, `action` and `state` as scalar series named by the dataset's features; `timestamp` as a duration
 from the episode's start), plus what a gvf dataset adds: the gripper (opening, reflex, holding), the objects in
-3-D as their own boxes, capsules and cylinders at the privileged poses, and grasp events as a log.
+3-D as their own boxes, capsules and cylinders at the privileged poses, and grasp events as a log; for a task's
+episodes (demonstrations) its goal pixels and the designated pieces' pixels on the camera image, the planner's view
+of the task; for noise-injected demos (DART) the intended actions beside the executed ones (`action/intended`).
 """
 
 from __future__ import annotations
@@ -12,9 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-from gvf_data.constants import ACTION_KEY, ACTION_NAMES, ENV_KEY, IMAGE_KEY, STATE_KEY, STATE_NAMES
+from gvf_data.camera import Camera
+from gvf_data.constants import ACTION_KEY, ACTION_NAMES, ENV_KEY, IMAGE_KEY, INTENDED_KEY, STATE_KEY, STATE_NAMES
 from gvf_data.dataset import DatasetError, episode_infos, open_dataset
 from gvf_data.env import env_slots
+from gvf_data.tasks import designated_track
 from gvf_data.tools import get_object
 from gvf.pipelines.recording import Sink, flow_image, heatmap, serve_until_interrupted, start_recording
 
@@ -56,10 +60,20 @@ def log_episode(root: Path, episode: int, sink: Sink) -> Path | None:
     # The series' names travel with the data, so any view of them (not only the blueprint's) shows dx, dy, ...
     rr.log("action", rr.SeriesLines(names=list(ACTION_NAMES)), static=True)
     rr.log("state", rr.SeriesLines(names=list(STATE_NAMES)), static=True)
+    intended = INTENDED_KEY in ds.features
+    if intended:
+        rr.log("action/intended", rr.SeriesLines(names=[f"{n} (intended)" for n in ACTION_NAMES]), static=True)
+    items = [ds[i] for i in range(start, stop)]  # read once: the task's pixels need the whole episode's poses first
+    task, track = info.get("task"), None
+    if task is not None:  # the goals stay put; the designated pieces are followed through the privileged poses
+        h, w = ds.features[IMAGE_KEY]["shape"][:2]
+        rr.log(f"{IMAGE_KEY}/goals", rr.Points2D(task["goal_pixels"], radii=1.5, colors=[[60, 220, 60]],
+                                                 labels=[f"goal {j}" for j in range(len(task["goal_pixels"]))]), static=True)
+        env_states = np.stack([item[ENV_KEY].numpy() for item in items])  # (T, E)
+        track = designated_track(env_states, task["designated_world"], Camera.for_scene(h, w))  # (T, K, 2)
     rr.log("events", rr.TextLog(f"episode {episode}: tools {info['tools']}, items {info['items']}, source {info['source']}, seed {info['seed']}"), static=True)
     was_closed, was_holding = False, False
-    for index in range(start, stop):
-        item = ds[index]
+    for t, item in enumerate(items):
         frame = int(item["frame_index"])
         rr.set_time("frame_index", sequence=frame)
         rr.set_time("timestamp", duration=float(item["timestamp"]))  # seconds from the start, not a date
@@ -67,7 +81,11 @@ def log_episode(root: Path, episode: int, sink: Sink) -> Path | None:
         rr.log(IMAGE_KEY, rr.Image(image))
         state, action = item[STATE_KEY].numpy(), item[ACTION_KEY].numpy()
         rr.log("action", rr.Scalars(action))
+        if intended:
+            rr.log("action/intended", rr.Scalars(item[INTENDED_KEY].numpy()))
         rr.log("state", rr.Scalars(state))
+        if track is not None:
+            rr.log(f"{IMAGE_KEY}/designated", rr.Points2D(track[t], radii=1.5, colors=[[255, 140, 0]]))
         env = item[ENV_KEY].numpy()
         closed, holding = bool(env[0] > 0.5), bool(env[1] > 0.5)
         rr.log("gripper/opening", rr.Scalars(float(state[4])))

@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from conftest import collect_json, run_gvf, tree
@@ -99,10 +100,7 @@ def test_view_writes_a_verified_recording_with_the_episode(small_random_dataset,
     assert {f"{tool}/part{j}" for j in range(len(get_object(info["tools"][0]).parts))} <= paths and rows[tool] == 10
     objects = [p for p in paths if p.startswith("/world/objects/") and p.count("/") == 3]
     assert len(objects) == len(info["tools"]) + len(info["items"]) and all(rows[p] == 10 for p in objects)
-    chunks = {}  # entity -> its record batches (static: the series' names; per frame: the values)
-    for c in store.stream().to_chunks():
-        batch = c.to_record_batch()
-        chunks.setdefault(batch.schema.metadata[b"rerun:entity_path"].decode(), []).append(batch)
+    chunks = rrd_chunks(out)  # entity -> its record batches (static: the series' names; per frame: the values)
     state = next(b for b in chunks["/state"] if "timestamp" in b.schema.names)
     assert str(state.schema.field("timestamp").type) == "duration[ns]"  # seconds from the start, not a date
     names = {e: next(b for b in chunks[e] if "SeriesLines:names" in b.schema.names).to_pylist()[0]["SeriesLines:names"]
@@ -110,6 +108,39 @@ def test_view_writes_a_verified_recording_with_the_episode(small_random_dataset,
     assert names == {"/action": ["dx", "dy", "dz", "dyaw"], "/state": ["x", "y", "z", "yaw", "opening"]}
     bad = run_gvf("view", "--root", small_random_dataset, "--episode", 7, "--save", tmp_path / "x.rrd", check=False)
     assert bad.returncode == 2 and "holds episodes 0..3" in bad.stderr and not (tmp_path / "x.rrd").exists()
+
+
+def rrd_chunks(path: Path) -> dict[str, list]:
+    """entity path -> its record batches in a .rrd (static ones and per-frame ones)."""
+    from rerun.experimental import RrdReader
+
+    chunks = {}
+    for c in RrdReader(str(path)).store().stream().to_chunks():
+        batch = c.to_record_batch()
+        chunks.setdefault(batch.schema.metadata[b"rerun:entity_path"].decode(), []).append(batch)
+    return chunks
+
+
+def test_view_shows_the_task_on_the_camera_and_a_dart_demos_intended_actions(tmp_path):
+    """A demo's goal pixels (static) and its designated pieces' pixels (each frame, from the recorded start pixels on
+    along the demo's push); a DART demo's intended actions beside the executed ones, which its noise made differ."""
+    root = tmp_path / "dart"
+    collect_json("--source", "demo_dart", "--episodes", 1, "--root", root, "--seed", 3)
+    out = tmp_path / "dart.rrd"
+    run_gvf("view", "--root", root, "--episode", 0, "--save", out)
+    chunks = rrd_chunks(out)
+    task, frames = episode_infos(root)[0]["task"], episode_infos(root)[0]["frames"]
+    column = lambda entity, name: [r for b in chunks[entity] if name in b.schema.names for r in b.column(name).to_pylist()]
+    goals = column("/observation.images.front/goals", "Points2D:positions")
+    assert np.allclose(goals[0], task["goal_pixels"])
+    designated = np.array(column("/observation.images.front/designated", "Points2D:positions"))  # (T, K, 2)
+    assert designated.shape == (frames, len(task["designated"]), 2)
+    np.testing.assert_allclose(designated[0], task["designated_pixels"], atol=0.02)  # recorded rounded to 0.01 px
+    to_goal = lambda t: np.linalg.norm(designated[t].mean(0) - np.mean(task["goal_pixels"], 0))
+    assert task["success"] and to_goal(-1) < 0.6 * to_goal(0), (to_goal(0), to_goal(-1))
+    executed = np.array(column("/action", "Scalars:scalars"))
+    intended = np.array(column("/action/intended", "Scalars:scalars"))
+    assert executed.shape == intended.shape == (frames, 4) and not np.allclose(executed, intended)
 
 
 def test_lerobot_dataset_viz_opens_it_without_conversion(small_random_dataset, tmp_path):
