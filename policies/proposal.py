@@ -244,7 +244,7 @@ class ChunkAgent:
 
     def act(self, obs) -> np.ndarray:
         # The task's pixels only where select_action draws a chunk (its queue is empty): the others never read them.
-        drawing = self.camera is not None and not self.model._queue
+        drawing = self.camera is not None and self.model.draws_next
         pixels = pixels_now(self.model, self.task, self.env, self.camera) if drawing else None
         batch = {k: v.to(self.device) for k, v in observation_batch(obs.image, obs.state, self.goal, pixels).items()}
         return self.model.select_action(batch, generator=self.generator)[0].cpu().numpy()
@@ -416,10 +416,15 @@ class ProposalPolicy(PreTrainedPolicy):
         """One sampled sequence (B, T, A) per batch element."""
         return self.sample(batch, num_samples=1, **kwargs)[:, 0]
 
+    @property
+    def draws_next(self) -> bool:
+        """Whether the next select_action samples a new chunk (its queue is empty): only then does it read its batch."""
+        return not self._queue
+
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """Next action: samples a sequence of `horizon` actions and plays it out, then samples again."""
-        if not self._queue:
+        if self.draws_next:
             self._queue = list(self.predict_action_chunk(batch, **kwargs).unbind(1))
         return self._queue.pop(0)
 

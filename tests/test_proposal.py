@@ -476,7 +476,11 @@ def test_chunk_agent_plays_a_sampled_chunk_then_samples_again_from_the_new_frame
     frames = [np.random.default_rng(k).integers(0, 255, (48, 64, 3), dtype=np.uint8) for k in range(2)]
     state = np.zeros(5, np.float32)
     agent = ChunkAgent(model, np.random.default_rng(7))
-    played = [agent.act(SimpleNamespace(image=frames[0 if t < 4 else 1], state=state)) for t in range(8)]
+    played, draws = [], []
+    for t in range(8):
+        draws.append(model.draws_next)
+        played.append(agent.act(SimpleNamespace(image=frames[0 if t < 4 else 1], state=state)))
+    assert draws == [True, False, False, False] * 2, "a new chunk every 4 steps, and draws_next says when"
     gen = torch.Generator().manual_seed(int(np.random.default_rng(7).integers(2**62)))
     first = model.sample(observation_batch(frames[0], state), 1, generator=gen)[0, 0].numpy()
     second = model.sample(observation_batch(frames[1], state), 1, generator=gen)[0, 0].numpy()
