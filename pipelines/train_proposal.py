@@ -28,8 +28,8 @@ from gvf_data.constants import ACTION_KEY, GOAL_KEY, IMAGE_KEY, INTENDED_KEY, ST
 from gvf_data.dataset import DatasetError, episode_infos, open_dataset
 from gvf_data.env import EnvConfig, env_slots
 from gvf_data.layouts import grip_yaw_gap
-from gvf_data.tasks import designated_track
 from gvf_data.seeds import stream
+from gvf_data.tasks import designated_track
 from gvf.pipelines.training import (Episodes, check_output, fit, images_tensor, is_main_process, load_episodes, resolve_device,
                                 save_final, split_episodes)
 from gvf.policies.proposal import (GRASP_KEY, PAD_KEY, PILE_KEY, PIXEL_INPUTS, PIXELS_KEY, ImitationConfig, ImitationPolicy,
