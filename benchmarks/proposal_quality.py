@@ -305,7 +305,7 @@ def main() -> None:
         info_path = os.path.join(path, "train_info.json") if path else None
         if info_path and os.path.exists(info_path):  # a checkpoint's pretrained_model/ has none: no held-out NLL yet
             info = json.loads(open(info_path).read())
-            report[f"{key}_val_nll"] = info["val_nll"]
+            report[f"{key}_val_nll"] = info.get("val_nll")  # none in a record written before the run ended
             report[f"{key}_components"] = info["num_components"]
     policy = load_model(args.policy, PROPOSERS) if args.policy else None
     env = TabletopEnv()
