@@ -78,7 +78,9 @@ def test_oracle_guided_cem_solves_an_easy_push():
 def test_action_repeat_holds_gaussian_actions_and_still_finds_a_blocky_optimum():
     target = np.repeat(np.random.default_rng(2).uniform(-0.03, 0.03, (3, 4)), 3, axis=0)  # (9, 4), constant in blocks of 3
     cost = lambda s: ((s - target) ** 2).sum(axis=(1, 2))
-    cfg = CEMConfig(samples=150, horizon=9, iterations=10, elites=15, init_std=(0.03,) * 4, action_repeat=3)
+    # 15 iterations: within 4.3e-3 of the optimum for each of 12 seeds (10 gave 3e-3 to 9e-3: on the tolerance's edge, so a
+    # CPU that sums in another order failed it)
+    cfg = CEMConfig(samples=150, horizon=9, iterations=15, elites=15, init_std=(0.03,) * 4, action_repeat=3)
     free = np.random.default_rng(3).normal(0, 0.01, (9, 4))  # inside the action limits
     result = plan(cost, replace(cfg, proposal_share=0.1), np.random.default_rng(1), proposal=lambda n: np.stack([free] * n))
     gauss = result.samples[0][15:]  # after the proposal's 15 samples
