@@ -139,18 +139,24 @@ def demo_reference(task, env: TabletopEnv, demos: int, seed: int, config=None) -
 
 
 def oracle_best_of_m(policy, task, samples: int, seed: int, env: TabletopEnv, temperature: float = 1.0,
-                     mode_temperature: float | None = None, replan_every: int | None = None) -> dict:
+                     mode_temperature: float | None = None, replan_every: int | None = None, near_grasp: int = 1) -> dict:
     """M samples played in the simulator, the best by privileged cost. Open loop: M sequences of the task's budget from
-    the first frame. With `replan_every` K: M closed-loop rollouts, each drawing its next K actions from the frame it
+    the first frame (with `near_grasp` K > 1, the M of K * M whose descent lies nearest the model's own grasp head,
+    `sample_near_grasp`). With `replan_every` K: M closed-loop rollouts, each drawing its next K actions from the frame it
     has reached every K steps (as the planner's replans and on-policy collection do), each with its own stream."""
     if replan_every:
         results = [play(env, task, closed_loop(policy, replan_every, temperature, mode_temperature, seed * 1000 + m, task, env))
                    for m in range(samples)]
     else:
         obs = env.reset(task.layout, task.allowed_region)
-        seqs = policy.sample(observation_batch(obs.image, obs.state, pixels=pixels_now(policy, task, env)), samples,
-                             horizon=task.steps, temperature=temperature,
-                             mode_temperature=mode_temperature, generator=torch.Generator().manual_seed(seed))[0].numpy()
+        batch = observation_batch(obs.image, obs.state, pixels=pixels_now(policy, task, env))
+        kwargs = dict(horizon=task.steps, temperature=temperature, mode_temperature=mode_temperature,
+                      generator=torch.Generator().manual_seed(seed))
+        if near_grasp > 1:
+            seqs = policy.sample_near_grasp(batch, samples, near_grasp, env.config.reflex_close_height,
+                                            env.config.max_delta, **kwargs)[0].numpy()
+        else:
+            seqs = policy.sample(batch, samples, **kwargs)[0].numpy()
         results = [play(env, task, lambda obs, t: seq[t]) for seq in seqs]  # (T, A) each, played open loop
     return {**best_of_m(results), "descent": descent_summary(results),
             "descent_grasped": descent_summary([r for r in results if r["tool_grasped"]])}
@@ -269,6 +275,9 @@ def main() -> None:
     parser.add_argument("--prefixes", type=int, default=2, help="demos per task to continue, with --after-grasp")
     parser.add_argument("--replan-every", type=int, default=None,
                         help="closed loop: each sample draws its next K actions from the frame it reached every K steps")
+    parser.add_argument("--near-grasp", type=int, default=1,
+                        help="open loop: keep the M of K * M samples whose descent lies nearest the model's grasp head "
+                             "(ProposalPolicy.sample_near_grasp; 1 = plain sampling)")
     args = parser.parse_args()
     t0 = time.time()
     if (args.policy is None) == (not args.imitator):
@@ -276,6 +285,10 @@ def main() -> None:
     if args.replan_every is not None and (args.imitator or args.after_grasp is not None or args.replan_every < 1):
         parser.error(f"--replan-every K plays a --policy's samples in closed loop from the first frame: it needs --policy, "
                      f"K >= 1 and no --after-grasp, got {args.replan_every}")
+    if args.near_grasp != 1 and (args.imitator or args.after_grasp is not None or args.replan_every is not None
+                                 or args.near_grasp < 1):
+        parser.error(f"--near-grasp K filters a --policy's open-loop samples from the first frame: it needs --policy, K >= 1, "
+                     f"and neither --after-grasp nor --replan-every, got {args.near_grasp}")
     if args.after_grasp is not None and (args.imitator or args.after_grasp < 0 or args.prefixes < 1):
         parser.error(f"--after-grasp continues a --policy's samples from demo prefixes: it needs --policy, --after-grasp >= 0 "
                      f"and --prefixes >= 1, got --after-grasp {args.after_grasp}, --prefixes {args.prefixes}")
@@ -297,6 +310,8 @@ def main() -> None:
         report.update(after_grasp=args.after_grasp, prefixes=args.prefixes)
     if args.replan_every is not None:
         report["replan_every"] = args.replan_every
+    if args.near_grasp != 1:
+        report["near_grasp"] = args.near_grasp
     if args.policy:
         report["temperature"] = args.temperature
         if args.mode_temperature is not None:
@@ -323,7 +338,7 @@ def main() -> None:
                 args.mode_temperature, demo_config)})
             continue
         row = {"task": spec.name, **oracle_best_of_m(policy, task, args.samples, args.seed + k, env, args.temperature,
-                                                           args.mode_temperature, args.replan_every)}
+                                                           args.mode_temperature, args.replan_every, args.near_grasp)}
         if args.demos:
             row["demo"] = demo_reference(task, env, args.demos, args.seed + k, demo_config)
         rows.append(row)

@@ -549,6 +549,34 @@ class ProposalPolicy(PreTrainedPolicy):
         actions = self.norm.unaction(torch.stack(out, dim=1))  # (B*M, T, A)
         return actions.reshape(b, num_samples, horizon, -1)
 
+    @torch.no_grad()
+    def sample_near_grasp(self, batch: dict[str, Tensor], num_samples: int, oversample: int, close_height: float,
+                          max_delta, **kwargs) -> Tensor:
+        """(B, M, T, A): the M of `oversample` * M samples (`sample(**kwargs)`) whose first descent lies nearest the
+        grasp point the model's own head reads from the first frame (`predict_grasp`). A sample descends where its
+        commanded fingertip height (s_1 plus its actions, each clipped to `max_delta` as the env clips them) first
+        falls below `close_height` (the env's reflex height); a sample that never descends ranks last. Nearness is
+        the distance in cm plus the yaw gap (mod 180 deg) in units of 10 deg. Needs a model with the grasp head."""
+        if self.config.grasp_weight <= 0:
+            raise ValueError("sample_near_grasp needs the grasp head: a model trained with --grasp-weight > 0")
+        if oversample < 1:
+            raise ValueError(f"oversample must be >= 1 (1 = plain sampling), got {oversample}")
+        seqs = self.sample(batch, num_samples * oversample, **kwargs)  # (B, N, T, A) data units
+        if oversample == 1:
+            return seqs
+        limit = torch.as_tensor(max_delta, dtype=seqs.dtype, device=seqs.device)
+        pose = batch[STATE_KEY][:, None, None, : seqs.shape[-1]] + torch.maximum(torch.minimum(seqs, limit), -limit).cumsum(2)
+        low = pose[..., 2] < close_height  # (B, N, T)
+        first = low.to(torch.int64).argmax(-1)  # (B, N) the first low step (0 where none)
+        at = pose.gather(2, first[..., None, None].expand(-1, -1, 1, pose.shape[-1])).squeeze(2)  # (B, N, A)
+        grasp = self.predict_grasp(batch)[:, None]  # (B, 1, 3): x, y, yaw
+        gap = torch.remainder(at[..., 3] - grasp[..., 2], torch.pi)
+        gap = torch.minimum(gap, torch.pi - gap)  # (B, N) a two-finger grip turned a half turn is the same grip
+        score = 100 * (at[..., :2] - grasp[..., :2]).norm(dim=-1) + torch.rad2deg(gap) / 10
+        score = score.masked_fill(~low.any(-1), torch.inf)  # (B, N)
+        keep = score.argsort(dim=1, stable=True)[:, :num_samples]  # (B, M)
+        return seqs.gather(1, keep[..., None, None].expand(-1, -1, *seqs.shape[2:]))
+
     @staticmethod
     def _pick(probs: Tensor, uniform: Tensor) -> Tensor:
         """(N,) indices drawn from probs (N, K) by inverse CDF of uniform (N,)."""

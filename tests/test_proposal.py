@@ -659,3 +659,34 @@ def test_pixel_inputs_follow_the_designated_pieces_through_each_demo(tiny_demo_d
     np.testing.assert_array_equal(pixel_inputs(ep, "designated", (48, 64)), pixels[:, :2])
 
 
+
+
+def test_sampling_near_the_grasp_keeps_the_samples_whose_first_descent_is_nearest_the_grasp_head():
+    policy = make_policy(k=3, grasp_weight=1.0)
+    with torch.no_grad():  # the head reads (x, y) = (0.03, -0.02), yaw 0, whatever the image
+        policy.grasp_head.weight.zero_()
+        policy.grasp_head.bias.copy_(torch.tensor([0.03, -0.02, 1.0, 0.0]))
+    b = batch(b=1)
+    b["observation.state"] = torch.tensor([[0.0, 0.0, 0.05, 0.3, 0.08]])
+    limit, close, m, k = (0.05, 0.05, 0.05, 0.4), 0.0, 6, 5
+    kept = policy.sample_near_grasp(b, m, k, close, limit, horizon=12, generator=torch.Generator().manual_seed(2))
+    pool = policy.sample(b, m * k, horizon=12, generator=torch.Generator().manual_seed(2))[0].numpy()  # the same draws
+    scores = []
+    for seq in pool:  # the rule written out: the commanded pose, each action clipped, at its first step below `close`
+        pose = np.array([0.0, 0.0, 0.05, 0.3]) + np.clip(seq, -np.array(limit), limit).cumsum(0)
+        low = np.nonzero(pose[:, 2] < close)[0]
+        if not len(low):
+            scores.append(np.inf)
+            continue
+        gap = np.mod(pose[low[0], 3], np.pi)
+        scores.append(100 * np.hypot(pose[low[0], 0] - 0.03, pose[low[0], 1] + 0.02) + np.degrees(min(gap, np.pi - gap)) / 10)
+    scores = np.array(scores)
+    assert np.isfinite(scores).sum() >= m and np.isinf(scores).any(), "the draw has descents and non-descents to tell apart"
+    torch.testing.assert_close(kept[0], torch.as_tensor(pool[np.argsort(scores, kind="stable")[:m]]))
+    assert np.sort(scores)[:m].mean() < np.median(scores[np.isfinite(scores)])
+    torch.testing.assert_close(policy.sample_near_grasp(b, m, 1, close, limit, horizon=12, generator=torch.Generator().manual_seed(2)),
+                               policy.sample(b, m, horizon=12, generator=torch.Generator().manual_seed(2)))
+    with pytest.raises(ValueError, match="grasp head"):
+        make_policy(k=3).sample_near_grasp(b, m, k, close, limit)
+    with pytest.raises(ValueError, match="oversample must be >= 1"):
+        policy.sample_near_grasp(b, m, 0, close, limit)
