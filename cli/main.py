@@ -230,7 +230,8 @@ app.add_typer(eval_app, name="eval")
 
 
 def _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
-           proposal_share, oracle_samples, oracle_iterations, lerobot_policy=None, temperature=1.0, action_repeat=None):
+           proposal_share, oracle_samples, oracle_iterations, lerobot_policy=None, temperature=1.0, action_repeat=None,
+           near_grasp=1):
     from gvf.pipelines.evaluate import EvalSetup, action_repeat_for
     from gvf.policies.cem import CEMConfig
     from gvf.policies.mpc import MPCConfig
@@ -238,7 +239,8 @@ def _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations
     for flag, value in (("--samples", samples), ("--oracle-samples", oracle_samples)):
         if value is not None and value < 2:
             raise ValueError(f"{flag} must be at least 2 (CEM ranks samples), got {value}")
-    for flag, value in (("--iterations", iterations), ("--oracle-iterations", oracle_iterations), ("--replan-every", replan_every)):
+    for flag, value in (("--iterations", iterations), ("--oracle-iterations", oracle_iterations), ("--replan-every", replan_every),
+                        ("--near-grasp", near_grasp)):
         if value is not None and value < 1:
             raise ValueError(f"{flag} must be at least 1, got {value}")
     cem = CEMConfig(samples=samples, horizon=horizon, iterations=iterations, elites=min(elites, samples), proposal_share=proposal_share,
@@ -246,7 +248,7 @@ def _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations
     if temperature <= 0:
         raise ValueError(f"--temperature must be positive, got {temperature}")
     return EvalSetup(proposal, imitation, predictor, predictor_nodemo, lerobot_policy,
-                     MPCConfig(cem, replan_every=replan_every, temperature=temperature),
+                     MPCConfig(cem, replan_every=replan_every, temperature=temperature, near_grasp=near_grasp),
                      oracle_samples, oracle_iterations)
 
 
@@ -266,6 +268,8 @@ REPLAN_EVERY = typer.Option(3, help="Control steps executed between replans.")
 PROPOSAL_SHARE = typer.Option(1.0, help="Share of iteration-0 samples from the proposal (0.5: the paper's mix).")
 TEMPERATURE = typer.Option(1.0, help="Sampling temperature of the proposal in iteration 0 (below 1: nearer its modes; "
                            "at 0.5 a window-24 proposal grasped in 20 % of samples against 11 % at 1, README).")
+NEAR_GRASP = typer.Option(1, help="Draw K times the proposal samples of iteration 0 and keep those whose first descent lies "
+                          "nearest the proposal's own grasp point (a proposal trained with --grasp-weight); 1 = plain sampling.")
 ORACLE_SAMPLES = typer.Option(None, help="oracle*: CEM samples (physics is slow; default --samples; elites follow, as for --samples).")
 ORACLE_ITERATIONS = typer.Option(None, help="oracle: CEM iterations (default --iterations).")
 
@@ -282,7 +286,7 @@ def eval_cmd(ctx: typer.Context,
              predictor_nodemo: Optional[Path] = PREDICTOR_NODEMO, lerobot_policy: Optional[Path] = LEROBOT_POLICY,
              samples: int = SAMPLES, iterations: int = ITERATIONS,
              horizon: int = HORIZON, elites: int = ELITES, replan_every: int = REPLAN_EVERY, proposal_share: float = PROPOSAL_SHARE, temperature: float = TEMPERATURE,
-             action_repeat: Optional[int] = ACTION_REPEAT,
+             action_repeat: Optional[int] = ACTION_REPEAT, near_grasp: int = NEAR_GRASP,
              oracle_samples: Optional[int] = ORACLE_SAMPLES, oracle_iterations: Optional[int] = ORACLE_ITERATIONS,
              out: Optional[Path] = typer.Option(None, help="Directory for report.json, table.md, chart.png and the per-task cache runs/."),
              as_json: bool = typer.Option(False, "--json", help="Print the report as JSON.")):
@@ -304,7 +308,7 @@ def eval_cmd(ctx: typer.Context,
         if seeds <= 0:
             raise ValueError(f"--seeds must be a positive number of runs per task, got {seeds}")
         setup = _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
-                       proposal_share, oracle_samples, oracle_iterations, lerobot_policy, temperature, action_repeat)
+                       proposal_share, oracle_samples, oracle_iterations, lerobot_policy, temperature, action_repeat, near_grasp)
         check_setup(methods, setup)
         reports = []
         for m in methods:
@@ -345,7 +349,7 @@ def plan_cmd(task: str = typer.Option(..., help="Task name (gvf tasks lists them
              predictor_nodemo: Optional[Path] = PREDICTOR_NODEMO, lerobot_policy: Optional[Path] = LEROBOT_POLICY,
              samples: int = SAMPLES, iterations: int = ITERATIONS,
              horizon: int = HORIZON, elites: int = ELITES, replan_every: int = REPLAN_EVERY, proposal_share: float = PROPOSAL_SHARE, temperature: float = TEMPERATURE,
-             action_repeat: Optional[int] = ACTION_REPEAT,
+             action_repeat: Optional[int] = ACTION_REPEAT, near_grasp: int = NEAR_GRASP,
              oracle_samples: Optional[int] = ORACLE_SAMPLES, oracle_iterations: Optional[int] = ORACLE_ITERATIONS,
              as_json: bool = typer.Option(False, "--json")):
     """Run one task and log frames, goal, every CEM iteration's samples and costs, and the best predicted video to Rerun."""
@@ -354,7 +358,7 @@ def plan_cmd(task: str = typer.Option(..., help="Task name (gvf tasks lists them
     sink = _sink(save, web, web_port, grpc_port)
     try:
         setup = _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
-                       proposal_share, oracle_samples, oracle_iterations, lerobot_policy, temperature, action_repeat)
+                       proposal_share, oracle_samples, oracle_iterations, lerobot_policy, temperature, action_repeat, near_grasp)
         result = plan_task(task, method, setup, sink, seed)
     except _user_errors() as e:
         _fail(_message(e))

@@ -186,11 +186,15 @@ def check_setup(methods: list[str], setup: EvalSetup) -> None:
             except ModelError as e:
                 raise DatasetError(f"{flag}: {e}") from None
             info = folder / "train_info.json"  # gvf models record their datasets' world; older ones and LeRobot's do not
-            trained_in = json.loads(info.read_text()).get("world") if info.exists() else None
+            record = json.loads(info.read_text()) if info.exists() else {}
+            trained_in = record.get("world")
             diffs = world_differences(trained_in, here) if trained_in is not None else []
             if diffs:
                 raise DatasetError(f"{flag} {path} was trained in another world than this evaluation simulates "
                                    f"({'; '.join(diffs[:4])}: the model's vs here)")
+            if need == "proposal" and setup.mpc.near_grasp > 1 and info.exists() and not record.get("grasp_weight"):
+                raise ValueError(f"--near-grasp {setup.mpc.near_grasp} keeps the samples nearest the proposal's grasp head, and "
+                                 f"--proposal {path} has none: train one with --grasp-weight > 0, or leave --near-grasp at 1")
 
 
 def run_seed(spec: TaskSpec, s: int) -> int:
@@ -421,7 +425,8 @@ def write_reports(reports: list[dict], out: Path, setup: EvalSetup, command: str
     """OUT/report.json, OUT/table.md and OUT/chart.png (each written atomically)."""
     out = Path(out)
     meta = {"command": command, "setup": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(setup).items() if k != "mpc"},
-            "mpc": {"replan_every": setup.mpc.replan_every, "temperature": setup.mpc.temperature, **vars(setup.mpc.cem)}}
+            "mpc": {"replan_every": setup.mpc.replan_every, "temperature": setup.mpc.temperature,
+                    "near_grasp": setup.mpc.near_grasp, **vars(setup.mpc.cem)}}
     write_atomic(out / "report.json", json.dumps({"meta": meta, "methods": reports}, indent=2, default=str).encode())
     write_atomic(out / "table.md", (f"Made by `{command}`\n\n" + table_markdown(reports)).encode())
     bar_chart(reports, out / "chart.png")

@@ -5,7 +5,7 @@ Every `replan_every` control steps the agent
      visual_foresight simulation benchmark does, from the simulator; the goal pixels come from the task),
   2. gives the predictor its context (the last frames and actions, or the simulator's state),
   3. runs CEM (policies/cem.py): iteration 0 from the proposal model given the current image and state
-     (guided) or from a Gaussian (plain visual MPC), ranked by the pixel-distance cost of equation 9,
+     (guided; `near_grasp` keeps the samples that descend nearest its grasp head's point) or from a Gaussian (plain visual MPC), ranked by the pixel-distance cost of equation 9,
   4. executes the first `replan_every` actions of the best sequence; the rest, shifted, warm-starts
      the next Gaussian.
 `LearnedPredictor` puts the video predictor behind the same interface as the sim oracle
@@ -40,10 +40,15 @@ class MPCConfig:
     """Start the Gaussian from the previous best sequence shifted by the executed steps."""
     temperature: float = 1.0
     """Sampling temperature of the proposal model in iteration 0."""
+    near_grasp: int = 1
+    """Iteration 0 draws near_grasp times the proposal samples it needs and keeps those whose first descent lies
+    nearest the proposal's own grasp point (ProposalPolicy.sample_near_grasp; needs its grasp head); 1 = plain."""
 
     def __post_init__(self):
         if not 1 <= self.replan_every <= self.cem.horizon:
             raise ValueError(f"replan_every must be in [1, horizon={self.cem.horizon}], got {self.replan_every}")
+        if self.near_grasp < 1:
+            raise ValueError(f"near_grasp must be >= 1 (1 = plain proposal sampling), got {self.near_grasp}")
 
 
 class LearnedPredictor:
@@ -111,8 +116,13 @@ class VisualMPC:
             device = next(self.proposal.parameters()).device
             pixels = self.proposal.task_pixels(designated, self.goal_pixels)  # None for the paper's proposal
             batch = {k: v.to(device) for k, v in observation_batch(obs.image, obs.state, pixels=pixels).items()}
-            proposal = lambda n: self.proposal.sample(batch, n, horizon=self.cfg.cem.horizon, temperature=self.cfg.temperature,
-                                                      generator=self.generator)[0].cpu().numpy()
+            kwargs = dict(horizon=self.cfg.cem.horizon, temperature=self.cfg.temperature, generator=self.generator)
+            if self.cfg.near_grasp > 1:  # keep the samples that descend where the model's grasp head reads the grasp
+                env = self.env.config
+                proposal = lambda n: self.proposal.sample_near_grasp(batch, n, self.cfg.near_grasp, env.reflex_close_height,
+                                                                     env.max_delta, **kwargs)[0].cpu().numpy()
+            else:
+                proposal = lambda n: self.proposal.sample(batch, n, **kwargs)[0].cpu().numpy()
         cost = lambda seqs: self.predictor.predict(seqs, images=False).cost(self.goal_pixels)
         h, a = self.cfg.cem.horizon, len(self.cfg.cem.action_limit)
         fixed = [np.zeros((h, a))] + ([self.mean] if self.mean is not None else [])  # keep still; the previous plan, shifted

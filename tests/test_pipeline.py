@@ -175,6 +175,10 @@ def test_oracle_controls_run_with_a_small_sample_count(tiny_run, tmp_path):
     assert bad.returncode == 2 and "--oracle-samples must be at least 2" in bad.stderr
     bad = run_gvf(*args[:-1], "--method", "oracle", "--temperature", 0, check=False)
     assert bad.returncode == 2 and "--temperature must be positive" in bad.stderr
+    bad = run_gvf(*args[:-1], "--method", "oracle", "--near-grasp", 0, check=False)
+    assert bad.returncode == 2 and "--near-grasp must be at least 1" in bad.stderr
+    bad = run_gvf(*args[:-1], "--method", "oracle", "--proposal", run / "models" / "proposal", "--near-grasp", 3, check=False)
+    assert bad.returncode == 2 and "has none: train one with --grasp-weight > 0" in bad.stderr, bad.stderr[-500:]
 
 
 def test_gvf_view_predictor_shows_each_transformation(tiny_run, tmp_path):

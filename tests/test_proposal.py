@@ -690,3 +690,39 @@ def test_sampling_near_the_grasp_keeps_the_samples_whose_first_descent_is_neares
         make_policy(k=3).sample_near_grasp(b, m, k, close, limit)
     with pytest.raises(ValueError, match="oversample must be >= 1"):
         policy.sample_near_grasp(b, m, 0, close, limit)
+
+
+def test_the_planner_samples_near_the_grasp_when_asked():
+    """VisualMPC with near_grasp = K hands CEM's iteration 0 exactly the proposal's near-grasp samples (real task, real
+    MuJoCo, the sim oracle ranking), and MPCConfig refuses K < 1."""
+    from gvf_data.env import TabletopEnv
+    from gvf_data.tasks import get_task
+    from gvf.policies.cem import CEMConfig
+    from gvf.policies.mpc import MPCConfig, VisualMPC
+    from gvf.policies.oracle_predictor import SimOraclePredictor
+    from gvf.policies.proposal import observation_batch
+
+    policy = make_policy(k=3, grasp_weight=1.0)
+    with torch.no_grad():
+        policy.grasp_head.weight.zero_()
+        policy.grasp_head.bias.copy_(torch.tensor([0.03, -0.02, 1.0, 0.0]))
+    task, env = get_task("seen_sweep_t_rake").instance(), TabletopEnv()
+    obs = env.reset(task.layout, task.allowed_region)
+    cfg = MPCConfig(CEMConfig(samples=8, horizon=6, iterations=1, elites=2, action_repeat=1), replan_every=6,
+                    temperature=0.5, near_grasp=3)
+    predictor = SimOraclePredictor(env)
+    mpc = VisualMPC(task, env, np.random.default_rng(5), predictor, cfg, policy, record=True)
+    mpc.act(obs)
+    seed = int(np.random.default_rng(5).integers(2**62))  # VisualMPC's generator: the first draw of its rng
+    expected = policy.sample_near_grasp(observation_batch(obs.image, obs.state), 8, 3, env.config.reflex_close_height,
+                                        env.config.max_delta, horizon=6, temperature=0.5,
+                                        generator=torch.Generator().manual_seed(seed))[0].numpy()
+    limit = np.asarray(cfg.cem.action_limit)
+    np.testing.assert_allclose(mpc.plans[0][2].samples[0][:8], np.clip(expected, -limit, limit), rtol=1e-6, atol=1e-7)
+    plain = policy.sample(observation_batch(obs.image, obs.state), 8, horizon=6, temperature=0.5,
+                          generator=torch.Generator().manual_seed(seed))[0].numpy()
+    assert not np.allclose(expected, plain), "the kept samples are not the first M drawn"
+    predictor.close()
+    env.close()
+    with pytest.raises(ValueError, match="near_grasp must be >= 1"):
+        MPCConfig(near_grasp=0)
