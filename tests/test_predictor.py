@@ -114,9 +114,11 @@ def moving_square_batch(n=2, t=5, k=3):
     return {IMAGE_KEY: images, "observation.state": state, "action": actions}
 
 
-# With the warm-up the default transformations get near zero from 2 of 4 initialisations (seeds 1 and 3; 0 and 2
-# end at 0.0101): the softmaxes saturate, as README says (benchmarks/predictor_flows.py --square).
-@pytest.mark.parametrize("transforms,seed", [(("cdna", "hand"), 1), (("flow_coarse",), 0)])  # the contact prior off: its own test below
+# The flow transformations, not cdna: with the warm-up cdna + hand gets near zero from 2 of 4 initialisations (seeds 1
+# and 3; 0 and 2 end at 0.0101, its softmaxes saturate, as README says: benchmarks/predictor_flows.py --square), and
+# which ones flips with the CPU's summation order (seed 1 ended at 0.0065 with one square untracked under torch's AVX2
+# kernels, near zero under its AVX-512 ones), so a test of it would test the machine.
+@pytest.mark.parametrize("transforms,seed", [(("flow",), 0), (("flow_coarse",), 0)])  # the contact prior off: its own test below
 def test_a_tiny_model_learns_a_moving_square_and_tracks_it(transforms, seed):
     # a synthetic world: the actions move the square, not a hand, and the hand waits outside the env's workspace; the
     # kinematic state and the workspace box would walk it into view

@@ -134,6 +134,10 @@ def browse(url: str, colour: np.ndarray) -> dict:
 
 if __name__ == "__main__":
     ctypes.CDLL(None, use_errno=True).prctl(PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0)  # orphans of Chromium stay below us
+    # Ordinary scheduling, whatever the suite's worker runs under: once a worker was found at SCHED_FIFO 99 (set by
+    # nothing of gvf's), and the browser and Playwright driver, real-time too, spun on both cores for 20 min, starving
+    # every deadline meant to stop them (a real-time process is not preempted by one of the same priority)
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     os.nice(10)  # the suite's other tests come first
     try:
         print(json.dumps(browse(sys.argv[1], np.array([float(c) for c in sys.argv[2].split(",")]))))
