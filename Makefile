@@ -52,7 +52,7 @@ demo: $(STAMP)
 # Two test processes, one per core (tests/conftest.py gives each one OpenMP thread); a file's tests stay together,
 # so a module's fixture (the tiny pipeline run) is built once. 7.5 min here, against 13.5 min in one process.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile --durations=15
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/collect.py
