@@ -9,8 +9,8 @@ records the command that made it, exactly as a user would type it):
     predictor                        gvf train predictor on random + demo + on-policy data
     predictor_nodemo                 gvf train predictor on random data only (the gvf-nodemo baseline)
     quality_<predictor>_<data>       gvf eval predictor: PSNR/SSIM/tracking on held-out random and demo episodes
-    eval_<method>                    gvf eval --method <method> (per-task results cached, so it resumes)
-    table                            gvf eval over every method: Markdown, JSON and the bar chart
+    eval                             gvf eval over every method (per method and task results cached, so it resumes):
+                                     the report, the Markdown table and the bar chart
 
 Stages run inside RUN with paths relative to it, so everything the run records names its files relative to
 the run rather than by this machine's absolute paths (the run can be moved, and its records committed).
@@ -155,15 +155,15 @@ def stages(preset: PipelinePreset, run: Path) -> list[Stage]:
 
     models = ("--proposal", str(m / "proposal"), "--imitation", str(m / "imitation"), "--predictor", str(m / "predictor"),
               "--predictor-nodemo", str(m / "predictor_nodemo"))
-    evals = [Stage(f"eval_{meth}", ("eval", "--method", meth, "--suite", p.suite, "--seeds", str(p.eval_seeds), *models,
-                                    *p.planner, "--out", str(ev)), lambda meth=meth: complete_marker(run / ev, meth).exists())
-             for meth in p.methods]
     quality = [Stage(f"quality_{model}_{data}", ("eval", "predictor", "--checkpoint", str(m / model), "--dataset", str(d / data),
                                                    "--out", str(ev / f"predictor_quality_{model}_{data}.json")),
                      lambda model=model, data=data: (run / ev / f"predictor_quality_{model}_{data}.json").exists())
                for model in ("predictor", "predictor_nodemo") for data in ("random", "demo")]
-    table = Stage("table", ("eval", *[a for meth in p.methods for a in ("--method", meth)], "--suite", p.suite, "--seeds",
-                            str(p.eval_seeds), *models, *p.planner, "--out", str(ev)), lambda: (run / ev / "table.md").exists())
+    # One command for every method (not one stage each, then the table): its cache resumes per method and task, and
+    # each stage is a fresh interpreter that imports torch, datasets and LeRobot and loads every model again.
+    evaluate = Stage("eval", ("eval", *[a for meth in p.methods for a in ("--method", meth)], "--suite", p.suite, "--seeds",
+                              str(p.eval_seeds), *models, *p.planner, "--out", str(ev)),
+                     lambda: (run / ev / "table.md").exists() and all(complete_marker(run / ev, meth).exists() for meth in p.methods))
     return [
         collect("random", "random", p.random_episodes, 0, "--objects", "tools"),
         collect("random_household", "random", p.household_episodes, 1, "--objects", "mixed"),
@@ -176,8 +176,7 @@ def stages(preset: PipelinePreset, run: Path) -> list[Stage]:
         train("predictor_nodemo", "predictor", [f"{d / 'random'}:1", f"{d / 'random_household'}:0.5"], p.predictor_steps,
               "--preset", p.predictor_preset, *p.predictor_args),
         *quality,
-        *evals,
-        table,
+        evaluate,
     ]
 
 

@@ -24,6 +24,21 @@ def run_gvf(*args, timeout=600, check=True, **kwargs) -> subprocess.CompletedPro
     return proc
 
 
+def refuse_here(*args) -> subprocess.CompletedProcess:
+    """The same `gvf` app run in this test process (typer's CliRunner): the CLI's own parsing and checks, for tables
+    of refused settings, without a fresh interpreter's ~10 s of importing torch, datasets and LeRobot per case. Every
+    command keeps at least one refusal checked through run_gvf in a real subprocess (exit status, stderr, nothing written).
+    Only for input refused before any work starts: a run that simulates or trains belongs in a subprocess."""
+    from typer.testing import CliRunner
+
+    from gvf.cli.main import app
+
+    result = CliRunner().invoke(app, [str(a) for a in args])
+    if result.exception is not None and not isinstance(result.exception, SystemExit):
+        raise result.exception  # a crash, not a refusal: show its traceback
+    return subprocess.CompletedProcess(["gvf", *map(str, args)], result.exit_code, result.stdout, result.stderr)
+
+
 def collect_json(*args, **kwargs) -> dict:
     return json.loads(run_gvf("collect", *args, "--json", **kwargs).stdout.strip().splitlines()[-1])
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import collect_json, run_gvf, tree
+from conftest import collect_json, refuse_here, run_gvf, tree
 from gvf_data.dataset import episode_infos, open_dataset
 from gvf_data.tools import get_object
 
@@ -63,7 +63,9 @@ def test_bad_input_is_refused_clearly_and_writes_nothing(tmp_path, args, message
     for flag, value in zip(args[::2], args[1::2]):
         base[flag] = value.format(spec=bad_spec, file=a_file)
     before = tree(tmp_path)
-    proc = run_gvf("collect", *[x for kv in base.items() for x in kv], check=False)
+    argv = ["collect", *[x for kv in base.items() for x in kv]]
+    # one case in a real subprocess (and the one that tries to reach a Ray cluster); the rest through the same app here
+    proc = run_gvf(*argv, check=False) if "--ray-address" in args or args[0] == "--source" else refuse_here(*argv)
     assert proc.returncode == 2, proc.stderr
     assert message in " ".join(proc.stderr.split()), proc.stderr
     assert "Traceback" not in proc.stderr
@@ -76,7 +78,7 @@ def test_bad_input_is_refused_clearly_and_writes_nothing(tmp_path, args, message
     (["--web", "--grpc-port", "70000"], "--grpc-port 70000 is not a port; give 1..65535"),
 ])
 def test_view_refuses_a_recording_with_nowhere_to_go(small_random_dataset, args, message):
-    proc = run_gvf("view", "--root", small_random_dataset, "--episode", 0, *args, check=False, timeout=60)
+    proc = refuse_here("view", "--root", small_random_dataset, "--episode", 0, *args)  # a subprocess refusal: below
     assert proc.returncode == 2 and message in " ".join(proc.stderr.split()) and "Traceback" not in proc.stderr, proc.stderr
 
 

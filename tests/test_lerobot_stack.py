@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file
 
-from conftest import collect_json, run_gvf
+from conftest import collect_json, refuse_here, run_gvf
 from gvf.policies.lerobot_agent import INPUT_FEATURES
 
 LEROBOT_TRAIN = str(Path(sys.executable).parent / "lerobot-train")
@@ -59,21 +59,21 @@ def test_lerobot_train_runs_a_stock_policy_on_gvf_demos_with_their_goal_camera_a
     assert again["tasks"][0]["runs"] == report["tasks"][0]["runs"], "the same seed, the same run"
     bad = run_gvf("eval", "--method", "lerobot", "--task", "choice_one_object", check=False)
     assert bad.returncode == 2 and "needs --policy" in bad.stderr
-    bad = run_gvf("eval", "--method", "lerobot", "--policy", tmp_path, "--task", "choice_one_object", check=False)
+    bad = refuse_here("eval", "--method", "lerobot", "--policy", tmp_path, "--task", "choice_one_object")
     assert bad.returncode == 2 and "holds no trained model" in bad.stderr
     privileged = tmp_path / "privileged"  # the same policy as if trained with LeRobot's default inputs
     shutil.copytree(saved, privileged)
     config = json.loads((privileged / "config.json").read_text())
     config["input_features"]["observation.environment_state"] = {"type": "ENV", "shape": [82]}
     (privileged / "config.json").write_text(json.dumps(config))
-    bad = run_gvf("eval", "--method", "lerobot", "--policy", privileged, "--task", "choice_one_object", check=False)
+    bad = refuse_here("eval", "--method", "lerobot", "--policy", privileged, "--task", "choice_one_object")
     assert bad.returncode == 2 and "observation.environment_state is privileged" in " ".join(bad.stderr.split())
     bigger = tmp_path / "bigger"  # trained on a larger camera than the scene's
     shutil.copytree(saved, bigger)
     config = json.loads((bigger / "config.json").read_text())
     config["input_features"]["observation.images.front"]["shape"] = [3, 96, 128]
     (bigger / "config.json").write_text(json.dumps(config))
-    bad = run_gvf("eval", "--method", "lerobot", "--policy", bigger, "--task", "choice_one_object", check=False)
+    bad = refuse_here("eval", "--method", "lerobot", "--policy", bigger, "--task", "choice_one_object")
     assert bad.returncode == 2 and "observation.images.front [3, 96, 128] (the scene gives [3, 48, 64])" in " ".join(bad.stderr.split())
 
 

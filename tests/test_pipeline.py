@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import GVF, run_gvf
+from conftest import GVF, refuse_here, run_gvf
 from gvf_data.env import EnvConfig
 from gvf.pipelines.pipeline import get_preset, stages
 
@@ -82,7 +82,7 @@ def test_a_second_run_skips_every_complete_stage_and_a_changed_preset_is_refused
     assert time.time() - t0 < first_seconds
     bad = run_gvf("pipeline", "run", "--preset", "small", "--run", run, check=False)
     assert bad.returncode == 2 and "holds a 'tiny' pipeline run" in bad.stderr
-    bad = run_gvf("pipeline", "run", "--preset", "huge", "--run", run, check=False)
+    bad = refuse_here("pipeline", "run", "--preset", "huge", "--run", run)
     assert bad.returncode == 2 and "valid presets: small, paper, tiny" in bad.stderr
 
 
@@ -100,7 +100,7 @@ def test_gvf_plan_logs_the_cem_iterations_and_the_best_prediction(tiny_run, tmp_
     for entity in ("/camera/image", "/camera/goal", "/plan/iteration_0/costs", "/plan/iteration_1/paths", "/plan/iteration_0/elites",
                    "/plan/iteration_1/closes", "/prediction/image", "/prediction/pixel_map", "/metrics/distance_cm/object_0"):
         assert entity in printed, entity
-    bad = run_gvf("plan", "--task", "choice_one_object", "--method", "gvf", "--save", tmp_path / "x.rrd", check=False)
+    bad = refuse_here("plan", "--task", "choice_one_object", "--method", "gvf", "--save", tmp_path / "x.rrd")
     assert bad.returncode == 2 and "needs --proposal" in bad.stderr and not (tmp_path / "x.rrd").exists()
 
 
@@ -143,8 +143,8 @@ def test_eval_predictor_measures_what_planning_needs_and_draws_the_learning_curv
     assert [p["step"] for p in curve["points"]] == sorted(p["step"] for p in curve["points"]) and len(curve["points"]) >= 1
     png = cv2.imread(curve["png"])
     assert png is not None and png.std() > 5 and json.loads(out.read_text())["ranking"] == ranking
-    bad = run_gvf("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", run / "data" / "demo",
-                  "--samples", 1, check=False)
+    bad = refuse_here("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", run / "data" / "demo",
+                      "--samples", 1)
     assert bad.returncode == 2 and "--samples must be at least 2" in bad.stderr
     start = json.loads(run_gvf("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", held,
                                "--proposal", run / "models" / "proposal", "--suite", "choice", "--samples", 4, "--ranking-after", 0,
@@ -157,9 +157,9 @@ def test_eval_predictor_measures_what_planning_needs_and_draws_the_learning_curv
     assert sorted([*grasp["tasks"], *grasp["tasks_left_out"]]) == ["choice_one_object", "choice_two_objects"]
     assert all(1 <= grasp["start_steps"][t] <= 12 for t in grasp["tasks"]), "the proposal's own steps up to its lift"
     for wrong in (-1, "nowhere"):
-        bad = run_gvf("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", held, "--ranking-after", wrong, check=False)
+        bad = refuse_here("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", held, "--ranking-after", wrong)
         assert bad.returncode == 2 and "--ranking-after must be a number of demonstrator steps >= 0 or 'grasp'" in bad.stderr
-    bad = run_gvf("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", held, "--horizon", 20, check=False)
+    bad = refuse_here("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", held, "--horizon", 20)
     assert bad.returncode == 2 and "--horizon must be a positive multiple of the predictor's action_repeat (3" in bad.stderr
 
 
@@ -171,13 +171,13 @@ def test_oracle_controls_run_with_a_small_sample_count(tiny_run, tmp_path):
     assert hand["tasks"][0]["tool_grasped"] == 0 and hand["tasks"][0]["runs"][0]["tool_grasp_step"] is None
     gauss = json.loads(run_gvf(*args, "--method", "oracle-vmpc").stdout)
     assert 0 <= gauss["tasks"][0]["mean_distance_cm"] < 60
-    bad = run_gvf(*args[:-1], "--method", "oracle-vmpc", "--oracle-samples", 1, check=False)
+    bad = refuse_here(*args[:-1], "--method", "oracle-vmpc", "--oracle-samples", 1)
     assert bad.returncode == 2 and "--oracle-samples must be at least 2" in bad.stderr
-    bad = run_gvf(*args[:-1], "--method", "oracle", "--temperature", 0, check=False)
+    bad = refuse_here(*args[:-1], "--method", "oracle", "--temperature", 0)
     assert bad.returncode == 2 and "--temperature must be positive" in bad.stderr
-    bad = run_gvf(*args[:-1], "--method", "oracle", "--near-grasp", 0, check=False)
+    bad = refuse_here(*args[:-1], "--method", "oracle", "--near-grasp", 0)
     assert bad.returncode == 2 and "--near-grasp must be at least 1" in bad.stderr
-    bad = run_gvf(*args[:-1], "--method", "oracle", "--proposal", run / "models" / "proposal", "--near-grasp", 3, check=False)
+    bad = refuse_here(*args[:-1], "--method", "oracle", "--proposal", run / "models" / "proposal", "--near-grasp", 3)
     assert bad.returncode == 2 and "has none: train one with --grasp-weight > 0" in bad.stderr, bad.stderr[-500:]
 
 

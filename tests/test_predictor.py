@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import collect_json, run_gvf
+from conftest import collect_json, refuse_here, run_gvf
 from gvf_data.camera import Camera
 from gvf_data.constants import IMAGE_KEY
 from gvf_data.env import EnvConfig
@@ -320,11 +320,11 @@ def test_cli_trains_resumes_round_trips_and_evaluates(random15, tmp_path):
     assert report["sequences"] == 1 and report["per_step"][0]["psnr_copy"] == pytest.approx(psnr(last, truth).item(), abs=1e-3)
     bad = run_gvf("train", "predictor", "--dataset", random15, "--preset", "huge", "--out", tmp_path / "x", check=False)
     assert bad.returncode == 2 and "valid presets: paper, lean, tiny" in bad.stderr and not (tmp_path / "x").exists()
-    bad = run_gvf("train", "predictor", "--dataset", f"{random15}:-1", "--out", tmp_path / "x", check=False)
+    bad = refuse_here("train", "predictor", "--dataset", f"{random15}:-1", "--out", tmp_path / "x")
     assert bad.returncode == 2 and not (tmp_path / "x").exists()
     small = tmp_path / "small_images"  # another world: the camera renders 24 x 32
     run_gvf("collect", "--source", "random", "--episodes", 1, "--steps", 8, "--height", 24, "--width", 32, "--root", small)
-    bad = run_gvf("train", "predictor", "--dataset", random15, "--dataset", small, "--out", tmp_path / "x", check=False)
+    bad = refuse_here("train", "predictor", "--dataset", random15, "--dataset", small, "--out", tmp_path / "x")
     assert bad.returncode == 2 and "simulated in different worlds (scene.height: 48 vs 24; scene.width: 64 vs 32)" in bad.stderr
     assert not (tmp_path / "x").exists()
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import GVF, collect_json, run_gvf
+from conftest import GVF, collect_json, refuse_here, run_gvf
 from gvf_data.constants import IMAGE_KEY, INTENDED_KEY
 from gvf_data.dataset import episode_infos, open_dataset
 from gvf.pipelines.train_proposal import load_episodes, sample_windows, validation_nll, window_batch, window_counts
@@ -342,7 +342,7 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     assert info["datasets"][0]["episodes"] == 3 and info["command"].startswith("gvf train proposal")
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["000003", "000006"]
     assert (out / "pretrained_model" / "model.safetensors").exists()
-    again = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", out, "--steps", 6, check=False)
+    again = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", out, "--steps", 6)
     assert again.returncode == 2 and "--resume" in again.stderr
     changed = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", out, "--steps", 9, "--save-every", 3,
                       "--batch-size", 4, "--window", 12, "--resume", check=False)
@@ -353,30 +353,29 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     assert info["resumed_from"] == 6 and info["saves"] == 3
     bad = run_gvf("train", "proposal", "--dataset", tmp_path / "nope", "--out", tmp_path / "x", check=False)
     assert bad.returncode == 2 and "holds no LeRobot dataset" in bad.stderr and not (tmp_path / "x").exists()
-    bad = run_gvf("train", "world_model", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", check=False)
+    bad = refuse_here("train", "world_model", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x")
     assert bad.returncode == 2 and "valid: proposal, imitation, predictor" in bad.stderr and not (tmp_path / "x").exists()
-    bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--window", 0, check=False)
+    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--window", 0)
     assert bad.returncode == 2 and "--window must be a positive number of actions" in bad.stderr and not (tmp_path / "x").exists()
-    bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--shift", 40, check=False)
+    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--shift", 40)
     assert bad.returncode == 2 and "--shift must be 0 (none) to 16 pixels" in bad.stderr and not (tmp_path / "x").exists()
-    bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--grasp-weight", -1, check=False)
+    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--grasp-weight", -1)
     assert bad.returncode == 2 and "--grasp-weight must be >= 0" in bad.stderr and not (tmp_path / "x").exists()
-    bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pile-weight", -1, check=False)
+    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pile-weight", -1)
     assert bad.returncode == 2 and "--pile-weight must be >= 0" in bad.stderr and not (tmp_path / "x").exists()
-    bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--preset", "tiny", "--track-tools", check=False)
+    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--preset", "tiny", "--track-tools")
     assert bad.returncode == 2 and "--preset, --track-tools are not an option of gvf train proposal" in bad.stderr and not (tmp_path / "x").exists()
-    bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--conv-kernel", 4, check=False)
+    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--conv-kernel", 4)
     assert bad.returncode == 2 and "--conv-kernel must be an odd number of pixels" in bad.stderr and not (tmp_path / "x").exists()
-    bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--plan-modes", 0, check=False)
+    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--plan-modes", 0)
     assert bad.returncode == 2 and "--plan-modes must be 1 (none) to 64" in bad.stderr and not (tmp_path / "x").exists()
-    bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pixels-input", "goal", check=False)
+    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pixels-input", "goal")
     assert bad.returncode == 2 and "--pixels-input must be one of none, designated, task" in bad.stderr and not (tmp_path / "x").exists()
-    bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--early-share", 0.5, check=False)
+    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--early-share", 0.5)
     assert bad.returncode == 2 and "add --every-start" in bad.stderr and not (tmp_path / "x").exists()
-    bad = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--every-start", "--early-share", 1,
-                  check=False)
+    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--every-start", "--early-share", 1)
     assert bad.returncode == 2 and "--early-share must be in [0, 1)" in bad.stderr and not (tmp_path / "x").exists()
-    bad = run_gvf("train", "predictor", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pose-input", check=False)
+    bad = refuse_here("train", "predictor", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pose-input")
     assert bad.returncode == 2 and "--pose-input is not an option of gvf train predictor" in bad.stderr
     info = json.loads(run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "shifted", "--steps", 3,
                               "--batch-size", 4, "--shift", 4, "--grasp-weight", 1, "--pile-weight", 1, "--pose-input", "--points-input",
@@ -448,7 +447,7 @@ def test_imitation_and_on_policy_collection(tiny_demo_dataset, tmp_path):
     run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", told, "--steps", 3, "--batch-size", 4, "--pixels-input", "task")
     collect_json("--source", "proposal", "--policy", told, "--episodes", 1, "--steps", 12, "--root", tmp_path / "onp3")
     assert np.isfinite(open_dataset(tmp_path / "onp3").hf_dataset.with_format("numpy")[:]["action"]).all()
-    missing = run_gvf("collect", "--source", "proposal", "--episodes", 1, "--root", tmp_path / "z", check=False)
+    missing = refuse_here("collect", "--source", "proposal", "--episodes", 1, "--root", tmp_path / "z")
     assert missing.returncode == 2 and "--policy CKPT is required" in missing.stderr and not (tmp_path / "z").exists()
 
 

@@ -14,7 +14,7 @@ from gvf_data.scene import Layout, Placement, SceneConfig, build_model
 from gvf_data.tasks import (FAMILIES, SUITE, TaskInstance, can_hook, draw_task, evaluate, get_task, goal_distances,
                             parse_pixel, suite, task_pixels, with_pixel_goals)
 from gvf.pipelines.evaluate import evaluate_suite, get_method, run_task
-from conftest import collect_json, run_gvf
+from conftest import collect_json, refuse_here, run_gvf
 
 
 def test_metric_on_hand_placed_states():
@@ -238,7 +238,7 @@ def test_tasks_and_eval_cli(tmp_path):
                           (["eval", "--task", "nope"], "unknown task 'nope'"),
                           (["eval", "--task", "seen_sweep_t_rake", "--designated", "99,3", "--goal", "1,1"], "outside the 64x48 image"),
                           (["tasks", "show", "seen_sweep_t_rake", "--save", str(tmp_path / "x.png"), "--designated", "1,1", "--goal", "2,2"], "no object within")]:
-        proc = run_gvf(*args, check=False)
+        proc = run_gvf(*args, check=False) if args[2] == "telepathy" else refuse_here(*args)  # one in a real subprocess
         assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
     assert not (tmp_path / "x.png").exists()
 
