@@ -64,8 +64,8 @@ def test_bad_input_is_refused_clearly_and_writes_nothing(tmp_path, args, message
         base[flag] = value.format(spec=bad_spec, file=a_file)
     before = tree(tmp_path)
     argv = ["collect", *[x for kv in base.items() for x in kv]]
-    # one case in a real subprocess (and the one that tries to reach a Ray cluster); the rest through the same app here
-    proc = run_gvf(*argv, check=False) if "--ray-address" in args or args[0] == "--source" else refuse_here(*argv)
+    # one case in a real subprocess, and the one that tries to reach a Ray cluster; the rest through the same app here
+    proc = run_gvf(*argv, check=False) if args[0] == "--source" or args[:2] == ["--backend", "ray"] else refuse_here(*argv)
     assert proc.returncode == 2, proc.stderr
     assert message in " ".join(proc.stderr.split()), proc.stderr
     assert "Traceback" not in proc.stderr
