@@ -435,7 +435,7 @@ TRAINABLE = {"proposal": "the action proposal model g_theta (MDN over action seq
 
 # Options of one model only: refused with another (the dataclass of each trainer holds the defaults)
 PROPOSAL_ONLY = ("components", "window", "shift", "grasp_weight", "pile_weight", "pose_input", "points_input", "conv_kernel",
-                 "point_temperature", "plan_modes", "pixels_input", "every_start", "early_share", "init_from")
+                 "point_temperature", "plan_modes", "pixels_input", "every_start", "early_share", "init_from", "average_from")
 PREDICTOR_ONLY = ("preset", "loss", "change_weight", "transforms", "push", "warmup", "track_weight", "track_points",
                   "track_tools", "track_balance")
 DEFAULT = " (default: the trainer config's, recorded in train_info.json)"
@@ -472,6 +472,8 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
                                                          "at every frame of a demo, the last ones padded (default: where a whole window follows)."),
               early_share: Optional[float] = typer.Option(None, help="proposal/imitation: with --every-start, the share of windows "
                                                           "still drawn where a whole window follows (a demo's first frames); 0 = none."),
+              average_from: Optional[int] = typer.Option(None, help="proposal/imitation: the final model is the mean of the weights "
+                                                         "checkpointed from this step on (a finished run: with --resume); default the last step's."),
               preset: Optional[str] = typer.Option(None, help="predictor: size preset, paper, lean or tiny."),
               loss: Optional[str] = typer.Option(None, help="predictor: image loss, l1 or l2."),
               change_weight: Optional[float] = typer.Option(None, help="predictor: extra image-loss weight on the pixels that change "
@@ -499,7 +501,8 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
     options = dict(components=components, window=window, shift=shift, grasp_weight=grasp_weight, pile_weight=pile_weight,
                    pose_input=pose_input, points_input=points_input, conv_kernel=conv_kernel, point_temperature=point_temperature,
                    plan_modes=plan_modes, pixels_input=pixels_input,
-                   every_start=every_start, early_share=early_share, init_from=init_from, preset=preset, loss=loss, change_weight=change_weight,
+                   every_start=every_start, early_share=early_share, init_from=init_from, average_from=average_from, preset=preset,
+                   loss=loss, change_weight=change_weight,
                    transforms=transforms, push=push, warmup=warmup, track_weight=track_weight, track_points=track_points,
                    track_tools=track_tools, track_balance=track_balance)
     try:

@@ -8,7 +8,9 @@ short: Adam, gradient clipping, atomic checkpoints, resume.
 
 Output directory:
     checkpoints/NNNNNN/{pretrained_model/, training_state.pt}   every --save-every steps (temp dir + rename)
-    pretrained_model/                                          the final model (config.json, model.safetensors)
+    pretrained_model/                                          the final model (config.json, model.safetensors): the
+                                                               last step's weights, or with --average-from the mean of
+                                                               the checkpoints from that step on
     train_info.json                                            command, seed, versions, dataset fingerprints, NLLs
 """
 
@@ -30,8 +32,8 @@ from gvf_data.env import EnvConfig, env_slots
 from gvf_data.layouts import grip_yaw_gap
 from gvf_data.seeds import stream
 from gvf_data.tasks import designated_track
-from gvf.pipelines.training import (Episodes, check_output, fit, images_tensor, is_main_process, load_episodes, resolve_device,
-                                save_final, split_episodes)
+from gvf.pipelines.training import (Episodes, average_checkpoints, check_output, fit, images_tensor, is_main_process,
+                                    load_episodes, resolve_device, save_final, split_episodes)
 from gvf.policies.proposal import (GRASP_KEY, PAD_KEY, PILE_KEY, PIXEL_INPUTS, PIXELS_KEY, ImitationConfig, ImitationPolicy,
                                    ProposalConfig, ProposalPolicy, pixel_coordinates)
 
@@ -94,6 +96,10 @@ class TrainConfig:
     early_share: float = 0.0
     """With `every_start`, the share of windows still drawn where a whole window follows (the default's starts, a demo's
     first frames, which the open-loop samples from a first frame need); 0 = all from any frame."""
+    average_from: int | None = None
+    """The final model is the mean of the weights checkpointed from this step on (every `save_every` steps and the last;
+    training.average_checkpoints), not the last step's; None = the last step's. A finished run can be averaged after
+    the fact: `--resume` with no step left to run and this set (a re-finalisation: the checkpoints stay as they are)."""
     shift: int = 0
     """Random-shift augmentation (DrQ): each training image padded by this many pixels (edge copied) and cropped
     back at a random offset; 0 = none. The actions are not shifted: they move the hand relative to what it sees."""
@@ -129,6 +135,9 @@ class TrainConfig:
             raise ValueError(f"--early-share must be in [0, 1) (the share of windows drawn as without --every-start), got {self.early_share}")
         if self.early_share and not self.every_start:
             raise ValueError(f"--early-share {self.early_share} mixes --every-start's windows with the default's: add --every-start")
+        if self.average_from is not None and not 0 < self.average_from <= self.steps - self.save_every:
+            raise ValueError(f"--average-from must leave at least two checkpoints to average: a step in [1, --steps - --save-every = "
+                             f"{self.steps - self.save_every}], got {self.average_from}")
         if self.init_from is not None and self.conv_kernel != 3:
             raise ValueError(f"--init-from loads VGG-16's 3x3 filters: it needs --conv-kernel 3, got {self.conv_kernel}")
 
@@ -367,7 +376,7 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
             "shift": cfg.shift, "grasp_weight": cfg.grasp_weight, "pile_weight": cfg.pile_weight, "pose_input": cfg.pose_input,
             "points_input": cfg.points_input, "conv_kernel": cfg.conv_kernel, "point_temperature": cfg.point_temperature,
             "plan_modes": cfg.plan_modes, "every_start": cfg.every_start, "early_share": cfg.early_share,
-            "pixels_input": cfg.pixels_input}
+            "pixels_input": cfg.pixels_input, "average_from": cfg.average_from}
 
     parts: dict = {}  # the last step's loss terms: the NLL apart from the auxiliary loss
 
@@ -385,6 +394,8 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
     last = fit(policy, Path(cfg.out), cfg.steps, cfg.save_every, rng, info, loss_fn, cfg.resume, progress)
     if not is_main_process(device):  # the first process scores and writes the final model
         return info
+    if cfg.average_from is not None:  # scored and saved below as the average, as it will be used
+        info["averaged_steps"] = average_checkpoints(policy, Path(cfg.out), cfg.average_from)
     info["train_nll"] = round(parts.get("nll", last), 4)
     info["val_nll"] = round(validation_nll(policy, val, cfg.horizon, pconf.goal_conditioned, device, every_start=cfg.every_start,
                                            inputs=inputs), 4)

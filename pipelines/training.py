@@ -140,10 +140,11 @@ def same_datasets(a: list[dict], b: list[dict]) -> bool:
     return resolved(a) == resolved(b)
 
 
-# What a resumed run may change: the record of how and where it runs (and what it measured there), and what follows
-# from its length (the predictor's sampling schedule and warm-up), not what it trains.
+# What a resumed run may change: the record of how and where it runs (and what it measured there), what follows
+# from its length (the predictor's sampling schedule and warm-up), and how its checkpoints make the final model
+# (average_from), not what it trains.
 RESUMABLE = ("command", "versions", "device", "steps", "saves", "resumed_from", "processes", "speed", "datasets",
-             "schedule_k", "warmup_steps")
+             "schedule_k", "warmup_steps", "average_from")
 
 
 def changed_settings(saved: dict, now: dict) -> list[str]:
@@ -248,6 +249,36 @@ def save_checkpoint(out: Path, step: int, policy, optimizer, rng: np.random.Gene
 def last_checkpoint(out: Path) -> Path | None:
     ckpts = sorted(p for p in (Path(out) / "checkpoints").glob("[0-9]*") if (p / "training_state.pt").exists())
     return ckpts[-1] if ckpts else None
+
+
+def average_checkpoints(policy, out: Path, first: int) -> list[int]:
+    """Load into `policy` the mean of the weights checkpointed in `out` at steps >= `first`, and return those steps.
+
+    A checkpoint average (stochastic weight averaging, Izmailov et al. 2018, over the saved checkpoints): late
+    checkpoints of one run lie in one basin and their mean generalises better than any one of them. Every floating
+    tensor is averaged, BatchNorm's running statistics too (as torch.optim.swa_utils.AveragedModel(use_buffers=True)
+    does; on a 6000-step proposal as good as recomputing them on training frames); counters come from the last.
+    """
+    from safetensors.torch import load_model
+
+    ckpts = sorted(p for p in (Path(out) / "checkpoints").glob("[0-9]*")
+                   if int(p.name) >= first and (p / "pretrained_model" / "model.safetensors").exists())
+    if len(ckpts) < 2:
+        raise ValueError(f"--average-from {first}: {out} holds {len(ckpts)} checkpoint(s) from that step on, and an average "
+                         "needs two; give an earlier step (checkpoints are saved every --save-every steps)")
+    total = None
+    for ckpt in ckpts:
+        load_model(policy, str(ckpt / "pretrained_model" / "model.safetensors"), device=str(policy.config.device))
+        state = policy.state_dict()
+        if total is None:
+            total = {k: v.double().clone() if v.is_floating_point() else v for k, v in state.items()}
+        else:
+            for k, v in state.items():
+                if v.is_floating_point():
+                    total[k] += v.double()
+    policy.load_state_dict({k: (v / len(ckpts)).to(state[k].dtype) if v.is_floating_point() else state[k]
+                            for k, v in total.items()})
+    return [int(p.name) for p in ckpts]
 
 
 def check_output(out: Path, resume: bool) -> None:

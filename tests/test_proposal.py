@@ -351,6 +351,23 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     info = json.loads(run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", out, "--steps", 9,
                               "--save-every", 3, "--batch-size", 4, "--resume", "--json").stdout)
     assert info["resumed_from"] == 6 and info["saves"] == 3
+    # A finished run averaged after the fact: no step left, the final model is the mean of the checkpoints 6 and 9.
+    from safetensors.torch import load_file
+    from gvf.pipelines.train_proposal import TrainConfig, train
+
+    info = train(TrainConfig(datasets=(tiny_demo_dataset,), out=out, steps=9, save_every=3, batch_size=4, resume=True, average_from=6))
+    assert info["averaged_steps"] == [6, 9] and info["average_from"] == 6 and info["resumed_from"] == 9
+    six, nine, final = (load_file(p / "model.safetensors") for p in (out / "checkpoints" / "000006" / "pretrained_model",
+                                                                    out / "checkpoints" / "000009" / "pretrained_model",
+                                                                    out / "pretrained_model"))
+    conv = next(k for k in final if k.endswith("weight") and final[k].dim() == 4)
+    assert not torch.equal(six[conv], nine[conv]) and torch.allclose(final[conv], (six[conv] + nine[conv]) / 2, atol=1e-6)
+    assert all(torch.allclose(final[k], (six[k] + nine[k]) / 2, atol=1e-6) for k in final if final[k].is_floating_point())
+    assert json.loads((out / "pretrained_model" / "train_info.json").read_text())["averaged_steps"] == [6, 9]
+    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", out, "--steps", 9, "--save-every", 3,
+                      "--resume", "--average-from", 7)
+    assert bad.returncode == 2 and "--average-from must leave at least two checkpoints" in bad.stderr and "got 7" in bad.stderr
+    assert load_file(out / "pretrained_model" / "model.safetensors")[conv].equal(final[conv]), "the refusal wrote nothing"
     bad = run_gvf("train", "proposal", "--dataset", tmp_path / "nope", "--out", tmp_path / "x", check=False)
     assert bad.returncode == 2 and "holds no LeRobot dataset" in bad.stderr and not (tmp_path / "x").exists()
     bad = refuse_here("train", "world_model", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x")
