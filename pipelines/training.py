@@ -246,8 +246,13 @@ def save_checkpoint(out: Path, step: int, policy, optimizer, rng: np.random.Gene
     return final
 
 
+def checkpoints(out: Path) -> list[Path]:
+    """The complete checkpoints of a run (each renamed into place whole), in step order."""
+    return sorted(p for p in (Path(out) / "checkpoints").glob("[0-9]*") if (p / "training_state.pt").exists())
+
+
 def last_checkpoint(out: Path) -> Path | None:
-    ckpts = sorted(p for p in (Path(out) / "checkpoints").glob("[0-9]*") if (p / "training_state.pt").exists())
+    ckpts = checkpoints(out)
     return ckpts[-1] if ckpts else None
 
 
@@ -261,8 +266,7 @@ def average_checkpoints(policy, out: Path, first: int) -> list[int]:
     """
     from safetensors.torch import load_model
 
-    ckpts = sorted(p for p in (Path(out) / "checkpoints").glob("[0-9]*")
-                   if int(p.name) >= first and (p / "pretrained_model" / "model.safetensors").exists())
+    ckpts = [p for p in checkpoints(out) if int(p.name) >= first]
     if len(ckpts) < 2:
         raise ValueError(f"--average-from {first}: {out} holds {len(ckpts)} checkpoint(s) from that step on, and an average "
                          "needs two; give an earlier step (checkpoints are saved every --save-every steps)")
