@@ -214,3 +214,27 @@ def test_the_imitator_plays_a_registered_demonstrator_and_names_the_valid_ones()
                       ("nope", "unknown source 'nope'; valid sources: random, demo, demo_steady, demo_dart, proposal")):
         out = subprocess.run([sys.executable, str(script), "--imitator", "--demo-source", bad], capture_output=True, text=True)
         assert out.returncode == 2 and said in out.stderr, out.stderr
+
+
+def test_first_replan_tells_sequences_that_lift_the_tool_from_those_that_do_not():
+    """The scripted demonstrator's actions on the two-piece choice task, replayed from the first frame's snapshot in
+    a second simulator, lift the tool; keeping still and the demo's first 5 steps (before any descent) do not."""
+    from first_replan import lifts_tool
+    from gvf.pipelines.demonstrator import ScriptedDemonstrator
+
+    task = get_task("choice_two_objects").instance()
+    env, sim = TabletopEnv(), TabletopEnv()
+    try:
+        obs = env.reset(task.layout, task.allowed_region)
+        snap = env.snapshot()
+        demo, actions = ScriptedDemonstrator(task, env, np.random.default_rng(0)), []
+        for _ in range(task.steps):
+            actions.append(demo.act(obs))
+            obs = env.step(actions[-1])
+        assert env.ever_lifted == 0  # the tool is object 0 and the demo lifted it
+        sim.reset(task.layout, task.allowed_region)
+        seq = np.asarray(actions)
+        assert lifts_tool(sim, snap, seq)
+        assert not lifts_tool(sim, snap, np.zeros_like(seq)) and not lifts_tool(sim, snap, seq[:5])
+    finally:
+        env.close(), sim.close()

@@ -1,0 +1,100 @@
+"""What the first replan of a run chooses between, for diagnosis (privileged): per iteration-0 sample whether it lifts
+the tool, its equation-9 cost (summed over the horizon, what the planner ranks by) and where its pieces end.
+
+    .venv/bin/python benchmarks/first_replan.py --task choice_two_objects --method oracle --seeds 3 \
+        --proposal runs/pixevery/task_e05_s2_avg --temperature 0.5 --proposal-share 0.5 [--out FILE.json]
+
+The replan is the one `gvf eval --method METHOD` makes at step 0 of its run SEED (the same seed stream and settings).
+Per seed: how many of the iteration-0 samples lift the tool, the best of those lifting and of the rest by the summed
+cost and by the last step's cost alone (the sum over the pieces of the distance to goal, px, after H steps), and
+which kind the planner's pick (the lowest summed cost of all iterations) is. Where the best lifting sample ends nearer
+than the best other one but costs more summed, the time sum, not the samples, keeps the tool unused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+
+from gvf_data.env import TabletopEnv
+from gvf_data.seeds import stream
+from gvf_data.tasks import get_task
+from gvf.pipelines.evaluate import EvalSetup, Models, get_method, run_seed
+from gvf.policies.cem import CEMConfig
+from gvf.policies.mpc import MPCConfig
+
+
+def lifts_tool(sim: TabletopEnv, snap, seq: np.ndarray) -> bool:
+    """Whether playing `seq` from `snap` lifts the tool (object 0) at any step."""
+    sim.restore(snap)
+    for a in seq:
+        sim.advance(a)
+        if sim.holding == 0:
+            return True
+    return False
+
+
+def first_replan(args, s: int) -> dict:
+    spec, method = get_task(args.task), get_method(args.method)
+    task = spec.instance()
+    setup = EvalSetup(proposal=args.proposal, mpc=MPCConfig(
+        CEMConfig(horizon=args.horizon, action_repeat=3, proposal_share=args.proposal_share), replan_every=args.replan_every,
+        temperature=args.temperature, near_grasp=args.near_grasp))
+    env = TabletopEnv()
+    obs = env.reset(task.layout, task.allowed_region)
+    policy = method.build(task, env, stream(run_seed(spec, s), "planner"), Models(setup))
+    policy.frames.append(obs.image), policy.states.append(obs.state), policy.pixels.append(policy.designated_pixels())
+    result = policy.replan(obs)
+    seqs = result.samples[0]  # (M + candidates, H, A): iteration 0
+    pred = policy.predictor.predict(seqs, images=False)
+    summed = pred.cost(policy.goal_pixels)  # (N,) what the planner ranks by
+    last = np.linalg.norm(pred.points[:, -1] - policy.goal_pixels[None], axis=-1).sum(-1)  # (N,) px after H steps
+    sim = TabletopEnv(env.config)
+    sim.reset(env.layout, env.allowed_region)
+    lifted = np.array([lifts_tool(sim, policy.predictor.snap, q) for q in seqs])
+    n_prop = int(round(args.proposal_share * len(seqs[: setup.mpc.cem.samples])))
+    row = {"seed": s, "samples": len(seqs), "proposal_samples": n_prop,
+           "lift_proposal": int(lifted[:n_prop].sum()), "lift_gaussian": int(lifted[n_prop:].sum()),
+           "pick_lifts": lifts_tool(sim, policy.predictor.snap, result.best),
+           "still_last_px": round(float(last[-1]), 1)}
+    for name, mask in (("lifting", lifted), ("other", ~lifted)):
+        if mask.any():
+            i, j = np.flatnonzero(mask)[np.argmin(summed[mask])], np.flatnonzero(mask)[np.argmin(last[mask])]
+            row[name] = {"best_summed": round(float(summed[i]), 1), "its_last_px": round(float(last[i]), 1),
+                         "best_last_px": round(float(last[j]), 1), "its_summed": round(float(summed[j]), 1)}
+    policy.predictor.close()
+    sim.close(), env.close()
+    return row
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--task", required=True)
+    parser.add_argument("--method", default="oracle")
+    parser.add_argument("--seeds", type=int, default=3, help="runs 0..N-1, as gvf eval's --seeds counts them")
+    parser.add_argument("--proposal", type=Path, required=True)
+    parser.add_argument("--temperature", type=float, default=1.0)
+    parser.add_argument("--proposal-share", type=float, default=1.0)
+    parser.add_argument("--near-grasp", type=int, default=1)
+    parser.add_argument("--horizon", type=int, default=21)
+    parser.add_argument("--replan-every", type=int, default=3)
+    parser.add_argument("--out", type=Path, default=None)
+    args = parser.parse_args()
+    rows = [first_replan(args, s) for s in range(args.seeds)]
+    out = {"command": "benchmarks/first_replan.py " + " ".join(sys.argv[1:]), "task": args.task, "runs": rows}
+    text = json.dumps(out, indent=1)
+    print(text)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
