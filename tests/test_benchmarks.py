@@ -218,7 +218,7 @@ def test_the_imitator_plays_a_registered_demonstrator_and_names_the_valid_ones()
 
 def test_first_replan_tells_sequences_that_lift_the_tool_from_those_that_do_not():
     """The scripted demonstrator's actions on the two-piece choice task, replayed from the first frame's snapshot in
-    a second simulator, lift the tool; keeping still and the demo's first 5 steps (before any descent) do not."""
+    a second simulator up to its lift, lift the tool; keeping still and the demo's first 5 steps (before any descent) do not."""
     from first_replan import lifts_tool
     from gvf.pipelines.demonstrator import ScriptedDemonstrator
 
@@ -228,10 +228,12 @@ def test_first_replan_tells_sequences_that_lift_the_tool_from_those_that_do_not(
         obs = env.reset(task.layout, task.allowed_region)
         snap = env.snapshot()
         demo, actions = ScriptedDemonstrator(task, env, np.random.default_rng(0)), []
-        for _ in range(task.steps):
+        for _ in range(task.steps):  # up to the step the demo lifts the tool (object 0)
             actions.append(demo.act(obs))
             obs = env.step(actions[-1])
-        assert env.ever_lifted == 0  # the tool is object 0 and the demo lifted it
+            if env.ever_lifted is not None:
+                break
+        assert env.ever_lifted == 0 and len(actions) > 5
         sim.reset(task.layout, task.allowed_region)
         seq = np.asarray(actions)
         assert lifts_tool(sim, snap, seq)
