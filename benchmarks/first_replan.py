@@ -53,13 +53,13 @@ def first_replan(args, s: int) -> dict:
     policy.frames.append(obs.image), policy.states.append(obs.state), policy.pixels.append(policy.designated_pixels())
     result = policy.replan(obs)
     seqs = result.samples[0]  # (M + candidates, H, A): iteration 0
-    pred = policy.predictor.predict(seqs, images=False)
-    summed = pred.cost(policy.goal_pixels)  # (N,) what the planner ranks by
-    last = np.linalg.norm(pred.points[:, -1] - policy.goal_pixels[None], axis=-1).sum(-1)  # (N,) px after H steps
+    summed = result.costs[0]  # (N,) what the planner ranked them by
+    points = policy.predictor.predict(seqs, images=False).points  # (N, H, D, 2): the rollouts again, for where they end
+    last = np.linalg.norm(points[:, -1] - policy.goal_pixels[None], axis=-1).sum(-1)  # (N,) px after H steps
     sim = TabletopEnv(env.config)
     sim.reset(env.layout, env.allowed_region)
     lifted = np.array([lifts_tool(sim, policy.predictor.snap, q) for q in seqs])
-    n_prop = int(round(args.proposal_share * len(seqs[: setup.mpc.cem.samples])))
+    n_prop = int(round(setup.mpc.cem.proposal_share * setup.mpc.cem.samples))  # as cem.plan splits iteration 0
     row = {"seed": s, "samples": len(seqs), "proposal_samples": n_prop,
            "lift_proposal": int(lifted[:n_prop].sum()), "lift_gaussian": int(lifted[n_prop:].sum()),
            "pick_lifts": lifts_tool(sim, policy.predictor.snap, result.best),
