@@ -9,6 +9,7 @@ records the command that made it, exactly as a user would type it):
     predictor                        gvf train predictor on random + demo + on-policy data
     predictor_nodemo                 gvf train predictor on random data only (the gvf-nodemo baseline)
     quality_<predictor>_<data>       gvf eval predictor: PSNR/SSIM/tracking on held-out random and demo episodes
+                                     (the preset's pairs; the tiny one measures one)
     eval                             gvf eval over every method (per method and task results cached, so it resumes):
                                      the report, the Markdown table and the bar chart
 
@@ -71,12 +72,18 @@ class PipelinePreset:
     """Extra gvf train predictor options (the small preset's optional tracked-point supervision)."""
     proposal_args: tuple[str, ...] = ()
     """Extra gvf train proposal / imitation options (the small preset's whole-demo window)."""
+    quality: tuple[tuple[str, str], ...] = (("predictor", "random"), ("predictor", "demo"), ("predictor_nodemo", "random"),
+                                            ("predictor_nodemo", "demo"))
+    """(predictor, dataset) pairs measured by a quality_<predictor>_<dataset> stage (gvf eval predictor)."""
 
     def __post_init__(self):
         if min(self.random_episodes, self.household_episodes, self.demo_episodes, self.onpolicy_episodes) < 1:
             raise ValueError("every collection stage needs at least one episode")
         if self.proposal_steps < 1 or self.predictor_steps < 1 or self.eval_seeds < 1:
             raise ValueError("training steps and evaluation seeds must be positive")
+        models, data = ("predictor", "predictor_nodemo"), ("random", "random_household", "demo", "onpolicy")
+        if not self.quality or any(m not in models or d not in data for m, d in self.quality):
+            raise ValueError(f"quality must name at least one (predictor, dataset) pair out of {models} x {data}, got {self.quality}")
 
 
 ALL_METHODS = ("gvf", "vmpc", "imitation", "gvf-nodemo", "scripted", "oracle")  # the slow oracle last
@@ -99,7 +106,8 @@ PRESETS: dict[str, PipelinePreset] = {
     "tiny": PipelinePreset("tiny", random_episodes=6, household_episodes=2, demo_episodes=4, onpolicy_episodes=2,
                            proposal_steps=30, predictor_preset="tiny", predictor_steps=20, eval_seeds=1, suite="choice",
                            methods=("gvf", "vmpc", "imitation", "gvf-nodemo"),
-                           planner=("--samples", "8", "--iterations", "2", "--replan-every", "15"), steps_per_episode=15),
+                           planner=("--samples", "8", "--iterations", "2", "--replan-every", "15"), steps_per_episode=15,
+                           quality=(("predictor", "demo"),)),  # one quality stage shows the stage works (~10 s each)
 }
 
 
@@ -158,7 +166,7 @@ def stages(preset: PipelinePreset, run: Path) -> list[Stage]:
     quality = [Stage(f"quality_{model}_{data}", ("eval", "predictor", "--checkpoint", str(m / model), "--dataset", str(d / data),
                                                    "--out", str(ev / f"predictor_quality_{model}_{data}.json")),
                      lambda model=model, data=data: (run / ev / f"predictor_quality_{model}_{data}.json").exists())
-               for model in ("predictor", "predictor_nodemo") for data in ("random", "demo")]
+               for model, data in p.quality]
     # One command for every method (not one stage each, then the table): its cache resumes per method and task, and
     # each stage is a fresh interpreter that imports torch, datasets and LeRobot and loads every model again.
     evaluate = Stage("eval", ("eval", *[a for meth in p.methods for a in ("--method", meth)], "--suite", p.suite, "--seeds",

@@ -77,7 +77,7 @@ def test_a_second_run_skips_every_complete_stage_and_a_changed_preset_is_refused
     before = (run / "eval" / "runs" / "gvf.jsonl").read_text()
     t0 = time.time()
     again = run_gvf("pipeline", "run", "--preset", "tiny", "--run", run)
-    assert "done" not in again.stderr.split("pipeline tiny:")[1] and again.stderr.count("complete, skipped") >= 12
+    assert "done" not in again.stderr.split("pipeline tiny:")[1] and again.stderr.count("complete, skipped") == len(stages(get_preset("tiny"), run))
     assert (run / "eval" / "runs" / "gvf.jsonl").read_text() == before, "cached task results are reused, not rerun"
     assert time.time() - t0 < first_seconds
     bad = run_gvf("pipeline", "run", "--preset", "small", "--run", run, check=False)
@@ -146,13 +146,14 @@ def test_eval_predictor_measures_what_planning_needs_and_draws_the_learning_curv
     bad = refuse_here("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", run / "data" / "demo",
                       "--samples", 1)
     assert bad.returncode == 2 and "--samples must be at least 2" in bad.stderr
-    start = json.loads(run_gvf("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", held,
-                               "--proposal", run / "models" / "proposal", "--suite", "choice", "--samples", 4, "--ranking-after", 0,
-                               "--json").stdout)["ranking"]
+    # the other starting points of the ranking, through the function the command calls (the command ran above)
+    from gvf.pipelines.eval_predictor import evaluate_predictor
+
+    models = dict(checkpoint=run / "models" / "predictor", dataset=held, max_episodes=1, proposal=run / "models" / "proposal",
+                  suite_name="choice", samples=4)
+    start = evaluate_predictor(**models, ranking_after="0")["ranking"]
     assert start["after"] == 0 and start["samples"] == 4 and all(-1 <= t["spearman"] <= 1 for t in start["tasks"].values())
-    grasp = json.loads(run_gvf("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", held,
-                               "--proposal", run / "models" / "proposal", "--suite", "choice", "--samples", 4, "--ranking-after",
-                               "grasp", "--horizon", 12, "--json").stdout)["ranking"]
+    grasp = evaluate_predictor(**models, ranking_after="grasp", horizon=12)["ranking"]
     assert grasp["after"] == "grasp" and grasp["horizon"] == 12
     assert sorted([*grasp["tasks"], *grasp["tasks_left_out"]]) == ["choice_one_object", "choice_two_objects"]
     assert all(1 <= grasp["start_steps"][t] <= 12 for t in grasp["tasks"]), "the proposal's own steps up to its lift"
@@ -206,3 +207,18 @@ def test_planned_paths_follow_the_commanded_fingertips_and_mark_where_the_reflex
     paths, closes = planned_paths(np.stack([down, level]), np.array([0.0, 0.0, 0.12]), EnvConfig())
     assert paths.shape == (2, 5, 2) and np.allclose(paths[0, :, 0], [0, 0.01, 0.02, 0.03, 0.04]) and np.allclose(paths[1, -1], [0, 0.08])
     assert closes.tolist() == [3, -1], "z 0.07, 0.02, then 0.006 (the floor): below the reflex at the third step"
+
+
+def test_presets_name_their_quality_stages_and_refuse_a_pair_that_is_not_trained(tmp_path):
+    from dataclasses import replace
+
+    small, tiny = get_preset("small"), get_preset("tiny")
+    assert [s.name for s in stages(small, tmp_path) if s.name.startswith("quality_")] == [
+        "quality_predictor_random", "quality_predictor_demo", "quality_predictor_nodemo_random", "quality_predictor_nodemo_demo"]
+    quality = [s for s in stages(tiny, tmp_path) if s.name.startswith("quality_")]
+    assert [s.name for s in quality] == ["quality_predictor_demo"]
+    assert quality[0].args == ("eval", "predictor", "--checkpoint", "models/predictor", "--dataset", "data/demo",
+                               "--out", "eval/predictor_quality_predictor_demo.json")
+    for bad in ((), (("predictor", "household"),), (("world_model", "demo"),)):
+        with pytest.raises(ValueError, match="quality must name at least one"):
+            replace(tiny, quality=bad)

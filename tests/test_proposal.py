@@ -344,8 +344,8 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     assert (out / "pretrained_model" / "model.safetensors").exists()
     again = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", out, "--steps", 6)
     assert again.returncode == 2 and "--resume" in again.stderr
-    changed = run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", out, "--steps", 9, "--save-every", 3,
-                      "--batch-size", 4, "--window", 12, "--resume", check=False)
+    changed = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", out, "--steps", 9, "--save-every", 3,
+                          "--batch-size", 4, "--window", 12, "--resume")
     assert changed.returncode == 2 and "other settings (horizon: 10 -> 12)" in changed.stderr, changed.stderr
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["000003", "000006"], "nothing written by the refusal"
     info = json.loads(run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", out, "--steps", 9,
@@ -461,7 +461,9 @@ def test_imitation_and_on_policy_collection(tiny_demo_dataset, tmp_path):
     a, b = open_dataset(tmp_path / "onp"), open_dataset(tmp_path / "onp2")
     assert torch.equal(a[5]["action"], b[5]["action"]), "on-policy data are reproducible from the seed"
     told = tmp_path / "told"  # a model that reads the task's pixels acts on-policy too: the scene's task gives them
-    run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", told, "--steps", 3, "--batch-size", 4, "--pixels-input", "task")
+    from gvf.pipelines.train_proposal import TrainConfig, train  # (trained here: the command trained twice above)
+
+    train(TrainConfig(datasets=(tiny_demo_dataset,), out=told, steps=3, batch_size=4, pixels_input="task"))
     collect_json("--source", "proposal", "--policy", told, "--episodes", 1, "--steps", 12, "--root", tmp_path / "onp3")
     assert np.isfinite(open_dataset(tmp_path / "onp3").hf_dataset.with_format("numpy")[:]["action"]).all()
     missing = refuse_here("collect", "--source", "proposal", "--episodes", 1, "--root", tmp_path / "z")
@@ -639,11 +641,12 @@ def test_a_pixels_model_learns_to_go_where_the_designated_pixels_say():
         pixels = 2 * torch.rand(n, 2, generator=gen) - 1  # (B, 2) in [-1, 1]
         action = torch.zeros(n, 2, 4)
         action[:, :, :2] = 0.03 * pixels[:, None]  # both steps go towards the pixel
-        return {IMAGE_KEY: torch.zeros(n, 3, 48, 64), "observation.state": torch.zeros(n, 5), "action": action, PIXELS_KEY: pixels}
+        # (small blank images: nothing to see, and a third of the 48 x 64 frames' compute)
+        return {IMAGE_KEY: torch.zeros(n, 3, 32, 48), "observation.state": torch.zeros(n, 5), "action": action, PIXELS_KEY: pixels}
 
     opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
     for _ in range(300):
-        loss, _ = policy(windows(32))
+        loss, _ = policy(windows(16))
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -190,13 +190,11 @@ def test_pixel_goals_pick_the_clicked_object():
     env.close()
 
 
-def test_demo_dataset_round_trip_with_goal_metadata(tmp_path):
-    root = tmp_path / "demo"
-    s = collect_json("--source", "demo", "--episodes", 4, "--root", root, "--seed", 1)
-    assert s["episodes"] == 4 and 0.0 < s["success_rate"] <= 1.0 and s["mean_distance_cm"] < 5.0
+def test_demo_dataset_round_trip_with_goal_metadata(tiny_demo_dataset):
+    root = tiny_demo_dataset  # the session's demos (gvf collect --source demo --episodes 3; its summary: test_cli)
     ds = open_dataset(root)
     infos = episode_infos(root)
-    assert ds.num_episodes == 4 and len(ds) == s["frames"] == sum(i["frames"] for i in infos)
+    assert ds.num_episodes == 3 and len(ds) == sum(i["frames"] for i in infos)
     for e, info in enumerate(infos):
         t = info["task"]
         assert 24 <= info["frames"] <= 30 and t["success"] and max(t["distances_cm"]) < 5.0
@@ -209,14 +207,18 @@ def test_demo_dataset_round_trip_with_goal_metadata(tmp_path):
         np.testing.assert_allclose(slots[slot, 1:3], t["designated_world"][0][:2], atol=2e-3)
         assert first["task"] == last["task"] and first["task"].split()[0] in ("sweep", "scrape", "wipe", "hook", "push")
     card = (root / "README.md").read_text()
-    assert "Multi-modal on purpose" in card and "successful episodes | 4 of 4" in card
+    assert "Multi-modal on purpose" in card and "successful episodes | 3 of 3" in card
 
 
 def test_keep_failures_marks_them(tmp_path):
     root = tmp_path / "all"
-    collect_json("--source", "demo", "--episodes", 3, "--root", root, "--keep-failures", "--seed", 2)
+    s = collect_json("--source", "demo", "--episodes", 3, "--root", root, "--keep-failures", "--seed", 2)
     infos = episode_infos(root)
     assert all(i["attempts"] == 1 and isinstance(i["task"]["success"], bool) for i in infos)
+    # the summary is the episodes' own record
+    assert s["episodes"] == 3 and s["frames"] == sum(i["frames"] for i in infos)
+    assert s["success_rate"] == pytest.approx(np.mean([i["task"]["success"] for i in infos]), abs=1e-3)
+    assert s["mean_distance_cm"] == pytest.approx(np.mean([np.mean(i["task"]["distances_cm"]) for i in infos]), abs=0.01)
 
 
 def test_tasks_and_eval_cli(tmp_path):
