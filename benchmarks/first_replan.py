@@ -64,7 +64,8 @@ def every_replan(args, s: int) -> dict:
     actions = np.asarray(played.policy.actions)  # (T, A) what was executed
     sim.reset(task.layout, task.allowed_region)
     start = sim.snapshot()
-    rows, n_prop = [], int(round(args.proposal_share * CEMConfig().samples))
+    cem = setup_of(args).mpc.cem
+    rows, n_prop = [], int(round(cem.proposal_share * cem.samples))  # as cem.plan splits iteration 0
     for step, _, result, _ in played.policy.plans:
         sim.restore(start)
         for a in actions[:step]:  # the world as this replan saw it (the simulator is deterministic)
@@ -76,7 +77,8 @@ def every_replan(args, s: int) -> dict:
         ends = np.array([sum(o[1]) for o in outs])  # (N,) cm summed over the pieces, after H steps
         summed = result.costs[0]
         row = {"step": step, "distances_cm": now, "holding_tool": bool(held), "lift_proposal": int(lifted[:n_prop].sum()),
-               "lift_gaussian": int(lifted[n_prop:].sum()), "pick_lifts": play_out(sim, snap, result.best, task)[0]}
+               "lift_gaussian": int(lifted[n_prop:cem.samples].sum()), "lift_candidates": int(lifted[cem.samples:].sum()),
+               "pick_lifts": play_out(sim, snap, result.best, task)[0]}  # candidates: keep still, the previous plan shifted
         for name, mask in (("lifting", lifted), ("other", ~lifted)):
             if mask.any():
                 i = np.flatnonzero(mask)[np.argmin(summed[mask])]
@@ -112,8 +114,9 @@ def first_replan(args, s: int) -> dict:
     sim.reset(env.layout, env.allowed_region)
     lifted = np.array([lifts_tool(sim, policy.predictor.snap, q) for q in seqs])
     n_prop = int(round(setup.mpc.cem.proposal_share * setup.mpc.cem.samples))  # as cem.plan splits iteration 0
+    m = setup.mpc.cem.samples  # the rows after M are the fixed candidates (keep still; no previous plan at step 0)
     row = {"seed": s, "samples": len(seqs), "proposal_samples": n_prop,
-           "lift_proposal": int(lifted[:n_prop].sum()), "lift_gaussian": int(lifted[n_prop:].sum()),
+           "lift_proposal": int(lifted[:n_prop].sum()), "lift_gaussian": int(lifted[n_prop:m].sum()),
            "pick_lifts": lifts_tool(sim, policy.predictor.snap, result.best),
            "still_last_px": round(float(last[-1]), 1)}
     for name, mask in (("lifting", lifted), ("other", ~lifted)):

@@ -82,8 +82,10 @@ class PipelinePreset:
         if self.proposal_steps < 1 or self.predictor_steps < 1 or self.eval_seeds < 1:
             raise ValueError("training steps and evaluation seeds must be positive")
         models, data = ("predictor", "predictor_nodemo"), ("random", "random_household", "demo", "onpolicy")
-        if not self.quality or any(m not in models or d not in data for m, d in self.quality):
-            raise ValueError(f"quality must name at least one (predictor, dataset) pair out of {models} x {data}, got {self.quality}")
+        pairs_ok = all(isinstance(q, tuple) and len(q) == 2 and q[0] in models and q[1] in data for q in self.quality)
+        if not self.quality or not pairs_ok or len(set(self.quality)) < len(self.quality):
+            raise ValueError(f"quality must name at least one (predictor, dataset) pair, each once, out of {models} x {data}, "
+                             f"got {self.quality}")
 
 
 ALL_METHODS = ("gvf", "vmpc", "imitation", "gvf-nodemo", "scripted", "oracle")  # the slow oracle last

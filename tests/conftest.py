@@ -63,5 +63,6 @@ def small_random_dataset(tmp_path_factory) -> Path:
 def tiny_demo_dataset(tmp_path_factory) -> Path:
     """A real demonstration dataset of 3 episodes, collected once per test session."""
     root = tmp_path_factory.mktemp("demo") / "demo"
-    collect_json("--source", "demo", "--episodes", 3, "--root", root, "--seed", 5)
+    summary = collect_json("--source", "demo", "--episodes", 3, "--root", root, "--seed", 5)
+    (root.parent / "collect_summary.json").write_text(json.dumps(summary))  # beside the dataset, for the tests of it
     return root

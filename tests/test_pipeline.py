@@ -219,6 +219,7 @@ def test_presets_name_their_quality_stages_and_refuse_a_pair_that_is_not_trained
     assert [s.name for s in quality] == ["quality_predictor_demo"]
     assert quality[0].args == ("eval", "predictor", "--checkpoint", "models/predictor", "--dataset", "data/demo",
                                "--out", "eval/predictor_quality_predictor_demo.json")
-    for bad in ((), (("predictor", "household"),), (("world_model", "demo"),)):
+    for bad in ((), (("predictor", "household"),), (("world_model", "demo"),), ("predictor", "demo"),
+                (("predictor", "demo"), ("predictor", "demo")), (("predictor", "demo", "x"),)):
         with pytest.raises(ValueError, match="quality must name at least one"):
             replace(tiny, quality=bad)

@@ -641,7 +641,7 @@ def test_a_pixels_model_learns_to_go_where_the_designated_pixels_say():
         pixels = 2 * torch.rand(n, 2, generator=gen) - 1  # (B, 2) in [-1, 1]
         action = torch.zeros(n, 2, 4)
         action[:, :, :2] = 0.03 * pixels[:, None]  # both steps go towards the pixel
-        # (small blank images: nothing to see, and a third of the 48 x 64 frames' compute)
+        # (small blank images: nothing to see, and half the pixels of the 48 x 64 frames)
         return {IMAGE_KEY: torch.zeros(n, 3, 32, 48), "observation.state": torch.zeros(n, 5), "action": action, PIXELS_KEY: pixels}
 
     opt = torch.optim.Adam(policy.parameters(), lr=3e-3)

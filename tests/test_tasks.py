@@ -191,10 +191,13 @@ def test_pixel_goals_pick_the_clicked_object():
 
 
 def test_demo_dataset_round_trip_with_goal_metadata(tiny_demo_dataset):
-    root = tiny_demo_dataset  # the session's demos (gvf collect --source demo --episodes 3; its summary: test_cli)
+    root = tiny_demo_dataset  # the session's demos (gvf collect --source demo --episodes 3 --json)
+    s = json.loads((root.parent / "collect_summary.json").read_text())  # what that command printed
     ds = open_dataset(root)
     infos = episode_infos(root)
-    assert ds.num_episodes == 3 and len(ds) == sum(i["frames"] for i in infos)
+    assert ds.num_episodes == s["episodes"] == 3 and len(ds) == s["frames"] == sum(i["frames"] for i in infos)
+    # failed attempts are retried and left out: the success rate is over every attempt, the distance over those kept
+    assert s["success_rate"] == pytest.approx(3 / sum(i["attempts"] for i in infos), abs=1e-3) and s["mean_distance_cm"] < 5.0
     for e, info in enumerate(infos):
         t = info["task"]
         assert 24 <= info["frames"] <= 30 and t["success"] and max(t["distances_cm"]) < 5.0
@@ -218,7 +221,7 @@ def test_keep_failures_marks_them(tmp_path):
     # the summary is the episodes' own record
     assert s["episodes"] == 3 and s["frames"] == sum(i["frames"] for i in infos)
     assert s["success_rate"] == pytest.approx(np.mean([i["task"]["success"] for i in infos]), abs=1e-3)
-    assert s["mean_distance_cm"] == pytest.approx(np.mean([np.mean(i["task"]["distances_cm"]) for i in infos]), abs=0.01)
+    assert s["mean_distance_cm"] == pytest.approx(np.mean([i["task"]["mean_distance_cm"] for i in infos]), abs=0.005)
 
 
 def test_tasks_and_eval_cli(tmp_path):
