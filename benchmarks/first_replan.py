@@ -53,19 +53,26 @@ def lifts_tool(sim: TabletopEnv, snap, seq: np.ndarray) -> bool:
     return play_out(sim, snap, seq)[0]
 
 
+def lift_counts(lifted: np.ndarray, cem: CEMConfig) -> dict:
+    """Of iteration 0's sequences, as cem.plan orders them (the proposal's share of M, the Gaussian rest of M, then the
+    fixed candidates: keep still, and after step 0 the previous plan shifted), how many of each kind lift the tool."""
+    n_prop = int(round(cem.proposal_share * cem.samples))
+    return {"lift_proposal": int(lifted[:n_prop].sum()), "lift_gaussian": int(lifted[n_prop:cem.samples].sum()),
+            "lift_candidates": int(lifted[cem.samples:].sum())}
+
+
 def every_replan(args, s: int) -> dict:
     """Run s of `gvf eval --method METHOD` played to its end; at each of its replans: the pieces' distances then, how
     many iteration-0 samples lift the tool, the best of those lifting and of the rest by the summed cost and where
     each leaves the pieces (cm, after H steps, in the simulator), and which kind the executed plan is."""
     spec, method = get_task(args.task), get_method(args.method)
     task = spec.instance()
-    env, sim = TabletopEnv(), TabletopEnv()
-    played = play(task, method, run_seed(spec, s), env, Models(setup_of(args)), record=True)
+    setup, env, sim = setup_of(args), TabletopEnv(), TabletopEnv()
+    played = play(task, method, run_seed(spec, s), env, Models(setup), record=True)
     actions = np.asarray(played.policy.actions)  # (T, A) what was executed
     sim.reset(task.layout, task.allowed_region)
     start = sim.snapshot()
-    cem = setup_of(args).mpc.cem
-    rows, n_prop = [], int(round(cem.proposal_share * cem.samples))  # as cem.plan splits iteration 0
+    rows = []
     for step, _, result, _ in played.policy.plans:
         sim.restore(start)
         for a in actions[:step]:  # the world as this replan saw it (the simulator is deterministic)
@@ -76,9 +83,8 @@ def every_replan(args, s: int) -> dict:
         lifted = np.array([o[0] for o in outs])
         ends = np.array([sum(o[1]) for o in outs])  # (N,) cm summed over the pieces, after H steps
         summed = result.costs[0]
-        row = {"step": step, "distances_cm": now, "holding_tool": bool(held), "lift_proposal": int(lifted[:n_prop].sum()),
-               "lift_gaussian": int(lifted[n_prop:cem.samples].sum()), "lift_candidates": int(lifted[cem.samples:].sum()),
-               "pick_lifts": play_out(sim, snap, result.best, task)[0]}  # candidates: keep still, the previous plan shifted
+        row = {"step": step, "distances_cm": now, "holding_tool": bool(held), **lift_counts(lifted, setup.mpc.cem),
+               "pick_lifts": play_out(sim, snap, result.best, task)[0]}
         for name, mask in (("lifting", lifted), ("other", ~lifted)):
             if mask.any():
                 i = np.flatnonzero(mask)[np.argmin(summed[mask])]
@@ -113,11 +119,8 @@ def first_replan(args, s: int) -> dict:
     sim = TabletopEnv(env.config)
     sim.reset(env.layout, env.allowed_region)
     lifted = np.array([lifts_tool(sim, policy.predictor.snap, q) for q in seqs])
-    n_prop = int(round(setup.mpc.cem.proposal_share * setup.mpc.cem.samples))  # as cem.plan splits iteration 0
-    m = setup.mpc.cem.samples  # the rows after M are the fixed candidates (keep still; no previous plan at step 0)
-    row = {"seed": s, "samples": len(seqs), "proposal_samples": n_prop,
-           "lift_proposal": int(lifted[:n_prop].sum()), "lift_gaussian": int(lifted[n_prop:m].sum()),
-           "pick_lifts": lifts_tool(sim, policy.predictor.snap, result.best),
+    row = {"seed": s, "samples": len(seqs), "proposal_samples": int(round(setup.mpc.cem.proposal_share * setup.mpc.cem.samples)),
+           **lift_counts(lifted, setup.mpc.cem), "pick_lifts": lifts_tool(sim, policy.predictor.snap, result.best),
            "still_last_px": round(float(last[-1]), 1)}
     for name, mask in (("lifting", lifted), ("other", ~lifted)):
         if mask.any():

@@ -149,11 +149,11 @@ def test_eval_predictor_measures_what_planning_needs_and_draws_the_learning_curv
     # the other starting points of the ranking, through the function the command calls (the command ran above)
     from gvf.pipelines.eval_predictor import evaluate_predictor
 
-    models = dict(checkpoint=run / "models" / "predictor", dataset=held, max_episodes=1, proposal=run / "models" / "proposal",
-                  suite_name="choice", samples=4)
-    start = evaluate_predictor(**models, ranking_after="0")["ranking"]
+    ranking_args = dict(checkpoint=run / "models" / "predictor", dataset=held, max_episodes=1, proposal=run / "models" / "proposal",
+                        suite_name="choice", samples=4)
+    start = evaluate_predictor(**ranking_args, ranking_after="0")["ranking"]
     assert start["after"] == 0 and start["samples"] == 4 and all(-1 <= t["spearman"] <= 1 for t in start["tasks"].values())
-    grasp = evaluate_predictor(**models, ranking_after="grasp", horizon=12)["ranking"]
+    grasp = evaluate_predictor(**ranking_args, ranking_after="grasp", horizon=12)["ranking"]
     assert grasp["after"] == "grasp" and grasp["horizon"] == 12
     assert sorted([*grasp["tasks"], *grasp["tasks_left_out"]]) == ["choice_one_object", "choice_two_objects"]
     assert all(1 <= grasp["start_steps"][t] <= 12 for t in grasp["tasks"]), "the proposal's own steps up to its lift"
