@@ -196,7 +196,7 @@ def train(cfg: PredictorTrainConfig, progress: Callable[[int, int, float], None]
     last = fit(model, Path(cfg.out), cfg.steps, cfg.save_every, rng, info, loss_fn, cfg.resume, progress)
     if not is_main_process(device):  # the first process scores and writes the final model
         return info
-    info["train_loss"] = round(last, 5)
+    info["train_loss"] = round(last["loss"], 5)
     info["val_loss"] = round(validation_loss(model, val, device), 5)
     save_final(Path(cfg.out), model, info)
     return info

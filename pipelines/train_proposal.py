@@ -378,8 +378,6 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
             "plan_modes": cfg.plan_modes, "every_start": cfg.every_start, "early_share": cfg.early_share,
             "pixels_input": cfg.pixels_input, "average_from": cfg.average_from}
 
-    parts: dict = {}  # the last step's loss terms: the NLL apart from the auxiliary loss
-
     def loss_fn(step: int):
         batch = sample_windows(train_set, rng, cfg.batch_size, cfg.horizon, pconf.goal_conditioned, device, cfg.every_start, rows,
                                cfg.early_share)
@@ -387,16 +385,15 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
             for key in (IMAGE_KEY, GOAL_KEY):
                 if key in batch:
                     batch[key] = random_shift(batch[key], cfg.shift, rng)
-        loss, out = policy(batch)
-        parts.update(out)
-        return loss, out
+        return policy(batch)  # the loss and its terms: the NLL apart from the auxiliary losses
 
     last = fit(policy, Path(cfg.out), cfg.steps, cfg.save_every, rng, info, loss_fn, cfg.resume, progress)
     if not is_main_process(device):  # the first process scores and writes the final model
         return info
     if cfg.average_from is not None:  # scored and saved below as the average, as it will be used
         info["averaged_steps"] = average_checkpoints(policy, Path(cfg.out), cfg.average_from)
-    info["train_nll"] = round(parts.get("nll", last), 4)
+    # The last step's NLL without the auxiliary losses; None from a checkpoint older than the kept terms.
+    info["train_nll"] = round(last["nll"], 4) if "nll" in last else None
     info["val_nll"] = round(validation_nll(policy, val, cfg.horizon, pconf.goal_conditioned, device, every_start=cfg.every_start,
                                            inputs=inputs), 4)
     if grasp is not None:

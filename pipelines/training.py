@@ -232,16 +232,17 @@ def _replace_dir(tmp: Path, final: Path) -> None:
     os.replace(tmp, final)
 
 
-def save_checkpoint(out: Path, step: int, policy, optimizer, rng: np.random.Generator, info: dict, loss: float,
+def save_checkpoint(out: Path, step: int, policy, optimizer, rng: np.random.Generator, info: dict, last: dict,
                     rngs: list[dict] | None = None) -> Path:
-    """checkpoints/NNNNNN written in a temp dir, then renamed: a kill never leaves half a checkpoint. `rngs`: every
-    process's random states (several processes), so a resume with as many continues each one's stream."""
+    """checkpoints/NNNNNN written in a temp dir, then renamed: a kill never leaves half a checkpoint. `last`: the
+    step's loss and its named terms (what `fit` returns); `rngs`: every process's random states (several
+    processes), so a resume with as many continues each one's stream."""
     final = out / "checkpoints" / f"{step:06d}"
     tmp = out / "checkpoints" / f".tmp-{step:06d}"
     shutil.rmtree(tmp, ignore_errors=True)
     policy.save_pretrained(tmp / "pretrained_model")
     torch.save({"step": step, "optimizer": optimizer.state_dict(), "numpy_rng": rng.bit_generator.state,
-                "torch_rng": torch.get_rng_state(), "info": info, "loss": loss, "process_rngs": rngs}, tmp / "training_state.pt")
+                "torch_rng": torch.get_rng_state(), "info": info, "loss": last["loss"], "last": last, "process_rngs": rngs}, tmp / "training_state.pt")
     _replace_dir(tmp, final)
     return final
 
@@ -307,8 +308,9 @@ def save_final(out: Path, policy, info: dict) -> None:
 
 def fit(policy, out: Path, steps: int, save_every: int, rng: np.random.Generator, info: dict,
         loss_fn: Callable[[int], tuple[torch.Tensor, dict]], resume: bool = False,
-        progress: Callable[[int, int, float], None] | None = None) -> float:
-    """Optimise `loss_fn(step)` with the config's Adam preset; returns the last loss (the mean over processes).
+        progress: Callable[[int, int, float], None] | None = None) -> dict:
+    """Optimise `loss_fn(step)` with the config's Adam preset; returns the last step's {"loss": the mean over
+    processes, **the first process's named scalar terms} (a resume with no step left: the checkpoint's).
 
     `info` is saved with every checkpoint (its "saves" counts them); on resume the model, optimizer and
     both RNGs come back from the last checkpoint, and its info must name the same datasets and settings.
@@ -343,9 +345,10 @@ def fit(policy, out: Path, steps: int, save_every: int, rng: np.random.Generator
         elif n > 1:  # another process count: streams derived from the first's (the batches differ from an unbroken run)
             split_streams(rng, rank)
         start, info["saves"], info["resumed_from"] = state["step"], state["info"]["saves"], state["step"]
-        loss_value = state.get("loss", float("nan"))  # what to report if no step is left to run
+        # What to report if no step is left to run (checkpoints before the terms were kept: the loss alone).
+        last = state.get("last", {"loss": state.get("loss", float("nan"))})
     else:
-        loss_value = float("nan")
+        last = {"loss": float("nan")}
         if n > 1:
             split_streams(rng, rank)
     if n > 1:  # one model: every process starts from the first's weights
@@ -353,7 +356,7 @@ def fit(policy, out: Path, steps: int, save_every: int, rng: np.random.Generator
             torch.distributed.broadcast(p.data, src=0)
     policy.train()
     for step in range(start + 1, steps + 1):
-        loss, _ = loss_fn(step)
+        loss, terms = loss_fn(step)
         mean_loss = average(loss.detach().clone(), n)  # every process decides alike (one stops: all stop)
         if not torch.isfinite(mean_loss):  # stop before a non-finite step reaches the weights or a checkpoint
             raise FloatingPointError(f"the loss became {mean_loss.item()} at step {step}; the last good checkpoint is "
@@ -371,9 +374,9 @@ def fit(policy, out: Path, steps: int, save_every: int, rng: np.random.Generator
             raise FloatingPointError(f"the gradient became {norm.item()} at step {step} (loss {mean_loss.item():.4g}); "
                                      f"the last good checkpoint is {last_checkpoint(out) or 'none'}")
         optimizer.step()
-        loss_value = mean_loss.item()
+        last = {"loss": mean_loss.item(), **{k: float(v) for k, v in terms.items() if isinstance(v, (int, float))}}
         if progress and group.is_main_process:
-            progress(step, steps, loss_value)
+            progress(step, steps, last["loss"])
         if step % save_every == 0 or step == steps:
             info["saves"] += 1
             rngs = None
@@ -383,9 +386,9 @@ def fit(policy, out: Path, steps: int, save_every: int, rng: np.random.Generator
 
                 rngs = gather_object([{"numpy": rng.bit_generator.state, "torch": torch.get_rng_state()}])
             if group.is_main_process:
-                save_checkpoint(Path(out), step, policy, optimizer, rng, info, loss_value, rngs)
+                save_checkpoint(Path(out), step, policy, optimizer, rng, info, last, rngs)
             group.wait_for_everyone()
-    return loss_value
+    return last
 
 
 def split_streams(rng: np.random.Generator, rank: int) -> None:

@@ -1,5 +1,6 @@
 """The action proposal model: mixture likelihood, batched sampling, overfitting, checkpoints, CLI, on-policy data."""
 
+import dataclasses
 import json
 import os
 import signal
@@ -427,6 +428,18 @@ def test_random_shift_translates_each_image_by_its_own_offset_and_copies_the_edg
     edge = torch.arange(64.0).expand(1, 3, 48, 64)  # a horizontal ramp: shifting in x copies the border column
     out = random_shift(edge, 4, np.random.default_rng(1))[0, 0]
     assert out[:, 0].eq(out[0, 0]).all() and 0 <= out[0, 0] <= 4 and (out[0, 1:] - out[0, :-1]).ge(0).all()
+
+
+def test_a_resume_with_no_step_left_reports_the_nll_of_the_last_step_not_its_total_loss(tiny_demo_dataset, tmp_path):
+    from gvf.pipelines.train_proposal import TrainConfig, train
+
+    cfg = TrainConfig(datasets=(tiny_demo_dataset,), out=tmp_path / "prop", steps=3, batch_size=4, grasp_weight=1.0)
+    info = train(cfg)
+    last = torch.load(cfg.out / "checkpoints" / "000003" / "training_state.pt", weights_only=False)["last"]
+    assert last["nll"] == pytest.approx(info["train_nll"], abs=1e-4), "the checkpoint keeps the step's terms"
+    assert last["loss"] == pytest.approx(last["nll"] + last["grasp"], rel=1e-4) and last["grasp"] > 0.01
+    again = train(dataclasses.replace(cfg, resume=True))  # nothing left to run: the figures come from the checkpoint
+    assert again["resumed_from"] == 3 and again["train_nll"] == info["train_nll"], (again["train_nll"], last)
 
 
 def test_killed_training_resumes_from_its_last_checkpoint(tiny_demo_dataset, tmp_path):
