@@ -33,7 +33,10 @@ def split_summary(rows: list[dict]) -> dict:
             "success_rate": round(float(np.mean([run["success"] for run, _ in runs])), 3),
             "tool_grasped": round(float(np.mean([run["tool_grasped"] for run, _ in runs])), 3),
             "worse_than_start": sum(run["mean_distance_cm"] > start[task] + 0.05 for run, task in runs),
-            "runs": len(runs)}
+            "runs": len(runs),
+            # the tasks' wall time over their replans (rows cached before gvf eval recorded it: none)
+            "seconds_per_replan": (round(float(np.mean(timed)), 2)
+                                   if (timed := [r["seconds_per_replan"] for r in rows if "seconds_per_replan" in r]) else None)}
 
 
 def main() -> None:

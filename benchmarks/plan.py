@@ -26,7 +26,7 @@ import torch
 
 from gvf_data.env import EnvConfig, TabletopEnv
 from gvf_data.scene import SceneConfig
-from gvf_data.tasks import get_task, task_pixels
+from gvf_data.tasks import get_task
 from gvf.policies.cem import CEMConfig, plan
 from gvf.policies.prediction import PlanningContext
 from gvf.policies.mpc import LearnedPredictor
@@ -75,15 +75,23 @@ def replan_seconds(spec: str, cem: CEMConfig) -> dict:
             "gflops_per_s": round(flops / seconds / 1e9, 1), "parameters": sum(p.numel() for p in pred.model.parameters())}
 
 
-def oracle_ms_per_step(samples: int = 20, horizon: int = 21, workers: int = 1, images: bool = True, sleep: bool = True) -> float:
+def oracle_ms_per_step(samples: int = 20, horizon: int = 21, workers: int = 1, images: bool = True, sleep: bool = True,
+                       lead_in: int = 0) -> float:
     """The sim oracle's cost per predicted control step: one worker rendering (as before), or `workers` threads
     predicting only where the designated points go (what planning needs); `sleep`: MuJoCo's sleeping of bodies
-    at rest (SceneConfig.sleep, on by default)."""
+    at rest (SceneConfig.sleep, on by default). `lead_in`: the scripted demonstrator plays that many steps first,
+    so the replan starts where a run's later replans do: the tool in the hand, down among the pieces (at the first
+    frame the hand is above the table and the pile asleep, which costs far less)."""
+    from gvf.pipelines.demonstrator import ScriptedDemonstrator
+
     task = get_task("seen_sweep_t_rake").instance()
     env = TabletopEnv(EnvConfig(scene=SceneConfig(sleep=sleep)))
-    env.reset(task.layout, task.allowed_region)
+    obs = env.reset(task.layout, task.allowed_region)
+    demo = ScriptedDemonstrator(task, env, np.random.default_rng(0))
+    for _ in range(lead_in):
+        obs = env.step(demo.act(obs))
     oracle = SimOraclePredictor(env, workers=workers)
-    oracle.set_context(PlanningContext.of_pixels(task_pixels(task, oracle.camera)[0]))
+    oracle.set_context(PlanningContext.of_pixels(oracle.camera.project(env.object_centres()[list(task.designated)])))
     actions = np.random.default_rng(0).normal(0, 0.02, (samples, horizon, 4))
     t0 = time.perf_counter()
     oracle.predict(actions, images=images)
@@ -100,6 +108,9 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=3)
     parser.add_argument("--presets", default="paper,lean,tiny", help="presets, each optionally :TRANSFORMS[+push]")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/plan.json"))
+    parser.add_argument("--lead-in", type=int, default=27,
+                        help="the oracle timed again after the scripted demonstrator's first N steps (27: it has carried the "
+                             "tool over and put it down in the pile, which it starts to sweep)")
     args = parser.parse_args()
     cem = CEMConfig(samples=args.samples, horizon=args.horizon, iterations=args.iterations, action_repeat=3)
     reference = conv_throughput()
@@ -116,7 +127,9 @@ def main() -> None:
     # sleeping, and cost-only with sleeping (the default): M = --samples rollouts of --horizon steps each.
     oracle = {"rendering_one_thread_no_sleep": oracle_ms_per_step(args.samples, args.horizon, sleep=False),
               "cost_only_no_sleep": oracle_ms_per_step(args.samples, args.horizon, workers=threads, images=False, sleep=False),
-              "cost_only": oracle_ms_per_step(args.samples, args.horizon, workers=threads, images=False)}
+              "cost_only": oracle_ms_per_step(args.samples, args.horizon, workers=threads, images=False),
+              f"cost_only_after_{args.lead_in}_demo_steps": oracle_ms_per_step(args.samples, args.horizon, workers=threads,
+                                                                                images=False, lead_in=args.lead_in)}
     for name, ms in oracle.items():
         where = "1 thread" if name.startswith("rendering") else f"{threads} threads"
         print(f"sim oracle {name:30s} {ms:.2f} ms per predicted step = {ms * per_replan:5.1f} s per replan ({where})")

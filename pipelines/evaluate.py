@@ -233,6 +233,8 @@ def play(task: TaskInstance, method: Method, seed: int, env: TabletopEnv, models
     moved = np.linalg.norm(env.object_positions()[tools, :2] - tools_start, axis=1)  # (n_tools,) m
     result = {**evaluate(env.object_positions(), task), "steps": steps, "tool_grasped": env.tool_lifted,
               "tool_grasp_step": grasp_step, "tool_moved_cm": round(100 * float(moved.max()), 2) if tools else 0.0}
+    if hasattr(policy, "replans"):  # a planner: how often it planned (the row divides its time by these)
+        result["replans"] = policy.replans
     return Played(result, policy, observations)
 
 
@@ -278,11 +280,15 @@ def evaluate_suite(specs: list[TaskSpec], method: str, seeds: int = 1, progress:
                     task = overrides(task, env)
                 started = time.time()
                 runs = [run_task(task, m, run_seed(spec, s), env, models) for s in range(seeds)]
+                seconds = time.time() - started
                 row = {"task": spec.name, "split": spec.split, "family": task.family, "tool": spec.tool, "seeds": seeds,
                        "mean_distance_cm": round(float(np.mean([r["mean_distance_cm"] for r in runs])), 2),
                        "success_rate": round(float(np.mean([r["success"] for r in runs])), 3),
                        "tool_grasped": round(float(np.mean([r["tool_grasped"] for r in runs])), 3), "runs": runs,
-                       "seconds": round(time.time() - started, 1), "setup": key, "scene": scene}
+                       "seconds": round(seconds, 1), "setup": key, "scene": scene}
+                replans = sum(r.get("replans", 0) for r in runs)
+                if replans:  # the task's wall time over its replans: planning is nearly all of a planner's time
+                    row["seconds_per_replan"] = round(seconds / replans, 2)
                 if cache is not None and overrides is None:
                     cache.parent.mkdir(parents=True, exist_ok=True)
                     cut = cache.exists() and cache.stat().st_size and not cache.read_bytes().endswith(b"\n")
@@ -346,6 +352,9 @@ def summarize(method: str, seeds: int, rows: list[dict], seconds: float) -> dict
         splits[split] = {"tasks": len(sel), "mean_distance_cm": round(float(np.mean([r["mean_distance_cm"] for r in sel])), 2),
                          "success_rate": round(float(np.mean([r["success_rate"] for r in sel])), 3),
                          "tool_grasped": round(float(np.mean([r["tool_grasped"] for r in sel])), 3)}
+        timed = [r["seconds_per_replan"] for r in sel if "seconds_per_replan" in r]  # rows cached before it have none
+        if timed:
+            splits[split]["seconds_per_replan"] = round(float(np.mean(timed)), 2)
     return {"method": method, "seeds": seeds, "tasks": rows, "splits": splits,
             "mean_distance_cm": round(float(np.mean([r["mean_distance_cm"] for r in rows])), 2),
             "success_rate": round(float(np.mean([r["success_rate"] for r in rows])), 3), "seconds": round(seconds, 1)}

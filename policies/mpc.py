@@ -96,6 +96,7 @@ class VisualMPC:
         self.frames, self.states, self.actions, self.queue, self.mean = [], [], [], [], None
         self.pixels = []  # designated pixels at every step (the first context frame's are the first-frame maps')
         self.record, self.plans = record, []  # per replan: (step, designated, PlanResult, best prediction)
+        self.replans = 0  # how many times this episode planned (gvf eval reports the seconds per replan)
 
     def designated_pixels(self) -> np.ndarray:
         return self.camera.project(self.env.object_centres()[list(self.task.designated)])
@@ -128,6 +129,7 @@ class VisualMPC:
         fixed = [np.zeros((h, a))] + ([self.mean] if self.mean is not None else [])  # keep still; the previous plan, shifted
         result = plan(cost, self.cfg.cem, self.rng, proposal, self.mean if self.cfg.warm_start else None, candidates=fixed)
         n = self.cfg.replan_every
+        self.replans += 1
         self.queue = list(result.best[:n])
         self.mean = np.concatenate([result.best[n:], np.zeros((n, result.best.shape[1]))])  # the plan shifted by n steps
         if self.record:

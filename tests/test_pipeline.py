@@ -172,6 +172,9 @@ def test_oracle_controls_run_with_a_small_sample_count(tiny_run, tmp_path):
     assert hand["tasks"][0]["tool_grasped"] == 0 and hand["tasks"][0]["runs"][0]["tool_grasp_step"] is None
     gauss = json.loads(run_gvf(*args, "--method", "oracle-vmpc").stdout)
     assert 0 <= gauss["tasks"][0]["mean_distance_cm"] < 60
+    row = gauss["tasks"][0]
+    assert row["runs"][0]["replans"] == -(-row["runs"][0]["steps"] // 15), "one plan per 15 executed steps"
+    assert 0 < row["seconds_per_replan"] <= row["seconds"] and gauss["splits"]["choice"]["seconds_per_replan"] == row["seconds_per_replan"]
     bad = refuse_here(*args[:-1], "--method", "oracle-vmpc", "--oracle-samples", 1)
     assert bad.returncode == 2 and "--oracle-samples must be at least 2" in bad.stderr
     bad = refuse_here(*args[:-1], "--method", "oracle", "--temperature", 0)
