@@ -360,6 +360,7 @@ def test_the_measured_figures_cover_the_suite_as_it_is_and_say_it_needs_tools():
     assert not stale, f"re-measure (README, 'Tasks'): {stale}"
     for name, f in figures.items():
         assert f["scripted"]["success_rate"] == 1.0 and f["scripted"]["seeds"] >= 3, name
+        assert f["hand_only"]["seeds"] >= 3, f"{name}: the hand-only figure is over {f['hand_only']['seeds']} runs, not 3"
         if SUITE[name].drop_last:  # the hand's task of the pair
             continue
         assert f["hand_only"]["success_rate"] <= 0.2, f"{name}: the hand alone solves it"
