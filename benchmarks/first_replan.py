@@ -56,7 +56,7 @@ def lifts_tool(sim: TabletopEnv, snap, seq: np.ndarray) -> bool:
 def lift_counts(lifted: np.ndarray, cem: CEMConfig) -> dict:
     """Of iteration 0's sequences, as cem.plan orders them (the proposal's share of M, the Gaussian rest of M, then the
     fixed candidates: keep still, and after step 0 the previous plan shifted), how many of each kind lift the tool."""
-    n_prop = int(round(cem.proposal_share * cem.samples))
+    n_prop = cem.proposal_samples
     return {"lift_proposal": int(lifted[:n_prop].sum()), "lift_gaussian": int(lifted[n_prop:cem.samples].sum()),
             "lift_candidates": int(lifted[cem.samples:].sum())}
 
@@ -119,7 +119,7 @@ def first_replan(args, s: int) -> dict:
     sim = TabletopEnv(env.config)
     sim.reset(env.layout, env.allowed_region)
     lifted = np.array([lifts_tool(sim, policy.predictor.snap, q) for q in seqs])
-    row = {"seed": s, "samples": len(seqs), "proposal_samples": int(round(setup.mpc.cem.proposal_share * setup.mpc.cem.samples)),
+    row = {"seed": s, "samples": len(seqs), "proposal_samples": setup.mpc.cem.proposal_samples,
            **lift_counts(lifted, setup.mpc.cem), "pick_lifts": lifts_tool(sim, policy.predictor.snap, result.best),
            "still_last_px": round(float(last[-1]), 1)}
     for name, mask in (("lifting", lifted), ("other", ~lifted)):

@@ -51,6 +51,11 @@ class CEMConfig:
         if not 0.0 <= self.proposal_share <= 1.0:
             raise ValueError(f"proposal_share must be in [0, 1], got {self.proposal_share}")
 
+    @property
+    def proposal_samples(self) -> int:
+        """How many of iteration 0's samples come from the proposal (when there is one); the Gaussian draws the rest."""
+        return int(round(self.proposal_share * self.samples))
+
 
 @dataclass
 class PlanResult:
@@ -86,7 +91,7 @@ def plan(cost: Callable[[np.ndarray], np.ndarray], cfg: CEMConfig, rng: np.rando
     best, best_cost, all_samples, all_costs = None, np.inf, [], []
     for it in range(cfg.iterations):
         # -- sample: iteration 0 from the proposal (and/or the initial Gaussian), then the refit Gaussian
-        n_prop = int(round(cfg.proposal_share * cfg.samples)) if (it == 0 and proposal is not None) else 0
+        n_prop = cfg.proposal_samples if (it == 0 and proposal is not None) else 0
         gauss = rng.multivariate_normal(mu.reshape(-1), cov, size=cfg.samples - n_prop).reshape(-1, hb, a).repeat(r, axis=1)
         samples = np.concatenate([np.asarray(proposal(n_prop)).reshape(n_prop, h, a), gauss]) if n_prop else gauss
         if it == 0 and len(candidates):
