@@ -29,12 +29,11 @@ from typing import Callable
 import torch
 
 from gvf_data.camera import Camera
-from gvf_data.card import package_versions
 from gvf_data.dataset import open_dataset
 from gvf_data.seeds import stream
 from gvf.pipelines.predictor_data import all_sequences, min_frames, sample_sequences, sequence_batch, supervision_points
-from gvf.pipelines.training import (Episodes, check_output, fit, is_main_process, load_episodes, resolve_device, save_final,
-                                split_episodes)
+from gvf.pipelines.training import (Episodes, check_output, fit, is_main_process, load_episodes, resolve_device, run_record,
+                                save_final, split_episodes)
 from gvf.policies.predictor import PRESETS, PredictorConfig, VideoPredictor, ground_truth_probability, schedule_k_for, step_flops
 from gvf.policies.transforms import check_names
 
@@ -169,8 +168,8 @@ def train(cfg: PredictorTrainConfig, progress: Callable[[int, int, float], None]
     model = VideoPredictor(mconf).to(device)
     model.set_normalization(episodes.stats)
     weights = tuple(w for _, w in cfg.datasets)
-    info = {"kind": "predictor", "preset": cfg.preset, "command": cfg.command, "seed": cfg.seed, "versions": package_versions(),
-            "device": device, "datasets": episodes.fingerprints, "world": episodes.world, "weights": list(weights),
+    info = {"kind": "predictor", "preset": cfg.preset, "command": cfg.command, "seed": cfg.seed, **run_record(device),
+            "datasets": episodes.fingerprints, "world": episodes.world, "weights": list(weights),
             "train_episodes": int(len(train_set.starts)), "val_episodes": int(len(val.starts)), "held_out": val.held_out(),
             "steps": cfg.steps, "batch_size": cfg.batch_size, "speed": speed, "transforms": list(mconf.transforms), "push": mconf.push,
             "schedule_k": mconf.schedule_k, "warmup_steps": warmup, "track_weight": cfg.track_weight, "track_points": cfg.track_points,

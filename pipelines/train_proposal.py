@@ -25,7 +25,6 @@ from typing import Callable
 import numpy as np
 import torch
 
-from gvf_data.card import package_versions
 from gvf_data.constants import ACTION_KEY, GOAL_KEY, IMAGE_KEY, INTENDED_KEY, STATE_KEY
 from gvf_data.dataset import DatasetError, episode_infos, open_dataset
 from gvf_data.env import EnvConfig, env_slots
@@ -33,7 +32,7 @@ from gvf_data.layouts import grip_yaw_gap
 from gvf_data.seeds import stream
 from gvf_data.tasks import designated_track
 from gvf.pipelines.training import (Episodes, average_checkpoints, check_output, fit, images_tensor, is_main_process,
-                                    load_episodes, resolve_device, save_final, split_episodes)
+                                    load_episodes, resolve_device, run_record, save_final, split_episodes)
 from gvf.policies.proposal import (GRASP_KEY, PAD_KEY, PILE_KEY, PIXEL_INPUTS, PIXELS_KEY, ImitationConfig, ImitationPolicy,
                                    ProposalConfig, ProposalPolicy, pixel_coordinates)
 
@@ -370,7 +369,7 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
     policy.set_normalization(episodes.stats)
     if cfg.init_from is not None:
         _init_first_conv(policy, cfg.init_from)
-    info = {"kind": cfg.kind, "command": cfg.command, "seed": cfg.seed, "versions": package_versions(), "device": device,
+    info = {"kind": cfg.kind, "command": cfg.command, "seed": cfg.seed, **run_record(device),
             "datasets": episodes.fingerprints, "world": episodes.world, "train_episodes": int(len(train_set.starts)), "val_episodes": int(len(val.starts)),
             "steps": cfg.steps, "batch_size": cfg.batch_size, "num_components": cfg.num_components, "horizon": cfg.horizon,
             "shift": cfg.shift, "grasp_weight": cfg.grasp_weight, "pile_weight": cfg.pile_weight, "pose_input": cfg.pose_input,

@@ -12,7 +12,7 @@ first writes checkpoints and the final model, in the same format a single proces
 Output directory of a run:
     checkpoints/NNNNNN/{pretrained_model/, training_state.pt}   every save_every steps (temp dir + rename)
     pretrained_model/                                          the final model (config.json, model.safetensors)
-    train_info.json                                            command, seed, versions, dataset fingerprints, results
+    train_info.json                                            command, seed, versions, CPU threads, dataset fingerprints, results
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from gvf_data.card import package_versions
 from gvf_data.constants import ACTION_KEY, ENV_KEY, IMAGE_KEY, INTENDED_KEY, STATE_KEY
 from gvf_data.dataset import DatasetError, dataset_world, open_dataset, write_atomic
 from gvf_data.env import world_differences
@@ -140,10 +141,18 @@ def same_datasets(a: list[dict], b: list[dict]) -> bool:
     return resolved(a) == resolved(b)
 
 
+def run_record(device: str) -> dict:
+    """Where a run ran, for its train_info: package versions, device and torch's CPU threads. The threads matter:
+    a CPU run's sums are split by thread count, so its weights differ after a few steps (measured: 30 proposal
+    steps on 1 and on 2 threads left 30 of 37 tensors apart, up to 0.026); the same seed repeats a run only on
+    as many threads."""
+    return {"versions": package_versions(), "device": device, "threads": torch.get_num_threads()}
+
+
 # What a resumed run may change: the record of how and where it runs (and what it measured there), what follows
 # from its length (the predictor's sampling schedule and warm-up), and how its checkpoints make the final model
 # (average_from), not what it trains.
-RESUMABLE = ("command", "versions", "device", "steps", "saves", "resumed_from", "processes", "speed", "datasets",
+RESUMABLE = ("command", "versions", "device", "threads", "steps", "saves", "resumed_from", "processes", "speed", "datasets",
              "schedule_k", "warmup_steps", "average_from")
 
 

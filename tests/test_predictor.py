@@ -1,6 +1,7 @@
 """The video predictor: the model's own compositing and propagation, scheduled sampling, overfitting, checkpoints, CLI."""
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -308,6 +309,7 @@ def test_cli_trains_resumes_round_trips_and_evaluates(random15, tmp_path):
     with torch.no_grad():
         torch.testing.assert_close(model.rollout(images, state, actions).images, again.rollout(images, state, actions).images)
     torch.testing.assert_close(model.norm.action_std, torch.as_tensor(np.std(load_episodes((random15,), 1).action, 0)).float().clamp_min(1e-4))
+    assert info["threads"] == int(os.environ.get("OMP_NUM_THREADS") or torch.get_num_threads()), "the record names its threads"
     report = json.loads(run_gvf("eval", "predictor", "--checkpoint", out, "--dataset", random15, "--json").stdout)
     assert report["which"].startswith("held-out") and report["episodes"] == len(info["held_out"]) >= 1
     assert report["command"].startswith("gvf eval predictor --checkpoint"), "the report records what made it"

@@ -343,6 +343,15 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     assert info["datasets"][0]["episodes"] == 3 and info["command"].startswith("gvf train proposal")
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["000003", "000006"]
     assert (out / "pretrained_model" / "model.safetensors").exists()
+    # The record says on how many CPU threads the run summed (one under xdist: conftest), since on another count the
+    # sums split differently and the weights drift apart; told as many, the same seed is the same run, to the byte.
+    assert info["threads"] == int(os.environ.get("OMP_NUM_THREADS", info["threads"])) >= 1
+    twin = json.loads(run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "twin", "--steps", 6,
+                              "--save-every", 3, "--batch-size", 4, "--json",
+                              env={**os.environ, "OMP_NUM_THREADS": str(info["threads"])}).stdout)
+    assert twin["threads"] == info["threads"] and twin["val_nll"] == info["val_nll"]
+    assert ((tmp_path / "twin" / "pretrained_model" / "model.safetensors").read_bytes()
+            == (out / "pretrained_model" / "model.safetensors").read_bytes())
     again = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", out, "--steps", 6)
     assert again.returncode == 2 and "--resume" in again.stderr
     changed = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", out, "--steps", 9, "--save-every", 3,
