@@ -345,7 +345,7 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     assert (out / "pretrained_model" / "model.safetensors").exists()
     # The record says on how many CPU threads the run summed (one under xdist: conftest), since on another count the
     # sums split differently and the weights drift apart; told as many, the same seed is the same run, to the byte.
-    assert info["threads"] == int(os.environ.get("OMP_NUM_THREADS", info["threads"])) >= 1
+    assert info["threads"] == int(os.environ.get("OMP_NUM_THREADS") or torch.get_num_threads()) >= 1, "the record names its threads"
     twin = json.loads(run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "twin", "--steps", 6,
                               "--save-every", 3, "--batch-size", 4, "--json",
                               env={**os.environ, "OMP_NUM_THREADS": str(info["threads"])}).stdout)
