@@ -1,7 +1,8 @@
 """Quality of a trained proposal model, for diagnosis (privileged: nothing here is a method).
 
     .venv/bin/python benchmarks/proposal_quality.py --policy OUT [--compare OUT1] [--samples 16] [--suite seen]
-        [--temperature 1.0] [--mode-temperature T] [--replan-every K | --after-grasp E [--prefixes 2]] [--out FILE.json]
+        [--temperature 1.0] [--mode-temperature T] [--replan-every K | --after-grasp E [--prefixes 2]] [--pool OUT2 ...]
+        [--out FILE.json]
 
 - held-out NLL of --policy next to --compare (e.g. the 1-component model trained the same way);
 - open loop: for each task of the suite, M sequences of the task's step budget are sampled from the first
@@ -17,6 +18,8 @@
 - where grasps fail: at each sample's first descent (the step the reflex closes) the fingertips' distance
   across the handle's axis, how far past the handle's ends along it, and the yaw off the axis (mod 180 deg);
   the same for the scripted demonstrator on the same tasks as the reference (`--demos N`, 0 to skip).
+- `--pool OUT2`: an ensemble, open loop: the M samples split between --policy and each --pool proposal (the best of M
+  then ranks them together), as a planner would sample several training seeds of one recipe.
 - `--replan-every K`: the M samples in closed loop instead, each re-sampled (one sequence of K actions) from the frame
   it has reached every K steps, as the planner's replans and on-policy collection re-condition the model.
 - `--after-grasp E`: how the model goes on from a demo's start. Goal-blind demos of each scene are cut E steps after
@@ -138,25 +141,36 @@ def demo_reference(task, env: TabletopEnv, demos: int, seed: int, config=None) -
     return {"grasp_rate": float(np.mean([r["tool_grasped"] for r in results])), **descent_summary(results)}
 
 
+def first_frame_samples(policy, task, samples: int, seed: int, env: TabletopEnv, temperature: float,
+                        mode_temperature: float | None, near_grasp: int) -> np.ndarray:
+    """(M, T, A) sequences of the task's budget drawn from the first frame (with `near_grasp` K > 1, the M of K * M whose
+    descent lies nearest the model's own grasp head, `sample_near_grasp`)."""
+    obs = env.reset(task.layout, task.allowed_region)
+    batch = observation_batch(obs.image, obs.state, pixels=pixels_now(policy, task, env))
+    kwargs = dict(horizon=task.steps, temperature=temperature, mode_temperature=mode_temperature,
+                  generator=torch.Generator().manual_seed(seed))
+    if near_grasp > 1:
+        return policy.sample_near_grasp(batch, samples, near_grasp, env.config.reflex_close_height,
+                                        env.config.max_delta, **kwargs)[0].numpy()
+    return policy.sample(batch, samples, **kwargs)[0].numpy()
+
+
 def oracle_best_of_m(policy, task, samples: int, seed: int, env: TabletopEnv, temperature: float = 1.0,
-                     mode_temperature: float | None = None, replan_every: int | None = None, near_grasp: int = 1) -> dict:
-    """M samples played in the simulator, the best by privileged cost. Open loop: M sequences of the task's budget from
-    the first frame (with `near_grasp` K > 1, the M of K * M whose descent lies nearest the model's own grasp head,
-    `sample_near_grasp`). With `replan_every` K: M closed-loop rollouts, each drawing its next K actions from the frame it
-    has reached every K steps (as the planner's replans and on-policy collection do), each with its own stream."""
+                     mode_temperature: float | None = None, replan_every: int | None = None, near_grasp: int = 1,
+                     pool: tuple = ()) -> dict:
+    """M samples played in the simulator, the best by privileged cost. Open loop: M sequences from the first frame
+    (`first_frame_samples`); with `pool` (more proposals, e.g. other training seeds of the same recipe) the M are split
+    as evenly as they go between `policy` and those, each model drawing from its own stream (the first `policy`'s
+    alone is the same stream). With `replan_every` K: M closed-loop rollouts, each drawing its next K actions from the
+    frame it has reached every K steps (as the planner's replans and on-policy collection do), each with its own stream."""
     if replan_every:
         results = [play(env, task, closed_loop(policy, replan_every, temperature, mode_temperature, seed * 1000 + m, task, env))
                    for m in range(samples)]
     else:
-        obs = env.reset(task.layout, task.allowed_region)
-        batch = observation_batch(obs.image, obs.state, pixels=pixels_now(policy, task, env))
-        kwargs = dict(horizon=task.steps, temperature=temperature, mode_temperature=mode_temperature,
-                      generator=torch.Generator().manual_seed(seed))
-        if near_grasp > 1:
-            seqs = policy.sample_near_grasp(batch, samples, near_grasp, env.config.reflex_close_height,
-                                            env.config.max_delta, **kwargs)[0].numpy()
-        else:
-            seqs = policy.sample(batch, samples, **kwargs)[0].numpy()
+        models = [policy, *pool]
+        counts = [samples // len(models) + (i < samples % len(models)) for i in range(len(models))]
+        seqs = np.concatenate([first_frame_samples(p, task, n, seed + 7919 * i, env, temperature, mode_temperature, near_grasp)
+                               for i, (p, n) in enumerate(zip(models, counts))])
         results = [play(env, task, lambda obs, t: seq[t]) for seq in seqs]  # (T, A) each, played open loop
     return {**best_of_m(results), "descent": descent_summary(results),
             "descent_grasped": descent_summary([r for r in results if r["tool_grasped"]])}
@@ -275,6 +289,9 @@ def main() -> None:
     parser.add_argument("--prefixes", type=int, default=2, help="demos per task to continue, with --after-grasp")
     parser.add_argument("--replan-every", type=int, default=None,
                         help="closed loop: each sample draws its next K actions from the frame it reached every K steps")
+    parser.add_argument("--pool", action="append", default=[],
+                        help="open loop: another proposal (repeatable) whose samples join --policy's, the M split evenly "
+                             "between the models (an ensemble of training seeds)")
     parser.add_argument("--near-grasp", type=int, default=1,
                         help="open loop: keep the M of K * M samples whose descent lies nearest the model's grasp head "
                              "(ProposalPolicy.sample_near_grasp; 1 = plain sampling)")
@@ -289,6 +306,11 @@ def main() -> None:
                                  or args.near_grasp < 1):
         parser.error(f"--near-grasp K filters a --policy's open-loop samples from the first frame: it needs --policy, K >= 1, "
                      f"and neither --after-grasp nor --replan-every, got {args.near_grasp}")
+    if args.pool and (args.imitator or args.after_grasp is not None or args.replan_every is not None
+                      or args.samples < len(args.pool) + 1):
+        parser.error(f"--pool adds proposals to a --policy's open-loop samples from the first frame: it needs --policy, "
+                     f"--samples of at least one per model ({len(args.pool) + 1}) and neither --after-grasp nor "
+                     f"--replan-every, got --samples {args.samples}")
     if args.after_grasp is not None and (args.imitator or args.after_grasp < 0 or args.prefixes < 1):
         parser.error(f"--after-grasp continues a --policy's samples from demo prefixes: it needs --policy, --after-grasp >= 0 "
                      f"and --prefixes >= 1, got --after-grasp {args.after_grasp}, --prefixes {args.prefixes}")
@@ -312,6 +334,8 @@ def main() -> None:
         report["replan_every"] = args.replan_every
     if args.near_grasp != 1:
         report["near_grasp"] = args.near_grasp
+    if args.pool:
+        report["pool"] = args.pool
     if args.policy:
         report["temperature"] = args.temperature
         if args.mode_temperature is not None:
@@ -323,6 +347,7 @@ def main() -> None:
             report[f"{key}_val_nll"] = info.get("val_nll")  # none in a record written before the run ended
             report[f"{key}_components"] = info["num_components"]
     policy = load_model(args.policy, PROPOSERS) if args.policy else None
+    pool = tuple(load_model(path, PROPOSERS) for path in args.pool)
     env = TabletopEnv()
     rows = []
     for k, spec in enumerate(suite(args.suite)):
@@ -338,7 +363,7 @@ def main() -> None:
                 args.mode_temperature, demo_config)})
             continue
         row = {"task": spec.name, **oracle_best_of_m(policy, task, args.samples, args.seed + k, env, args.temperature,
-                                                           args.mode_temperature, args.replan_every, args.near_grasp)}
+                                                           args.mode_temperature, args.replan_every, args.near_grasp, pool)}
         if args.demos:
             row["demo"] = demo_reference(task, env, args.demos, args.seed + k, demo_config)
         rows.append(row)
