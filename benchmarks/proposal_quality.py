@@ -310,7 +310,10 @@ def main() -> None:
                       or args.samples < len(args.pool) + 1):
         parser.error(f"--pool adds proposals to a --policy's open-loop samples from the first frame: it needs --policy, "
                      f"--samples of at least one per model ({len(args.pool) + 1}) and neither --after-grasp nor "
-                     f"--replan-every, got --samples {args.samples}")
+                     f"--replan-every, got --samples {args.samples}"
+                     + "".join(f", {flag} {value}" for flag, value in (("--replan-every", args.replan_every),
+                                                                     ("--after-grasp", args.after_grasp)) if value is not None)
+                     + (", --imitator" if args.imitator else ""))
     if args.after_grasp is not None and (args.imitator or args.after_grasp < 0 or args.prefixes < 1):
         parser.error(f"--after-grasp continues a --policy's samples from demo prefixes: it needs --policy, --after-grasp >= 0 "
                      f"and --prefixes >= 1, got --after-grasp {args.after_grasp}, --prefixes {args.prefixes}")
