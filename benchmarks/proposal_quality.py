@@ -155,22 +155,27 @@ def first_frame_samples(policy, task, samples: int, seed: int, env: TabletopEnv,
     return policy.sample(batch, samples, **kwargs)[0].numpy()
 
 
+def pooled_samples(models: list, task, samples: int, seed: int, env: TabletopEnv, temperature: float,
+                   mode_temperature: float | None, near_grasp: int) -> np.ndarray:
+    """(M, T, A): the M split as evenly as they go between `models` (the first ones one more), model i drawing from
+    stream seed + 7919 i; one model alone draws from the seed itself, as the script did before pools."""
+    counts = [samples // len(models) + (i < samples % len(models)) for i in range(len(models))]
+    return np.concatenate([first_frame_samples(p, task, n, seed + 7919 * i, env, temperature, mode_temperature, near_grasp)
+                           for i, (p, n) in enumerate(zip(models, counts))])
+
+
 def oracle_best_of_m(policy, task, samples: int, seed: int, env: TabletopEnv, temperature: float = 1.0,
                      mode_temperature: float | None = None, replan_every: int | None = None, near_grasp: int = 1,
                      pool: tuple = ()) -> dict:
     """M samples played in the simulator, the best by privileged cost. Open loop: M sequences from the first frame
     (`first_frame_samples`); with `pool` (more proposals, e.g. other training seeds of the same recipe) the M are split
-    as evenly as they go between `policy` and those, each model drawing from its own stream (the first `policy`'s
-    alone is the same stream). With `replan_every` K: M closed-loop rollouts, each drawing its next K actions from the
+    between `policy` and those (`pooled_samples`). With `replan_every` K: M closed-loop rollouts, each drawing its next K actions from the
     frame it has reached every K steps (as the planner's replans and on-policy collection do), each with its own stream."""
     if replan_every:
         results = [play(env, task, closed_loop(policy, replan_every, temperature, mode_temperature, seed * 1000 + m, task, env))
                    for m in range(samples)]
     else:
-        models = [policy, *pool]
-        counts = [samples // len(models) + (i < samples % len(models)) for i in range(len(models))]
-        seqs = np.concatenate([first_frame_samples(p, task, n, seed + 7919 * i, env, temperature, mode_temperature, near_grasp)
-                               for i, (p, n) in enumerate(zip(models, counts))])
+        seqs = pooled_samples([policy, *pool], task, samples, seed, env, temperature, mode_temperature, near_grasp)
         results = [play(env, task, lambda obs, t: seq[t]) for seq in seqs]  # (T, A) each, played open loop
     return {**best_of_m(results), "descent": descent_summary(results),
             "descent_grasped": descent_summary([r for r in results if r["tool_grasped"]])}

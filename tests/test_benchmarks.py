@@ -8,7 +8,9 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
-from proposal_quality import closed_loop, demo_prefix_continuations, goal_blind, imitator_best_of_m, play, sweep_summary  # noqa: E402
+from proposal_pool import expected_solved  # noqa: E402
+from proposal_quality import (closed_loop, demo_prefix_continuations, first_frame_samples, goal_blind,  # noqa: E402
+                              imitator_best_of_m, play, pooled_samples, sweep_summary)
 from ranking_diagnosis import auc, diagnose  # noqa: E402
 from gvf_data.env import TabletopEnv  # noqa: E402
 from gvf_data.tasks import get_family, get_task  # noqa: E402
@@ -116,6 +118,45 @@ def test_a_closed_loop_sample_draws_its_next_chunk_from_the_frame_it_reached():
                               generator=g)[0, 0].numpy()
         np.testing.assert_array_equal(np.array(played[start:start + 3]), chunk[: len(played[start:start + 3])])
     assert not np.allclose(played[0], played[3])
+
+
+def test_a_pool_splits_the_samples_and_one_model_draws_as_without_a_pool():
+    """--pool: M = 5 between two models is 3 + 2, each model from a stream of its own (the second's seed + 7919);
+    one model alone draws from the seed itself, so a report without --pool is what it was before pools existed."""
+    import torch
+    from gvf.policies.proposal import ProposalConfig, ProposalPolicy, observation_batch, pixels_now
+
+    models = []
+    for init in (0, 1):  # two "training seeds": the same config, different weights
+        torch.manual_seed(init)
+        models.append(ProposalPolicy(ProposalConfig(device="cpu", num_components=2, pixels_input="task",
+                                                    push_to_hub=False)).eval())
+    task = get_task("seen_sweep_brush").instance()
+    env = TabletopEnv()
+    try:
+        pooled = pooled_samples(models, task, 5, 3, env, 0.5, None, 1)  # (5, T, A)
+        alone = pooled_samples(models[:1], task, 5, 3, env, 0.5, None, 1)
+        obs = env.reset(task.layout, task.allowed_region)
+        by_hand = models[0].sample(observation_batch(obs.image, obs.state, pixels=pixels_now(models[0], task, env)), 5,
+                                   horizon=task.steps, temperature=0.5, generator=torch.Generator().manual_seed(3))[0].numpy()
+        parts = [first_frame_samples(models[0], task, 3, 3, env, 0.5, None, 1),
+                 first_frame_samples(models[1], task, 2, 3 + 7919, env, 0.5, None, 1)]
+    finally:
+        env.close()
+    assert pooled.shape == alone.shape == (5, task.steps, 4)
+    np.testing.assert_array_equal(alone, by_hand)
+    np.testing.assert_array_equal(pooled, np.concatenate(parts))
+    assert not np.allclose(pooled, alone), "the pool draws other samples than one model"
+
+
+def test_a_pools_expected_successes_multiply_the_members_misses():
+    """Best of M over independent samples: a task whose samples succeed with p is solved with 1 - (1 - p)^M; pooled,
+    the members' misses multiply; a task no member ever solves stays unsolved."""
+    a, b = np.array([0.5, 0.0, 1.0]), np.array([0.0, 0.0, 0.2])
+    assert expected_solved([a], [1]) == pytest.approx(1.5)
+    assert expected_solved([a], [2]) == pytest.approx(0.75 + 0 + 1)
+    assert expected_solved([a, b], [1, 1]) == pytest.approx(0.5 + 0 + 1)
+    assert expected_solved([a, b], [0, 2]) == pytest.approx(0 + 0 + 1 - 0.8 ** 2)
 
 
 def test_auc_is_one_for_a_perfect_score_half_for_ties_and_none_for_one_class():
