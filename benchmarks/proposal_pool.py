@@ -65,7 +65,7 @@ def main() -> None:
                                   "solved_expected": round(expected_solved([rate], [args.samples]), 2)}
     for k in range(2, len(models) + 1):
         for names in itertools.combinations(models, k):
-            counts = [args.samples // k + (i < args.samples % k) for i in range(k)]  # M split as evenly as it goes
+            counts = [len(c) for c in np.array_split(np.arange(args.samples), k)]  # as proposal_quality --pool splits M
             report["pools"]["+".join(names)] = {"counts": counts, "solved_expected": round(
                 expected_solved([models[n][1] for n in names], counts), 2)}
     never = [t for i, t in enumerate(tasks) if all(m[1][i] == 0 for m in models.values())]

@@ -159,7 +159,7 @@ def pooled_samples(models: list, task, samples: int, seed: int, env: TabletopEnv
                    mode_temperature: float | None, near_grasp: int) -> np.ndarray:
     """(M, T, A): the M split as evenly as they go between `models` (the first ones one more), model i drawing from
     stream seed + 7919 i; one model alone draws from the seed itself, as the script did before pools."""
-    counts = [samples // len(models) + (i < samples % len(models)) for i in range(len(models))]
+    counts = [len(c) for c in np.array_split(np.arange(samples), len(models))]
     return np.concatenate([first_frame_samples(p, task, n, seed + 7919 * i, env, temperature, mode_temperature, near_grasp)
                            for i, (p, n) in enumerate(zip(models, counts))])
 
