@@ -231,7 +231,7 @@ app.add_typer(eval_app, name="eval")
 
 def _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
            proposal_share, oracle_samples, oracle_iterations, lerobot_policy=None, temperature=1.0, action_repeat=None,
-           near_grasp=1):
+           near_grasp=1, to_budget=False):
     from gvf.pipelines.evaluate import EvalSetup, action_repeat_for
     from gvf.policies.cem import CEMConfig
     from gvf.policies.mpc import MPCConfig
@@ -248,7 +248,7 @@ def _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations
     if temperature <= 0:
         raise ValueError(f"--temperature must be positive, got {temperature}")
     return EvalSetup(proposal, imitation, predictor, predictor_nodemo, lerobot_policy,
-                     MPCConfig(cem, replan_every=replan_every, temperature=temperature, near_grasp=near_grasp),
+                     MPCConfig(cem, replan_every=replan_every, temperature=temperature, near_grasp=near_grasp, to_budget=to_budget),
                      oracle_samples, oracle_iterations)
 
 
@@ -270,6 +270,8 @@ TEMPERATURE = typer.Option(1.0, help="Sampling temperature of the proposal in it
                            "at 0.5 a window-24 proposal grasped in 20 % of samples against 11 % at 1, README).")
 NEAR_GRASP = typer.Option(1, help="Draw K times the proposal samples of iteration 0 and keep those whose first descent lies "
                           "nearest the proposal's own grasp point (a proposal trained with --grasp-weight); 1 = plain sampling.")
+TO_BUDGET = typer.Option(False, "--to-budget", help="Score only the steps left in the task's budget: near the end the "
+                         "horizon shrinks to min(H, steps left) (not in the paper; ~30 % less prediction on a 30-step task).")
 ORACLE_SAMPLES = typer.Option(None, help="oracle*: CEM samples (physics is slow; default --samples; elites follow, as for --samples).")
 ORACLE_ITERATIONS = typer.Option(None, help="oracle: CEM iterations (default --iterations).")
 
@@ -286,7 +288,7 @@ def eval_cmd(ctx: typer.Context,
              predictor_nodemo: Optional[Path] = PREDICTOR_NODEMO, lerobot_policy: Optional[Path] = LEROBOT_POLICY,
              samples: int = SAMPLES, iterations: int = ITERATIONS,
              horizon: int = HORIZON, elites: int = ELITES, replan_every: int = REPLAN_EVERY, proposal_share: float = PROPOSAL_SHARE, temperature: float = TEMPERATURE,
-             action_repeat: Optional[int] = ACTION_REPEAT, near_grasp: int = NEAR_GRASP,
+             action_repeat: Optional[int] = ACTION_REPEAT, near_grasp: int = NEAR_GRASP, to_budget: bool = TO_BUDGET,
              oracle_samples: Optional[int] = ORACLE_SAMPLES, oracle_iterations: Optional[int] = ORACLE_ITERATIONS,
              out: Optional[Path] = typer.Option(None, help="Directory for report.json, table.md, chart.png and the per-task cache runs/."),
              as_json: bool = typer.Option(False, "--json", help="Print the report as JSON.")):
@@ -308,7 +310,8 @@ def eval_cmd(ctx: typer.Context,
         if seeds <= 0:
             raise ValueError(f"--seeds must be a positive number of runs per task, got {seeds}")
         setup = _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
-                       proposal_share, oracle_samples, oracle_iterations, lerobot_policy, temperature, action_repeat, near_grasp)
+                       proposal_share, oracle_samples, oracle_iterations, lerobot_policy, temperature, action_repeat, near_grasp,
+                       to_budget)
         check_setup(methods, setup)
         reports = []
         for m in methods:
@@ -349,7 +352,7 @@ def plan_cmd(task: str = typer.Option(..., help="Task name (gvf tasks lists them
              predictor_nodemo: Optional[Path] = PREDICTOR_NODEMO, lerobot_policy: Optional[Path] = LEROBOT_POLICY,
              samples: int = SAMPLES, iterations: int = ITERATIONS,
              horizon: int = HORIZON, elites: int = ELITES, replan_every: int = REPLAN_EVERY, proposal_share: float = PROPOSAL_SHARE, temperature: float = TEMPERATURE,
-             action_repeat: Optional[int] = ACTION_REPEAT, near_grasp: int = NEAR_GRASP,
+             action_repeat: Optional[int] = ACTION_REPEAT, near_grasp: int = NEAR_GRASP, to_budget: bool = TO_BUDGET,
              oracle_samples: Optional[int] = ORACLE_SAMPLES, oracle_iterations: Optional[int] = ORACLE_ITERATIONS,
              as_json: bool = typer.Option(False, "--json")):
     """Run one task and log frames, goal, every CEM iteration's samples and costs, and the best predicted video to Rerun."""
@@ -358,7 +361,8 @@ def plan_cmd(task: str = typer.Option(..., help="Task name (gvf tasks lists them
     sink = _sink(save, web, web_port, grpc_port)
     try:
         setup = _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
-                       proposal_share, oracle_samples, oracle_iterations, lerobot_policy, temperature, action_repeat, near_grasp)
+                       proposal_share, oracle_samples, oracle_iterations, lerobot_policy, temperature, action_repeat, near_grasp,
+                       to_budget)
         result = plan_task(task, method, setup, sink, seed)
     except _user_errors() as e:
         _fail(_message(e))

@@ -338,9 +338,17 @@ def weights_hash(path: Path) -> str:
     return hashlib.sha256((folder / "model.safetensors").read_bytes()).hexdigest()[:16]
 
 
+LATER_MPC_FIELDS = {"to_budget": False}
+"""MPCConfig fields added after results were cached, and their defaults (a run at the default is the run before)."""
+
+
 def setup_key(method: str, setup: EvalSetup) -> str:
     """A short hash of what a method's results depend on: its models and the planner settings."""
-    relevant = {"method": method, "mpc": repr(setup.mpc), "oracle": [setup.oracle_samples, setup.oracle_iterations],
+    mpc = repr(setup.mpc)
+    for name, default in LATER_MPC_FIELDS.items():  # left out at their defaults: earlier runs' caches stay valid
+        if getattr(setup.mpc, name) == default:
+            mpc = mpc.replace(f", {name}={default!r}", "")
+    relevant = {"method": method, "mpc": mpc, "oracle": [setup.oracle_samples, setup.oracle_iterations],
                 **{n: weights_hash(getattr(setup, n)) for n in get_method(method).needs}}
     return hashlib.sha256(json.dumps(relevant, sort_keys=True).encode()).hexdigest()[:12]
 
@@ -435,7 +443,7 @@ def write_reports(reports: list[dict], out: Path, setup: EvalSetup, command: str
     out = Path(out)
     meta = {"command": command, "setup": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(setup).items() if k != "mpc"},
             "mpc": {"replan_every": setup.mpc.replan_every, "temperature": setup.mpc.temperature,
-                    "near_grasp": setup.mpc.near_grasp, **vars(setup.mpc.cem)}}
+                    "near_grasp": setup.mpc.near_grasp, "to_budget": setup.mpc.to_budget, **vars(setup.mpc.cem)}}
     write_atomic(out / "report.json", json.dumps({"meta": meta, "methods": reports}, indent=2, default=str).encode())
     write_atomic(out / "table.md", (f"Made by `{command}`\n\n" + table_markdown(reports)).encode())
     bar_chart(reports, out / "chart.png")

@@ -10,7 +10,8 @@ Every `replan_every` control steps the agent
      the next Gaussian.
 `LearnedPredictor` puts the video predictor behind the same interface as the sim oracle
 (policies/prediction.Predictor). Each replan also scores two fixed candidates beside the samples, keeping
-still and the previous plan shifted, so the chosen plan is never predicted to do worse than either.
+still and the previous plan shifted, so the chosen plan is never predicted to do worse than either. With
+`to_budget` a replan near the episode's end scores only the steps the episode has left.
 """
 
 from __future__ import annotations
@@ -43,6 +44,10 @@ class MPCConfig:
     near_grasp: int = 1
     """Iteration 0 draws near_grasp times the proposal samples it needs and keeps those whose first descent lies
     nearest the proposal's own grasp point (ProposalPolicy.sample_near_grasp; needs its grasp head); 1 = plain."""
+    to_budget: bool = False
+    """Score only the steps left in the task's budget: near the end the predicted horizon shrinks to min(H, steps
+    left), rounded up to the predictor's action repeat (not in the paper, whose H is fixed). The sequences keep H
+    actions; those past the end are never executed, so predicting them is work the run cannot use."""
 
     def __post_init__(self):
         if not 1 <= self.replan_every <= self.cem.horizon:
@@ -106,6 +111,14 @@ class VisualMPC:
         return context_from_history(self.frames, self.states, self.actions, self.pixels, self.predictor.action_repeat,
                                     self.predictor.context_frames, len(self.cfg.cem.action_limit))
 
+    def scored_steps(self) -> int:
+        """How many of a sequence's H steps the cost scores: all, or with `to_budget` those the episode has left."""
+        h = self.cfg.cem.horizon
+        if not self.cfg.to_budget:
+            return h
+        left, r = max(1, self.task.steps - len(self.actions)), self.predictor.action_repeat
+        return min(h, -(-left // r) * r)  # the learned predictor predicts one frame per r actions
+
     def replan(self, obs) -> PlanResult:
         context = self.context()
         self.predictor.set_context(context)
@@ -124,7 +137,8 @@ class VisualMPC:
                                                                      env.max_delta, **kwargs)[0].cpu().numpy()
             else:
                 proposal = lambda n: self.proposal.sample(batch, n, **kwargs)[0].cpu().numpy()
-        cost = lambda seqs: self.predictor.predict(seqs, images=False).cost(self.goal_pixels)
+        scored = self.scored_steps()
+        cost = lambda seqs: self.predictor.predict(seqs[:, :scored], images=False).cost(self.goal_pixels)
         h, a = self.cfg.cem.horizon, len(self.cfg.cem.action_limit)
         fixed = [np.zeros((h, a))] + ([self.mean] if self.mean is not None else [])  # keep still; the previous plan, shifted
         result = plan(cost, self.cfg.cem, self.rng, proposal, self.mean if self.cfg.warm_start else None, candidates=fixed)

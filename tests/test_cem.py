@@ -101,3 +101,42 @@ def test_fixed_candidates_make_the_plan_never_predicted_worse_than_keeping_still
     assert len(result.samples[0]) == 9 and len(result.samples[1]) == 8, "candidates join iteration 0 only"
     without = plan(cost, cfg, np.random.default_rng(0), proposal=proposal)
     assert without.best_cost > 0
+
+
+class CountingOracle(SimOraclePredictor):
+    """The real sim oracle, noting how many steps of each batch it is asked to predict."""
+
+    def predict(self, actions, images=True):
+        self.asked = getattr(self, "asked", []) + [np.asarray(actions).shape[1]]
+        return super().predict(actions, images)
+
+
+def test_to_budget_scores_only_the_steps_the_episode_has_left():
+    """A 10-step task, H = 6, replanning every 3 (at steps 0, 3, 6, 9): with to_budget the replans score 6, 6, 4 and 1
+    steps (H where the budget allows, then what is left), each sample's cost that of its first steps alone; without it,
+    6 every time."""
+    from gvf.policies.mpc import MPCConfig, VisualMPC
+
+    cube = tools.get_object("cube_red")
+    layout = Layout((Placement(cube, (0.0, 0.0), 0.0),), hand_start=(0.0, -0.045, 0.012, 0.0))
+    task = TaskInstance("push", layout, (0,), ((0.0, 0.07),), (0.0, 1.0), use_tool=False, steps=10)
+    cfg = CEMConfig(samples=6, horizon=6, iterations=1, elites=2, action_repeat=1)
+    asked = {}
+    for to_budget in (False, True):
+        env = TabletopEnv()
+        obs = env.reset(task.layout)
+        oracle = CountingOracle(env, workers=1)
+        mpc = VisualMPC(task, env, np.random.default_rng(0), oracle, MPCConfig(cfg, replan_every=3, to_budget=to_budget),
+                        record=True)
+        for _ in range(task.steps):
+            obs = env.step(mpc.act(obs))
+        asked[to_budget] = oracle.asked[::2]  # each replan asks for its CEM batch, then (record) for its best sequence whole
+        if to_budget:  # the last replan's costs are those of its samples' first step, predicted whole
+            step, designated, result, _ = mpc.plans[-1]
+            assert step == 9
+            whole = oracle.predict(result.samples[0], images=False)
+            np.testing.assert_allclose(result.costs[0], np.linalg.norm(whole.points[:, :1] - mpc.goal_pixels[None, None], axis=-1).sum(axis=(1, 2)))
+            assert not np.allclose(result.costs[0], whole.cost(mpc.goal_pixels))
+        oracle.close()
+        env.close()
+    assert asked == {False: [6, 6, 6, 6], True: [6, 6, 4, 1]}
