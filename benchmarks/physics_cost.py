@@ -21,6 +21,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
+import sys
 import time
 from pathlib import Path
 
@@ -31,6 +33,7 @@ import numpy as np
 
 from gvf_data.env import TabletopEnv
 from gvf_data.tasks import get_task, suite
+from gvf.policies.cem import CEMConfig
 
 GROUPS = {"air": (0, 0), "few": (1, 15), "pile": (16, 10**6)}
 VARIANTS = {"sparse Jacobian": ("jacobian", mujoco.mjtJacobian.mjJAC_SPARSE),
@@ -75,12 +78,12 @@ def group_of(contacts: int) -> str:
 def summary(steps: list[dict], substeps: int, threads: int, replan_steps: int) -> dict:
     out = {}
     for g in GROUPS:
-        ms = [s["ms"] for s in steps if s["group"] == g]
-        if ms:
-            out[g] = {"steps": len(ms), "ms_per_step": round(float(np.median(ms)), 2),
-                      "us_per_physics_step": round(float(np.median(ms)) * 1e3 / substeps, 1),
-                      "solver_share": round(float(np.median([s["solver_share"] for s in steps if s["group"] == g])), 2),
-                      "replan_floor_s": round(replan_steps * float(np.median(ms)) / 1e3 / threads, 1)}
+        group = [s for s in steps if s["group"] == g]
+        if group:
+            ms = float(np.median([s["ms"] for s in group]))
+            out[g] = {"steps": len(group), "ms_per_step": round(ms, 2), "us_per_physics_step": round(ms * 1e3 / substeps, 1),
+                      "solver_share": round(float(np.median([s["solver_share"] for s in group])), 2),
+                      "replan_floor_s": round(replan_steps * ms / 1e3 / threads, 1)}
     return out
 
 
@@ -93,8 +96,9 @@ def main() -> None:
     args = parser.parse_args()
     specs = [get_task(t) for t in args.task] if args.task else suite("seen") + suite("novel")
     env = TabletopEnv()
-    replan_steps = 100 * 3 * 21  # M x iterations x H, the paper's settings
-    steps, variant_ms = [], {name: [] for name in VARIANTS}
+    cem = CEMConfig()  # the paper's M = 100, 3 iterations, H = 21
+    replan_steps = cem.samples * cem.iterations * cem.horizon
+    steps, variant_ms, per_task = [], {name: [] for name in VARIANTS}, {}
     for spec in specs:
         task = spec.instance()
         snaps, actions = demo_run(task, env)
@@ -102,19 +106,19 @@ def main() -> None:
             ms, contacts, share = time_step(env, snap, action, args.repeats)
             steps.append({"task": spec.name, "step": t, "ms": ms, "contacts": contacts, "group": group_of(contacts),
                           "solver_share": share})
-            if group_of(contacts) == "pile":  # the other settings on the same step, side by side
+            if steps[-1]["group"] == "pile":  # the other settings on the same step, side by side
                 for name, (field, value) in VARIANTS.items():
                     before = getattr(env.model.opt, field)
                     setattr(env.model.opt, field, value)
                     variant_ms[name].append(time_step(env, snap, action, args.repeats)[0] / ms)
                     setattr(env.model.opt, field, before)
-        print(spec.name, json.dumps(summary([s for s in steps if s["task"] == spec.name], env.config.substeps, args.threads,
-                                            replan_steps)), flush=True)
-    report = {"command": "benchmarks/physics_cost.py " + " ".join(f"--task {t}" for t in args.task),
+        per_task[spec.name] = summary([s for s in steps if s["task"] == spec.name], env.config.substeps, args.threads,
+                                      replan_steps)
+        print(spec.name, json.dumps(per_task[spec.name]), flush=True)
+    report = {"command": shlex.join(["benchmarks/physics_cost.py", *sys.argv[1:]]),
               "mujoco": mujoco.__version__, "substeps": env.config.substeps, "replan_control_steps": replan_steps,
               "threads": args.threads, "all": summary(steps, env.config.substeps, args.threads, replan_steps),
-              "per_task": {s.name: summary([x for x in steps if x["task"] == s.name], env.config.substeps, args.threads, replan_steps)
-                           for s in specs},
+              "per_task": per_task,
               "pile_step_time_ratio_to_the_scene's_settings": {name: round(float(np.median(r)), 2) for name, r in variant_ms.items() if r}}
     env.close()
     print(json.dumps({k: report[k] for k in ("all", "pile_step_time_ratio_to_the_scene's_settings")}, indent=1))
