@@ -31,6 +31,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco
 import numpy as np
 
+from gvf_data.dataset import write_atomic
 from gvf_data.env import TabletopEnv
 from gvf_data.tasks import get_task, suite
 from gvf.policies.cem import CEMConfig
@@ -94,7 +95,12 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2, help="The oracle's worker threads the floor divides by (this machine's cores).")
     parser.add_argument("--out", type=Path)
     args = parser.parse_args()
-    specs = [get_task(t) for t in args.task] if args.task else suite("seen") + suite("novel")
+    if args.repeats < 1 or args.threads < 1:
+        parser.error(f"--repeats and --threads must be at least 1, got {args.repeats} and {args.threads}")
+    try:
+        specs = [get_task(t) for t in args.task] if args.task else suite("seen") + suite("novel")
+    except KeyError as e:
+        parser.error(e.args[0])
     env = TabletopEnv()
     cem = CEMConfig()  # the paper's M = 100, 3 iterations, H = 21
     replan_steps = cem.samples * cem.iterations * cem.horizon
@@ -123,7 +129,7 @@ def main() -> None:
     env.close()
     print(json.dumps({k: report[k] for k in ("all", "pile_step_time_ratio_to_the_scene's_settings")}, indent=1))
     if args.out:
-        args.out.write_text(json.dumps(report, indent=1))
+        write_atomic(args.out, json.dumps(report, indent=1).encode())
 
 
 if __name__ == "__main__":
