@@ -231,8 +231,10 @@ app.add_typer(eval_app, name="eval")
 
 def _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
            proposal_share, oracle_samples, oracle_iterations, lerobot_policy=None, temperature=1.0, action_repeat=None,
-           near_grasp=1, to_budget=False):
+           near_grasp=1, to_budget=False, oracle_timestep=None, oracle_recheck=0):
+    from gvf_data.env import EnvConfig
     from gvf.pipelines.evaluate import EvalSetup, action_repeat_for
+    from gvf.policies.oracle_predictor import rollout_config
     from gvf.policies.cem import CEMConfig
     from gvf.policies.mpc import MPCConfig
 
@@ -247,9 +249,17 @@ def _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations
                     action_repeat=action_repeat_for(horizon, action_repeat))
     if temperature <= 0:
         raise ValueError(f"--temperature must be positive, got {temperature}")
+    if oracle_timestep is not None:
+        rollout_config(EnvConfig(), oracle_timestep)  # refused here, before any run, if it cannot split a control step
+    if oracle_recheck < 0:
+        raise ValueError(f"--oracle-recheck must be a number of sequences >= 0, got {oracle_recheck}")
+    if oracle_recheck and oracle_timestep is None:
+        raise ValueError(f"--oracle-recheck {oracle_recheck} rechecks a coarser oracle's best plans at the world's own step: "
+                         "give --oracle-timestep too (without it the oracle is exact already)")
     return EvalSetup(proposal, imitation, predictor, predictor_nodemo, lerobot_policy,
-                     MPCConfig(cem, replan_every=replan_every, temperature=temperature, near_grasp=near_grasp, to_budget=to_budget),
-                     oracle_samples, oracle_iterations)
+                     MPCConfig(cem, replan_every=replan_every, temperature=temperature, near_grasp=near_grasp, to_budget=to_budget,
+                               recheck=oracle_recheck),
+                     oracle_samples, oracle_iterations, oracle_timestep)
 
 
 MODEL_HELP = "the --out of gvf train {}"
@@ -274,6 +284,10 @@ TO_BUDGET = typer.Option(False, "--to-budget", help="Score only the steps left i
                          "horizon shrinks to min(H, steps left) (not in the paper; ~30 % less prediction on a 30-step task).")
 ORACLE_SAMPLES = typer.Option(None, help="oracle*: CEM samples (physics is slow; default --samples; elites follow, as for --samples).")
 ORACLE_ITERATIONS = typer.Option(None, help="oracle: CEM iterations (default --iterations).")
+ORACLE_RECHECK = typer.Option(0, help="oracle*: with --oracle-timestep, re-predict the K best sequences of each replan "
+                              "(and keeping still, the previous plan) at the world's own step and execute the best of them; 0 = off.")
+ORACLE_TIMESTEP = typer.Option(None, help="oracle*: physics step (s) of the oracle's rollouts (default the world's 0.002; "
+                               "0.004 halves a replan and on most tasks ranks as the exact one, README; coarser loses a held tool's grip).")
 
 
 @eval_app.callback()
@@ -290,6 +304,7 @@ def eval_cmd(ctx: typer.Context,
              horizon: int = HORIZON, elites: int = ELITES, replan_every: int = REPLAN_EVERY, proposal_share: float = PROPOSAL_SHARE, temperature: float = TEMPERATURE,
              action_repeat: Optional[int] = ACTION_REPEAT, near_grasp: int = NEAR_GRASP, to_budget: bool = TO_BUDGET,
              oracle_samples: Optional[int] = ORACLE_SAMPLES, oracle_iterations: Optional[int] = ORACLE_ITERATIONS,
+             oracle_timestep: Optional[float] = ORACLE_TIMESTEP, oracle_recheck: int = ORACLE_RECHECK,
              out: Optional[Path] = typer.Option(None, help="Directory for report.json, table.md, chart.png and the per-task cache runs/."),
              as_json: bool = typer.Option(False, "--json", help="Print the report as JSON.")):
     """Run methods on the task suite: per-task distance to goal (cm), mean and success rate, the paper's table."""
@@ -311,7 +326,7 @@ def eval_cmd(ctx: typer.Context,
             raise ValueError(f"--seeds must be a positive number of runs per task, got {seeds}")
         setup = _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
                        proposal_share, oracle_samples, oracle_iterations, lerobot_policy, temperature, action_repeat, near_grasp,
-                       to_budget)
+                       to_budget, oracle_timestep, oracle_recheck)
         check_setup(methods, setup)
         reports = []
         for m in methods:
@@ -354,6 +369,7 @@ def plan_cmd(task: str = typer.Option(..., help="Task name (gvf tasks lists them
              horizon: int = HORIZON, elites: int = ELITES, replan_every: int = REPLAN_EVERY, proposal_share: float = PROPOSAL_SHARE, temperature: float = TEMPERATURE,
              action_repeat: Optional[int] = ACTION_REPEAT, near_grasp: int = NEAR_GRASP, to_budget: bool = TO_BUDGET,
              oracle_samples: Optional[int] = ORACLE_SAMPLES, oracle_iterations: Optional[int] = ORACLE_ITERATIONS,
+             oracle_timestep: Optional[float] = ORACLE_TIMESTEP, oracle_recheck: int = ORACLE_RECHECK,
              as_json: bool = typer.Option(False, "--json")):
     """Run one task and log frames, goal, every CEM iteration's samples and costs, and the best predicted video to Rerun."""
     from gvf.pipelines.plan import plan_task
@@ -362,7 +378,7 @@ def plan_cmd(task: str = typer.Option(..., help="Task name (gvf tasks lists them
     try:
         setup = _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
                        proposal_share, oracle_samples, oracle_iterations, lerobot_policy, temperature, action_repeat, near_grasp,
-                       to_budget)
+                       to_budget, oracle_timestep, oracle_recheck)
         result = plan_task(task, method, setup, sink, seed)
     except _user_errors() as e:
         _fail(_message(e))

@@ -68,6 +68,9 @@ class EvalSetup:
     """CEM samples for the oracle (physics is ~10 ms per predicted step; None: as mpc)."""
     oracle_iterations: int | None = None
     """CEM iterations for the oracle (None: as mpc)."""
+    oracle_timestep: float | None = None
+    """Physics step (s) of the oracle's rollouts (None: the world's own, 0.002; 0.004 halves their cost and ranks nearly
+    as the world does, README); the world the plan is executed in keeps its own."""
 
 
 class Models:
@@ -102,12 +105,15 @@ def _mpc(predictor: str | None, guided: bool) -> Callable:
         if predictor is None:
             from gvf.policies.oracle_predictor import SimOraclePredictor
 
-            pred = SimOraclePredictor(env)
+            pred = SimOraclePredictor(env, timestep=setup.oracle_timestep)
+            # a coarser oracle ranks; the world's own physics rechecks its best plans (--oracle-recheck)
+            exact = SimOraclePredictor(env) if setup.oracle_timestep and cfg.recheck else None
             samples = setup.oracle_samples or cfg.cem.samples
             # elites follow a smaller sample count (the same rule as --samples), rather than refusing an option not given
             cfg = replace(cfg, cem=replace(cfg.cem, samples=samples, iterations=setup.oracle_iterations or cfg.cem.iterations,
                                            elites=min(cfg.cem.elites, samples)))
         else:
+            exact = None
             pred = LearnedPredictor(models.get(predictor))
             trained_on, scene = tuple(pred.config.image_shape[1:]), (env.config.scene.height, env.config.scene.width)
             if trained_on != scene:
@@ -118,7 +124,7 @@ def _mpc(predictor: str | None, guided: bool) -> Callable:
                                  f"({pred.config.action_repeat}): it predicts one frame per {pred.config.action_repeat} actions")
         if not guided:
             cfg = replace(cfg, cem=replace(cfg.cem, proposal_share=0.0))
-        return VisualMPC(task, env, rng, pred, cfg, models.get("proposal") if guided else None, record=record)
+        return VisualMPC(task, env, rng, pred, cfg, models.get("proposal") if guided else None, record=record, exact=exact)
 
     return build
 
@@ -228,8 +234,8 @@ def play(task: TaskInstance, method: Method, seed: int, env: TabletopEnv, models
             if getattr(policy, "done", False):
                 break
     finally:
-        if hasattr(getattr(policy, "predictor", None), "close"):  # the oracle owns a second simulator
-            policy.predictor.close()
+        if hasattr(policy, "close"):  # the oracle's planner owns simulators of its own
+            policy.close()
     moved = np.linalg.norm(env.object_positions()[tools, :2] - tools_start, axis=1)  # (n_tools,) m
     result = {**evaluate(env.object_positions(), task), "steps": steps, "tool_grasped": env.tool_lifted,
               "tool_grasp_step": grasp_step, "tool_moved_cm": round(100 * float(moved.max()), 2) if tools else 0.0}
@@ -338,7 +344,7 @@ def weights_hash(path: Path) -> str:
     return hashlib.sha256((folder / "model.safetensors").read_bytes()).hexdigest()[:16]
 
 
-LATER_MPC_FIELDS = {"to_budget": False}
+LATER_MPC_FIELDS = {"to_budget": False, "recheck": 0}
 """MPCConfig fields added after results were cached, and their defaults (a run at the default is the run before)."""
 
 
@@ -348,7 +354,8 @@ def setup_key(method: str, setup: EvalSetup) -> str:
     for name, default in LATER_MPC_FIELDS.items():  # left out at their defaults: earlier runs' caches stay valid
         if getattr(setup.mpc, name) == default:
             mpc = mpc.replace(f", {name}={default!r}", "")
-    relevant = {"method": method, "mpc": mpc, "oracle": [setup.oracle_samples, setup.oracle_iterations],
+    oracle = [setup.oracle_samples, setup.oracle_iterations] + ([setup.oracle_timestep] if setup.oracle_timestep else [])
+    relevant = {"method": method, "mpc": mpc, "oracle": oracle,
                 **{n: weights_hash(getattr(setup, n)) for n in get_method(method).needs}}
     return hashlib.sha256(json.dumps(relevant, sort_keys=True).encode()).hexdigest()[:12]
 
@@ -443,7 +450,8 @@ def write_reports(reports: list[dict], out: Path, setup: EvalSetup, command: str
     out = Path(out)
     meta = {"command": command, "setup": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(setup).items() if k != "mpc"},
             "mpc": {"replan_every": setup.mpc.replan_every, "temperature": setup.mpc.temperature,
-                    "near_grasp": setup.mpc.near_grasp, "to_budget": setup.mpc.to_budget, **vars(setup.mpc.cem)}}
+                    "near_grasp": setup.mpc.near_grasp, "to_budget": setup.mpc.to_budget, "recheck": setup.mpc.recheck,
+                    **vars(setup.mpc.cem)}}
     write_atomic(out / "report.json", json.dumps({"meta": meta, "methods": reports}, indent=2, default=str).encode())
     write_atomic(out / "table.md", (f"Made by `{command}`\n\n" + table_markdown(reports)).encode())
     bar_chart(reports, out / "chart.png")

@@ -68,18 +68,22 @@ class PlanResult:
     """Per iteration, (M, H, A) sequences."""
     costs: list[np.ndarray]
     """Per iteration, (M,) their costs."""
+    rechecked: tuple[np.ndarray, np.ndarray] | None = None
+    """With a recheck: the indices into all iterations' samples, concatenated, and their rechecked costs."""
 
 
 @torch.no_grad()
 def plan(cost: Callable[[np.ndarray], np.ndarray], cfg: CEMConfig, rng: np.random.Generator,
          proposal: Callable[[int], np.ndarray] | None = None, mean: np.ndarray | None = None,
-         candidates: list[np.ndarray] = ()) -> PlanResult:
+         candidates: list[np.ndarray] = (), recheck: Callable[[np.ndarray], np.ndarray] | None = None,
+         recheck_top: int = 0) -> PlanResult:
     """Minimise `cost` ((M, H, A) -> (M,)) over action sequences.
 
     `proposal(n)` returns n (H, A) sequences from the proposal model; `mean` (H, A) warm-starts the
     Gaussian (e.g. the previous plan shifted by one step); `candidates` are (H, A) sequences scored in
     iteration 0 beside the M samples (keeping still, the previous plan), so the best found is never
-    predicted worse than they are.
+    predicted worse than they are. With `recheck` (a costlier, truer cost) the `recheck_top` lowest-cost
+    sequences of all iterations and the candidates are scored again by it, and the best of them by it is returned.
     """
     h, a, r = cfg.horizon, len(cfg.init_std), cfg.action_repeat
     hb = h // r  # the Gaussian lives on blocks of r repeated actions
@@ -108,7 +112,16 @@ def plan(cost: Callable[[np.ndarray], np.ndarray], cfg: CEMConfig, rng: np.rando
         elite = blocks(samples[order[: cfg.elites]]).reshape(cfg.elites, -1)  # (k, H/r*A)
         mu = elite.mean(0).reshape(hb, a)
         cov = (np.cov(elite, rowvar=False) if cfg.elites > 1 else np.zeros_like(cov)) + floor
-    return PlanResult(best, best_cost, all_samples, all_costs)
+    rechecked = None
+    if recheck is not None and recheck_top > 0:
+        # -- recheck: the best of every iteration and the fixed candidates (the last rows of iteration 0), by the truer cost
+        pool, pooled = np.concatenate(all_samples), np.concatenate(all_costs)  # (N, H, A), (N,)
+        first = len(all_samples[0])
+        idx = np.unique(np.concatenate([np.argsort(pooled, kind="stable")[:recheck_top],
+                                        np.arange(first - len(candidates), first)]))
+        true = np.asarray(recheck(pool[idx]), dtype=np.float64)  # (K,)
+        best, best_cost, rechecked = pool[idx[np.argmin(true)]].copy(), float(true.min()), (idx, true)
+    return PlanResult(best, best_cost, all_samples, all_costs, rechecked)
 
 
 def pixel_cost(pixel_maps: Tensor | np.ndarray, goals: np.ndarray) -> np.ndarray:

@@ -11,7 +11,9 @@ Every `replan_every` control steps the agent
 `LearnedPredictor` puts the video predictor behind the same interface as the sim oracle
 (policies/prediction.Predictor). Each replan also scores two fixed candidates beside the samples, keeping
 still and the previous plan shifted, so the chosen plan is never predicted to do worse than either. With
-`to_budget` a replan near the episode's end scores only the steps the episode has left.
+`to_budget` a replan near the episode's end scores only the steps the episode has left. Given an `exact` predictor
+too (the sim oracle at the world's own physics step, beside a coarser one that ranks), each replan re-predicts its
+`recheck` best sequences and the fixed candidates with it and executes the best of those by it.
 """
 
 from __future__ import annotations
@@ -48,12 +50,17 @@ class MPCConfig:
     """Score only the steps left in the task's budget: near the end the predicted horizon shrinks to min(H, steps
     left), rounded up to the predictor's action repeat (not in the paper, whose H is fixed). The sequences keep H
     actions; those past the end are never executed, so predicting them is work the run cannot use."""
+    recheck: int = 0
+    """With an exact predictor beside the one that ranks (VisualMPC's `exact`): how many of the lowest-cost sequences
+    of all CEM iterations it re-predicts, with the fixed candidates, to choose the plan by (0: none; not in the paper)."""
 
     def __post_init__(self):
         if not 1 <= self.replan_every <= self.cem.horizon:
             raise ValueError(f"replan_every must be in [1, horizon={self.cem.horizon}], got {self.replan_every}")
         if self.near_grasp < 1:
             raise ValueError(f"near_grasp must be >= 1 (1 = plain proposal sampling), got {self.near_grasp}")
+        if self.recheck < 0:
+            raise ValueError(f"recheck must be >= 0 sequences (0: none), got {self.recheck}")
 
 
 class LearnedPredictor:
@@ -92,8 +99,9 @@ class VisualMPC:
     """Acts in `env` on `task` by replanning; `act(obs)` is called once per control step."""
 
     def __init__(self, task: TaskInstance, env: TabletopEnv, rng: np.random.Generator, predictor: Predictor, cfg: MPCConfig,
-                 proposal=None, record: bool = False):
+                 proposal=None, record: bool = False, exact: Predictor | None = None):
         self.task, self.env, self.rng, self.predictor, self.cfg, self.proposal = task, env, rng, predictor, cfg, proposal
+        self.exact = exact  # rechecks the best plans where `predictor` is a cheaper approximation (cfg.recheck)
         self.camera = Camera.from_model(env.model, env.config.scene.height, env.config.scene.width)
         _, self.goal_pixels = task_pixels(task, self.camera)  # (D, 2)
         device = next(proposal.parameters()).device if proposal is not None else "cpu"
@@ -141,7 +149,12 @@ class VisualMPC:
         cost = lambda seqs: self.predictor.predict(seqs[:, :scored], images=False).cost(self.goal_pixels)
         h, a = self.cfg.cem.horizon, len(self.cfg.cem.action_limit)
         fixed = [np.zeros((h, a))] + ([self.mean] if self.mean is not None else [])  # keep still; the previous plan, shifted
-        result = plan(cost, self.cfg.cem, self.rng, proposal, self.mean if self.cfg.warm_start else None, candidates=fixed)
+        recheck = None
+        if self.exact is not None and self.cfg.recheck:
+            self.exact.set_context(context)
+            recheck = lambda seqs: self.exact.predict(seqs[:, :scored], images=False).cost(self.goal_pixels)
+        result = plan(cost, self.cfg.cem, self.rng, proposal, self.mean if self.cfg.warm_start else None, candidates=fixed,
+                      recheck=recheck, recheck_top=self.cfg.recheck)
         n = self.cfg.replan_every
         self.replans += 1
         self.queue = list(result.best[:n])
@@ -149,6 +162,12 @@ class VisualMPC:
         if self.record:
             self.plans.append((len(self.actions), designated, result, self.predictor.predict(result.best[None])))
         return result
+
+    def close(self) -> None:
+        """Release the predictors that own simulators (the oracle's)."""
+        for predictor in (self.predictor, self.exact):
+            if hasattr(predictor, "close"):
+                predictor.close()
 
     def act(self, obs) -> np.ndarray:
         self.frames.append(obs.image)

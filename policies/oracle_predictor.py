@@ -10,23 +10,42 @@ separates planning failures from prediction failures.
 Speed: the M rollouts are split over `workers` threads, one simulator each, built once per scene (MuJoCo
 releases the GIL inside mj_step); a cost-only call renders nothing. A call that asks for images runs on the
 calling thread (the renderers' EGL contexts are bound to it).
+
+A coarser physics step for the rollouts (`timestep`, `gvf eval --oracle-timestep`; beyond the paper) makes a
+replan cheaper, at the price of predictions that are no longer the world's own: at 0.004 s (the world steps
+0.002 s) the rollouts cost about half and rank a replan's samples nearly as the exact ones do; coarser steps
+lose a grasped tool's grip, and with it the ranking (README, "The video predictor").
 """
 
 from __future__ import annotations
 
 import os
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
 
 import numpy as np
 
 from gvf_data.camera import Camera
 from gvf_data.constants import STATE_NAMES
-from gvf_data.env import TabletopEnv
+from gvf_data.env import EnvConfig, TabletopEnv
 from gvf.policies.prediction import PlanningContext, Prediction
 
 
 def default_workers() -> int:
     return max(1, min(8, os.cpu_count() or 1))
+
+
+def rollout_config(config: EnvConfig, timestep: float) -> EnvConfig:
+    """The world's config with the rollouts' physics step (s): the control step in whole physics steps, no finer than
+    the world's and no coarser than the scene allows (its steps are whole too: 0.2 s / 0.004 s = 50)."""
+    control, world = 1.0 / config.control_hz, config.scene.timestep
+    coarsest = 0.01  # SceneConfig's bound
+    n = control / timestep
+    if not (world - 1e-12 <= timestep <= coarsest + 1e-12 and abs(n - round(n)) < 1e-6):
+        raise ValueError(f"--oracle-timestep {timestep:g} s must split the {control:g} s control step into whole physics steps, "
+                         f"from the world's own {world:g} s to {coarsest:g} s (e.g. {2 * world:g}: {round(control / (2 * world))} "
+                         f"steps a control step, where the world takes {round(control / world)})")
+    return replace(config, scene=replace(config.scene, timestep=control / round(n)))
 
 
 class SimOraclePredictor:
@@ -35,11 +54,12 @@ class SimOraclePredictor:
     action_repeat = 1
     context_frames = 1
 
-    def __init__(self, env: TabletopEnv, workers: int | None = None):
+    def __init__(self, env: TabletopEnv, workers: int | None = None, timestep: float | None = None):
         self.real = env
+        config = env.config if timestep is None else rollout_config(env.config, timestep)
         self.sims = []
         for _ in range(workers or default_workers()):
-            sim = TabletopEnv(env.config)
+            sim = TabletopEnv(config)  # the same bodies, so the real env's snapshot restores into it
             sim.reset(env.layout, env.allowed_region)
             self.sims.append(sim)
         self.camera = Camera.from_model(self.sims[0].model, env.config.scene.height, env.config.scene.width)

@@ -140,3 +140,57 @@ def test_to_budget_scores_only_the_steps_the_episode_has_left():
         oracle.close()
         env.close()
     assert asked == {False: [6, 6, 6, 6], True: [6, 6, 4, 1]}
+
+
+def test_recheck_chooses_by_the_truer_cost_among_the_best_and_the_candidates():
+    """A cheap cost that ranks backwards: without a recheck the plan is the truly worst sample; with one, the best by
+    the truth of the cheap cost's top K and the candidates (here keeping still, truly best)."""
+    true = lambda s: np.abs(s).sum(axis=(1, 2))
+    backwards = lambda s: -true(s)
+    cfg = CEMConfig(samples=12, horizon=4, iterations=2, elites=3)
+    rng = lambda: np.random.default_rng(0)
+    still = np.zeros((4, 4))
+    plain = plan(backwards, cfg, rng(), candidates=[still])
+    assert true(plain.best[None])[0] > 0 and plain.rechecked is None
+    asked = []
+    checked = plan(backwards, cfg, rng(), candidates=[still], recheck=lambda s: asked.append(len(s)) or true(s), recheck_top=3)
+    assert np.array_equal(checked.best, still) and checked.best_cost == 0.0, "keeping still is always rechecked"
+    assert asked == [4], "the 3 lowest by the cheap cost and the one candidate"
+    idx, costs = checked.rechecked
+    pool = np.concatenate(checked.samples)
+    np.testing.assert_allclose(costs, true(pool[idx]))
+    assert set(np.argsort(np.concatenate(checked.costs), kind="stable")[:3]) <= set(idx)
+    # without candidates the recheck picks the truly best of the top 3 by the cheap cost
+    top = plan(backwards, cfg, rng(), recheck=true, recheck_top=3)
+    pooled = np.concatenate(top.samples)
+    best3 = pooled[np.argsort(np.concatenate(top.costs), kind="stable")[:3]]
+    assert top.best_cost == pytest.approx(true(best3).min())
+
+
+def test_a_coarse_oracle_rechecked_by_the_exact_one_plans_in_the_real_world():
+    """VisualMPC with a coarse oracle (0.004 s) ranking and the exact one rechecking: each replan asks the exact oracle
+    for its K best sequences and the two candidates, and the plan it executes is the best of them by the exact oracle."""
+    from gvf.policies.mpc import MPCConfig, VisualMPC
+
+    cube = tools.get_object("cube_red")
+    layout = Layout((Placement(cube, (0.0, 0.0), 0.0),), hand_start=(0.0, -0.045, 0.012, 0.0))
+    task = TaskInstance("push", layout, (0,), ((0.0, 0.07),), (0.0, 1.0), use_tool=False, steps=6)
+    cfg = CEMConfig(samples=8, horizon=6, iterations=2, elites=3, action_repeat=1)
+    env = TabletopEnv()
+    obs = env.reset(task.layout)
+    coarse, exact = SimOraclePredictor(env, workers=1, timestep=0.004), CountingOracle(env, workers=1)
+    mpc = VisualMPC(task, env, np.random.default_rng(0), coarse, MPCConfig(cfg, replan_every=3, recheck=4), record=True,
+                    exact=exact)
+    for _ in range(task.steps):
+        obs = env.step(mpc.act(obs))
+    assert mpc.replans == 2 and len(exact.asked) == 2
+    for step, designated, result, _ in mpc.plans:
+        idx, costs = result.rechecked
+        assert 5 <= len(idx) <= 6, "4 best and the candidates (keeping still; the previous plan from the second replan on)"
+        pool = np.concatenate(result.samples)
+        assert np.array_equal(result.best, pool[idx[np.argmin(costs)]]) and result.best_cost == costs.min()
+        np.testing.assert_allclose(np.array(mpc.actions[step:step + 3]), result.best[:3], atol=1e-7)  # what was executed
+        still = len(result.samples[0]) - (1 if step == 0 else 2)  # the keep-still candidate's row
+        assert still in idx
+    mpc.close()
+    env.close()

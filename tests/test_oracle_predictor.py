@@ -77,3 +77,50 @@ def test_parallel_cost_only_predictions_equal_one_worker_rendering():
     for o in (one, two):
         o.close()
     env.close()
+
+
+def test_a_coarser_rollout_step_predicts_nearly_what_happens_and_leaves_the_world_as_it_is():
+    """--oracle-timestep 0.004: the rollouts take 50 physics steps a control step where the world takes 100; a push
+    is predicted to within a pixel or two of what the world does, yet not bit for bit (the option changes the model)."""
+    import pytest
+
+    from gvf_data.env import EnvConfig
+    from gvf.policies.oracle_predictor import rollout_config
+
+    task = get_task("choice_one_object").instance()
+    pushing = demo_actions(task, 20)[None]  # (1, 20, 4)
+    env = TabletopEnv()
+    env.reset(task.layout, task.allowed_region)
+    start_px, _ = task_pixels(task, Camera.from_model(env.model, 48, 64))
+    exact, coarse = SimOraclePredictor(env, workers=1), SimOraclePredictor(env, workers=1, timestep=0.004)
+    assert coarse.sims[0].config.substeps == 50 and coarse.sims[0].model.opt.timestep == 0.004
+    assert env.config.substeps == 100 and env.model.opt.timestep == 0.002, "the world keeps its own step"
+    for o in (exact, coarse):
+        o.set_context(PlanningContext.of_pixels(start_px))
+    a, b = (o.predict(pushing, images=False).points for o in (exact, coarse))  # (1, 20, 1, 2)
+    moved = np.linalg.norm(a[0, -1, 0] - a[0, 0, 0])
+    assert moved > 3, "the push moves the piece several pixels"
+    gap = np.linalg.norm(a - b, axis=-1)
+    assert gap.max() < 2.0 and gap.max() > 0, f"the coarse rollout follows the exact one to within 2 px, not exactly ({gap.max():.3f})"
+    for o in (exact, coarse):
+        o.close()
+    env.close()
+    with pytest.raises(ValueError, match=r"--oracle-timestep 0.003 s must split the 0.2 s control step"):
+        rollout_config(EnvConfig(), 0.003)
+    with pytest.raises(ValueError, match=r"from the world's own 0.002 s"):
+        rollout_config(EnvConfig(), 0.001)
+
+
+def test_setup_key_is_the_earlier_one_unless_the_oracle_timestep_is_set():
+    """Caches written before --oracle-timestep existed keep their key; a run with it gets its own."""
+    import hashlib
+    import json
+    from dataclasses import replace
+
+    from gvf.pipelines.evaluate import EvalSetup, setup_key
+
+    setup = EvalSetup()
+    mpc = repr(setup.mpc).replace(", to_budget=False", "")
+    before = hashlib.sha256(json.dumps({"method": "oracle-vmpc", "mpc": mpc, "oracle": [None, None]}, sort_keys=True).encode()).hexdigest()[:12]
+    assert setup_key("oracle-vmpc", setup) == before
+    assert setup_key("oracle-vmpc", replace(setup, oracle_timestep=0.004)) != before

@@ -177,6 +177,12 @@ def test_oracle_controls_run_with_a_small_sample_count(tiny_run, tmp_path):
     assert 0 < row["seconds_per_replan"] <= row["seconds"] and gauss["splits"]["choice"]["seconds_per_replan"] == row["seconds_per_replan"]
     bad = refuse_here(*args[:-1], "--method", "oracle-vmpc", "--oracle-samples", 1)
     assert bad.returncode == 2 and "--oracle-samples must be at least 2" in bad.stderr
+    coarse = json.loads(run_gvf(*args, "--method", "oracle-vmpc", "--oracle-timestep", 0.004).stdout)["tasks"][0]
+    assert 0 <= coarse["mean_distance_cm"] < 60 and coarse["runs"][0]["replans"] == row["runs"][0]["replans"]
+    bad = refuse_here(*args[:-1], "--method", "oracle-vmpc", "--oracle-timestep", 0.003)
+    assert bad.returncode == 2 and "--oracle-timestep 0.003 s must split the 0.2 s control step" in " ".join(bad.stderr.split())
+    bad = refuse_here(*args[:-1], "--method", "oracle-vmpc", "--oracle-recheck", 5)
+    assert bad.returncode == 2 and "give --oracle-timestep too" in " ".join(bad.stderr.split())
     bad = refuse_here(*args[:-1], "--method", "oracle", "--temperature", 0)
     assert bad.returncode == 2 and "--temperature must be positive" in bad.stderr
     bad = refuse_here(*args[:-1], "--method", "oracle", "--near-grasp", 0)
