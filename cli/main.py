@@ -287,7 +287,7 @@ ORACLE_ITERATIONS = typer.Option(None, help="oracle: CEM iterations (default --i
 ORACLE_RECHECK = typer.Option(0, help="oracle*: with --oracle-timestep, re-predict the K best sequences of each replan "
                               "(and keeping still, the previous plan) at the world's own step and execute the best of them; 0 = off.")
 ORACLE_TIMESTEP = typer.Option(None, help="oracle*: physics step (s) of the oracle's rollouts (default the world's 0.002; "
-                               "0.004 halves a replan and on most tasks ranks as the exact one, README; coarser loses a held tool's grip).")
+                               "0.004 takes 0.58 of the time and solves fewer runs, README).")
 
 
 @eval_app.callback()

@@ -69,8 +69,8 @@ class EvalSetup:
     oracle_iterations: int | None = None
     """CEM iterations for the oracle (None: as mpc)."""
     oracle_timestep: float | None = None
-    """Physics step (s) of the oracle's rollouts (None: the world's own, 0.002; 0.004 halves their cost and ranks nearly
-    as the world does, README); the world the plan is executed in keeps its own."""
+    """Physics step (s) of the oracle's rollouts (None: the world's own, 0.002; at 0.004 they take 0.58 of the time and
+    the planner solves fewer runs, README); the world the plan is executed in keeps its own."""
 
 
 class Models:

@@ -12,9 +12,10 @@ releases the GIL inside mj_step); a cost-only call renders nothing. A call that 
 calling thread (the renderers' EGL contexts are bound to it).
 
 A coarser physics step for the rollouts (`timestep`, `gvf eval --oracle-timestep`; beyond the paper) makes a
-replan cheaper, at the price of predictions that are no longer the world's own: at 0.004 s (the world steps
-0.002 s) the rollouts cost about half and rank a replan's samples nearly as the exact ones do; coarser steps
-lose a grasped tool's grip, and with it the ranking (README, "The video predictor").
+replan cheaper, at the price of predictions that are no longer the world's own. At 0.004 s (the world steps
+0.002 s) the rollouts take 0.58 of the time and rank most replans' samples nearly as the exact ones do (median
+Spearman 0.98), but not those of the hooks and some novel tools (0.3-0.6), and the planner solves fewer runs with
+them; from 0.008 s on the ranking is near chance (Spearman 0.2; README, "The video predictor").
 """
 
 from __future__ import annotations

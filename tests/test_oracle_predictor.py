@@ -111,8 +111,9 @@ def test_a_coarser_rollout_step_predicts_nearly_what_happens_and_leaves_the_worl
         rollout_config(EnvConfig(), 0.001)
 
 
-def test_setup_key_is_the_earlier_one_unless_the_oracle_timestep_is_set():
-    """Caches written before --oracle-timestep existed keep their key; a run with it gets its own."""
+def test_setup_key_is_the_earlier_one_unless_the_oracle_timestep_or_recheck_is_set():
+    """Caches written before --to-budget, --oracle-timestep and --oracle-recheck existed keep their key (the key of a
+    repr without those fields); a run with either oracle option gets its own."""
     import hashlib
     import json
     from dataclasses import replace
@@ -120,7 +121,10 @@ def test_setup_key_is_the_earlier_one_unless_the_oracle_timestep_is_set():
     from gvf.pipelines.evaluate import EvalSetup, setup_key
 
     setup = EvalSetup()
-    mpc = repr(setup.mpc).replace(", to_budget=False", "")
+    mpc = repr(setup.mpc).replace(", to_budget=False", "").replace(", recheck=0", "")
+    assert "recheck" not in mpc and "to_budget" not in mpc
     before = hashlib.sha256(json.dumps({"method": "oracle-vmpc", "mpc": mpc, "oracle": [None, None]}, sort_keys=True).encode()).hexdigest()[:12]
     assert setup_key("oracle-vmpc", setup) == before
-    assert setup_key("oracle-vmpc", replace(setup, oracle_timestep=0.004)) != before
+    coarse = replace(setup, oracle_timestep=0.004)
+    rechecked = replace(coarse, mpc=replace(setup.mpc, recheck=10))
+    assert len({before, setup_key("oracle-vmpc", coarse), setup_key("oracle-vmpc", rechecked)}) == 3
