@@ -127,7 +127,7 @@ def first_replan(args, s: int) -> dict:
             i, j = np.flatnonzero(mask)[np.argmin(summed[mask])], np.flatnonzero(mask)[np.argmin(last[mask])]
             row[name] = {"best_summed": round(float(summed[i]), 1), "its_last_px": round(float(last[i]), 1),
                          "best_last_px": round(float(last[j]), 1), "its_summed": round(float(summed[j]), 1)}
-    policy.predictor.close()
+    policy.close()
     sim.close(), env.close()
     return row
 

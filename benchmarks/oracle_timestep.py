@@ -26,7 +26,7 @@ import numpy as np
 from gvf_data.dataset import write_atomic
 from gvf_data.env import TabletopEnv
 from gvf_data.tasks import suite
-from gvf.pipelines.eval_predictor import ranking_samples, spearman
+from gvf.pipelines.eval_predictor import ranking_samples, replay_case, spearman
 from gvf.policies.oracle_predictor import SimOraclePredictor
 from gvf.policies.prediction import PlanningContext
 from ranking_diagnosis import case_arguments
@@ -35,15 +35,6 @@ VARIANTS = {"exact": {}, "timestep 0.004": {"timestep": 0.004}, "timestep 0.005"
             "timestep 0.008": {"timestep": 0.008}, "timestep 0.01": {"timestep": 0.01},
             "solver iterations 5": {"iterations": 5}, "line-search iterations 10": {"ls_iterations": 10}}
 ELITES = 10
-
-
-def replay(task, case) -> TabletopEnv:
-    """A fresh env in the case's situation: the task reset and the case's own actions played."""
-    env = TabletopEnv()
-    env.reset(task.layout, task.allowed_region)
-    for action in case["history"][2]:
-        env.step(np.asarray(action, np.float32))
-    return env
 
 
 def score(case, env: TabletopEnv, designated: list[int], variant: dict) -> dict:
@@ -80,7 +71,7 @@ def main() -> None:
     tasks = {}
     for case in cases:
         task = specs[case["task"]].instance()
-        env = replay(task, case)
+        env = replay_case(task, case)
         try:
             tasks[case["task"]] = {name: score(case, env, list(task.designated), v) for name, v in VARIANTS.items()}
         finally:

@@ -27,7 +27,7 @@ import numpy as np
 
 from gvf_data.env import TabletopEnv
 from gvf_data.tasks import suite
-from gvf.pipelines.eval_predictor import ranking_samples, spearman
+from gvf.pipelines.eval_predictor import ranking_samples, replay_case, spearman
 from gvf.policies.oracle_predictor import SimOraclePredictor
 from gvf.policies.prediction import PlanningContext
 from ranking_diagnosis import case_arguments
@@ -65,15 +65,9 @@ def ceiling(cases: list[dict], specs: dict, sigmas: list[float], trials: int, se
     rng, out = np.random.default_rng(seed), {}
     for case in cases:
         task = specs[case["task"]].instance()
-        env, oracle = TabletopEnv(), None
+        env, oracle = replay_case(task, case), None  # the situation the samples start from
         try:
-            env.reset(task.layout, task.allowed_region)
-            for action in case["history"][2]:  # the situation the samples start from
-                env.step(np.asarray(action, np.float32))
             oracle = SimOraclePredictor(env)
-            now = oracle.camera.project(env.object_centres()[list(task.designated)])
-            if not np.allclose(now, case["history"][3][-1], atol=1e-6):  # the replay must reach the case's own situation
-                raise RuntimeError(f"{case['task']}: replaying the case's actions put the pieces elsewhere than the case recorded")
             out[case["task"]] = {f"{s:g}": round(float(np.mean([spearman(noisy_costs(
                 oracle, list(task.designated), case["samples"], case["goals"], s / 100.0, rng), case["oracle_cost"])
                 for _ in range(trials)])), 4) for s in sigmas}

@@ -54,8 +54,8 @@ def main() -> None:
         speed = [100 * float(np.linalg.norm(env.data.cvel[b][3:5])) for b in bodies]
         print(t + 1, np.round(goal_distances(env.object_positions(), task), 2).tolist(), np.round(speed, 1).tolist(),
               touching, env.holding, np.round(100 * obs.state[[0, 1, 2, 4]], 1).tolist(), sep=" | ")
-    if hasattr(getattr(policy, "predictor", None), "close"):
-        policy.predictor.close()
+    if hasattr(policy, "close"):  # a planner releases its simulators
+        policy.close()
     env.close()
 
 

@@ -21,6 +21,7 @@ MAX_HALF_OPENING = 0.045  # m: each finger slides this far out; the gap opens to
 FINGER_OUTER = 0.012  # m: from a finger's joint position to its outer face (across the gap)
 FINGER_HALF_LENGTH = 0.011  # m: half the fingers' (and pads') extent along the hand's x axis
 TABLE_HALF = (0.40, 0.32)  # m: the table top is 80 x 64 cm, top surface at z = 0
+TIMESTEP_RANGE = (0.0005, 0.01)  # s: the physics steps a scene accepts
 
 
 @dataclass(frozen=True)
@@ -55,8 +56,8 @@ class SceneConfig:
             raise ValueError(f"image size {self.height}x{self.width} is out of range; height and width must be 8..1024 pixels")
         if not 10 <= self.fovy <= 120:
             raise ValueError(f"fovy {self.fovy} must be between 10 and 120 degrees")
-        if not 0.0005 <= self.timestep <= 0.01:
-            raise ValueError(f"timestep {self.timestep} must be between 0.0005 and 0.01 s")
+        if not TIMESTEP_RANGE[0] <= self.timestep <= TIMESTEP_RANGE[1]:
+            raise ValueError(f"timestep {self.timestep} must be between {TIMESTEP_RANGE[0]} and {TIMESTEP_RANGE[1]} s")
         if self.grip_force <= 0 or self.hand_kp <= 0 or self.hand_kv < 0:
             raise ValueError("grip_force and hand_kp must be positive, hand_kv non-negative")
 

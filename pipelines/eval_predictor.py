@@ -313,6 +313,22 @@ def predict_case(pred, case: dict):
     return pred.predict(case["samples"], images=False)
 
 
+def replay_case(task, case: dict):
+    """A fresh TabletopEnv in a ranking case's situation: `task` (the case's, instanced) reset and the case's own actions
+    played; refused if the pieces do not land where the case recorded them (the situation must be the same)."""
+    from gvf_data.env import TabletopEnv
+
+    env = TabletopEnv()
+    env.reset(task.layout, task.allowed_region)
+    for action in case["history"][2]:
+        env.step(np.asarray(action, np.float32))
+    camera = Camera.from_model(env.model, env.config.scene.height, env.config.scene.width)
+    if not np.allclose(camera.project(env.object_centres()[list(task.designated)]), case["history"][3][-1], atol=1e-6):
+        env.close()
+        raise RuntimeError(f"{case['task']}: replaying the case's actions put the pieces elsewhere than the case recorded")
+    return env
+
+
 @torch.no_grad()
 def ranking_agreement(model, cases: list[dict]) -> dict:
     """Spearman correlation between the learned predictor's and the oracle's cost of the same samples, per task."""

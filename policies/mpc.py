@@ -146,14 +146,14 @@ class VisualMPC:
             else:
                 proposal = lambda n: self.proposal.sample(batch, n, **kwargs)[0].cpu().numpy()
         scored = self.scored_steps()
-        cost = lambda seqs: self.predictor.predict(seqs[:, :scored], images=False).cost(self.goal_pixels)
+        cost_by = lambda predictor: lambda seqs: predictor.predict(seqs[:, :scored], images=False).cost(self.goal_pixels)
         h, a = self.cfg.cem.horizon, len(self.cfg.cem.action_limit)
         fixed = [np.zeros((h, a))] + ([self.mean] if self.mean is not None else [])  # keep still; the previous plan, shifted
         recheck = None
         if self.exact is not None and self.cfg.recheck:
             self.exact.set_context(context)
-            recheck = lambda seqs: self.exact.predict(seqs[:, :scored], images=False).cost(self.goal_pixels)
-        result = plan(cost, self.cfg.cem, self.rng, proposal, self.mean if self.cfg.warm_start else None, candidates=fixed,
+            recheck = cost_by(self.exact)
+        result = plan(cost_by(self.predictor), self.cfg.cem, self.rng, proposal, self.mean if self.cfg.warm_start else None, candidates=fixed,
                       recheck=recheck, recheck_top=self.cfg.recheck)
         n = self.cfg.replan_every
         self.replans += 1

@@ -29,6 +29,7 @@ import numpy as np
 from gvf_data.camera import Camera
 from gvf_data.constants import STATE_NAMES
 from gvf_data.env import EnvConfig, TabletopEnv
+from gvf_data.scene import TIMESTEP_RANGE
 from gvf.policies.prediction import PlanningContext, Prediction
 
 
@@ -40,7 +41,7 @@ def rollout_config(config: EnvConfig, timestep: float) -> EnvConfig:
     """The world's config with the rollouts' physics step (s): the control step in whole physics steps, no finer than
     the world's and no coarser than the scene allows (its steps are whole too: 0.2 s / 0.004 s = 50)."""
     control, world = 1.0 / config.control_hz, config.scene.timestep
-    coarsest = 0.01  # SceneConfig's bound
+    coarsest = TIMESTEP_RANGE[1]
     n = control / timestep
     if not (world - 1e-12 <= timestep <= coarsest + 1e-12 and abs(n - round(n)) < 1e-6):
         raise ValueError(f"--oracle-timestep {timestep:g} s must split the {control:g} s control step into whole physics steps, "
