@@ -281,3 +281,58 @@ def test_first_replan_tells_sequences_that_lift_the_tool_from_those_that_do_not(
         assert not lifts_tool(sim, snap, np.zeros_like(seq)) and not lifts_tool(sim, snap, seq[:5])
     finally:
         env.close(), sim.close()
+
+
+def test_validation_scenes_are_other_solvable_scenes_of_the_suites_tasks():
+    """select_proposal's held-out scenes: the suite task's family and tool at other scene seeds (none the suite's,
+    drawn again alike), other layouts, each one the scripted demonstrator solves."""
+    from select_proposal import VALIDATION_SEED, validation_scenes
+    from gvf.pipelines.demonstrator import ScriptedDemonstrator
+
+    spec = get_task("seen_scrape_scraper")
+    env = TabletopEnv()
+    try:
+        scenes = validation_scenes(env, [spec], 2)
+        assert [s[:2] for s in validation_scenes(env, [spec], 2)] == [s[:2] for s in scenes]
+        suite_layout = spec.instance().layout
+        for name, seed, task in scenes:
+            assert name == spec.name and seed >= VALIDATION_SEED and task.family == "scrape"
+            assert task.layout.objects[0].spec.name == spec.tool and task.layout != suite_layout
+            demo = ScriptedDemonstrator(task, env, np.random.default_rng(seed))
+            assert play(env, task, lambda obs, t: demo.act(obs))["success"]
+        assert scenes[0][2].layout != scenes[1][2].layout
+    finally:
+        env.close()
+
+
+def test_the_candidates_are_the_checkpoints_then_the_final_model(tmp_path):
+    """select_proposal scores the checkpoints asked for, then the run's final model, labelled by how it was made."""
+    import json
+    from select_proposal import candidates
+
+    (tmp_path / "train_info.json").write_text(json.dumps({"steps": 6000, "average_from": 4000}))
+    assert candidates(tmp_path, [3000, 5500]) == [
+        ("step 3000", tmp_path / "checkpoints" / "003000" / "pretrained_model"),
+        ("step 5500", tmp_path / "checkpoints" / "005500" / "pretrained_model"),
+        ("average from 4000", tmp_path / "pretrained_model")]
+    (tmp_path / "train_info.json").write_text(json.dumps({"steps": 6000, "average_from": None}))
+    assert candidates(tmp_path, [])[-1][0] == "step 6000"
+
+
+def test_the_pick_is_the_most_held_out_scenes_solved_and_the_summary_ranks_it_against_the_suite():
+    from select_proposal import summary
+
+    def row(run, label, solved, sample, suite):
+        return {"run": run, "label": label, "validation": {"solved": solved, "sample_success": sample, "grasp_rate": solved},
+                "test": [{"solved": s, "grasp_rate": s} for s in suite]}
+
+    rows = [row("a", "step 5000", 0.3, 0.05, [0.2, 0.4]), row("a", "step 6000", 0.4, 0.01, [0.5, 0.5]),
+            row("a", "average", 0.4, 0.02, [0.3, 0.3]), row("b", "step 6000", 0.1, 0.0, [0.1, 0.1])]
+    out = summary(rows)
+    assert out["runs"]["a"] == {"validation_pick": {"label": "average", "test_solved": 0.3, "test_grasp_rate": 0.3},
+                                "final": {"label": "average", "test_solved": 0.3, "test_grasp_rate": 0.3},
+                                "test_best": {"label": "step 6000", "test_solved": 0.5, "test_grasp_rate": 0.5}}
+    assert out["runs"]["b"]["validation_pick"]["label"] == "step 6000"
+    assert 0.5 < out["spearman_solved"] < 1.0  # the two ties at 0.4 split 0.5 and 0.3 on the suite
+    assert summary([{**r, "test": []} for r in rows])["runs"]["a"] == {"validation_pick": {"label": "average"},
+                                                                       "final": {"label": "average"}}
