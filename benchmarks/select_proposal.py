@@ -123,6 +123,12 @@ def main() -> None:
     parser.add_argument("--out", required=True)
     args = parser.parse_args()
     steps = [int(s) for s in args.steps.split(",") if s]
+    for flag, value, least in (("--scenes", args.scenes, 1), ("--samples", args.samples, 1),
+                               ("--near-grasp", args.near_grasp, 1), ("--draws", args.draws, 0)):
+        if value < least:
+            parser.error(f"{flag} must be at least {least}, got {value}")
+    if not args.temperature > 0:
+        parser.error(f"--temperature must be positive (1 = the model itself), got {args.temperature}")
     for run in map(Path, args.run):
         missing = ["train_info.json"] * (not (run / "train_info.json").exists()) + [
             f"checkpoints/{s:06d}" for s in steps if not (run / "checkpoints" / f"{s:06d}").is_dir()]
