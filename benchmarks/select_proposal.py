@@ -34,6 +34,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).parent))
 from proposal_quality import oracle_best_of_m, play  # noqa: E402
 
+from gvf_data.dataset import write_atomic  # noqa: E402
 from gvf_data.env import TabletopEnv  # noqa: E402
 from gvf_data.tasks import suite  # noqa: E402
 from gvf.pipelines.demonstrator import ScriptedDemonstrator  # noqa: E402
@@ -163,9 +164,7 @@ def main() -> None:
             print(f"{run} {label}: validation grasp {row['validation']['grasp_rate']:.3f} solved "
                   f"{row['validation']['solved']:.3f} sample {row['validation']['sample_success']:.4f}; test {tests} "
                   f"({time.time() - t0:.0f} s)", flush=True)
-            tmp = out.with_suffix(".tmp")
-            tmp.write_text(json.dumps(report, indent=1))
-            os.replace(tmp, out)
+            write_atomic(out, json.dumps(report, indent=1).encode())
     env.close()
 
 
