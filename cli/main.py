@@ -455,7 +455,7 @@ TRAINABLE = {"proposal": "the action proposal model g_theta (MDN over action seq
 
 # Options of one model only: refused with another (the dataclass of each trainer holds the defaults)
 PROPOSAL_ONLY = ("components", "window", "shift", "grasp_weight", "pile_weight", "pose_input", "points_input", "conv_kernel",
-                 "point_temperature", "plan_modes", "pixels_input", "every_start", "early_share", "init_from", "average_from")
+                 "point_temperature", "plan_modes", "pixels_input", "table_offsets", "every_start", "early_share", "init_from", "average_from")
 PREDICTOR_ONLY = ("preset", "loss", "change_weight", "transforms", "push", "warmup", "track_weight", "track_points",
                   "track_tools", "track_balance")
 DEFAULT = " (default: the trainer config's, recorded in train_info.json)"
@@ -488,6 +488,9 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
                                                        "sampled sequence (1 = the paper's per-step mixture only)."),
               pixels_input: Optional[str] = typer.Option(None, help="proposal/imitation: the task's pixels read beside the image: "
                                                          "none (the paper's model), designated (the pieces' centroid) or task (and their goals')."),
+              table_offsets: Optional[bool] = typer.Option(None, "--table-offsets", help="proposal/imitation: feed every later LSTM "
+                                                           "step the task's pixels on the table relative to the commanded pose (needs "
+                                                           "--pixels-input and --pose-input; not in the paper)."),
               every_start: Optional[bool] = typer.Option(None, "--every-start", help="proposal/imitation: training windows start "
                                                          "at every frame of a demo, the last ones padded (default: where a whole window follows)."),
               early_share: Optional[float] = typer.Option(None, help="proposal/imitation: with --every-start, the share of windows "
@@ -520,7 +523,7 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
 
     options = dict(components=components, window=window, shift=shift, grasp_weight=grasp_weight, pile_weight=pile_weight,
                    pose_input=pose_input, points_input=points_input, conv_kernel=conv_kernel, point_temperature=point_temperature,
-                   plan_modes=plan_modes, pixels_input=pixels_input,
+                   plan_modes=plan_modes, pixels_input=pixels_input, table_offsets=table_offsets,
                    every_start=every_start, early_share=early_share, init_from=init_from, average_from=average_from, preset=preset,
                    loss=loss, change_weight=change_weight,
                    transforms=transforms, push=push, warmup=warmup, track_weight=track_weight, track_points=track_points,

@@ -88,6 +88,9 @@ class TrainConfig:
     pixels_input: str = "none"
     """The task's pixels the model reads beside the image (policies/proposal.py): none (the paper's model), designated
     (where the pieces to move are) or task (and their goals)."""
+    table_offsets: bool = False
+    """Feed every later LSTM step the task's pixels on the table relative to the commanded pose (policies/proposal.py); needs
+    --pixels-input and --pose-input; False = none."""
     every_start: bool = False
     """Windows start at every frame of a demo (those near its end padded), not only where `horizon` actions follow: so the
     model learns to go on from any frame, as the planner's replans and on-policy collection condition it; with a window
@@ -130,6 +133,9 @@ class TrainConfig:
             raise ValueError(f"--plan-modes must be 1 (none) to 64 sequence-level modes, got {self.plan_modes}")
         if self.pixels_input not in PIXEL_INPUTS:
             raise ValueError(f"--pixels-input must be one of {', '.join(PIXEL_INPUTS)}, got {self.pixels_input!r}")
+        if self.table_offsets and (self.pixels_input == "none" or not self.pose_input):
+            raise ValueError("--table-offsets places the task's pixels relative to the commanded pose: add --pixels-input "
+                             "designated|task and --pose-input")
         if not 0 <= self.early_share < 1:
             raise ValueError(f"--early-share must be in [0, 1) (the share of windows drawn as without --every-start), got {self.early_share}")
         if self.early_share and not self.every_start:
@@ -360,7 +366,7 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
                        horizon=cfg.horizon, num_components=cfg.num_components, grasp_weight=cfg.grasp_weight, pile_weight=cfg.pile_weight,
                        pose_input=cfg.pose_input,
                        points_input=cfg.points_input, conv_kernel=cfg.conv_kernel, point_temperature=cfg.point_temperature,
-                       plan_modes=cfg.plan_modes, pixels_input=cfg.pixels_input, push_to_hub=False)
+                       plan_modes=cfg.plan_modes, pixels_input=cfg.pixels_input, table_offsets=cfg.table_offsets, push_to_hub=False)
     grasp = grasp_labels(episodes) if cfg.grasp_weight > 0 else None
     pile = pile_labels(episodes) if cfg.pile_weight > 0 else None
     inputs = {PIXELS_KEY: pixel_inputs(episodes, cfg.pixels_input, (h, w))} if cfg.pixels_input != "none" else {}
@@ -375,7 +381,7 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
             "shift": cfg.shift, "grasp_weight": cfg.grasp_weight, "pile_weight": cfg.pile_weight, "pose_input": cfg.pose_input,
             "points_input": cfg.points_input, "conv_kernel": cfg.conv_kernel, "point_temperature": cfg.point_temperature,
             "plan_modes": cfg.plan_modes, "every_start": cfg.every_start, "early_share": cfg.early_share,
-            "pixels_input": cfg.pixels_input, "average_from": cfg.average_from}
+            "pixels_input": cfg.pixels_input, "table_offsets": cfg.table_offsets, "average_from": cfg.average_from}
 
     def loss_fn(step: int):
         batch = sample_windows(train_set, rng, cfg.batch_size, cfg.horizon, pconf.goal_conditioned, device, cfg.every_start, rows,

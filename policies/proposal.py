@@ -31,6 +31,13 @@ is given both at test time (the cost is the designated pixels' distance to their
 paper reads neither. With "designated" it stays goal-blind but need not find the pile in the image itself; with
 "task" it is told the push, as the imitation baseline is told it by the goal image.
 
+Optional, not in the paper (`table_offsets`, with `pixels_input` and `pose_input`): every later LSTM step also reads
+where the task's pixels lie on the table as seen from the commanded fingertips: each centroid's camera ray met with the
+plane of the pieces' centres (the scene's fixed camera, kept as buffers), minus the pose's x, y. The carry behind the
+pile and the push to the goals are moves relative to those points; from image coordinates a layer must learn the
+perspective itself (a linear map from pixels to the table is 1.2 cm off at the median, 4.4 cm at worst, over the
+workspace). Nothing is privileged: the pixels are the planner's, the camera the scene's, the pose s_1 plus the actions.
+
 Optional (`point_temperature`): the spatial soft-argmax divides the feature maps by a learned temperature (one
 scalar, started at 1), as Levine et al. (2016) learn theirs; the paper does not say. After batch norm and ReLU the
 maps are O(1) over 48 x 64 positions, so each softmax spreads over much of the image and its expected position is
@@ -74,6 +81,7 @@ PAD_KEY = "action_is_pad"  # (B, T) True where a window runs past its episode's 
 GRASP_DIM = 4  # the head's output: standardised x, y, cos 2 yaw, sin 2 yaw
 PIXELS_KEY = "task_pixels"  # (B, P) the designated pixels' centroid [and their goals'] in [-1, 1] (pixels_input)
 PIXEL_INPUTS = {"none": 0, "designated": 2, "task": 4}  # pixels_input -> P, the numbers it adds to the feature points
+TABLE_Z = 0.0025  # (m) the plane table_offsets meets the pixels' rays with: the crumbs' centres (a task's pixels are centres)
 PILE_KEY = "pile_target"  # (B, 2) training label: x, y of the centroid of the pieces the demo moves (NaN: none moved)
 
 
@@ -101,6 +109,8 @@ class ProposalConfig(PreTrainedConfig):
         point_temperature: learn the spatial soft-argmax's temperature (module docstring); False = a fixed 1.
         plan_modes: sequence-level modes Z drawn once per sequence (module docstring); 1 = the paper's model.
         pixels_input: none (the paper's model), designated, or task (designated and goal pixels; module docstring).
+        table_offsets: feed every later LSTM step the task's pixels on the table relative to the commanded pose (module
+            docstring; needs pixels_input and pose_input).
         lr: Adam learning rate.
     """
 
@@ -122,6 +132,7 @@ class ProposalConfig(PreTrainedConfig):
     point_temperature: bool = False
     plan_modes: int = 1
     pixels_input: str = "none"
+    table_offsets: bool = False
     lr: float = 1e-3
     normalization_mapping: dict[str, NormalizationMode] = field(default_factory=lambda: {
         "VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.MEAN_STD, "ACTION": NormalizationMode.MEAN_STD})
@@ -146,6 +157,9 @@ class ProposalConfig(PreTrainedConfig):
             raise ValueError(f"pile_weight must be >= 0 (0 = no auxiliary pile-position loss), got {self.pile_weight}")
         if self.pixels_input not in PIXEL_INPUTS:
             raise ValueError(f"pixels_input must be one of {', '.join(PIXEL_INPUTS)}, got {self.pixels_input!r}")
+        if self.table_offsets and (self.pixels_input == "none" or not self.pose_input):
+            raise ValueError("table_offsets places the task's pixels relative to the commanded pose: it needs pixels_input "
+                             f"designated or task (got {self.pixels_input!r}) and pose_input (got {self.pose_input})")
         if self.pose_input and self.action_dim > self.state_dim:
             raise ValueError(f"pose_input adds the actions to the state's first entries: action_dim ({self.action_dim}) must be "
                              f"<= state_dim ({self.state_dim})")
@@ -276,6 +290,29 @@ class SpatialSoftArgmax(nn.Module):
         return torch.cat([ex, ey], dim=-1)
 
 
+class TableRay(nn.Module):
+    """(B, 2K) points in the soft-argmax's [-1, 1] image coordinates -> (B, K, 2) x, y (m) where their camera rays meet
+    the plane z = TABLE_Z: the scene's fixed camera (gvf_data.camera.Camera.unproject, in torch), kept as buffers."""
+
+    def __init__(self, size: tuple[int, int]):
+        super().__init__()
+        from gvf_data.camera import Camera
+
+        cam = Camera.for_scene(*size)
+        self.register_buffer("pos", torch.tensor(cam.pos, dtype=torch.float32))  # (3,)
+        self.register_buffer("rot", torch.tensor(cam.rot, dtype=torch.float32))  # (3, 3) columns: the camera's axes
+        self.register_buffer("focal", torch.tensor(cam.focal, dtype=torch.float32))
+        self.size = size
+
+    def forward(self, coords: Tensor) -> Tensor:
+        h, w = self.size
+        xy = coords.reshape(coords.shape[0], -1, 2)  # (B, K, 2) in [-1, 1]
+        u, v = (xy[..., 0] + 1) * (w - 1) / 2, (xy[..., 1] + 1) * (h - 1) / 2  # pixels (pixel_coordinates inverted)
+        ray = torch.stack([(u - w / 2) / self.focal, -(v - h / 2) / self.focal, -torch.ones_like(u)], -1) @ self.rot.T
+        t = (TABLE_Z - self.pos[2]) / ray[..., 2]  # (B, K) along each ray to the plane
+        return (self.pos + t[..., None] * ray)[..., :2]
+
+
 class ImageEncoder(nn.Module):
     """Three k x k convs (the paper's 3x3, 32 filters, batch norm, ReLU), then spatial soft-argmax feature points."""
 
@@ -306,7 +343,8 @@ class ProposalPolicy(PreTrainedPolicy):
         n_points = 2 * cfg.conv_channels * (2 if cfg.goal_conditioned else 1) + PIXEL_INPUTS[cfg.pixels_input]
         self.g_e = nn.Linear(n_points + cfg.state_dim, cfg.embed_dim)
         # g_a reads a_{t-1}, with pose_input the commanded pose, with points_input the first frame's feature points.
-        step_inputs = cfg.action_dim * (2 if cfg.pose_input else 1) + (n_points if cfg.points_input else 0)
+        step_inputs = (cfg.action_dim * (2 if cfg.pose_input else 1) + (n_points if cfg.points_input else 0)
+                       + (PIXEL_INPUTS[cfg.pixels_input] if cfg.table_offsets else 0))
         self.g_a = nn.Linear(step_inputs, cfg.embed_dim)
         self.lstm = nn.LSTMCell(cfg.embed_dim, cfg.hidden_dim)
         k, a = cfg.num_components, cfg.action_dim
@@ -319,6 +357,8 @@ class ProposalPolicy(PreTrainedPolicy):
             self.mode_head = nn.Linear(cfg.embed_dim, cfg.plan_modes)
             self.mode_embed = nn.Embedding(cfg.plan_modes, cfg.embed_dim)
         self.norm = Standardizer(cfg.state_dim, cfg.action_dim)  # set from the dataset by the trainer
+        if cfg.table_offsets:  # the scene's camera, saved with the weights: a checkpoint unprojects as it was trained
+            self.table_ray = TableRay(cfg.image_shape[1:])
         self.reset()
 
     # ---- LeRobot's policy interface ----------------------------------------------------------------
@@ -465,6 +505,10 @@ class ProposalPolicy(PreTrainedPolicy):
             inputs.append((pose - self.norm.state_mean[:a]) / self.norm.state_std[:a])
         if self.config.points_input:
             inputs.append(points)
+        if self.config.table_offsets:  # the task's pixels (the last P entries of points) on the table, from the fingertips
+            pixels = points[:, points.shape[1] - PIXEL_INPUTS[self.config.pixels_input]:]  # (B, P)
+            offsets = self.table_ray(pixels) - pose[:, None, :2]  # (B, P/2, 2) metres
+            inputs.append((offsets / self.norm.state_std[:2]).flatten(1))
         h, c = self.lstm(F.relu(self.g_a(torch.cat(inputs, dim=-1))), hc)
         return self.mixture(self.head(h), temperature, mode_temperature), (h, c)
 

@@ -402,12 +402,14 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     assert bad.returncode == 2 and "add --every-start" in bad.stderr and not (tmp_path / "x").exists()
     bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--every-start", "--early-share", 1)
     assert bad.returncode == 2 and "--early-share must be in [0, 1)" in bad.stderr and not (tmp_path / "x").exists()
+    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pose-input", "--table-offsets")
+    assert bad.returncode == 2 and "add --pixels-input designated|task and --pose-input" in bad.stderr and not (tmp_path / "x").exists()
     bad = refuse_here("train", "predictor", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pose-input")
     assert bad.returncode == 2 and "--pose-input is not an option of gvf train predictor" in bad.stderr
     info = json.loads(run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "shifted", "--steps", 3,
                               "--batch-size", 4, "--shift", 4, "--grasp-weight", 1, "--pile-weight", 1, "--pose-input", "--points-input",
                               "--conv-kernel", 5, "--point-temperature", "--plan-modes", 3, "--pixels-input", "designated",
-                              "--json").stdout)
+                              "--table-offsets", "--json").stdout)
     assert info["shift"] == 4 and info["plan_modes"] == 3 and info["grasp_weight"] == 1 and np.isfinite(info["val_nll"])
     assert info["pose_input"] is True and info["points_input"] is True and info["conv_kernel"] == 5 and info["point_temperature"] is True
     reloaded = load_model(tmp_path / "shifted", PROPOSERS)
@@ -419,6 +421,8 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     assert info["pile_weight"] == 1 and info["pile_point_cm"] > 0 and info["pile_point_cm_constant"] > 0, "and its pile's"
     assert reloaded.config.pile_weight == 1 and reloaded.pile_head.out_features == 2
     assert info["pixels_input"] == reloaded.config.pixels_input == "designated"
+    assert info["table_offsets"] is reloaded.config.table_offsets is True
+    assert torch.allclose(reloaded.table_ray.pos, torch.tensor([0.0, -0.48, 0.56])), "the scene's camera, saved with the weights"
 
 
 def test_random_shift_translates_each_image_by_its_own_offset_and_copies_the_edges():
@@ -767,3 +771,52 @@ def test_the_planner_samples_near_the_grasp_when_asked():
     env.close()
     with pytest.raises(ValueError, match="near_grasp must be >= 1"):
         MPCConfig(near_grasp=0)
+
+
+def test_table_ray_meets_the_table_where_the_camera_projects_from_and_needs_pixels_and_pose():
+    from gvf_data.camera import Camera
+    from gvf.policies.proposal import TABLE_Z, TableRay, pixel_coordinates
+
+    cam = Camera.for_scene(48, 64)
+    world = np.c_[np.random.default_rng(0).uniform(-0.2, 0.2, (6, 2)), np.full(6, TABLE_Z)]  # (6, 3) on the plane
+    coords = torch.cat([pixel_coordinates(uv, (48, 64)) for uv in cam.project(world)])[None]  # (1, 12) in [-1, 1]
+    np.testing.assert_allclose(TableRay((48, 64))(coords)[0].numpy(), world[:, :2], atol=1e-5)
+    for kw in ({"pose_input": True}, {"pixels_input": "task"}):
+        with pytest.raises(ValueError, match="table_offsets places the task's pixels relative to the commanded pose"):
+            make_policy(table_offsets=True, **kw)
+
+
+def test_a_table_offsets_model_steps_onto_the_designated_point_from_any_start():
+    """Blank images, random start poses: the two actions carry the hand to the table point under the designated pixel,
+    half the way each. With the offsets the step reads that move itself (it is the input, scaled), so the model must
+    learn only the identity, where from the pixel and the pose alone it would have to learn the camera's perspective."""
+    from gvf.policies.proposal import PIXELS_KEY, TableRay
+
+    policy = make_policy(k=1, pixels_input="designated", horizon=2, pose_input=True, table_offsets=True).train()
+    policy.set_normalization({"observation.state": {"mean": [0.0] * 5, "std": [0.1] * 5},
+                              "action": {"mean": [0.0] * 4, "std": [0.05] * 4}})
+    ray, gen = TableRay((48, 64)), torch.Generator().manual_seed(0)
+
+    def windows(n):
+        pixels = 1.6 * torch.rand(n, 2, generator=gen) - 0.8  # (B, 2) in [-0.8, 0.8]: on the table, in view
+        state = torch.zeros(n, 5)
+        state[:, :2] = 0.3 * torch.rand(n, 2, generator=gen) - 0.15  # (B, 2) the start's x, y
+        move = ray(pixels)[:, 0] - state[:, :2]  # (B, 2) start -> the designated point, metres
+        action = torch.zeros(n, 2, 4)
+        action[:, :, :2] = move[:, None] / 2
+        return {IMAGE_KEY: torch.zeros(n, 3, 48, 64), "observation.state": state, "action": action, PIXELS_KEY: pixels}
+
+    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    for _ in range(200):
+        loss, _ = policy(windows(16))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    policy.eval()
+    test = windows(16)
+    seqs = torch.cat([policy.sample({k: v[i:i + 1] for k, v in test.items()}, 4, temperature=0.01)[0] for i in range(16)])
+    reached = test["observation.state"].repeat_interleave(4, 0)[:, :2] + seqs[:, :, :2].sum(1)  # (64, 2) where the hand ends
+    goal = (test["observation.state"][:, :2] + 2 * test["action"][:, 0, :2]).repeat_interleave(4, 0)
+    err = (reached - goal).norm(dim=-1).median()
+    assert err < 0.1 * (2 * test["action"][:, 0, :2]).norm(dim=-1).median(), err  # within a tenth of the carry (without the
+    # offsets, the same 200 steps leave it about as far off as the carry itself)
