@@ -654,6 +654,20 @@ def test_pixel_coordinates_are_the_soft_argmax_frame_and_a_task_pixels_model_nee
         make_policy(pixels_input="goal")
 
 
+def fit_then_sample(policy, windows, steps: int, samples: int):
+    """Adam on `windows(16)` batches for `steps`, then 16 test windows and `samples` near-greedy samples of each:
+    (the test batch, (16, samples, T, A) sequences)."""
+    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    for _ in range(steps):
+        loss, _ = policy(windows(16))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    policy.eval()
+    test = windows(16)
+    return test, torch.cat([policy.sample({k: v[i:i + 1] for k, v in test.items()}, samples, temperature=0.01) for i in range(16)])
+
+
 def test_a_pixels_model_learns_to_go_where_the_designated_pixels_say():
     """Blank images, so only the pixel input can tell: the first action is the designated centroid's coordinates."""
     from gvf.policies.proposal import PIXELS_KEY
@@ -670,16 +684,8 @@ def test_a_pixels_model_learns_to_go_where_the_designated_pixels_say():
         # (small blank images: nothing to see, and half the pixels of the 48 x 64 frames)
         return {IMAGE_KEY: torch.zeros(n, 3, 32, 48), "observation.state": torch.zeros(n, 5), "action": action, PIXELS_KEY: pixels}
 
-    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
-    for _ in range(300):
-        loss, _ = policy(windows(16))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    policy.eval()
-    test = windows(16)
-    first = torch.stack([policy.sample({k: v[i:i + 1] for k, v in test.items()}, 8, temperature=0.01)[0, :, 0, :2].mean(0)
-                         for i in range(16)])  # (16, 2) the mean first step per window
+    test, seqs = fit_then_sample(policy, windows, 300, 8)
+    first = seqs[:, :, 0, :2].mean(1)  # (16, 2) the mean first step per window
     err = (first - test["action"][:, 0, :2]).norm(dim=-1).median()
     assert err < 0.2 * test["action"][:, 0, :2].norm(dim=-1).median(), err
 
@@ -806,15 +812,8 @@ def test_a_table_offsets_model_steps_onto_the_designated_point_from_any_start():
         action[:, :, :2] = move[:, None] / 2
         return {IMAGE_KEY: torch.zeros(n, 3, 48, 64), "observation.state": state, "action": action, PIXELS_KEY: pixels}
 
-    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
-    for _ in range(200):
-        loss, _ = policy(windows(16))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    policy.eval()
-    test = windows(16)
-    seqs = torch.cat([policy.sample({k: v[i:i + 1] for k, v in test.items()}, 4, temperature=0.01)[0] for i in range(16)])
+    test, seqs = fit_then_sample(policy, windows, 200, 4)
+    seqs = seqs.flatten(0, 1)  # (64, 2, 4)
     reached = test["observation.state"].repeat_interleave(4, 0)[:, :2] + seqs[:, :, :2].sum(1)  # (64, 2) where the hand ends
     goal = (test["observation.state"][:, :2] + 2 * test["action"][:, 0, :2]).repeat_interleave(4, 0)
     err = (reached - goal).norm(dim=-1).median()
