@@ -495,19 +495,26 @@ class ProposalPolicy(PreTrainedPolicy):
             embed = embed + self.mode_embed(mode)
         return self.lstm(embed)
 
+    def table_points(self, points: Tensor) -> Tensor | None:
+        """(B, P/2, 2) x, y (m) on the table of the task's pixels (the last P entries of `points`) for table_offsets, once
+        per rollout (they are the first frame's: the same at every step); None for a model without the option."""
+        if not self.config.table_offsets:
+            return None
+        return self.table_ray(points[:, points.shape[1] - PIXEL_INPUTS[self.config.pixels_input]:])
+
     def step(self, prev_action: Tensor, hc: tuple[Tensor, Tensor], temperature: float = 1.0, pose: Tensor | None = None,
-             points: Tensor | None = None, mode_temperature: float | None = None):
+             points: Tensor | None = None, mode_temperature: float | None = None, table: Tensor | None = None):
         """One LSTM step on g_a(a_{t-1}) (normalised units; with pose_input, also the commanded pose (B, A) in
-        data units; with points_input, also the first frame's feature points (B, 2C)) -> (mixture over a_t, new state)."""
+        data units; with points_input, also the first frame's feature points (B, 2C); with table_offsets, table_points
+        (B, P/2, 2)) -> (mixture over a_t, new state)."""
         inputs = [prev_action]
         if self.config.pose_input:
             a = prev_action.shape[-1]
             inputs.append((pose - self.norm.state_mean[:a]) / self.norm.state_std[:a])
         if self.config.points_input:
             inputs.append(points)
-        if self.config.table_offsets:  # the task's pixels (the last P entries of points) on the table, from the fingertips
-            pixels = points[:, points.shape[1] - PIXEL_INPUTS[self.config.pixels_input]:]  # (B, P)
-            offsets = self.table_ray(pixels) - pose[:, None, :2]  # (B, P/2, 2) metres
+        if self.config.table_offsets:  # the task's pixels on the table (table_points), from the fingertips
+            offsets = table - pose[:, None, :2]  # (B, P/2, 2) metres
             inputs.append((offsets / self.norm.state_std[:2]).flatten(1))
         h, c = self.lstm(F.relu(self.g_a(torch.cat(inputs, dim=-1))), hc)
         return self.mixture(self.head(h), temperature, mode_temperature), (h, c)
@@ -538,9 +545,10 @@ class ProposalPolicy(PreTrainedPolicy):
         # Commanded pose before step t: s_1 plus the actions before it (B, T, A).
         pose = batch[STATE_KEY][:, None, : raw.shape[-1]] + torch.cumsum(raw, dim=1) - raw
         prev = torch.zeros_like(actions[:, 0])  # a_0 = 0 marks the start
+        table = self.table_points(points)  # (B, P/2, 2) or None
         dists = []
         for t in range(actions.shape[1]):
-            dist, hc = self.step(prev, hc, pose=pose[:, t], points=points)
+            dist, hc = self.step(prev, hc, pose=pose[:, t], points=points, table=table)
             dists.append(dist)
             prev = actions[:, t]
         return dists
@@ -579,14 +587,15 @@ class ProposalPolicy(PreTrainedPolicy):
         else:
             hc = tuple(x.repeat_interleave(num_samples, 0) for x in self.start(embed))  # (B*M, H) each
         points = points.repeat_interleave(num_samples, 0)  # (B*M, 2C)
+        table = self.table_points(points)  # (B*M, P/2, 2) or None
         prev = torch.zeros(n, self.config.action_dim, device=embed.device)
         pose = batch[STATE_KEY][:, : self.config.action_dim].repeat_interleave(num_samples, 0)  # (B*M, A) commanded, data units
         for taken in (prefix.to(embed.device).repeat_interleave(num_samples, 0).unbind(1) if prefix is not None else ()):  # (B*M, A) each
-            _, hc = self.step(prev, hc, pose=pose, points=points)
+            _, hc = self.step(prev, hc, pose=pose, points=points, table=table)
             prev, pose = self.norm.action(taken), pose + taken
         out = []
         for t in range(horizon):
-            dist, hc = self.step(prev, hc, temperature, pose, points, mode_temperature)
+            dist, hc = self.step(prev, hc, temperature, pose, points, mode_temperature, table)
             prev = self._draw(dist, uniform[:, t], normal[:, t])  # (B*M, A)
             pose = pose + self.norm.unaction(prev)
             out.append(prev)
