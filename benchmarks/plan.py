@@ -1,7 +1,7 @@
 """Time of one CEM replan with each predictor preset, next to this machine's convolution throughput, in one run.
 
-    .venv/bin/python benchmarks/plan.py [--samples 100] [--horizon 21] [--iterations 3] [--presets paper,lean,tiny]
-        (a preset may name transformations: --presets lean,lean:cdna+hand)
+    .venv/bin/python benchmarks/plan.py [--samples 100] [--horizon 21] [--iterations 3] [--presets paper,lean,tiny,points]
+        (a preset may name transformations: --presets lean,lean:cdna+hand; `points` is the points predictor)
 
 For each preset: one full replan through the real code path (policies.cem.plan over LearnedPredictor with
 the equation-9 pixel cost; untrained weights cost the same as trained ones), the FLOPs it spends (counted
@@ -31,6 +31,7 @@ from gvf.policies.cem import CEMConfig, plan
 from gvf.policies.prediction import PlanningContext
 from gvf.policies.mpc import LearnedPredictor
 from gvf.policies.oracle_predictor import SimOraclePredictor
+from gvf.policies.points import PointsConfig, PointsModel, PointsPredictor
 from gvf.policies.predictor import PredictorConfig, VideoPredictor, step_flops
 
 
@@ -46,11 +47,33 @@ def conv_throughput(repeats: int = 10) -> float:
     return flops * repeats / (time.perf_counter() - t0) / 1e9
 
 
+def time_replan(pred, cem: CEMConfig, rng: np.random.Generator) -> float:
+    """Seconds of one replan (after a warm-up) with `pred` set in a situation with one designated pixel."""
+    cost = lambda seqs: pred.predict(seqs, images=False).cost(np.array([[40.0, 10.0]]))
+    plan(cost, CEMConfig(samples=4, horizon=cem.horizon, iterations=1, elites=2, action_repeat=cem.action_repeat), rng)  # warm-up
+    t0 = time.perf_counter()
+    plan(cost, cem, rng)
+    return time.perf_counter() - t0
+
+
+def points_replan_seconds(cem: CEMConfig) -> dict:
+    """One replan with the points predictor (policies/points.py), untrained: it costs what a trained one costs."""
+    pred = PointsPredictor(PointsModel(PointsConfig(device="cpu", push_to_hub=False)))
+    rng = np.random.default_rng(0)
+    frames = (rng.random((1, 48, 64, 3)) * 255).astype(np.uint8)
+    pred.set_context(PlanningContext(frames, np.array([0.0, 0.0, 0.05, 0.0, 0.09], np.float32), np.zeros((0, 4), np.float32),
+                                     np.array([[30.0, 20.0]]), np.array([[30.0, 20.0]])))
+    return {"preset": "points", "seconds_per_replan": round(time_replan(pred, cem, rng), 3),
+            "parameters": sum(p.numel() for p in pred.model.parameters())}
+
+
 def replan_seconds(spec: str, cem: CEMConfig) -> dict:
     """spec: a preset name, optionally with transformations as the predictor benchmark names them (lean:cdna+hand,
-    lean:hand+push): without `push` the contact prior is off."""
+    lean:hand+push): without `push` the contact prior is off; `points`: the points predictor."""
     from predictor_transforms import parse_variant  # the benchmark beside this one: one grammar for both
 
+    if spec == "points":
+        return points_replan_seconds(cem)
     preset, _, variant = spec.partition(":")
     extra = {}
     if variant:
@@ -62,12 +85,7 @@ def replan_seconds(spec: str, cem: CEMConfig) -> dict:
     frames = (rng.random((cfg.context_frames, 48, 64, 3)) * 255).astype(np.uint8)
     pred.set_context(PlanningContext(frames, np.zeros(5, np.float32), np.zeros(((cfg.context_frames - 1) * cfg.action_repeat, 4), np.float32),
                                      np.array([[30.0, 20.0]]), np.array([[30.0, 20.0]])))
-    goal = np.array([[40.0, 10.0]])
-    cost = lambda seqs: pred.predict(seqs, images=False).cost(goal)
-    plan(cost, CEMConfig(samples=4, horizon=cem.horizon, iterations=1, elites=2, action_repeat=cem.action_repeat), rng)  # warm-up
-    t0 = time.perf_counter()
-    plan(cost, cem, rng)
-    seconds = time.perf_counter() - t0
+    seconds = time_replan(pred, cem, rng)
     steps = cfg.context_frames - 1 + -(-cem.horizon // cfg.action_repeat)  # model steps per sequence, context included
     flops = step_flops(cfg) * steps * cem.samples * cem.iterations
     return {"preset": spec, "transforms": list(cfg.transforms), "push": cfg.push, "seconds_per_replan": round(seconds, 2), "mflop_per_frame": round(step_flops(cfg) / 1e6, 1),
@@ -117,8 +135,11 @@ def main() -> None:
     rows = []
     for preset in [p for p in args.presets.split(",") if p]:  # --presets "" times the oracle alone
         row = replan_seconds(preset, cem)
-        row["share_of_conv_throughput"] = round(row["gflops_per_s"] / reference, 3)
         rows.append(row)
+        if "gflops_per_s" not in row:  # the points predictor: no convolutions over frames to count
+            print(f"{preset:16s} {row['seconds_per_replan']:7.3f} s per replan  {row['parameters']} parameters")
+            continue
+        row["share_of_conv_throughput"] = round(row["gflops_per_s"] / reference, 3)
         print(f"{preset:16s} {row['seconds_per_replan']:7.2f} s per replan  {row['mflop_per_frame']:7.1f} MFLOP/frame  "
               f"{row['gflops_per_s']:6.1f} GFLOP/s ({row['share_of_conv_throughput']:.0%} of the conv reference)")
     per_replan = args.samples * args.horizon * args.iterations / 1e3

@@ -34,7 +34,7 @@ import torch
 
 from gvf_data.constants import ACTION_KEY, IMAGE_KEY, STATE_KEY
 from gvf.pipelines.predictor_data import min_frames, sample_sequences, sequence_batch
-from gvf.policies.factory import PREDICTOR, load_model
+from gvf.policies.factory import VIDEO_PREDICTOR, load_model
 from gvf.pipelines.training import load_episodes
 from gvf.policies.predictor import PredictorConfig, VideoPredictor, ground_truth_probability
 
@@ -49,7 +49,7 @@ def flow_stats(model: VideoPredictor, batch: dict) -> str:
 
 
 def diagnose(checkpoint: Path, datasets: list[Path]) -> None:
-    model = load_model(checkpoint, PREDICTOR).cpu()
+    model = load_model(checkpoint, VIDEO_PREDICTOR).cpu()
     ep = load_episodes(tuple(datasets), min_frames(model.config))
     batch = sequence_batch(ep, ep.starts[:16], model.config, "cpu", ep.ends[:16])
     print(flow_stats(model, batch))

@@ -53,9 +53,9 @@ def train(variant: str, datasets: list[str], out: Path, steps: int) -> Path:
 
 def score(run: Path, eval_root: Path, cases: list | None) -> dict:
     from gvf.pipelines.eval_predictor import held_out_episodes, ranking_agreement, sequence_quality, train_info
-    from gvf.policies.factory import PREDICTOR, load_model
+    from gvf.policies.factory import VIDEO_PREDICTOR, load_model
 
-    model = load_model(run, PREDICTOR).cpu()
+    model = load_model(run, VIDEO_PREDICTOR).cpu()
     ep, _ = held_out_episodes(run, eval_root, model.config, 40)
     q = sequence_quality(model, ep, image_metrics=False)
     info = train_info(run)

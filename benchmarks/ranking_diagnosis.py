@@ -35,7 +35,7 @@ import torch
 
 from gvf_data.tasks import suite
 from gvf.pipelines.eval_predictor import elite_gain, predict_case, ranking_samples, spearman
-from gvf.policies.factory import PREDICTOR, load_model
+from gvf.policies.factory import VIDEO_PREDICTOR, load_model
 from gvf.policies.mpc import LearnedPredictor
 from gvf.policies.warp import expected_pixels, point_pixels
 
@@ -107,7 +107,7 @@ def main() -> None:
     report = {"command": " ".join(["benchmarks/ranking_diagnosis.py", *sys.argv[1:]]), "samples": args.samples,
               "after": args.after, "seed": args.seed, "horizon": args.horizon, "moved_px": MOVED_PX, "models": {}}
     for path in args.checkpoint:
-        pred = LearnedPredictor(load_model(path, PREDICTOR).cpu().eval())
+        pred = LearnedPredictor(load_model(path, VIDEO_PREDICTOR).cpu().eval())
         rows = {case["task"]: diagnose(pred, case) for case in cases}
         report["models"][str(path)] = {"mean": summary(rows), "tasks": rows}
         print(path, json.dumps(report["models"][str(path)]["mean"]), flush=True)

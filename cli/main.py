@@ -231,7 +231,7 @@ app.add_typer(eval_app, name="eval")
 
 def _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
            proposal_share, oracle_samples, oracle_iterations, lerobot_policy=None, temperature=1.0, action_repeat=None,
-           near_grasp=1, to_budget=False, oracle_timestep=None, oracle_recheck=0):
+           near_grasp=1, to_budget=False, oracle_timestep=None, oracle_recheck=0, predictor_video=None):
     from gvf_data.env import EnvConfig
     from gvf.pipelines.evaluate import EvalSetup, action_repeat_for
     from gvf.policies.oracle_predictor import rollout_config
@@ -259,15 +259,16 @@ def _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations
     return EvalSetup(proposal, imitation, predictor, predictor_nodemo, lerobot_policy,
                      MPCConfig(cem, replan_every=replan_every, temperature=temperature, near_grasp=near_grasp, to_budget=to_budget,
                                recheck=oracle_recheck),
-                     oracle_samples, oracle_iterations, oracle_timestep)
+                     oracle_samples, oracle_iterations, predictor_video, oracle_timestep)
 
 
 MODEL_HELP = "the --out of gvf train {}"
 # The models and planner settings of gvf eval and gvf plan: declared once, used by both commands.
 PROPOSAL = typer.Option(None, help=MODEL_HELP.format("proposal"))
 IMITATION = typer.Option(None, help=MODEL_HELP.format("imitation"))
-PREDICTOR = typer.Option(None, help=MODEL_HELP.format("predictor") + " (demo + on-policy data)")
+PREDICTOR = typer.Option(None, help=MODEL_HELP.format("predictor") + " (demo + on-policy data; the points or the video kind)")
 PREDICTOR_NODEMO = typer.Option(None, help=MODEL_HELP.format("predictor") + " on random data only")
+PREDICTOR_VIDEO = typer.Option(None, help=MODEL_HELP.format("predictor --kind video") + " (the paper's model, for gvf-video)")
 LEROBOT_POLICY = typer.Option(None, "--policy", help="lerobot: a policy trained by lerobot-train (its --output_dir or a pretrained_model/).")
 SAMPLES = typer.Option(100, help="CEM: sequences per iteration (M).")
 ITERATIONS = typer.Option(3, help="CEM iterations.")
@@ -292,14 +293,15 @@ ORACLE_TIMESTEP = typer.Option(None, help="oracle*: physics step (s) of the orac
 
 @eval_app.callback()
 def eval_cmd(ctx: typer.Context,
-             method: list[str] = typer.Option([], help="Method (repeatable): gvf, vmpc, imitation, gvf-nodemo, oracle, oracle-vmpc, oracle-hand, lerobot, scripted."),
+             method: list[str] = typer.Option([], help="Method (repeatable): gvf, vmpc, imitation, gvf-nodemo, gvf-video, oracle, oracle-vmpc, oracle-hand, lerobot, scripted."),
              suite: str = typer.Option("all", help="seen, novel, choice or all."),
              task: list[str] = typer.Option([], help="Run only these tasks (repeatable)."),
              seeds: int = typer.Option(1, help="Runs per task."),
              designated: list[str] = typer.Option([], help=DESIGNATED_HELP),
              goal: list[str] = typer.Option([], help=GOAL_HELP),
              proposal: Optional[Path] = PROPOSAL, imitation: Optional[Path] = IMITATION, predictor: Optional[Path] = PREDICTOR,
-             predictor_nodemo: Optional[Path] = PREDICTOR_NODEMO, lerobot_policy: Optional[Path] = LEROBOT_POLICY,
+             predictor_nodemo: Optional[Path] = PREDICTOR_NODEMO, predictor_video: Optional[Path] = PREDICTOR_VIDEO,
+             lerobot_policy: Optional[Path] = LEROBOT_POLICY,
              samples: int = SAMPLES, iterations: int = ITERATIONS,
              horizon: int = HORIZON, elites: int = ELITES, replan_every: int = REPLAN_EVERY, proposal_share: float = PROPOSAL_SHARE, temperature: float = TEMPERATURE,
              action_repeat: Optional[int] = ACTION_REPEAT, near_grasp: int = NEAR_GRASP, to_budget: bool = TO_BUDGET,
@@ -326,7 +328,7 @@ def eval_cmd(ctx: typer.Context,
             raise ValueError(f"--seeds must be a positive number of runs per task, got {seeds}")
         setup = _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
                        proposal_share, oracle_samples, oracle_iterations, lerobot_policy, temperature, action_repeat, near_grasp,
-                       to_budget, oracle_timestep, oracle_recheck)
+                       to_budget, oracle_timestep, oracle_recheck, predictor_video)
         check_setup(methods, setup)
         reports = []
         for m in methods:
@@ -359,12 +361,13 @@ def eval_cmd(ctx: typer.Context,
 
 @app.command("plan")
 def plan_cmd(task: str = typer.Option(..., help="Task name (gvf tasks lists them)."),
-             method: str = typer.Option("gvf", help="gvf, vmpc, imitation, gvf-nodemo, oracle, oracle-vmpc, oracle-hand or scripted."),
+             method: str = typer.Option("gvf", help="gvf, vmpc, imitation, gvf-nodemo, gvf-video, oracle, oracle-vmpc, oracle-hand or scripted."),
              seed: int = typer.Option(0, help="Run index (as gvf eval's seeds)."),
              save: Optional[Path] = typer.Option(None, help="Write the Rerun recording (.rrd) here."),
              web: bool = WEB, web_port: int = WEB_PORT, grpc_port: int = GRPC_PORT,
              proposal: Optional[Path] = PROPOSAL, imitation: Optional[Path] = IMITATION, predictor: Optional[Path] = PREDICTOR,
-             predictor_nodemo: Optional[Path] = PREDICTOR_NODEMO, lerobot_policy: Optional[Path] = LEROBOT_POLICY,
+             predictor_nodemo: Optional[Path] = PREDICTOR_NODEMO, predictor_video: Optional[Path] = PREDICTOR_VIDEO,
+             lerobot_policy: Optional[Path] = LEROBOT_POLICY,
              samples: int = SAMPLES, iterations: int = ITERATIONS,
              horizon: int = HORIZON, elites: int = ELITES, replan_every: int = REPLAN_EVERY, proposal_share: float = PROPOSAL_SHARE, temperature: float = TEMPERATURE,
              action_repeat: Optional[int] = ACTION_REPEAT, near_grasp: int = NEAR_GRASP, to_budget: bool = TO_BUDGET,
@@ -378,7 +381,7 @@ def plan_cmd(task: str = typer.Option(..., help="Task name (gvf tasks lists them
     try:
         setup = _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
                        proposal_share, oracle_samples, oracle_iterations, lerobot_policy, temperature, action_repeat, near_grasp,
-                       to_budget, oracle_timestep, oracle_recheck)
+                       to_budget, oracle_timestep, oracle_recheck, predictor_video)
         result = plan_task(task, method, setup, sink, seed)
     except _user_errors() as e:
         _fail(_message(e))
@@ -430,16 +433,23 @@ def eval_predictor(checkpoint: Path = typer.Option(..., help="The --out of gvf t
     if as_json:
         print(json.dumps(report))
         return
-    table = Table("step", "PSNR model", "PSNR copy-last", "SSIM model", "SSIM copy-last", "tracking error (px)")
-    for i, row in enumerate(report["per_step"]):
-        table.add_row(str(i + 1), f"{row['psnr']:.2f}", f"{row['psnr_copy']:.2f}", f"{row['ssim']:.3f}", f"{row['ssim_copy']:.3f}",
-                      f"{row['tracking_px']:.2f} (leave in place {row['tracking_px_copy']:.2f})")
+    points = report.get("kind") == "points"
+    if points:
+        table = Table("step", "tracking error (px)", "leave in place (px)", "still points' drift (px)")
+        for i, row in enumerate(report["per_step"]):
+            table.add_row(str(i + 1), f"{row['tracking_px']:.2f}", f"{row['tracking_px_copy']:.2f}", f"{row['still_point_drift_px']:.2f}")
+    else:
+        table = Table("step", "PSNR model", "PSNR copy-last", "SSIM model", "SSIM copy-last", "tracking error (px)")
+        for i, row in enumerate(report["per_step"]):
+            table.add_row(str(i + 1), f"{row['psnr']:.2f}", f"{row['psnr_copy']:.2f}", f"{row['ssim']:.3f}", f"{row['ssim_copy']:.3f}",
+                          f"{row['tracking_px']:.2f} (leave in place {row['tracking_px_copy']:.2f})")
     Console().print(table)
     err.print(f"{report['sequences']} sequences from {report['episodes']} episodes ({report['which']})", highlight=False)
     if report.get("action_sensitivity"):
         s = report["action_sensitivity"]
-        err.print(f"action sensitivity: last frame changes by {s['image']:.4f}, tracked point by {s['point_px']:.2f} px "
-                  f"when the actions are shuffled", highlight=False)
+        err.print(("" if points else f"action sensitivity: last frame changes by {s['image']:.4f}, ") +
+                  f"{'action sensitivity: ' if points else ''}tracked point by {s['point_px']:.2f} px when the actions are shuffled",
+                  highlight=False)
     if "ranking" in report:
         r = report["ranking"]
         err.print(f"ranking agreement with the oracle: mean Spearman {r['mean_spearman']:.3f}, elite gain "
@@ -450,7 +460,7 @@ def eval_predictor(checkpoint: Path = typer.Option(..., help="The --out of gvf t
 
 TRAINABLE = {"proposal": "the action proposal model g_theta (MDN over action sequences)",
              "imitation": "the imitation baseline: g_theta also conditioned on the goal image",
-             "predictor": "the action-conditioned video prediction model (flows, masks, designated-pixel maps)"}
+             "predictor": "an action-conditioned predictor of the designated pixels: --kind points (points.py) or video (flows, masks, maps)"}
 
 
 # Options of one model only: refused with another (the dataclass of each trainer holds the defaults)
@@ -497,7 +507,9 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
                                                           "still drawn where a whole window follows (a demo's first frames); 0 = none."),
               average_from: Optional[int] = typer.Option(None, help="proposal/imitation: the final model is the mean of the weights "
                                                          "checkpointed from this step on (a finished run: with --resume); default the last step's."),
-              preset: Optional[str] = typer.Option(None, help="predictor: size preset, paper, lean or tiny."),
+              kind: str = typer.Option("video", help="predictor: video (the paper's video model) or points (where the designated "
+                                       "pixels go, policies/points.py)."),
+              preset: Optional[str] = typer.Option(None, help="predictor --kind video: size preset, paper, lean or tiny."),
               loss: Optional[str] = typer.Option(None, help="predictor: image loss, l1 or l2."),
               change_weight: Optional[float] = typer.Option(None, help="predictor: extra image-loss weight on the pixels that change "
                                                             "between true frames (0 = every pixel alike)."),
@@ -538,7 +550,20 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
         pairs = tuple(parse_dataset_arg(d) for d in dataset)
         # only what was given: every other value is the trainer config's default (one source of truth)
         given = {k: v for k, v in (("steps", steps), ("batch_size", batch_size), ("save_every", save_every)) if v is not None}
-        if model == "predictor":
+        from gvf.policies.factory import predictor_kind
+
+        predictor_kind(kind)
+        if kind != "video" and model != "predictor":
+            raise ValueError(f"--kind is an option of gvf train predictor, not of gvf train {model}")
+        if model == "predictor" and kind == "points":
+            from gvf.pipelines.train_points import PointsTrainConfig, train
+
+            video_only = [f"--{k.replace('_', '-')}" for k in PREDICTOR_ONLY if options[k] is not None]
+            if video_only:
+                raise ValueError(f"{', '.join(video_only)}: option(s) of the video predictor, not of --kind points")
+            cfg = PointsTrainConfig(datasets=pairs, out=out, **given, seed=seed, device=device, resume=resume)
+            label = "loss"
+        elif model == "predictor":
             from gvf.pipelines.train_predictor import PredictorTrainConfig, train
 
             mine = {k: options[k] for k in PREDICTOR_ONLY if options[k] is not None}
@@ -559,7 +584,7 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
                               resume=resume)
             label = "loss" if cfg.grasp_weight or cfg.pile_weight else "nll"  # with the auxiliary loss the bar shows the sum
         kwargs = {}
-        if model == "predictor":
+        if model == "predictor" and kind == "video":
             kwargs["announce"] = lambda sp: err.print(
                 f"preset {cfg.preset}: {sp['mflop_per_frame']} MFLOP per predicted frame, {sp['ms_per_frame']} ms per frame at "
                 f"batch {sp['samples']} ({sp['seconds_per_cem_iteration']} s per CEM iteration of {sp['samples']} x "
@@ -576,6 +601,11 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
         return
     if as_json:
         print(json.dumps(info))
+    elif model == "predictor" and kind == "points":
+        v = info["validation"]
+        err.print(f"held-out points after {info['horizon']} steps: {v['moving_px']:.2f} px off where they moved (leaving them in "
+                  f"place: {v['moving_px_in_place']:.2f} px), {v['still_px']:.2f} px where they stayed -> {out}/pretrained_model",
+                  highlight=False)
     elif model == "predictor":
         err.print(f"held-out loss {info['val_loss']:.4f} (train {info['train_loss']:.4f}) on {info['val_episodes']} validation "
                   f"episodes -> {out}/pretrained_model", highlight=False)

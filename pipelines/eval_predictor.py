@@ -40,9 +40,10 @@ import torch.nn.functional as F
 from gvf_data.camera import Camera
 from gvf_data.constants import ACTION_KEY, IMAGE_KEY, STATE_KEY
 from gvf_data.dataset import open_dataset
-from gvf.pipelines.predictor_data import all_sequences, min_frames, sequence_batch, track_targets
+from gvf.pipelines.predictor_data import all_sequences, min_frames, points_batch, sequence_batch, track_targets
 from gvf.pipelines.training import fingerprint, last_checkpoint, load_episodes
-from gvf.policies.factory import PREDICTOR, PROPOSERS, load_model
+from gvf.policies.factory import PREDICTOR, PROPOSERS, load_model, planning_predictor
+from gvf.policies.points import PointsModel
 from gvf.policies.prediction import PlanningContext, context_from_history
 from gvf.policies.predictor import CHANGE
 from gvf.policies.warp import expected_pixels
@@ -175,6 +176,40 @@ def sequence_quality(model, ep, batch: int = 32, image_metrics: bool = True) -> 
             "changing_pixels": {"share_of_image": round(changed / max(pixels, 1), 4),
                                 "mask_weight": {name: round(float(v) / max(changed, 1), 4) for name, v in zip(model.candidate_names, weight)},
                                 "closest": {name: round(float(v) / max(changed, 1), 4) for name, v in zip(model.candidate_names, closest)}}}
+
+
+@torch.no_grad()
+def points_quality(model, ep, batch: int = 64) -> dict:
+    """The points predictor on held-out sequences (open-loop over its horizon, from each sequence's first frame): per
+    step, the error (px) of the points that move by more than 1 px over the sequence next to leaving them in place, and
+    the false motion of the points that stay; the action sensitivity as for the video model (shuffled actions)."""
+    cfg = model.config
+    camera = Camera.for_scene(*cfg.image_shape[1:])
+    starts, ends = all_sequences(ep, cfg)
+    steps = cfg.horizon
+    track, copy, still, n_move, n_still, sens, n_sens = (np.zeros(steps) for _ in range(7))
+    for k in range(0, len(starts), batch):
+        b = points_batch(ep, starts[k:k + batch], ends[k:k + batch], steps, camera, "cpu")
+        run = lambda acts: model.rollout(b[IMAGE_KEY], b[STATE_KEY], acts, b["pixels"]).points  # (B, T, D, 2)
+        pred, valid = run(b[ACTION_KEY]), b["valid"]
+        moved = (b["truth"] - b["pixels"][:, None]).norm(dim=-1)  # (B, T, D)
+        moving = valid & ((moved * valid).amax(1, keepdim=True) > 1.0)
+        staying = valid & ~moving
+        err = (pred - b["truth"]).norm(dim=-1)
+        track += (err * moving).sum((0, 2)).numpy()
+        copy += (moved * moving).sum((0, 2)).numpy()
+        still += (err * staying).sum((0, 2)).numpy()
+        n_move += moving.sum((0, 2)).numpy()
+        n_still += staying.sum((0, 2)).numpy()
+        if len(pred) > 1:  # the same frames with another sequence's actions
+            sens += ((run(b[ACTION_KEY].roll(1, dims=0)) - pred).norm(dim=-1) * valid).sum((0, 2)).numpy()
+            n_sens += valid.sum((0, 2)).numpy()
+    per_step = [{"tracking_px": round(float(track[i] / max(n_move[i], 1)), 3), "tracking_px_copy": round(float(copy[i] / max(n_move[i], 1)), 3),
+                 "still_point_drift_px": round(float(still[i] / max(n_still[i], 1)), 3)} for i in range(steps)]
+    last = per_step[-1]
+    return {"sequences": int(len(starts)), "tracked_points": int(n_move[-1]), "still_points": int(n_still[-1]), "per_step": per_step,
+            "tracking_ratio_last": round(last["tracking_px"] / max(last["tracking_px_copy"], 1e-9), 4),
+            "action_sensitivity": {"point_px": round(float(sens[-1] / max(n_sens[-1], 1)), 4), "sequences": int(len(starts))}}
 
 
 def spearman(a: np.ndarray, b: np.ndarray) -> float:
@@ -332,9 +367,7 @@ def replay_case(task, case: dict):
 @torch.no_grad()
 def ranking_agreement(model, cases: list[dict]) -> dict:
     """Spearman correlation between the learned predictor's and the oracle's cost of the same samples, per task."""
-    from gvf.policies.mpc import LearnedPredictor
-
-    pred = LearnedPredictor(model)
+    pred = planning_predictor(model)
     per_task = {}
     for case in cases:
         learned = predict_case(pred, case).cost(case["goals"])
@@ -356,13 +389,20 @@ def evaluate_predictor(checkpoint: Path, dataset: Path, max_episodes: int = 20, 
                          f"one predicted frame per {cfg.action_repeat} control steps), got {horizon}")
     open_dataset(dataset)
     ep, which = held_out_episodes(checkpoint, dataset, cfg, max_episodes)
-    report = {"checkpoint": str(checkpoint), "dataset": str(dataset), "which": which, "transforms": list(cfg.transforms), "push": bool(cfg.push),
+    report = {"checkpoint": str(checkpoint), "dataset": str(dataset), "which": which, "kind": "points" if isinstance(model, PointsModel) else "video",
               "supervision": train_info(checkpoint).get("supervision", "pixels"), "context_frames": cfg.context_frames,
               "action_repeat": cfg.action_repeat}
+    if not isinstance(model, PointsModel):
+        report.update(transforms=list(cfg.transforms), push=bool(cfg.push))
     if ep is None:
         return {**report, "episodes": 0, "sequences": 0, "per_step": [], "beats_copy_every_step": None}
-    q = sequence_quality(model, ep, batch)
-    report.update(episodes=int(len(ep.starts)), **q, beats_copy_every_step=bool(all(r["psnr"] > r["psnr_copy"] for r in q["per_step"])))
+    if isinstance(model, PointsModel):
+        q = points_quality(model, ep)
+        report.update(episodes=int(len(ep.starts)), **q, beats_copy_every_step=bool(all(
+            r["tracking_px"] < r["tracking_px_copy"] for r in q["per_step"] if r["tracking_px_copy"] > 0)))
+    else:
+        q = sequence_quality(model, ep, batch)
+        report.update(episodes=int(len(ep.starts)), **q, beats_copy_every_step=bool(all(r["psnr"] > r["psnr_copy"] for r in q["per_step"])))
     if proposal is not None:
         from gvf_data.tasks import suite
 
@@ -391,9 +431,12 @@ def learning_curve(run: Path, dataset: Path, png: Path, proposal: Path | None = 
         raise ValueError(f"{dataset}: {which}")
     rows = []
     for ck, model in zip(ckpts, models):
-        q = sequence_quality(model, ep, image_metrics=False)
+        points = isinstance(model, PointsModel)
+        q = points_quality(model, ep) if points else sequence_quality(model, ep, image_metrics=False)
         row = {"step": int(ck.name), "tracking_px": q["per_step"][-1]["tracking_px"], "tracking_px_copy": q["per_step"][-1]["tracking_px_copy"],
-               "tracking_ratio": q["tracking_ratio_last"], "action_sensitivity_image": q["action_sensitivity"]["image"]}
+               "tracking_ratio": q["tracking_ratio_last"]}
+        if not points:
+            row["action_sensitivity_image"] = q["action_sensitivity"]["image"]
         if cases is not None:
             row["ranking_spearman"] = ranking_agreement(model, cases)["mean_spearman"]
         rows.append(row)

@@ -1,8 +1,10 @@
 """`gvf eval`: run methods on the task suite and score them with the one metric (gvf_data.tasks.evaluate).
 
 Methods are a registry; each names the trained models it needs:
-    gvf         CEM guided by the proposal model (iteration 0), ranked with the learned video predictor
+    gvf         CEM guided by the proposal model (iteration 0), ranked with the learned predictor (--predictor: the points
+                predictor or the paper's video model, whichever the folder holds)
     vmpc        plain visual MPC: Gaussian CEM with the same predictor
+    gvf-video   gvf with the paper's video predictor (--predictor-video), its own row beside the points predictor's
     imitation   the goal-image-conditioned proposal network, sampled and executed (no predictor)
     gvf-nodemo  guided CEM with a predictor trained on random data only
     oracle      guided CEM with the sim-oracle predictor (separates planning from prediction failures)
@@ -32,8 +34,8 @@ from gvf_data.tasks import TaskInstance, TaskSpec, evaluate, goal_image, scene_h
 from gvf.pipelines.demonstrator import ScriptedDemonstrator
 from gvf.pipelines.sources import chunk_agent
 from gvf.policies.cem import CEMConfig
-from gvf.policies.factory import PREDICTOR, ModelError, load_model, model_folder
-from gvf.policies.mpc import LearnedPredictor, MPCConfig, VisualMPC
+from gvf.policies.factory import PREDICTOR, VIDEO_PREDICTOR, ModelError, load_model, model_folder, planning_predictor
+from gvf.policies.mpc import MPCConfig, VisualMPC
 
 
 HELD_ACTIONS = 3
@@ -57,9 +59,9 @@ class EvalSetup:
     imitation: Path | None = None
     """Imitation baseline (gvf train imitation --out)."""
     predictor: Path | None = None
-    """Video predictor trained with demo and on-policy data (gvf train predictor --out)."""
+    """Predictor trained with demo and on-policy data (gvf train predictor --out): the points or the video kind."""
     predictor_nodemo: Path | None = None
-    """Video predictor trained on random data only (for gvf-nodemo)."""
+    """Predictor trained on random data only (for gvf-nodemo)."""
     lerobot_policy: Path | None = None
     """A LeRobot policy trained by lerobot-train on gvf demos (its --output_dir or a pretrained_model folder)."""
     mpc: MPCConfig = field(default_factory=lambda: MPCConfig(CEMConfig(action_repeat=action_repeat_for(CEMConfig.horizon))))
@@ -68,6 +70,8 @@ class EvalSetup:
     """CEM samples for the oracle (physics is ~10 ms per predicted step; None: as mpc)."""
     oracle_iterations: int | None = None
     """CEM iterations for the oracle (None: as mpc)."""
+    predictor_video: Path | None = None
+    """The paper's video predictor (gvf train predictor --kind video), for the gvf-video row."""
     oracle_timestep: float | None = None
     """Physics step (s) of the oracle's rollouts (None: the world's own, 0.002; at 0.004 they take 0.58 of the time and
     the planner solves fewer runs, README); the world the plan is executed in keeps its own."""
@@ -89,7 +93,8 @@ class Models:
 
                 self.cache[name] = load_lerobot_policy(path)
                 return self.cache[name]
-            kind = {"predictor": PREDICTOR, "predictor_nodemo": PREDICTOR, "imitation": "gvf_imitation"}.get(name, "gvf_proposal")
+            kind = {"predictor": PREDICTOR, "predictor_nodemo": PREDICTOR, "predictor_video": VIDEO_PREDICTOR,
+                    "imitation": "gvf_imitation"}.get(name, "gvf_proposal")
             try:
                 self.cache[name] = load_model(path, kind)
             except ModelError as e:
@@ -114,7 +119,7 @@ def _mpc(predictor: str | None, guided: bool) -> Callable:
                                            elites=min(cfg.cem.elites, samples)))
         else:
             exact = None
-            pred = LearnedPredictor(models.get(predictor))
+            pred = planning_predictor(models.get(predictor))
             trained_on, scene = tuple(pred.config.image_shape[1:]), (env.config.scene.height, env.config.scene.width)
             if trained_on != scene:
                 raise ValueError(f"--{predictor.replace('_', '-')} was trained on {trained_on[0]}x{trained_on[1]} images; "
@@ -153,6 +158,8 @@ METHODS: dict[str, Method] = {m.name: m for m in [
            lambda task, env, rng, models, record=False: chunk_agent(models.get("imitation"), rng, goal_image(task, env), task, env), ("imitation",)),
     Method("gvf-nodemo", "proposal-guided CEM with a predictor trained on random data only", _mpc("predictor_nodemo", True),
            ("proposal", "predictor_nodemo")),
+    Method("gvf-video", "proposal-guided CEM with the paper's video predictor", _mpc("predictor_video", True),
+           ("proposal", "predictor_video")),
     Method("oracle", "proposal-guided CEM with the sim-oracle predictor (perfect predictions)", _mpc(None, True), ("proposal",)),
     Method("oracle-vmpc", "Gaussian CEM with the sim-oracle predictor (plain visual MPC with perfect predictions)", _mpc(None, False)),
     Method("oracle-hand", "Gaussian CEM with the sim oracle and the tools taken out of the scene (what the hand alone does)",

@@ -131,11 +131,38 @@ def min_frames(cfg: PredictorConfig) -> int:
     return cfg.context_frames * cfg.action_repeat + 1
 
 
+def sample_starts(ep: Episodes, rng: np.random.Generator, batch: int, length: int,
+                  weights: tuple[float, ...] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(starts, ends) of `batch` random sequences of `length` frames: an episode drawn by `weights`, then a start in it
+    where the sequence fits (a short episode: its first frame)."""
+    e = ep.draw(rng, batch, weights)
+    room = np.maximum(ep.ends[e] - ep.starts[e] - length + 1, 1)
+    return ep.starts[e] + (rng.random(batch) * room).astype(int), ep.ends[e]
+
+
 def sample_sequences(ep: Episodes, rng: np.random.Generator, batch: int, cfg: PredictorConfig, device: str,
                      weights: tuple[float, ...] | None = None) -> dict:
-    e = ep.draw(rng, batch, weights)
-    room = np.maximum(ep.ends[e] - ep.starts[e] - span(cfg) + 1, 1)  # start positions that fit (a short episode: its first)
-    return sequence_batch(ep, ep.starts[e] + (rng.random(batch) * room).astype(int), cfg, device, ep.ends[e])
+    starts, ends = sample_starts(ep, rng, batch, span(cfg), weights)
+    return sequence_batch(ep, starts, cfg, device, ends)
+
+
+def points_batch(ep: Episodes, starts: np.ndarray, ends: np.ndarray, horizon: int, camera: Camera, device: str) -> dict:
+    """Open-loop sequences for the points predictor (policies/points.py) from frames `starts` (B,) of episodes ending at
+    `ends`: the frame (B, 3, H, W), the state (B, S), the next `horizon` actions (B, T, A; zeros past the episode's end,
+    where its last frame is held), and every item in view at the start as a point: "pixels" (B, D, 2) where it is then,
+    "truth" (B, T, D, 2) where it is after each step, "valid" (B, T, D) whether it is there and in view."""
+    starts, ends = np.asarray(starts), np.asarray(ends)
+    frames = np.minimum(starts[:, None] + np.arange(horizon + 1)[None], ends[:, None] - 1)  # (B, T + 1)
+    acts = starts[:, None] + np.arange(horizon)[None]
+    real = acts < ends[:, None] - 1
+    pix, present = object_pixels(ep.env_state[frames], camera)  # (B, T + 1, K, 2), (B, T + 1, K)
+    valid = present[:, :1] & present[:, 1:]  # (B, T, K)
+    start = np.where(present[:, 0, :, None], pix[:, 0], 0.0)  # an absent item's slot: a placeholder, never scored
+    return {IMAGE_KEY: images_tensor(ep.images[starts], device), STATE_KEY: torch.as_tensor(ep.state[starts], device=device),
+            ACTION_KEY: torch.as_tensor(ep.action[np.minimum(acts, len(ep.action) - 1)] * real[..., None], device=device),
+            "pixels": torch.as_tensor(start, dtype=torch.float32, device=device),
+            "truth": torch.as_tensor(np.where(valid[..., None], pix[:, 1:], 0.0), dtype=torch.float32, device=device),
+            "valid": torch.as_tensor(valid, device=device)}
 
 
 def all_sequences(ep: Episodes, cfg: PredictorConfig, stride: int | None = None) -> tuple[np.ndarray, np.ndarray]:

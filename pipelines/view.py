@@ -151,6 +151,10 @@ def log_prediction(checkpoint: Path, root: Path, episode: int, sink: Sink) -> Pa
     ep = load_episodes((Path(root),), 1)
     if not 0 <= episode < len(ep.starts):
         raise DatasetError(f"episode {episode} does not exist; {root} holds episodes 0..{len(ep.starts) - 1}")
+    from gvf.policies.points import PointsModel
+
+    if isinstance(model, PointsModel):
+        return log_points_prediction(model, ep, root, episode, sink)
     start, length = int(ep.starts[episode]), int(ep.ends[episode] - ep.starts[episode])
     if length < min_frames(cfg):
         raise DatasetError(f"episode {episode} has {length} frames; the predictor needs at least {min_frames(cfg)}")
@@ -189,5 +193,40 @@ def log_prediction(checkpoint: Path, root: Path, episode: int, sink: Sink) -> Pa
             if out.kernels is not None:
                 for j in range(out.kernels.shape[2]):
                     rr.log(f"transform/cdna_{j}/kernel", rr.Image(heatmap(out.kernels[0, i - 1, j].numpy())))
+    serve_until_interrupted(viewer_url)
+    return sink.save
+
+
+def log_points_prediction(model, ep, root: Path, episode: int, sink: Sink) -> Path | None:
+    """The points predictor on an episode's first `horizon` steps, open-loop from its first frame: every item's predicted
+    pixel (red) beside its tracked one (green) on the true frames, the commanded fingertips (blue), and the chance the
+    hand holds a tool as a series."""
+    import rerun as rr
+    import rerun.blueprint as rrb
+    import torch
+
+    from gvf.pipelines.predictor_data import points_batch
+
+    cfg = model.config
+    start, end = int(ep.starts[episode]), int(ep.ends[episode])
+    b = points_batch(ep, np.array([start]), np.array([end]), cfg.horizon, Camera.for_scene(*cfg.image_shape[1:]), "cpu")
+    with torch.no_grad():
+        out = model.rollout(b[IMAGE_KEY], b[STATE_KEY], b[ACTION_KEY], b["pixels"])
+    views = rrb.Blueprint(rrb.Vertical(rrb.Spatial2DView(origin="prediction", name="tracked (green) and predicted (red) points"),
+                                       rrb.TimeSeriesView(origin="held", name="chance a tool is held")))
+    viewer_url = start_recording(f"prediction/{Path(root).name}/episode_{episode}", views, sink)
+    camera = Camera.for_scene(*cfg.image_shape[1:])
+    valid = b["valid"][0].numpy()  # (T, D)
+    tips = camera.project(np.c_[out.path[0, :, :2].numpy(), out.path[0, :, 2].numpy()])  # (T + 1, 2) the commanded fingertips
+    for i in range(cfg.horizon + 1):
+        rr.set_time("frame_index", sequence=i)
+        rr.log("prediction/image", rr.Image(ep.images[min(start + i, end - 1)]))
+        rr.log("prediction/fingertips", rr.Points2D([tips[i]], radii=1.0, colors=[[60, 120, 255]]))
+        if i == 0:
+            continue
+        keep = valid[i - 1]
+        rr.log("prediction/tracked", rr.Points2D(b["truth"][0, i - 1].numpy()[keep], radii=1.0, colors=[[0, 255, 0]]))
+        rr.log("prediction/predicted", rr.Points2D(out.points[0, i - 1].numpy()[keep], radii=1.0, colors=[[255, 40, 40]]))
+        rr.log("held", rr.Scalars(float(out.held[0, i - 1])))
     serve_until_interrupted(viewer_url)
     return sink.save

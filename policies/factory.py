@@ -19,7 +19,17 @@ PREDICTOR_FIELDS_BEFORE = {
 }
 
 
-PREDICTOR = "gvf_predictor"  # the video prediction model
+VIDEO_PREDICTOR = "gvf_predictor"  # the video prediction model (the paper's)
+POINTS_PREDICTOR = "gvf_points"  # the points predictor (policies/points.py)
+PREDICTOR = (VIDEO_PREDICTOR, POINTS_PREDICTOR)  # what a planner can rank with
+PREDICTOR_KINDS = {"video": VIDEO_PREDICTOR, "points": POINTS_PREDICTOR}  # gvf train predictor --kind
+
+
+def predictor_kind(name: str) -> str:
+    """A --kind of predictor, checked against the registry."""
+    if name not in PREDICTOR_KINDS:
+        raise KeyError(f"unknown predictor kind {name!r}; valid kinds: {', '.join(PREDICTOR_KINDS)}")
+    return name
 PROPOSERS = ("gvf_proposal", "gvf_imitation")  # models that propose actions from frames (GVF's proposal, the imitation baseline)
 
 
@@ -29,10 +39,20 @@ class ModelError(ValueError):
 
 def model_classes() -> dict:
     """Registered config type -> model class, for every gvf model."""
+    from gvf.policies.points import PointsModel
     from gvf.policies.predictor import VideoPredictor
     from gvf.policies.proposal import ImitationPolicy, ProposalPolicy
 
-    return {"gvf_proposal": ProposalPolicy, "gvf_imitation": ImitationPolicy, "gvf_predictor": VideoPredictor}
+    return {"gvf_proposal": ProposalPolicy, "gvf_imitation": ImitationPolicy, VIDEO_PREDICTOR: VideoPredictor, POINTS_PREDICTOR: PointsModel}
+
+
+def planning_predictor(model):
+    """The planner's Predictor (policies/prediction.py) for a loaded predictor model: the video model behind
+    LearnedPredictor, the points model behind PointsPredictor."""
+    from gvf.policies.mpc import LearnedPredictor
+    from gvf.policies.points import PointsModel, PointsPredictor
+
+    return PointsPredictor(model) if isinstance(model, PointsModel) else LearnedPredictor(model)
 
 
 def model_folder(path: Path) -> Path:
@@ -60,7 +80,7 @@ def load_model(path: Path, expect: str | tuple[str, ...] | None = None, device: 
     allowed = (expect,) if isinstance(expect, str) else (expect or tuple(classes))
     if config.type not in allowed:
         raise ModelError(f"{path} holds a {config.type!r} model; expected {' or '.join(allowed)}")
-    if config.type == "gvf_predictor":  # fields added since: a model saved before one existed was trained without it
+    if config.type == VIDEO_PREDICTOR:  # fields added since: a model saved before one existed was trained without it
         saved = json.loads((folder / "config.json").read_text())
         for name, before in PREDICTOR_FIELDS_BEFORE.items():
             if name not in saved:
