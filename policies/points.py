@@ -7,15 +7,17 @@ reflex closes on a tool, where the held tool reaches, and which points the tool 
 
     path       p_t, yaw_t    the commanded fingertip path (CommandedMotion: clipped, kept in the workspace), t = 0..T
     table      q_0           each designated pixel's camera ray met with the pieces' plane (TABLE_Z), in metres
-    features   F = CNN(I)    a feature map of the context frame; tool = sigmoid(conv(F)): which pixels belong to a tool
-    grasp      w_t           the chance the reflex closes during step t: the commanded fingertip height below a learned
-                             threshold while the fingers are still open (closed fingers at the start: t = 0), times
+    features   F = CNN(I)    a feature map of the context frame; tool = conv(F): logits of which pixels belong to a tool
+    grasp      w_t           the chance the reflex closes during step t: the commanded fingertip height below the
+                             reflex's while the fingers are still open (closed fingers at the start: t = 0), times
                              grab_t, whether a tool lies between the pads there (F on a small grid in the hand frame)
-    footprint  O_t(r)        `tool` sampled on a K x K grid in the hand frame at (p_t, yaw_t): what comes along if the
-                             hand closes there; held_s = sum_{t < s} w_t O_t is what the hand carries during step s
+    footprint  O_t(r)        sigmoid(`tool` sampled on a K x K grid in the hand frame at (p_t, yaw_t) + a learned prior
+                             of the grid): what comes along if the hand closes there; held_s = sum_{t < s} w_t O_t is
+                             what the hand carries during step s
     contact    c             1 - (1 - g_tool held_s(r)) (1 - g_hand fingers(r)): r is the point in the hand frame,
                              g_* learned gates of the hand's height and the point's own features (a tool held low
-                             meets a 5 mm crumb, the bare fingers only a taller piece), `fingers` a learned footprint
+                             meets a 5 mm crumb, the bare fingers only a taller piece), `fingers` the hand's own
+                             footprint (FINGER_REACH round the fingertips: the robot's geometry, not learned)
     motion     q <- q + c (carried(q) - q)   a point in contact moves with the hand's rigid motion, in `substeps`
                              per control step so a 5 cm step cannot jump over a 1.3 cm crumb
 
@@ -47,6 +49,9 @@ from gvf.policies.proposal import TABLE_Z
 from gvf.policies.transforms import CommandedMotion
 
 CLOSED_OPENING = 0.075  # m: a pad gap below this means the reflex has closed (fully open is 0.09)
+CLOSE_RAMP = 0.002  # m: the reflex's closing as a soft step of the commanded height (the servo lags the command)
+HEIGHT_RAMP = 0.005  # m: the contact gates' step in the hand's height
+FINGER_REACH = 0.02  # m: round the fingertip point, what the bare fingers (pads and palm) can meet
 
 
 @PreTrainedConfig.register_subclass("gvf_points")
@@ -67,7 +72,7 @@ class PointsConfig(PreTrainedConfig):
             filled in when the model is built.
         max_delta: the env's per-step action limits (the commanded path clips as the env does).
         workspace: the env's box for the fingertips, kept as the env keeps its target.
-        reflex_close_height: the env's reflex height (m): where the learned grasp threshold starts.
+        reflex_close_height: the env's reflex height (m): the fingers close when the commanded fingertips go below it.
         move_weight: extra loss weight of the points that move (> 1 px) in a training sequence: they are few, and
             they are what the cost ranks by.
         lr: Adam learning rate.
@@ -216,7 +221,6 @@ class PointsModel(PreTrainedPolicy):
         self.cnn = nn.Sequential(nn.Conv2d(5, c, 3, padding=1), nn.ReLU(), nn.Conv2d(c, c, 3, padding=2, dilation=2), nn.ReLU(),
                                  nn.Conv2d(c, c, 3, padding=4, dilation=4), nn.ReLU())
         self.tool_head = nn.Conv2d(c, 1, 1)
-        nn.init.constant_(self.tool_head.bias, -2.0)  # most of the image is no tool: start there, not at one half
         # the hand-frame grid the footprint is sampled on (K x K cells, `reach` m each way), and the pads' 3 x 3 patch
         k = cfg.grid
         ticks = torch.linspace(-cfg.reach, cfg.reach, k)
@@ -224,15 +228,23 @@ class PointsModel(PreTrainedPolicy):
         pads = torch.linspace(-0.03, 0.03, 3)
         self.register_buffer("pads", torch.stack(torch.meshgrid(pads, pads, indexing="xy"), -1).reshape(-1, 2), persistent=False)
         self.grab = nn.Sequential(nn.Linear(9 * c + 1, 32), nn.ReLU(), nn.Linear(32, 1))
-        # the bare fingers' footprint (logits on the grid): starts as a 2 cm disc round the fingertips
-        self.fingers = nn.Parameter(torch.where(self.cells.norm(dim=-1) < 0.02, 3.0, -3.0))
-        # the reflex: closes below a learned height (starting at the env's), softly (a 3 mm ramp)
-        self.close_height = nn.Parameter(torch.tensor(cfg.reflex_close_height))
-        self.close_log_scale = nn.Parameter(torch.tensor(np.log(0.003), dtype=torch.float32))
-        # contact gates from the hand's height and the point's own features: [tool held, bare fingers]
-        self.gates = nn.Sequential(nn.Linear(c + 1, 32), nn.ReLU(), nn.Linear(32, 2))
-        with torch.no_grad():  # a held tool meets what it covers; the bare fingers pass over a crumb
-            self.gates[2].bias.copy_(torch.tensor([2.0, -2.0]))
+        nn.init.constant_(self.grab[2].bias, 2.0)  # a reflex that closes starts by catching what is there
+        # what a held tool covers in the hand frame, before the image says which tool: logits added to the image's
+        # tool-ness there; starts as a 4 cm disc round the fingers (the handle), the rest learned (the heads)
+        self.held_prior = nn.Parameter(torch.where(self.cells.norm(dim=-1) < 0.04, 2.0, -2.0))
+        # The robot's own parts are known, not learned: the bare fingers cover FINGER_REACH round the fingertip point,
+        # and the reflex closes below its height (a 2 mm ramp for the servo's lag behind the commanded height). Learned,
+        # both drifted into explaining a held tool's pushes: the threshold fell below the workspace's floor (no grasp ever),
+        # and the fingers' footprint grew to cover the tool's head, so a bare hand passing a pile 'pushed' crumbs it
+        # cannot reach (measured on proposal samples from the first frame: false motion in 25-50 % of them).
+        self.register_buffer("fingers", (self.cells.norm(dim=-1) < FINGER_REACH).float(), persistent=False)  # (K, K)
+        # contact gates, [tool held, bare fingers]: a logit of the point's own features (which pieces a tool or the bare
+        # fingers can push) plus a step down in the hand's height (what is held is lifted off the pieces above a learned
+        # height: 3 cm for a tool, 2 cm for the fingers at the start). Without the explicit height step the gate did not
+        # learn it before the optimiser had switched the grasp off: pieces swept by a tool carried over them made the
+        # held path costlier than none
+        self.gates = nn.Sequential(nn.Linear(c, 32), nn.ReLU(), nn.Linear(32, 2))
+        self.contact_height = nn.Parameter(torch.tensor([0.03, 0.02]))
 
     # ---- LeRobot's policy interface ----------------------------------------------------------------
 
@@ -251,12 +263,12 @@ class PointsModel(PreTrainedPolicy):
     # ---- the model ---------------------------------------------------------------------------------
 
     def encode(self, image: Tensor) -> tuple[Tensor, Tensor]:
-        """(B, 3, H, W) in [0, 1] -> features (B, C, H, W) and tool-ness (B, 1, H, W) in [0, 1]."""
+        """(B, 3, H, W) in [0, 1] -> features (B, C, H, W) and tool-ness logits (B, 1, H, W)."""
         b, _, h, w = image.shape
         ys, xs = torch.meshgrid(torch.linspace(-1, 1, h, device=image.device), torch.linspace(-1, 1, w, device=image.device), indexing="ij")
         coords = torch.stack([xs, ys]).expand(b, 2, h, w)  # where in the image: the table's edges look alike elsewhere
         feats = self.cnn(torch.cat([image, coords], 1))
-        return feats, torch.sigmoid(self.tool_head(feats))
+        return feats, self.tool_head(feats)
 
     def path(self, state: Tensor, actions: Tensor) -> Tensor:
         """state (B, S), actions (B, T, A) -> (B, T + 1, 4) the commanded x, y, z, yaw after each step (the env's rules)."""
@@ -283,8 +295,7 @@ class PointsModel(PreTrainedPolicy):
         path = self.path(state, actions)  # (B, T + 1, 4)
         xy, z, yaw = path[..., :2], path[..., 2], path[..., 3]
         # -- grasp: the chance the reflex closes during step t (t = 0: closed at the start), and on a tool
-        scale = self.close_log_scale.exp()
-        lowered = torch.sigmoid((self.close_height - z[:, 1:]) / scale)  # (B, T)
+        lowered = torch.sigmoid((cfg.reflex_close_height - z[:, 1:]) / CLOSE_RAMP)  # (B, T)
         closed = torch.sigmoid((CLOSED_OPENING - state[:, 4:5]) / 0.003)  # (B, 1)
         close = torch.cat([closed, lowered], 1)  # (B, T + 1)
         still_open = torch.cumprod(torch.cat([torch.ones_like(close[:, :1]), 1 - close[:, :-1]], 1), 1)
@@ -294,18 +305,19 @@ class PointsModel(PreTrainedPolicy):
         w = close * still_open * grab  # (B, T + 1) the chance the hand closes on a tool at t
         # -- footprint: the tool under the hand at each t, in the hand frame; held[s] = what step s carries
         cells = xy[:, :, None, None] + rotate(self.cells.expand(b, t_steps + 1, k, k, 2), yaw[..., None, None])  # (B, T+1, K, K, 2)
-        foot = self.sample(tool, cells.reshape(b, -1, 2)).reshape(b, t_steps + 1, k, k)  # (B, T + 1, K, K)
+        tool_logits = self.sample(tool, cells.reshape(b, -1, 2)).reshape(b, t_steps + 1, k, k)  # (B, T + 1, K, K)
+        foot = torch.sigmoid(tool_logits + self.held_prior)
         held = torch.cumsum(w[..., None, None] * foot, 1)[:, :-1].clamp(max=1.0)  # (B, T, K, K) grasps before step s
         held_any = torch.cumsum(w, 1)[:, :-1].clamp(max=1.0)  # (B, T)
-        fingers = torch.sigmoid(self.fingers)[None, None]  # (1, 1, K, K)
-        maps = torch.stack([held, fingers.expand_as(held)], 2)  # (B, T, 2, K, K): what the tool and the bare hand cover
+        maps = torch.stack([held, self.fingers.expand_as(held)], 2)  # (B, T, 2, K, K): what the tool and the bare hand cover
         # -- the points: on the table, with their own features; moved step by step, substep by substep
         q = self.camera.to_table(pixels)  # (B, D, 2)
         d = q.shape[1]
-        point_feats = self.sample(feats, q)  # (B, D, C)
+        piece_logits = self.gates(self.sample(feats, q))  # (B, D, 2) from each point's own features
         out = []
         for s in range(t_steps):
-            gates = torch.sigmoid(self.gates(torch.cat([point_feats, z[:, s + 1, None, None].expand(b, d, 1) * 10], -1)))  # (B, D, 2)
+            low = (self.contact_height - torch.minimum(z[:, s], z[:, s + 1])[:, None, None]) / HEIGHT_RAMP  # (B, 1, 2)
+            gates = torch.sigmoid(piece_logits + low)  # (B, D, 2)
             for j in range(cfg.substeps):
                 f0, f1 = j / cfg.substeps, (j + 1) / cfg.substeps  # the hand's pose along the step, linearly
                 p0, p1 = torch.lerp(xy[:, s], xy[:, s + 1], f0), torch.lerp(xy[:, s], xy[:, s + 1], f1)
