@@ -131,6 +131,9 @@ def min_frames(cfg: PredictorConfig) -> int:
     return cfg.context_frames * cfg.action_repeat + 1
 
 
+HELD_TRAVEL = 0.015  # m: a tool carried this far from where it lay, with the reflex closed, is held
+
+
 def sample_starts(ep: Episodes, rng: np.random.Generator, batch: int, length: int,
                   weights: tuple[float, ...] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(starts, ends) of `batch` random sequences of `length` frames: an episode drawn by `weights`, then a start in it
@@ -150,7 +153,8 @@ def points_batch(ep: Episodes, starts: np.ndarray, ends: np.ndarray, horizon: in
     """Open-loop sequences for the points predictor (policies/points.py) from frames `starts` (B,) of episodes ending at
     `ends`: the frame (B, 3, H, W), the state (B, S), the next `horizon` actions (B, T, A; zeros past the episode's end,
     where its last frame is held), and every item in view at the start as a point: "pixels" (B, D, 2) where it is then,
-    "truth" (B, T, D, 2) where it is after each step, "valid" (B, T, D) whether it is there and in view."""
+    "truth" (B, T, D, 2) where it is after each step, "valid" (B, T, D) whether it is there and in view; "held" (B, T)
+    whether the hand holds a tool after each step (closed, and a tracked tool carried off its place)."""
     starts, ends = np.asarray(starts), np.asarray(ends)
     frames = np.minimum(starts[:, None] + np.arange(horizon + 1)[None], ends[:, None] - 1)  # (B, T + 1)
     acts = starts[:, None] + np.arange(horizon)[None]
@@ -158,11 +162,17 @@ def points_batch(ep: Episodes, starts: np.ndarray, ends: np.ndarray, horizon: in
     pix, present = object_pixels(ep.env_state[frames], camera)  # (B, T + 1, K, 2), (B, T + 1, K)
     valid = present[:, :1] & present[:, 1:]  # (B, T, K)
     start = np.where(present[:, 0, :, None], pix[:, 0], 0.0)  # an absent item's slot: a placeholder, never scored
+    # whether the hand holds a tool during each step, as a tracker of the tools sees it: the reflex closed and a tool
+    # carried more than HELD_TRAVEL from where it lay at the start
+    env = ep.env_state[frames]  # (B, T + 1, E)
+    slots = env_slots(env)[:, :, :EnvConfig().max_tools]  # (B, T + 1, tools, fields)
+    carried = (np.linalg.norm(slots[:, 1:, :, 1:3] - slots[:, :1, :, 1:3], axis=-1) > HELD_TRAVEL) & (slots[:, :1, :, 0] > 0.5)
+    held = (env[:, 1:, 0] > 0.5) & carried.any(-1)  # (B, T): closed after the step, a tool carried
     return {IMAGE_KEY: images_tensor(ep.images[starts], device), STATE_KEY: torch.as_tensor(ep.state[starts], device=device),
             ACTION_KEY: torch.as_tensor(ep.action[np.minimum(acts, len(ep.action) - 1)] * real[..., None], device=device),
             "pixels": torch.as_tensor(start, dtype=torch.float32, device=device),
             "truth": torch.as_tensor(np.where(valid[..., None], pix[:, 1:], 0.0), dtype=torch.float32, device=device),
-            "valid": torch.as_tensor(valid, device=device)}
+            "valid": torch.as_tensor(valid, device=device), "held": torch.as_tensor(held, dtype=torch.float32, device=device)}
 
 
 def all_sequences(ep: Episodes, cfg: PredictorConfig, stride: int | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -10,7 +10,8 @@ reflex closes on a tool, where the held tool reaches, and which points the tool 
     features   F = CNN(I)    a feature map of the context frame; tool = conv(F): logits of which pixels belong to a tool
     grasp      w_t           the chance the reflex closes during step t: the commanded fingertip height below the
                              reflex's while the fingers are still open (closed fingers at the start: t = 0), times
-                             grab_t, whether a tool lies between the pads there (F on a small grid in the hand frame)
+                             grab_t, whether a tool lies between the pads there (F on a small grid in the hand frame,
+                             and at t = 0 the pads' measured gap: a hand shut on nothing holds nothing)
     footprint  O_t(r)        sigmoid(`tool` sampled on a K x K grid in the hand frame at (p_t, yaw_t) + a learned prior
                              of the grid): what comes along if the hand closes there; held_s = sum_{t < s} w_t O_t is
                              what the hand carries during step s
@@ -48,7 +49,8 @@ from gvf.policies.prediction import PlanningContext, Prediction
 from gvf.policies.proposal import TABLE_Z
 from gvf.policies.transforms import CommandedMotion
 
-CLOSED_OPENING = 0.075  # m: a pad gap below this means the reflex has closed (fully open is 0.09)
+CLOSED_OPENING = 0.075  # m: a pad gap below this means the reflex has closed
+OPEN_OPENING = 0.09  # m: the pads' gap of the open hand
 CLOSE_RAMP = 0.002  # m: the reflex's closing as a soft step of the commanded height (the servo lags the command)
 HEIGHT_RAMP = 0.005  # m: the contact gates' step in the hand's height
 FINGER_REACH = 0.02  # m: round the fingertip point, what the bare fingers (pads and palm) can meet
@@ -75,6 +77,9 @@ class PointsConfig(PreTrainedConfig):
         reflex_close_height: the env's reflex height (m): the fingers close when the commanded fingertips go below it.
         move_weight: extra loss weight of the points that move (> 1 px) in a training sequence: they are few, and
             they are what the cost ranks by.
+        held_weight: weight of the grasp's own loss: the predicted chance a tool is held after each step against the
+            tracked tools (a cross-entropy). Through the pieces alone a missed grasp costs only where the hand then
+            passes a pile, and the model predicted a grasp for every proposal sample (the paper's optimistic model).
         lr: Adam learning rate.
     """
 
@@ -92,6 +97,7 @@ class PointsConfig(PreTrainedConfig):
         default_factory=lambda: EnvConfig().workspace)
     reflex_close_height: float = field(default_factory=lambda: EnvConfig().reflex_close_height)
     move_weight: float = 4.0
+    held_weight: float = 1.0
     lr: float = 1e-3
     normalization_mapping: dict[str, NormalizationMode] = field(default_factory=lambda: {
         "VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.IDENTITY, "ACTION": NormalizationMode.IDENTITY})
@@ -110,8 +116,8 @@ class PointsConfig(PreTrainedConfig):
             raise ValueError(f"grid must be odd and >= 3 (the fingers sit on its centre cell), got {self.grid}")
         if not self.reach > 0:
             raise ValueError(f"reach must be a positive distance (m), got {self.reach}")
-        if self.move_weight < 0:
-            raise ValueError(f"move_weight must be >= 0, got {self.move_weight}")
+        if self.move_weight < 0 or self.held_weight < 0:
+            raise ValueError(f"move_weight and held_weight must be >= 0, got {self.move_weight} and {self.held_weight}")
         if not self.input_features:
             self.input_features = {IMAGE_KEY: PolicyFeature(FeatureType.VISUAL, tuple(self.image_shape)),
                                    STATE_KEY: PolicyFeature(FeatureType.STATE, (self.state_dim,))}
@@ -227,7 +233,7 @@ class PointsModel(PreTrainedPolicy):
         self.register_buffer("cells", torch.stack(torch.meshgrid(ticks, ticks, indexing="xy"), -1), persistent=False)  # (K, K, 2)
         pads = torch.linspace(-0.03, 0.03, 3)
         self.register_buffer("pads", torch.stack(torch.meshgrid(pads, pads, indexing="xy"), -1).reshape(-1, 2), persistent=False)
-        self.grab = nn.Sequential(nn.Linear(9 * c + 1, 32), nn.ReLU(), nn.Linear(32, 1))
+        self.grab = nn.Sequential(nn.Linear(9 * c + 2, 32), nn.ReLU(), nn.Linear(32, 1))
         nn.init.constant_(self.grab[2].bias, 2.0)  # a reflex that closes starts by catching what is there
         # what a held tool covers in the hand frame, before the image says which tool: logits added to the image's
         # tool-ness there; starts as a 4 cm disc round the fingers (the handle), the rest learned (the heads)
@@ -301,7 +307,10 @@ class PointsModel(PreTrainedPolicy):
         still_open = torch.cumprod(torch.cat([torch.ones_like(close[:, :1]), 1 - close[:, :-1]], 1), 1)
         pads = xy[:, :, None] + rotate(self.pads.expand(b, t_steps + 1, -1, -1), yaw[..., None])  # (B, T + 1, 9, 2)
         pad_feats = self.sample(feats, pads.reshape(b, -1, 2)).reshape(b, t_steps + 1, -1)  # (B, T + 1, 9 C)
-        grab = torch.sigmoid(self.grab(torch.cat([pad_feats, z[..., None] * 10], -1)))[..., 0]  # (B, T + 1)
+        # the pads' gap: at t = 0 the measured one (closed on a handle, or on nothing: the empty hand shuts to 0), later
+        # the open hand's, which the reflex then closes
+        gap = torch.cat([state[:, 4:5], torch.full_like(z[:, 1:], OPEN_OPENING)], 1)  # (B, T + 1)
+        grab = torch.sigmoid(self.grab(torch.cat([pad_feats, z[..., None] * 10, gap[..., None] * 10], -1)))[..., 0]  # (B, T + 1)
         w = close * still_open * grab  # (B, T + 1) the chance the hand closes on a tool at t
         # -- footprint: the tool under the hand at each t, in the hand frame; held[s] = what step s carries
         cells = xy[:, :, None, None] + rotate(self.cells.expand(b, t_steps + 1, k, k, 2), yaw[..., None, None])  # (B, T+1, K, K, 2)
@@ -333,8 +342,9 @@ class PointsModel(PreTrainedPolicy):
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         """Training loss: image (B, 3, H, W), state (B, S), action (B, T, A), "pixels" (B, D, 2) the points at the start,
-        "truth" (B, T, D, 2) where they are after each step, "valid" (B, T, D) which of them to score. A Huber loss
-        (px) on every step of the open-loop rollout; the points that move count 1 + move_weight times."""
+        "truth" (B, T, D, 2) where they are after each step, "valid" (B, T, D) which of them to score, optionally
+        "held" (B, T) whether a tool is held after each step. A Huber loss (px) on every step of the open-loop rollout
+        (the points that move count 1 + move_weight times), plus held_weight times the grasp's cross-entropy."""
         out = self.rollout(batch[IMAGE_KEY], batch[STATE_KEY], batch[ACTION_KEY], batch["pixels"])
         truth, valid = batch["truth"], batch["valid"].float()
         moved = ((truth - batch["pixels"][:, None]).norm(dim=-1) * valid).amax(1) > 1.0  # (B, D) moves > 1 px
@@ -344,6 +354,10 @@ class PointsModel(PreTrainedPolicy):
         px = (out.points - truth).norm(dim=-1)
         parts = {"error_px": ((px * valid).sum() / valid.sum().clamp_min(1)).item(),
                  "moving_error_px": ((px * valid * moved[:, None]).sum() / (valid * moved[:, None]).sum().clamp_min(1)).item()}
+        if "held" in batch and self.config.held_weight > 0:  # out.held[s]: during step s, so against the tools after it
+            held = F.binary_cross_entropy(out.held.clamp(1e-4, 1 - 1e-4), batch["held"])
+            loss = loss + self.config.held_weight * held
+            parts["held_loss"] = held.item()
         return loss, parts
 
 
