@@ -6,8 +6,9 @@ records the command that made it, exactly as a user would type it):
     random, random_household, demo   gvf collect (random interaction with tools / household items; demos)
     proposal, imitation              gvf train proposal | imitation on the demos
     onpolicy                         gvf collect --source proposal (rollouts of the proposal model)
-    predictor                        gvf train predictor on random + demo + on-policy data
-    predictor_nodemo                 gvf train predictor on random data only (the gvf-nodemo baseline)
+    predictor                        gvf train predictor --kind points on random + demo + on-policy data
+    predictor_nodemo                 the same on random data only (the gvf-nodemo baseline)
+    predictor_video                  gvf train predictor (the paper's video model) on the data of `predictor` (gvf-video)
     quality_<predictor>_<data>       gvf eval predictor: PSNR/SSIM/tracking on held-out random and demo episodes
                                      (the preset's pairs; the tiny one measures one)
     eval                             gvf eval over every method (per method and task results cached, so it resumes):
@@ -55,9 +56,11 @@ class PipelinePreset:
     proposal_steps: int
     """Training steps of the proposal and imitation models."""
     predictor_preset: str
-    """Video predictor size preset (paper, lean, tiny)."""
+    """The video predictor's size preset (paper, lean, tiny), for the gvf-video row."""
     predictor_steps: int
-    """Training steps of each video predictor."""
+    """Training steps of the video predictor."""
+    points_steps: int
+    """Training steps of each points predictor (the gvf, vmpc and gvf-nodemo rows')."""
     eval_seeds: int
     """Runs per task and method."""
     suite: str
@@ -73,27 +76,27 @@ class PipelinePreset:
     proposal_args: tuple[str, ...] = ()
     """Extra gvf train proposal / imitation options (the small preset's whole-demo window)."""
     quality: tuple[tuple[str, str], ...] = (("predictor", "random"), ("predictor", "demo"), ("predictor_nodemo", "random"),
-                                            ("predictor_nodemo", "demo"))
+                                            ("predictor_nodemo", "demo"), ("predictor_video", "demo"))
     """(predictor, dataset) pairs measured by a quality_<predictor>_<dataset> stage (gvf eval predictor)."""
 
     def __post_init__(self):
         if min(self.random_episodes, self.household_episodes, self.demo_episodes, self.onpolicy_episodes) < 1:
             raise ValueError("every collection stage needs at least one episode")
-        if self.proposal_steps < 1 or self.predictor_steps < 1 or self.eval_seeds < 1:
+        if min(self.proposal_steps, self.predictor_steps, self.points_steps, self.eval_seeds) < 1:
             raise ValueError("training steps and evaluation seeds must be positive")
-        models, data = ("predictor", "predictor_nodemo"), ("random", "random_household", "demo", "onpolicy")
+        models, data = ("predictor", "predictor_nodemo", "predictor_video"), ("random", "random_household", "demo", "onpolicy")
         pairs_ok = all(isinstance(q, tuple) and len(q) == 2 and q[0] in models and q[1] in data for q in self.quality)
         if not self.quality or not pairs_ok or len(set(self.quality)) < len(self.quality):
             raise ValueError(f"quality must name at least one (predictor, dataset) pair, each once, out of {models} x {data}, "
                              f"got {self.quality}")
 
 
-ALL_METHODS = ("gvf", "vmpc", "imitation", "gvf-nodemo", "scripted", "oracle")  # the slow oracle last
+ALL_METHODS = ("gvf", "vmpc", "imitation", "gvf-nodemo", "gvf-video", "scripted", "oracle")  # the slow oracle last
 
 PRESETS: dict[str, PipelinePreset] = {
     # about 2 hours on 2 CPU cores (measured: README)
     "small": PipelinePreset("small", random_episodes=300, household_episodes=100, demo_episodes=300, onpolicy_episodes=100,
-                            proposal_steps=1500, predictor_preset="lean", predictor_steps=1500, eval_seeds=1, suite="all",
+                            proposal_steps=1500, predictor_preset="lean", predictor_steps=1500, points_steps=3000, eval_seeds=1, suite="all",
                             methods=ALL_METHODS, planner=("--replan-every", "6", "--oracle-samples", "20", "--oracle-iterations", "2",
                                                           "--temperature", "0.5"),
                             # pixels alone stayed in the copy trap at this budget (README, "Predictions that move")
@@ -102,12 +105,12 @@ PRESETS: dict[str, PipelinePreset] = {
                             proposal_args=("--window", "24")),
     # the paper's scale (days on a CPU; a GPU is detected and used)
     "paper": PipelinePreset("paper", random_episodes=5000, household_episodes=2000, demo_episodes=1000, onpolicy_episodes=1000,
-                            proposal_steps=20000, predictor_preset="paper", predictor_steps=100000, eval_seeds=3, suite="all",
+                            proposal_steps=20000, predictor_preset="paper", predictor_steps=100000, points_steps=20000, eval_seeds=3, suite="all",
                             methods=ALL_METHODS),
     # tests: the whole chain in a few minutes
     "tiny": PipelinePreset("tiny", random_episodes=6, household_episodes=2, demo_episodes=4, onpolicy_episodes=2,
-                           proposal_steps=30, predictor_preset="tiny", predictor_steps=20, eval_seeds=1, suite="choice",
-                           methods=("gvf", "vmpc", "imitation", "gvf-nodemo"),
+                           proposal_steps=30, predictor_preset="tiny", predictor_steps=20, points_steps=20, eval_seeds=1, suite="choice",
+                           methods=("gvf", "vmpc", "imitation", "gvf-nodemo", "gvf-video"),
                            planner=("--samples", "8", "--iterations", "2", "--replan-every", "15"), steps_per_episode=15,
                            quality=(("predictor", "demo"),)),  # one quality stage shows the stage works (~10 s each)
 }
@@ -164,7 +167,7 @@ def stages(preset: PipelinePreset, run: Path) -> list[Stage]:
         return Stage(name, args, trained(out), ("--resume",), has_ckpt(out))
 
     models = ("--proposal", str(m / "proposal"), "--imitation", str(m / "imitation"), "--predictor", str(m / "predictor"),
-              "--predictor-nodemo", str(m / "predictor_nodemo"))
+              "--predictor-nodemo", str(m / "predictor_nodemo"), "--predictor-video", str(m / "predictor_video"))
     quality = [Stage(f"quality_{model}_{data}", ("eval", "predictor", "--checkpoint", str(m / model), "--dataset", str(d / data),
                                                    "--out", str(ev / f"predictor_quality_{model}_{data}.json")),
                      lambda model=model, data=data: (run / ev / f"predictor_quality_{model}_{data}.json").exists())
@@ -182,9 +185,11 @@ def stages(preset: PipelinePreset, run: Path) -> list[Stage]:
         train("imitation", "imitation", [str(d / "demo")], p.proposal_steps, *p.proposal_args),
         collect("onpolicy", "proposal", p.onpolicy_episodes, 3, "--policy", str(m / "proposal")),
         train("predictor", "predictor", [f"{d / 'random'}:1", f"{d / 'random_household'}:0.5", f"{d / 'demo'}:1", f"{d / 'onpolicy'}:0.5"],
-              p.predictor_steps, "--preset", p.predictor_preset, *p.predictor_args),
-        train("predictor_nodemo", "predictor", [f"{d / 'random'}:1", f"{d / 'random_household'}:0.5"], p.predictor_steps,
-              "--preset", p.predictor_preset, *p.predictor_args),
+              p.points_steps, "--kind", "points"),
+        train("predictor_nodemo", "predictor", [f"{d / 'random'}:1", f"{d / 'random_household'}:0.5"], p.points_steps,
+              "--kind", "points"),
+        train("predictor_video", "predictor", [f"{d / 'random'}:1", f"{d / 'random_household'}:0.5", f"{d / 'demo'}:1",
+                                               f"{d / 'onpolicy'}:0.5"], p.predictor_steps, "--preset", p.predictor_preset, *p.predictor_args),
         *quality,
         evaluate,
     ]

@@ -3,6 +3,7 @@
 Timeline `step` (control steps). Entities:
     camera/image, camera/goal, camera/designated   the real frames, goal pixels and tracked designated pixels
     prediction/image, prediction/pixel_map         the best sequence's predicted video and designated-pixel map
+    camera/predicted                               (the points predictor) where it says the designated pixels go
                                                    from the latest replan, at the step each frame predicts
     plan/iteration_<i>/costs                       every CEM iteration's sample costs (sorted), per replan
     plan/iteration_<i>/paths                       the samples' planned fingertip paths (cm, top view, from the
@@ -83,6 +84,11 @@ def plan_task(task_name: str, method: str, setup: EvalSetup, sink: Sink, seed: i
             tried = np.flatnonzero(closes >= 0)
             rr.log(f"plan/iteration_{i}/closes", rr.Points2D(view(paths[tried, closes[tried]]), radii=0.4, colors=colours[tried],
                                                               labels=[f"rank {r}" for r in tried]))
+        if prediction.images is None:  # a predictor of points alone (policies/points.py): drawn over the camera
+            for j in range(prediction.points.shape[1]):
+                rr.set_time("step", sequence=step + j + 1)
+                rr.log("camera/predicted", rr.Points2D(prediction.points[0, j], radii=1.0, colors=[[255, 40, 40]]))
+            continue
         frames_per_step = max(1, prediction.pixel_maps.shape[1])
         stride = max(1, len(result.best) // frames_per_step)  # control steps per predicted frame
         for j in range(prediction.images.shape[1]):

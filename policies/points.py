@@ -15,7 +15,7 @@ reflex closes on a tool, where the held tool reaches, and which points the tool 
     footprint  O_t(r)        sigmoid(`tool` sampled on a K x K grid in the hand frame at (p_t, yaw_t) + a learned prior
                              of the grid): what comes along if the hand closes there; held_s = sum_{t < s} w_t O_t is
                              what the hand carries during step s
-    contact    c             1 - (1 - g_tool held_s(r)) (1 - g_hand fingers(r)): r is the point in the hand frame,
+    contact    c             1 - (1 - g_tool held_s(r)) (1 - g_hand fingers(r) (1 - held_s)): r is the point in the hand frame,
                              g_* learned gates of the hand's height and the point's own features (a tool held low
                              meets a 5 mm crumb, the bare fingers only a taller piece), `fingers` the hand's own
                              footprint (FINGER_REACH round the fingertips: the robot's geometry, not learned)
@@ -250,6 +250,8 @@ class PointsModel(PreTrainedPolicy):
         # learn it before the optimiser had switched the grasp off: pieces swept by a tool carried over them made the
         # held path costlier than none
         self.gates = nn.Sequential(nn.Linear(c, 32), nn.ReLU(), nn.Linear(32, 2))
+        with torch.no_grad():  # a held tool meets what it covers; the bare fingers start by passing over a piece
+            self.gates[2].bias.copy_(torch.tensor([0.0, -2.0]))
         self.contact_height = nn.Parameter(torch.tensor([0.03, 0.02]))
 
     # ---- LeRobot's policy interface ----------------------------------------------------------------
@@ -318,7 +320,10 @@ class PointsModel(PreTrainedPolicy):
         foot = torch.sigmoid(tool_logits + self.held_prior)
         held = torch.cumsum(w[..., None, None] * foot, 1)[:, :-1].clamp(max=1.0)  # (B, T, K, K) grasps before step s
         held_any = torch.cumsum(w, 1)[:, :-1].clamp(max=1.0)  # (B, T)
-        maps = torch.stack([held, self.fingers.expand_as(held)], 2)  # (B, T, 2, K, K): what the tool and the bare hand cover
+        # the bare fingers only where no tool is held: a hand sweeping with a short tool has the pieces it pushes near the
+        # fingers, and the fingers took the credit (they learned to 'push' crumbs from 3.5 cm up, which they cannot reach)
+        bare = self.fingers * (1 - held_any)[..., None, None]  # (B, T, K, K)
+        maps = torch.stack([held, bare], 2)  # (B, T, 2, K, K): what the tool and the bare hand cover
         # -- the points: on the table, with their own features; moved step by step, substep by substep
         q = self.camera.to_table(pixels)  # (B, D, 2)
         d = q.shape[1]

@@ -14,7 +14,7 @@ from conftest import GVF, refuse_here, run_gvf
 from gvf_data.env import EnvConfig
 from gvf.pipelines.pipeline import get_preset, stages
 
-TINY_METHODS = ["gvf", "vmpc", "imitation", "gvf-nodemo"]
+TINY_METHODS = ["gvf", "vmpc", "imitation", "gvf-nodemo", "gvf-video"]
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +37,7 @@ def test_tiny_pipeline_runs_every_stage_and_writes_the_table(tiny_run):
         # the split mean is the mean of the task rows
         assert m["splits"]["choice"]["mean_distance_cm"] == pytest.approx(np.mean([t["mean_distance_cm"] for t in m["tasks"]]), abs=0.01)
     table = (run / "eval" / "table.md").read_text()
-    assert "| task | start | gvf | vmpc | imitation | gvf-nodemo |" in table and "Tool or no tool" in table and "(hand)" in table
+    assert "| task | start | gvf | vmpc | imitation | gvf-nodemo | gvf-video |" in table and "Tool or no tool" in table and "(hand)" in table
     gvf_row = [line for line in table.splitlines() if line.startswith("| choice_two_objects")][0]
     assert f"{report['methods'][0]['tasks'][0]['mean_distance_cm']:.1f}" in gvf_row.split("|")[3]
     from gvf_data.tasks import evaluate, get_task
@@ -45,15 +45,17 @@ def test_tiny_pipeline_runs_every_stage_and_writes_the_table(tiny_run):
     start = evaluate(np.array([[*o.xy, 0.0] for o in task.layout.objects]), task)["mean_distance_cm"]
     assert gvf_row.split("|")[2].strip() == f"{start:.1f}" and start > 5, "doing nothing leaves the pieces where they were"
     chart = cv2.imread(str(run / "eval" / "chart.png"))
-    assert chart is not None and chart.shape[1] == 120 * 4 + 120 and chart.std() > 10
+    assert chart is not None and chart.shape[1] == 120 * 5 + 120 and chart.std() > 10
     # every stage recorded its command; datasets and checkpoints recorded theirs
     record = json.loads((run / "stages" / "predictor.json").read_text())
     assert record["command"][:3] == ["gvf", "train", "predictor"]
     assert not any(str(run) in a for a in record["command"]) and "models/predictor" in record["command"], "paths relative to the run"
     info = json.loads((run / "models" / "predictor" / "train_info.json").read_text())
-    assert info["preset"] == "tiny" and len(info["datasets"]) == 4 and info["weights"] == [1.0, 0.5, 1.0, 0.5]
+    assert info["kind"] == "points" and len(info["datasets"]) == 4 and info["weights"] == [1.0, 0.5, 1.0, 0.5]
     nodemo = json.loads((run / "models" / "predictor_nodemo" / "train_info.json").read_text())
-    assert [d["root"] for d in nodemo["datasets"]] == ["data/random", "data/random_household"]
+    assert nodemo["kind"] == "points" and [d["root"] for d in nodemo["datasets"]] == ["data/random", "data/random_household"]
+    video = json.loads((run / "models" / "predictor_video" / "train_info.json").read_text())
+    assert video["kind"] == "predictor" and video["preset"] == "tiny" and video["weights"] == [1.0, 0.5, 1.0, 0.5]
 
 
 def test_eval_refuses_a_model_trained_in_another_world(tiny_run, tmp_path):
@@ -88,18 +90,20 @@ def test_a_second_run_skips_every_complete_stage_and_a_changed_preset_is_refused
 
 def test_gvf_plan_logs_the_cem_iterations_and_the_best_prediction(tiny_run, tmp_path):
     run, _, _ = tiny_run
-    rrd = tmp_path / "plan.rrd"
-    proc = run_gvf("plan", "--task", "choice_one_object", "--method", "gvf", "--proposal", run / "models" / "proposal",
-                   "--predictor", run / "models" / "predictor", "--samples", 8, "--iterations", 2, "--replan-every", 15,
-                   "--save", rrd, "--json")
-    result = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert result["steps"] == 30 and result["mean_distance_cm"] >= 0
-    verify = subprocess.run([str(Path(GVF).with_name("rerun")), "rrd", "verify", str(rrd)], capture_output=True, text=True)
-    assert verify.returncode == 0, verify.stderr
-    printed = subprocess.run([str(Path(GVF).with_name("rerun")), "rrd", "print", "--verbose", str(rrd)], capture_output=True, text=True).stdout
-    for entity in ("/camera/image", "/camera/goal", "/plan/iteration_0/costs", "/plan/iteration_1/paths", "/plan/iteration_0/elites",
-                   "/plan/iteration_1/closes", "/prediction/image", "/prediction/pixel_map", "/metrics/distance_cm/object_0"):
-        assert entity in printed, entity
+    # the points predictor draws where the points go over the camera; the video model its predicted video and map
+    for method, flag, model, predicted in (("gvf", "--predictor", "predictor", ("/camera/predicted",)),
+                                           ("gvf-video", "--predictor-video", "predictor_video", ("/prediction/image", "/prediction/pixel_map"))):
+        rrd = tmp_path / f"{method}.rrd"
+        proc = run_gvf("plan", "--task", "choice_one_object", "--method", method, "--proposal", run / "models" / "proposal",
+                       flag, run / "models" / model, "--samples", 8, "--iterations", 2, "--replan-every", 15, "--save", rrd, "--json")
+        result = json.loads(proc.stdout.strip().splitlines()[-1])
+        assert result["steps"] == 30 and result["mean_distance_cm"] >= 0
+        verify = subprocess.run([str(Path(GVF).with_name("rerun")), "rrd", "verify", str(rrd)], capture_output=True, text=True)
+        assert verify.returncode == 0, verify.stderr
+        printed = subprocess.run([str(Path(GVF).with_name("rerun")), "rrd", "print", "--verbose", str(rrd)], capture_output=True, text=True).stdout
+        for entity in ("/camera/image", "/camera/goal", "/plan/iteration_0/costs", "/plan/iteration_1/paths", "/plan/iteration_0/elites",
+                       "/plan/iteration_1/closes", *predicted, "/metrics/distance_cm/object_0"):
+            assert entity in printed, (method, entity)
     bad = refuse_here("plan", "--task", "choice_one_object", "--method", "gvf", "--save", tmp_path / "x.rrd")
     assert bad.returncode == 2 and "needs --proposal" in bad.stderr and not (tmp_path / "x.rrd").exists()
 
@@ -122,8 +126,8 @@ def test_eval_predictor_measures_what_planning_needs_and_draws_the_learning_curv
     run, _, _ = tiny_run
     out = tmp_path / "quality.json"
     # a dataset with a held-out episode (recorded relative to the run, where training ran)
-    held = run / json.loads((run / "models" / "predictor" / "train_info.json").read_text())["held_out"][0][0]
-    report = json.loads(run_gvf("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", held,
+    held = run / json.loads((run / "models" / "predictor_video" / "train_info.json").read_text())["held_out"][0][0]
+    report = json.loads(run_gvf("eval", "predictor", "--checkpoint", run / "models" / "predictor_video", "--dataset", held,
                                 "--proposal", run / "models" / "proposal", "--suite", "choice", "--samples", 6, "--curve",
                                 "--out", out, "--json").stdout)
     assert report["transforms"] == ["hand"] and report["push"] is True and report["supervision"] == "pixels"
@@ -143,13 +147,13 @@ def test_eval_predictor_measures_what_planning_needs_and_draws_the_learning_curv
     assert [p["step"] for p in curve["points"]] == sorted(p["step"] for p in curve["points"]) and len(curve["points"]) >= 1
     png = cv2.imread(curve["png"])
     assert png is not None and png.std() > 5 and json.loads(out.read_text())["ranking"] == ranking
-    bad = refuse_here("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", run / "data" / "demo",
+    bad = refuse_here("eval", "predictor", "--checkpoint", run / "models" / "predictor_video", "--dataset", run / "data" / "demo",
                       "--samples", 1)
     assert bad.returncode == 2 and "--samples must be at least 2" in bad.stderr
     # the other starting points of the ranking, through the function the command calls (the command ran above)
     from gvf.pipelines.eval_predictor import evaluate_predictor
 
-    ranking_args = dict(checkpoint=run / "models" / "predictor", dataset=held, max_episodes=1, proposal=run / "models" / "proposal",
+    ranking_args = dict(checkpoint=run / "models" / "predictor_video", dataset=held, max_episodes=1, proposal=run / "models" / "proposal",
                         suite_name="choice", samples=4)
     start = evaluate_predictor(**ranking_args, ranking_after="0")["ranking"]
     assert start["after"] == 0 and start["samples"] == 4 and all(-1 <= t["spearman"] <= 1 for t in start["tasks"].values())
@@ -158,9 +162,9 @@ def test_eval_predictor_measures_what_planning_needs_and_draws_the_learning_curv
     assert sorted([*grasp["tasks"], *grasp["tasks_left_out"]]) == ["choice_one_object", "choice_two_objects"]
     assert all(1 <= grasp["start_steps"][t] <= 12 for t in grasp["tasks"]), "the proposal's own steps up to its lift"
     for wrong in (-1, "nowhere"):
-        bad = refuse_here("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", held, "--ranking-after", wrong)
+        bad = refuse_here("eval", "predictor", "--checkpoint", run / "models" / "predictor_video", "--dataset", held, "--ranking-after", wrong)
         assert bad.returncode == 2 and "--ranking-after must be a number of demonstrator steps >= 0 or 'grasp'" in bad.stderr
-    bad = refuse_here("eval", "predictor", "--checkpoint", run / "models" / "predictor", "--dataset", held, "--horizon", 20)
+    bad = refuse_here("eval", "predictor", "--checkpoint", run / "models" / "predictor_video", "--dataset", held, "--horizon", 20)
     assert bad.returncode == 2 and "--horizon must be a positive multiple of the predictor's action_repeat (3" in bad.stderr
 
 
@@ -198,7 +202,7 @@ def test_gvf_view_predictor_shows_each_transformation(tiny_run, tmp_path):
     # the trained default (hand, contact prior) and an untrained cdna + hand model, for the kernels
     cdna = tmp_path / "cdna"
     VideoPredictor(PredictorConfig.preset("tiny", transforms=("cdna", "hand"), push=False, device="cpu", push_to_hub=False)).save_pretrained(cdna)
-    for model, entities in ((run / "models" / "predictor", ("/transform/hand_0/motion", "/transform/hand_1/mask")),
+    for model, entities in ((run / "models" / "predictor_video", ("/transform/hand_0/motion", "/transform/hand_1/mask")),
                             (cdna, ("/transform/cdna_0/kernel", "/transform/cdna_1/motion", "/transform/hand_1/mask"))):
         rrd = tmp_path / "pred.rrd"
         run_gvf("view", "--root", run / "data" / "demo", "--episode", 0, "--predictor", model, "--save", rrd)
@@ -223,7 +227,8 @@ def test_presets_name_their_quality_stages_and_refuse_a_pair_that_is_not_trained
 
     small, tiny = get_preset("small"), get_preset("tiny")
     assert [s.name for s in stages(small, tmp_path) if s.name.startswith("quality_")] == [
-        "quality_predictor_random", "quality_predictor_demo", "quality_predictor_nodemo_random", "quality_predictor_nodemo_demo"]
+        "quality_predictor_random", "quality_predictor_demo", "quality_predictor_nodemo_random", "quality_predictor_nodemo_demo",
+        "quality_predictor_video_demo"]
     quality = [s for s in stages(tiny, tmp_path) if s.name.startswith("quality_")]
     assert [s.name for s in quality] == ["quality_predictor_demo"]
     assert quality[0].args == ("eval", "predictor", "--checkpoint", "models/predictor", "--dataset", "data/demo",
