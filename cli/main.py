@@ -507,8 +507,8 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
                                                           "still drawn where a whole window follows (a demo's first frames); 0 = none."),
               average_from: Optional[int] = typer.Option(None, help="proposal/imitation: the final model is the mean of the weights "
                                                          "checkpointed from this step on (a finished run: with --resume); default the last step's."),
-              kind: str = typer.Option("video", help="predictor: video (the paper's video model) or points (where the designated "
-                                       "pixels go, policies/points.py)."),
+              kind: str = typer.Option("points", help="predictor: points (where the designated pixels go, policies/points.py; it "
+                                       "ranks and plans better here, docs/experiments/points_predictor.md) or video (the paper's model)."),
               preset: Optional[str] = typer.Option(None, help="predictor --kind video: size preset, paper, lean or tiny."),
               loss: Optional[str] = typer.Option(None, help="predictor: image loss, l1 or l2."),
               change_weight: Optional[float] = typer.Option(None, help="predictor: extra image-loss weight on the pixels that change "
@@ -553,7 +553,7 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
         from gvf.policies.factory import predictor_kind
 
         predictor_kind(kind)
-        if kind != "video" and model != "predictor":
+        if kind != "points" and model != "predictor":
             raise ValueError(f"--kind is an option of gvf train predictor, not of gvf train {model}")
         if model == "predictor" and kind == "points":
             from gvf.pipelines.train_points import PointsTrainConfig, train

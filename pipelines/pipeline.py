@@ -189,7 +189,8 @@ def stages(preset: PipelinePreset, run: Path) -> list[Stage]:
         train("predictor_nodemo", "predictor", [f"{d / 'random'}:1", f"{d / 'random_household'}:0.5"], p.points_steps,
               "--kind", "points"),
         train("predictor_video", "predictor", [f"{d / 'random'}:1", f"{d / 'random_household'}:0.5", f"{d / 'demo'}:1",
-                                               f"{d / 'onpolicy'}:0.5"], p.predictor_steps, "--preset", p.predictor_preset, *p.predictor_args),
+                                               f"{d / 'onpolicy'}:0.5"], p.predictor_steps, "--kind", "video", "--preset",
+              p.predictor_preset, *p.predictor_args),
         *quality,
         evaluate,
     ]

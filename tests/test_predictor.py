@@ -293,11 +293,11 @@ def test_weighted_sampling_gives_each_dataset_its_weight(random15, tiny_demo_dat
 
 def test_cli_trains_resumes_round_trips_and_evaluates(random15, tmp_path):
     out = tmp_path / "pred"
-    args = ["train", "predictor", "--dataset", random15, "--preset", "tiny", "--out", out, "--batch-size", 4, "--save-every", 3]
+    args = ["train", "predictor", "--kind", "video", "--dataset", random15, "--preset", "tiny", "--out", out, "--batch-size", 4, "--save-every", 3]
     proc = run_gvf(*args, "--steps", 6, "--json")
     info = json.loads(proc.stdout)
     assert "MFLOP per predicted frame" in proc.stderr and info["speed"]["mflop_per_frame"] > 0
-    assert info["saves"] == 2 and info["command"].startswith("gvf train predictor") and np.isfinite(info["val_loss"])
+    assert info["saves"] == 2 and info["command"].startswith("gvf train predictor --kind video") and np.isfinite(info["val_loss"])
     assert info["world"] == EnvConfig().record(), "the model carries the world its data was simulated in"
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["000003", "000006"]
     info = json.loads(run_gvf(*args, "--steps", 9, "--resume", "--json").stdout)
@@ -320,13 +320,13 @@ def test_cli_trains_resumes_round_trips_and_evaluates(random15, tmp_path):
     s = ep.starts[e]
     truth, last = (torch.as_tensor(ep.images[[s + 6, s + 3]]).permute(0, 3, 1, 2).float() / 255).unbind(0)
     assert report["sequences"] == 1 and report["per_step"][0]["psnr_copy"] == pytest.approx(psnr(last, truth).item(), abs=1e-3)
-    bad = run_gvf("train", "predictor", "--dataset", random15, "--preset", "huge", "--out", tmp_path / "x", check=False)
+    bad = run_gvf("train", "predictor", "--kind", "video", "--dataset", random15, "--preset", "huge", "--out", tmp_path / "x", check=False)
     assert bad.returncode == 2 and "valid presets: paper, lean, tiny" in bad.stderr and not (tmp_path / "x").exists()
     bad = refuse_here("train", "predictor", "--dataset", f"{random15}:-1", "--out", tmp_path / "x")
     assert bad.returncode == 2 and not (tmp_path / "x").exists()
     small = tmp_path / "small_images"  # another world: the camera renders 24 x 32
     run_gvf("collect", "--source", "random", "--episodes", 1, "--steps", 8, "--height", 24, "--width", 32, "--root", small)
-    bad = refuse_here("train", "predictor", "--dataset", random15, "--dataset", small, "--out", tmp_path / "x")
+    bad = refuse_here("train", "predictor", "--kind", "video", "--dataset", random15, "--dataset", small, "--out", tmp_path / "x")
     assert bad.returncode == 2 and "simulated in different worlds (scene.height: 48 vs 24; scene.width: 64 vs 32)" in bad.stderr
     assert not (tmp_path / "x").exists()
 
