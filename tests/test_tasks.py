@@ -236,7 +236,7 @@ def test_tasks_and_eval_cli(tmp_path):
                                 "--json").stdout)
     assert [r["task"] for r in report["tasks"]] == ["seen_sweep_t_rake", "novel_hook_hammer"]
     assert report["success_rate"] == 1.0 and set(report["splits"]) == {"seen", "novel"}
-    for args, message in [(["eval", "--method", "telepathy"], "valid methods: gvf, vmpc, imitation, gvf-nodemo, oracle, oracle-vmpc, oracle-hand, lerobot, scripted"),
+    for args, message in [(["eval", "--method", "telepathy"], "valid methods: gvf, vmpc, imitation, gvf-nodemo, gvf-video, oracle, oracle-vmpc, oracle-hand, lerobot, scripted"),
                           (["eval", "--method", "gvf"], "method gvf needs --proposal DIR"),
                           (["eval", "--method", "vmpc", "--predictor", str(tmp_path)], "holds no trained model"),
                           (["eval", "--suite", "easy"], "valid suites: seen, novel, choice, all"),
