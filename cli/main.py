@@ -190,7 +190,15 @@ def tasks_list(ctx: typer.Context, suite: str = typer.Option("all", help="seen, 
         f = figures.get(name, {}).get(who)
         return f"{f['success_rate']:.0%} of {f['seeds']}" if f else "-"
 
-    table = Table("name", "split", "family", "tool", "steps", "scripted solves", "hand alone solves")
+    table = Table()
+    # the task's and the tool's names are what a user types: never cut, however narrow the terminal (piped output
+    # counts as 80 columns); the other columns wrap
+    table.add_column("name", no_wrap=True, min_width=max(len(t.name) for t in specs))
+    for header in ("split", "family"):
+        table.add_column(header)
+    table.add_column("tool", no_wrap=True, min_width=max(len(t.tool or "-") for t in specs))
+    for header in ("steps", "scripted solves", "hand alone solves"):
+        table.add_column(header)
     for t in specs:
         table.add_row(t.name, t.split, "push (one object)" if t.drop_last else t.family, t.tool or "-", str(t.steps),
                       rate(t.name, "scripted"), rate(t.name, "hand_only"))

@@ -227,6 +227,8 @@ def test_keep_failures_marks_them(tmp_path):
 def test_tasks_and_eval_cli(tmp_path):
     listed = json.loads(run_gvf("tasks", "--json").stdout)
     assert len(listed) == len(SUITE) and {"name", "split", "family", "tool"} <= set(listed[0])
+    table = refuse_here("tasks").stdout  # the table as a pipe gets it (80 columns): every name a user types, whole
+    assert all(t["name"] in table and (t["tool"] or "-") in table for t in listed), table
     png = tmp_path / "task.png"
     run_gvf("tasks", "show", "seen_hook_l_hook", "--save", png)
     import cv2
