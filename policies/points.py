@@ -172,6 +172,13 @@ class CameraPlane(nn.Module):
         t = (TABLE_Z - self.pos[2]) / ray[..., 2]
         return (self.pos + t[..., None] * ray)[..., :2]
 
+    def meets_table(self, pixels: Tensor) -> Tensor:
+        """(..., 2) pixels -> (...,) whether each is finite and its ray meets the plane z = TABLE_Z in front of the camera."""
+        u, v = pixels[..., 0], pixels[..., 1]
+        ray = torch.stack([(u - self.w / 2) / self.focal, -(v - self.h / 2) / self.focal, -torch.ones_like(u)], -1) @ self.rot.T
+        t = (TABLE_Z - self.pos[2]) / ray[..., 2]
+        return torch.isfinite(pixels).all(-1) & (t > 0)
+
     def to_pixels(self, xy: Tensor) -> Tensor:
         """(..., 2) table-plane points (m) -> (..., 2) pixels."""
         p = torch.cat([xy, torch.full_like(xy[..., :1], TABLE_Z)], -1)
@@ -387,10 +394,12 @@ class PointsPredictor:
         if len(np.asarray(context.state)) != self.config.state_dim:
             raise ValueError(f"the context state must have the model's {self.config.state_dim} values (x, y, z, yaw, opening); "
                              f"got {len(np.asarray(context.state))}")
-        outside = ~((designated >= 0) & (designated <= [w, h])).all(1)
-        if outside.any():
-            raise ValueError(f"designated pixel(s) {designated[outside].round(1).tolist()} lie outside the {w}x{h} image: "
-                             f"a designated pixel (u, v) must have 0 <= u <= {w} and 0 <= v <= {h}")
+        # A piece pushed past the image's edge during a run is still on the table, and the model works on the table: only
+        # a pixel whose camera ray never meets the table (above the horizon, or not a number) is refused
+        meets = self.model.camera.meets_table(torch.as_tensor(designated, dtype=torch.float32)).numpy()
+        if not meets.all():
+            raise ValueError(f"designated pixel(s) {designated[~meets].round(1).tolist()} do not look at the table: a designated "
+                             f"pixel (u, v) must be finite and below the horizon (the {w}x{h} image itself lies on the table)")
         image = torch.as_tensor(frames[-1], device=self.device).permute(2, 0, 1)[None].float().div(255.0)  # (1, 3, H, W)
         self.encoded = self.model.encode(image)
         self.state = torch.as_tensor(context.state, dtype=torch.float32, device=self.device)[None]

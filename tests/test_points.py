@@ -120,8 +120,14 @@ def test_the_planner_replans_with_it_in_a_real_task(pusher):
 def test_bad_context_is_refused_naming_what_is_valid(pusher):
     pred = PointsPredictor(pusher)
     frame, state = np.zeros((1, 48, 64, 3), np.uint8), np.zeros(5, np.float32)
-    with pytest.raises(ValueError, match=r"outside the 64x48 image: a designated pixel \(u, v\) must have 0 <= u <= 64"):
-        pred.set_context(PlanningContext(frame, state, np.zeros((0, 4)), np.array([[70.0, 10.0]]), np.array([[70.0, 10.0]])))
+    with pytest.raises(ValueError, match=r"\[\[32.0, -500.0\]\] do not look at the table: a designated pixel \(u, v\) must be finite "
+                                         r"and below the horizon"):
+        pred.set_context(PlanningContext(frame, state, np.zeros((0, 4)), np.array([[32.0, -500.0]]), np.array([[32.0, -500.0]])))
+    with pytest.raises(ValueError, match="do not look at the table"):
+        pred.set_context(PlanningContext(frame, state, np.zeros((0, 4)), np.array([[np.nan, 10.0]]), np.array([[np.nan, 10.0]])))
+    # a piece pushed just past the image's edge during a run is still on the table: planned with, not refused
+    pred.set_context(PlanningContext(frame, state, np.zeros((0, 4)), np.array([[64.4, 31.5]]), np.array([[64.4, 31.5]])))
+    assert pred.predict(np.zeros((1, 6, 4))).points[0, -1, 0] == pytest.approx([64.4, 31.5], abs=1e-3)
     with pytest.raises(ValueError, match=r"must be \(C, 48, 64, 3\) images"):
         pred.set_context(PlanningContext(np.zeros((1, 24, 32, 3), np.uint8), state, np.zeros((0, 4)), np.ones((1, 2)), np.ones((1, 2))))
     with pytest.raises(ValueError, match="must have the model's 5 values"):
