@@ -333,7 +333,6 @@ class PointsModel(PreTrainedPolicy):
         maps = torch.stack([held, bare], 2)  # (B, T, 2, K, K): what the tool and the bare hand cover
         # -- the points: on the table, with their own features; moved step by step, substep by substep
         q = self.camera.to_table(pixels)  # (B, D, 2)
-        d = q.shape[1]
         piece_logits = self.gates(self.sample(feats, q))  # (B, D, 2) from each point's own features
         out = []
         for s in range(t_steps):
