@@ -165,19 +165,20 @@ class CameraPlane(nn.Module):
         self.h, self.w = size
         self.focal = 0.5 * self.h / float(np.tan(np.radians(camera["fovy"]) / 2))
 
-    def to_table(self, pixels: Tensor) -> Tensor:
-        """(..., 2) pixels -> (..., 2) x, y (m) where their rays meet z = TABLE_Z."""
+    def rays(self, pixels: Tensor) -> tuple[Tensor, Tensor]:
+        """(..., 2) pixels -> their rays (..., 3) in the world and how far along each (...,) it meets z = TABLE_Z."""
         u, v = pixels[..., 0], pixels[..., 1]
         ray = torch.stack([(u - self.w / 2) / self.focal, -(v - self.h / 2) / self.focal, -torch.ones_like(u)], -1) @ self.rot.T
-        t = (TABLE_Z - self.pos[2]) / ray[..., 2]
+        return ray, (TABLE_Z - self.pos[2]) / ray[..., 2]
+
+    def to_table(self, pixels: Tensor) -> Tensor:
+        """(..., 2) pixels -> (..., 2) x, y (m) where their rays meet z = TABLE_Z."""
+        ray, t = self.rays(pixels)
         return (self.pos + t[..., None] * ray)[..., :2]
 
     def meets_table(self, pixels: Tensor) -> Tensor:
         """(..., 2) pixels -> (...,) whether each is finite and its ray meets the plane z = TABLE_Z in front of the camera."""
-        u, v = pixels[..., 0], pixels[..., 1]
-        ray = torch.stack([(u - self.w / 2) / self.focal, -(v - self.h / 2) / self.focal, -torch.ones_like(u)], -1) @ self.rot.T
-        t = (TABLE_Z - self.pos[2]) / ray[..., 2]
-        return torch.isfinite(pixels).all(-1) & (t > 0)
+        return torch.isfinite(pixels).all(-1) & (self.rays(pixels)[1] > 0)
 
     def to_pixels(self, xy: Tensor) -> Tensor:
         """(..., 2) table-plane points (m) -> (..., 2) pixels."""
