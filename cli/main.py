@@ -54,7 +54,7 @@ def _sink(save, web, web_port, grpc_port):
 
 @app.command()
 def collect(
-    source: str = typer.Option(..., help="Data source: random, demo, demo_steady, demo_dart or proposal."),
+    source: str = typer.Option(..., help="Data source: random, demo, demo_steady, demo_dart, proposal or planner."),
     episodes: int = typer.Option(..., help="Episodes the dataset holds at the end (a rerun resumes)."),
     root: Path = typer.Option(..., help="Dataset directory."),
     seed: int = typer.Option(0, help="Episode i depends only on (seed, i)."),
@@ -66,7 +66,8 @@ def collect(
     width: int = typer.Option(64, help="Image width."),
     video: bool = typer.Option(False, "--video/--images", help="Store frames as MP4 (lossy) or PNG images (exact)."),
     keep_failures: bool = typer.Option(False, help="demo: keep failed demonstrations (marked) instead of retrying."),
-    policy: Optional[Path] = typer.Option(None, help="proposal: the trained model (gvf train proposal --out DIR)."),
+    policy: Optional[Path] = typer.Option(None, help="proposal, planner: the trained proposal (gvf train proposal --out DIR)."),
+    predictor: Optional[Path] = typer.Option(None, help="planner: the trained predictor it ranks with (gvf train predictor --out DIR)."),
     workers: int = typer.Option(1, help="Processes simulating episodes in parallel (the same data whatever the number)."),
     backend: str = typer.Option("local", help="Where the workers run: local (processes) or ray (Ray actors)."),
     ray_address: Optional[str] = typer.Option(None, help="ray: a running cluster's address (default: a local Ray for this run)."),
@@ -80,7 +81,7 @@ def collect(
         pool = tools if tools is not None else ("custom" if tool_spec else "train")
         cfg = CollectConfig(source=source, episodes=episodes, root=root, seed=seed, objects=objects, tools=pool,
                             tool_specs=tuple(tool_spec), steps=steps, height=height, width=width, use_videos=video,
-                            keep_failures=keep_failures, policy=policy, workers=workers, backend=backend,
+                            keep_failures=keep_failures, policy=policy, predictor=predictor, workers=workers, backend=backend,
                             ray_address=ray_address, publish_every=publish_every)
         collection = Collection(cfg)
     except (*_user_errors(), WorkerError) as e:  # WorkerError here: a --ray-address nothing answers at

@@ -76,7 +76,9 @@ class CollectConfig:
     keep_failures: bool = False
     """Keep failed attempts of task sources (marked success = false) instead of retrying them."""
     policy: Path | None = None
-    """Trained proposal model (gvf train proposal --out DIR) for --source proposal."""
+    """Trained proposal model (gvf train proposal --out DIR) for --source proposal and planner."""
+    predictor: Path | None = None
+    """Trained predictor (gvf train predictor --out DIR) for --source planner."""
     workers: int = 1
     """Processes (local) or Ray actors (ray) simulating episodes in parallel (the data does not depend on it)."""
     backend: str = "local"
@@ -107,8 +109,11 @@ class CollectConfig:
         if self.ray_address is not None and self.backend != "ray":
             raise ValueError(f"--ray-address is for --backend ray (got --backend {self.backend})")
         if get_source(self.source).needs_model != (self.policy is not None):
-            raise ValueError(f"--policy CKPT is {'required' if get_source(self.source).needs_model else 'only for --source proposal'}"
+            raise ValueError(f"--policy CKPT is {'required' if get_source(self.source).needs_model else 'only for --source proposal or planner'}"
                              f" (got --source {self.source}{' --policy ' + str(self.policy) if self.policy else ''})")
+        if get_source(self.source).needs_predictor != (self.predictor is not None):
+            raise ValueError(f"--predictor CKPT is {'required' if get_source(self.source).needs_predictor else 'only for --source planner'}"
+                             f" (got --source {self.source}{' --predictor ' + str(self.predictor) if self.predictor else ''})")
         if get_source(self.source).goal_camera and self.objects != "tools":
             raise ValueError(f"--objects does not apply to --source {self.source}: it uses task scenes (a tool and pieces)")
 
@@ -164,6 +169,12 @@ class Collection:
             self.model = load_model(cfg.policy, PROPOSERS)
             weights = model_folder(cfg.policy) / "model.safetensors"
             self.identity["policy_sha256"] = hashlib.sha256(weights.read_bytes()).hexdigest()[:16]
+        if self.source.needs_predictor:  # the planner: the proposal guides, the predictor ranks
+            from gvf.policies.factory import PREDICTOR, load_model, model_folder
+
+            self.model = (self.model, load_model(cfg.predictor, PREDICTOR))
+            weights = model_folder(cfg.predictor) / "model.safetensors"
+            self.identity["predictor_sha256"] = hashlib.sha256(weights.read_bytes()).hexdigest()[:16]
         if not journal:
             return
         if cfg.ray_address is not None:  # before the root is touched

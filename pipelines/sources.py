@@ -51,6 +51,8 @@ class Source:
     """Attempts that fail are retried with a new draw (unless --keep-failures)."""
     needs_model: bool = False
     """Acts with a trained model given by --policy CKPT."""
+    needs_predictor: bool = False
+    """Plans with a trained predictor given by --predictor CKPT (the --policy model guides it)."""
     goal_camera: bool = False
     """Episodes have a task: record its goal image as the camera observation.images.goal."""
     demo: DemoConfig | None = None
@@ -158,6 +160,21 @@ SOURCES: dict[str, Source] = {
         needs_model=True,
         goal_camera=True,
     ),
+    "planner": Source(
+        "planner",
+        "On-policy data of the planner: the guided visual MPC agent (`gvf eval --method gvf`: CEM whose first "
+        "iteration samples the proposal model, ranked by the learned predictor) acting in demonstration-like scenes "
+        "with tools present. All episodes are kept, successful or not: where the planner chose a sequence the "
+        "predictor got wrong (a grasp predicted to hold that missed, pieces predicted swept that stayed), the "
+        "episode shows what really happened, so a predictor trained on it is corrected where the planner exploits it "
+        "(the data-aggregation loop of model-based control, as in DAgger).",
+        _demo_setup,
+        lambda rng, env, setting, models: planner_agent(models, rng, setting.task, env),
+        lambda setting, objects: "on-policy rollout of the guided visual MPC planner",
+        needs_model=True,
+        needs_predictor=True,
+        goal_camera=True,
+    ),
 }
 
 
@@ -166,6 +183,16 @@ def chunk_agent(model, rng: np.random.Generator, goal_image: np.ndarray | None =
     from gvf.policies.proposal import ChunkAgent
 
     return ChunkAgent(model, rng, goal_image, task, env)
+
+
+def planner_agent(models: tuple, rng: np.random.Generator, task, env):
+    """The guided planner with (proposal, predictor) at the settings of the best measured `gvf eval` row (temperature 0.5,
+    near-grasp 4, replanning every 3; docs/experiments/points_predictor.md). Imported here: torch only when a model acts."""
+    from gvf.policies.factory import planning_predictor
+    from gvf.policies.mpc import MPCConfig, VisualMPC
+
+    proposal, predictor = models
+    return VisualMPC(task, env, rng, planning_predictor(predictor), MPCConfig(temperature=0.5, near_grasp=4), proposal)
 
 
 def get_source(name: str) -> Source:

@@ -252,7 +252,7 @@ def test_the_imitator_plays_a_registered_demonstrator_and_names_the_valid_ones()
 
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "proposal_quality.py"
     for bad, said in (("random", "is not a scripted demonstrator; give one of: demo, demo_steady, demo_dart"),
-                      ("nope", "unknown source 'nope'; valid sources: random, demo, demo_steady, demo_dart, proposal")):
+                      ("nope", "unknown source 'nope'; valid sources: random, demo, demo_steady, demo_dart, proposal, planner")):
         out = subprocess.run([sys.executable, str(script), "--imitator", "--demo-source", bad], capture_output=True, text=True)
         assert out.returncode == 2 and said in out.stderr, out.stderr
 

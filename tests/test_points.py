@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import refuse_here, run_gvf, tree
+from conftest import collect_json, refuse_here, run_gvf, tree
+from gvf_data.dataset import episode_infos, open_dataset
 from gvf_data.constants import ACTION_KEY, IMAGE_KEY, STATE_KEY
 from gvf.policies.factory import POINTS_PREDICTOR, load_model
 from gvf.policies.points import PointsConfig, PointsModel, PointsPredictor
@@ -158,3 +159,27 @@ def test_cli_trains_evaluates_and_refuses_bad_kinds(tiny_demo_dataset, tmp_path)
     bad = refuse_here("train", "proposal", "--kind", "video", "--dataset", tiny_demo_dataset, "--out", tmp_path / "z")
     assert bad.returncode == 2 and "--kind is an option of gvf train predictor" in bad.stderr
     assert tree(tmp_path) == before, "a refused command writes nothing"
+
+
+def test_the_planner_collects_on_policy_data_with_it(tiny_demo_dataset, tmp_path):
+    """`gvf collect --source planner`: the guided planner (a tiny proposal and a tiny points model) acts in task scenes
+    and its episodes, failures kept, make a readable dataset, the same from the same seed; the source's models are
+    required and refused where they do not belong, with nothing written."""
+    prop, points = tmp_path / "prop", tmp_path / "points"
+    run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", prop, "--steps", 3, "--batch-size", 4, "--grasp-weight", 1)
+    run_gvf("train", "predictor", "--dataset", tiny_demo_dataset, "--out", points, "--steps", 3, "--batch-size", 4)
+    runs = []
+    for name in ("a", "b"):
+        s = collect_json("--source", "planner", "--policy", prop, "--predictor", points, "--episodes", 1, "--steps", 6,
+                         "--root", tmp_path / name, "--seed", 3)
+        assert s["episodes"] == 1 and s["success_rate"] is not None
+        runs.append(open_dataset(tmp_path / name).hf_dataset.with_format("numpy")[:]["action"])
+    assert runs[0].shape == (6, 4) and np.isfinite(runs[0]).all() and np.abs(runs[0]).max() > 0, "the planner moved the hand"
+    np.testing.assert_array_equal(runs[0], runs[1], err_msg="planner data are reproducible from the seed")
+    assert all(i["source"] == "planner" and "task" in i for i in episode_infos(tmp_path / "a"))
+    before = tree(tmp_path)
+    for args, said in ((("--source", "planner", "--policy", prop), "--predictor CKPT is required"),
+                       (("--source", "random", "--predictor", points), "--predictor CKPT is only for --source planner")):
+        bad = refuse_here("collect", *args, "--episodes", 1, "--root", tmp_path / "z")
+        assert bad.returncode == 2 and said in bad.stderr, bad.stderr
+    assert tree(tmp_path) == before, "a refused collection writes nothing"
