@@ -41,13 +41,14 @@ def _message(e: Exception) -> str:
 WEB = typer.Option(False, help="Serve Rerun's web viewer locally (runs until Ctrl-C).")
 WEB_PORT = typer.Option(9090, help="Port of the web viewer's page.")
 GRPC_PORT = typer.Option(9876, help="Port of the gRPC server the web viewer reads the recording from.")
+HOST = typer.Option("127.0.0.1", help="Address --web listens on (both servers): this machine only; 0.0.0.0 exposes it.")
 
 
-def _sink(save, web, web_port, grpc_port):
+def _sink(save, web, web_port, grpc_port, host):
     from gvf.pipelines.recording import Sink
 
     try:
-        return Sink(save, web, web_port, grpc_port)
+        return Sink(save, web, web_port, grpc_port, host)
     except ValueError as e:
         _fail(str(e))
 
@@ -106,13 +107,13 @@ def view(
     root: Path = typer.Option(..., help="Dataset directory."),
     episode: int = typer.Option(0, help="Episode index."),
     save: Optional[Path] = typer.Option(None, help="Write a Rerun recording (.rrd) instead of viewing."),
-    web: bool = WEB, web_port: int = WEB_PORT, grpc_port: int = GRPC_PORT,
+    web: bool = WEB, web_port: int = WEB_PORT, grpc_port: int = GRPC_PORT, host: str = HOST,
     predictor: Optional[Path] = typer.Option(None, help="Show this video predictor's prediction of the episode instead."),
 ):
     """Log one episode to Rerun: camera, state, action, gripper, object positions, grasp events (or a prediction of it)."""
     from gvf.pipelines.view import log_episode, log_prediction
 
-    sink = _sink(save, web, web_port, grpc_port)
+    sink = _sink(save, web, web_port, grpc_port, host)
     try:
         if predictor is not None:
             out = log_prediction(predictor, root, episode, sink)
@@ -373,7 +374,7 @@ def plan_cmd(task: str = typer.Option(..., help="Task name (gvf tasks lists them
              method: str = typer.Option("gvf", help="gvf, vmpc, imitation, gvf-nodemo, gvf-video, oracle, oracle-vmpc, oracle-hand or scripted."),
              seed: int = typer.Option(0, help="Run index (as gvf eval's seeds)."),
              save: Optional[Path] = typer.Option(None, help="Write the Rerun recording (.rrd) here."),
-             web: bool = WEB, web_port: int = WEB_PORT, grpc_port: int = GRPC_PORT,
+             web: bool = WEB, web_port: int = WEB_PORT, grpc_port: int = GRPC_PORT, host: str = HOST,
              proposal: Optional[Path] = PROPOSAL, imitation: Optional[Path] = IMITATION, predictor: Optional[Path] = PREDICTOR,
              predictor_nodemo: Optional[Path] = PREDICTOR_NODEMO, predictor_video: Optional[Path] = PREDICTOR_VIDEO,
              lerobot_policy: Optional[Path] = LEROBOT_POLICY,
@@ -386,7 +387,7 @@ def plan_cmd(task: str = typer.Option(..., help="Task name (gvf tasks lists them
     """Run one task and log frames, goal, every CEM iteration's samples and costs, and the best predicted video to Rerun."""
     from gvf.pipelines.plan import plan_task
 
-    sink = _sink(save, web, web_port, grpc_port)
+    sink = _sink(save, web, web_port, grpc_port, host)
     try:
         setup = _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
                        proposal_share, oracle_samples, oracle_iterations, lerobot_policy, temperature, action_repeat, near_grasp,

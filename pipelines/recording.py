@@ -5,6 +5,13 @@
 
 from __future__ import annotations
 
+import ctypes
+import ipaddress
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +32,9 @@ class Sink:
     """Port of the web viewer's page."""
     grpc_port: int = 9876
     """Port of the gRPC server the page reads the recording from (Rerun's default)."""
+    host: str = "127.0.0.1"
+    """Address both servers listen on: this machine only by default; 0.0.0.0 (or a interface's address) exposes the
+    recording to the network."""
 
     def __post_init__(self):
         if self.save is None and not self.web:
@@ -34,6 +44,13 @@ class Sink:
                 raise ValueError(f"--{name.replace('_', '-')} {getattr(self, name)} is not a port; give 1..65535")
         if self.web and self.web_port == self.grpc_port:
             raise ValueError(f"--web-port and --grpc-port are both {self.web_port}; give two different ports")
+        try:
+            ipaddress.ip_address(self.host)
+        except ValueError:
+            raise ValueError(f"--host {self.host!r} is not an IP address; give 127.0.0.1 (this machine only, the default), "
+                             "0.0.0.0 (every interface) or one interface's address") from None
+        if self.host != Sink.host and not self.web:
+            raise ValueError("--host is where --web serves the viewer; it does nothing for --save")
 
 
 def start_recording(name: str, blueprint, sink: Sink) -> str | None:
@@ -46,13 +63,47 @@ def start_recording(name: str, blueprint, sink: Sink) -> str | None:
         Path(sink.save).parent.mkdir(parents=True, exist_ok=True)
         rr.save(sink.save, default_blueprint=blueprint)
         return None
+    # rerun-sdk's own serve calls listen on every interface and take no address; the rerun binary's --bind does
+    server = _serve(sink)
+    reach = "127.0.0.1" if ipaddress.ip_address(sink.host).is_unspecified else sink.host  # where this process logs to
+    uri = f"rerun+http://{reach}:{sink.grpc_port}/proxy"
     rr.init(name, spawn=False)
-    uri = rr.serve_grpc(grpc_port=sink.grpc_port)
-    # A served recording ignores rr.init's blueprint, so it is sent down the stream. Not as serve_grpc's
-    # default_blueprint: with it, serve_grpc never returned in 2 of 12 tries (rerun-sdk 0.33.1), 0 of 16 this way.
-    rr.send_blueprint(blueprint)
-    rr.serve_web_viewer(open_browser=False, web_port=sink.web_port, connect_to=uri)
-    return f"http://localhost:{sink.web_port}/?url={quote(uri, safe='')}"
+    rr.connect_grpc(uri)
+    rr.send_blueprint(blueprint)  # a served recording ignores rr.init's blueprint: it goes down the stream
+    _SERVERS.append(server)
+    return f"http://{reach}:{sink.web_port}/?url={quote(uri, safe='')}"
+
+
+_SERVERS: list[subprocess.Popen] = []  # the viewer servers this process started (stopped by serve_until_interrupted)
+
+
+def _serve(sink: Sink, timeout: float = 60.0) -> subprocess.Popen:
+    """Start `rerun --serve-web` on sink.host (the web page and the gRPC proxy the SDK logs to and the page reads from)
+    and wait until both ports answer. It dies with this process (PR_SET_PDEATHSIG); one that cannot start (a port in
+    use) is reported with what it said."""
+    log = tempfile.TemporaryFile("w+")
+    args = [sys.executable, "-m", "rerun", "--serve-web", "--bind", sink.host, "--port", str(sink.grpc_port),
+            "--web-viewer-port", str(sink.web_port), "--hide-welcome-screen"]
+    die_with_parent = (lambda: ctypes.CDLL("libc.so.6").prctl(1, signal.SIGTERM)) if sys.platform.startswith("linux") else None
+    proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, preexec_fn=die_with_parent)
+    reach = "127.0.0.1" if ipaddress.ip_address(sink.host).is_unspecified else sink.host
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if proc.poll() is not None:
+            log.seek(0)
+            raise ValueError(f"the Rerun viewer server on {sink.host} (ports {sink.web_port}, {sink.grpc_port}) did not "
+                               f"start: {log.read()[-800:].strip()}")
+        if all(_answers(reach, port) for port in (sink.grpc_port, sink.web_port)):
+            return proc
+        time.sleep(0.1)
+    proc.kill()
+    raise ValueError(f"the Rerun viewer server on {sink.host} did not listen within {timeout:.0f} s")
+
+
+def _answers(host: str, port: int) -> bool:
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
+        s.settimeout(0.5)
+        return s.connect_ex((host, port)) == 0
 
 
 def serve_until_interrupted(viewer_url: str | None) -> None:
@@ -61,10 +112,14 @@ def serve_until_interrupted(viewer_url: str | None) -> None:
         return
     print(f"serving the Rerun web viewer on {viewer_url} (Ctrl-C to stop)", flush=True)
     try:
-        while True:
+        while all(server.poll() is None for server in _SERVERS):
             time.sleep(1)
     except KeyboardInterrupt:
         pass
+    finally:
+        for server in _SERVERS:
+            server.terminate()
+            server.wait(timeout=10)
 
 
 def heatmap(prob: np.ndarray) -> np.ndarray:

@@ -158,6 +158,52 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def listening(port: int) -> str | None:
+    """The IPv4 address a socket LISTENs on at `port` (from /proc/net/tcp, as `ss -ltn` shows it); None if none does."""
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+        local, _, st = line.split()[1:4]
+        address, hex_port = local.split(":")
+        if st == "0A" and int(hex_port, 16) == port:  # 0A: TCP_LISTEN
+            return ".".join(str(b) for b in reversed(bytes.fromhex(address)))
+    return None
+
+
+def served(args: list[str], timeout: float = 240) -> tuple[subprocess.Popen, str]:
+    """Start a `gvf` command that serves the viewer; (the process, the address it printed)."""
+    proc = subprocess.Popen([str(GVF), *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    try:
+        return proc, printed_url(proc, timeout)
+    except BaseException:
+        kill_tree(proc.pid)
+        raise
+
+
+def test_the_served_viewer_listens_where_host_says_and_stops_with_the_command(small_random_dataset):
+    """--host 0.0.0.0 exposes both servers on every interface; Ctrl-C stops them; a bad --host, --host without --web
+    and a port already taken are refused naming what to give."""
+    port, grpc_port = free_port(), free_port()
+    proc, url = served(["view", "--root", str(small_random_dataset), "--episode", "0", "--web", "--host", "0.0.0.0",
+                        "--web-port", str(port), "--grpc-port", str(grpc_port)])
+    try:
+        assert listening(port) == listening(grpc_port) == "0.0.0.0"
+        with socket.socket() as taken:  # the viewer's port held by someone else: refused, not a hang
+            taken.bind(("127.0.0.1", 0))
+            taken.listen()
+            clash = subprocess.run([str(GVF), "view", "--root", str(small_random_dataset), "--web", "--web-port",
+                                    str(taken.getsockname()[1]), "--grpc-port", str(free_port())],
+                                   capture_output=True, text=True, timeout=240)
+        assert clash.returncode == 2 and "did not start" in clash.stderr, clash.stderr[-2000:]
+        os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C
+        proc.wait(timeout=60)
+        assert proc.returncode == 0 and listening(port) is None and listening(grpc_port) is None, "the servers stop with it"
+    finally:
+        kill_tree(proc.pid)
+    for args, said in ((["--web", "--host", "localhost"], "--host 'localhost' is not an IP address; give 127.0.0.1"),
+                       (["--save", "x.rrd", "--host", "0.0.0.0"], "--host is where --web serves the viewer")):
+        bad = subprocess.run([str(GVF), "view", "--root", str(small_random_dataset), *args], capture_output=True, text=True)
+        assert bad.returncode == 2 and said in bad.stderr, bad.stderr
+
+
 def table_colour(root: Path, episode: int) -> np.ndarray:
     """The episode's last camera frame's median colour (the table's): the viewer shows that frame when it opens."""
     ds = open_dataset(root)
@@ -206,12 +252,11 @@ def test_served_viewer_loads_the_episode_in_headless_chromium(small_random_datas
     if not CHROMIUM.exists():
         pytest.fail(f"{CHROMIUM} is missing: `make install` installs Debian's chromium for this test")
     port, grpc_port = free_port(), free_port()  # not Rerun's fixed default: another server may hold it
-    proc = subprocess.Popen([str(GVF), "view", "--root", str(small_random_dataset), "--episode", "0", "--web",
-                             "--web-port", str(port), "--grpc-port", str(grpc_port)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    proc, url = served(["view", "--root", str(small_random_dataset), "--episode", "0", "--web",
+                        "--web-port", str(port), "--grpc-port", str(grpc_port)])
     try:
-        url = printed_url(proc, timeout=240)
-        assert f"localhost:{port}/?url=" in url and str(grpc_port) in url  # the bare port would open Rerun's welcome screen
+        assert f"127.0.0.1:{port}/?url=" in url and str(grpc_port) in url  # the bare port would open Rerun's welcome screen
+        assert listening(port) == listening(grpc_port) == "127.0.0.1", "both servers stay on this machine by default"
         colour = table_colour(small_random_dataset, 0)
         browser = run_bounded([sys.executable, __file__, url, ",".join(map(str, colour))], BROWSER_SECONDS)
     finally:
