@@ -1,4 +1,4 @@
-"""Does a trained video predictor move pixels? The numbers behind the README's diagnosis of the small run.
+"""Does a trained video predictor move pixels? The numbers behind docs/experiments/small_preset_results.md.
 
     .venv/bin/python benchmarks/predictor_flows.py --checkpoint CKPT --dataset DIR
         flow magnitude and mask shares on the dataset's first 16 sequences, the flow head's and the mask
@@ -14,7 +14,7 @@
         the moving-square test's model (tiny, cdna,hand) trained 300 steps from seeds 0-3, without and with the
         copy candidates withheld for the first 100 steps: the final image loss next to copying's
 
-The README's diagnosis of the flow-only predictor (flows ~0.003 px) was made with this script at commit a5532e1,
+The diagnosis of the flow-only predictor (flows ~0.003 px) was made with this script at commit a5532e1,
 when the model had one flow head (its --flow-scale option scaled it); today it reports every transformation.
 """
 

@@ -1,4 +1,4 @@
-"""Per-task figures of the suite, written to gvf_data/suite_figures.json for `gvf tasks` and README.
+"""Per-task figures of the suite, written to gvf_data/suite_figures.json for `gvf tasks` and docs/experiments/tasks.md.
 
     .venv/bin/python benchmarks/suite_figures.py --scripted DIR --hand DIR
 
@@ -48,7 +48,7 @@ def main() -> None:
 
 
 def markdown(tasks: dict[str, dict]) -> str:
-    """The per-task table README quotes."""
+    """The per-task table docs/experiments/tasks.md quotes."""
     lines = ["| task | tool | start (cm) | scripted: solved, final cm | hand alone: solved, final cm |", "|---|---|---|---|---|"]
     for name, f in tasks.items():
         spec, s, h = SUITE[name], f["scripted"], f["hand_only"]

@@ -61,7 +61,7 @@ def collect(
     seed: int = typer.Option(0, help="Episode i depends only on (seed, i)."),
     objects: str = typer.Option("tools", help="Object set: tools, household or mixed."),
     tools: Optional[str] = typer.Option(None, help="Tool pool: train, novel, all, custom or NAME[,NAME...] (default train, or custom with --tool-spec)."),
-    tool_spec: list[Path] = typer.Option([], help="A tool of your own (JSON/YAML, see README); repeatable."),
+    tool_spec: list[Path] = typer.Option([], help="A tool of your own (JSON/YAML, see docs/world.md); repeatable."),
     steps: int = typer.Option(30, help="Frames per episode."),
     height: int = typer.Option(48, help="Image height."),
     width: int = typer.Option(64, help="Image width."),
@@ -288,7 +288,7 @@ ACTION_REPEAT = typer.Option(None, help="CEM: control steps each Gaussian sample
 REPLAN_EVERY = typer.Option(3, help="Control steps executed between replans.")
 PROPOSAL_SHARE = typer.Option(1.0, help="Share of iteration-0 samples from the proposal (0.5: the paper's mix).")
 TEMPERATURE = typer.Option(1.0, help="Sampling temperature of the proposal in iteration 0 (below 1: nearer its modes; "
-                           "at 0.5 a window-24 proposal grasped in 20 % of samples against 11 % at 1, README).")
+                           "at 0.5 a window-24 proposal grasped in 20 % of samples against 11 % at 1, docs/experiments/proposal.md).")
 NEAR_GRASP = typer.Option(1, help="Draw K times the proposal samples of iteration 0 and keep those whose first descent lies "
                           "nearest the proposal's own grasp point (a proposal trained with --grasp-weight); 1 = plain sampling.")
 TO_BUDGET = typer.Option(False, "--to-budget", help="Score only the steps left in the task's budget: near the end the "
@@ -298,7 +298,7 @@ ORACLE_ITERATIONS = typer.Option(None, help="oracle: CEM iterations (default --i
 ORACLE_RECHECK = typer.Option(0, help="oracle*: with --oracle-timestep, re-predict the K best sequences of each replan "
                               "(and keeping still, the previous plan) at the world's own step and execute the best of them; 0 = off.")
 ORACLE_TIMESTEP = typer.Option(None, help="oracle*: physics step (s) of the oracle's rollouts (default the world's 0.002; "
-                               "0.004 takes 0.58 of the time and solves fewer runs, README).")
+                               "0.004 takes 0.58 of the time and solves fewer runs, docs/experiments/oracle_cost.md).")
 
 
 @eval_app.callback()

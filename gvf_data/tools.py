@@ -363,7 +363,7 @@ def load_tool_spec(path: str | Path) -> ObjectSpec:
 
 
 def tool_from_dict(raw) -> ObjectSpec:
-    """Validate a parsed tool description (see README, 'Your own tool') and build its ObjectSpec."""
+    """Validate a parsed tool description (see docs/world.md, 'Your own tool') and build its ObjectSpec."""
     if not isinstance(raw, dict):
         raise SpecError("the tool spec must be a mapping with keys name, mass, handle, parts")
     unknown = set(raw) - TOOL_SPEC_FIELDS

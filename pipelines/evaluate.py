@@ -74,7 +74,8 @@ class EvalSetup:
     """The paper's video predictor (gvf train predictor --kind video), for the gvf-video row."""
     oracle_timestep: float | None = None
     """Physics step (s) of the oracle's rollouts (None: the world's own, 0.002; at 0.004 they take 0.58 of the time and
-    the planner solves fewer runs, README); the world the plan is executed in keeps its own."""
+    the planner solves fewer runs, docs/experiments/oracle_cost.md); the world the plan is executed in keeps its
+    own."""
 
 
 class Models:

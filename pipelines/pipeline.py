@@ -94,14 +94,16 @@ class PipelinePreset:
 ALL_METHODS = ("gvf", "vmpc", "imitation", "gvf-nodemo", "gvf-video", "scripted", "oracle")  # the slow oracle last
 
 PRESETS: dict[str, PipelinePreset] = {
-    # about 2 hours on 2 CPU cores (measured: README)
+    # about 2 hours on 2 CPU cores (measured: docs/experiments/small_preset_results.md)
     "small": PipelinePreset("small", random_episodes=300, household_episodes=100, demo_episodes=300, onpolicy_episodes=100,
                             proposal_steps=1500, predictor_preset="lean", predictor_steps=1500, points_steps=3000, eval_seeds=1, suite="all",
                             methods=ALL_METHODS, planner=("--replan-every", "6", "--oracle-samples", "20", "--oracle-iterations", "2",
                                                           "--temperature", "0.5"),
-                            # pixels alone stayed in the copy trap at this budget (README, "Predictions that move")
+                            # pixels alone stayed in the copy trap at this budget
+                            # (docs/experiments/predictions_that_move.md)
                             predictor_args=("--track-weight", "1.0"),
-                            # a window over the whole demo and sampling at 0.5 tripled the proposal's grasps (README)
+                            # a window over the whole demo and sampling at 0.5 tripled the proposal's grasps
+                            # (docs/experiments/proposal.md)
                             proposal_args=("--window", "24")),
     # the paper's scale (days on a CPU; a GPU is detected and used)
     "paper": PipelinePreset("paper", random_episodes=5000, household_episodes=2000, demo_episodes=1000, onpolicy_episodes=1000,

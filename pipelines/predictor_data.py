@@ -43,7 +43,8 @@ def object_pixels(env_state: np.ndarray, camera: Camera, items_only: bool = True
     and in view (an object pushed off the table falls and projects thousands of pixels away).
 
     items_only: the tool slots count as absent. Designated pixels are items (a task's pieces), never the tool:
-    the tool moves with the hand, so tracking it rewards 'what is near the hand moves' (README)."""
+    the tool moves with the hand, so tracking it rewards 'what is near the hand moves'
+    (docs/experiments/predictions_that_move.md)."""
     slots = env_slots(env_state)
     pix = camera.project(slots[..., 1:4].reshape(-1, 3)).reshape(*slots.shape[:-1], 2)
     in_view = (pix >= 0).all(-1) & (pix[..., 0] <= camera.width) & (pix[..., 1] <= camera.height)
@@ -95,7 +96,8 @@ def supervision_points(ep: Episodes, frames: np.ndarray, cfg: PredictorConfig, c
     """Object points to supervise per sequence: the most-moving one and up to count - 1 other present objects at
     random, moving or not, the most-moving one weighted as much as the others together. The most-moving point
     alone (count 1, the default) teaches that whatever is near the hand moves (static points predicted 15 px off);
-    with others, weighted alike or so, 'nothing moves' was the cheapest answer at step 500 (README).
+    with others, weighted alike or so, 'nothing moves' was the cheapest answer at step 500
+    (docs/experiments/predictions_that_move.md).
     balance: the points that move (> 1 px after the context) and those that stay put get equal total weight in
     the batch, however rare moving ones are.
     maps / first_maps (B, count, H, W), truth (B, T - C, count, 2), weight (B, count)."""

@@ -57,7 +57,8 @@ class PredictorTrainConfig:
     track_weight: float = 0.0
     """Weight of the optional tracked-point supervision of the pixel maps (0: pixels only, the paper's setting)."""
     track_points: int = 1
-    """Points supervised per sequence: the most-moving one, and track_points - 1 others at random (README)."""
+    """Points supervised per sequence: the most-moving one, and track_points - 1 others at random
+    (docs/experiments/predictions_that_move.md)."""
     track_tools: bool = False
     """Supervise tool points too (False: items only, the points a task designates)."""
     track_balance: bool = False
@@ -159,7 +160,8 @@ def train(cfg: PredictorTrainConfig, progress: Callable[[int, int, float], None]
                                    action_dim=episodes.action.shape[1], loss=cfg.loss, change_weight=cfg.change_weight, push_to_hub=False,
                                    schedule_k=schedule_k_for(cfg.steps), **extra)
     # the warm-up keeps learned transformations from losing their gradient to the copies; with the contact prior the
-    # copies are right on the static background and withholding them made the model copy (README)
+    # copies are right on the static background and withholding them made the model copy
+    # (docs/experiments/predictions_that_move.md)
     warmup = (0 if mconf.push else cfg.steps // 4) if cfg.warmup is None else cfg.warmup
     mconf.warmup_steps = warmup
     speed = planning_speed(mconf)

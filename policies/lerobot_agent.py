@@ -4,7 +4,7 @@ LeRobot's own factory loads it (`get_policy_class(config.type).from_pretrained`)
 saved beside it (normalisation from the dataset's stats); each step the camera image and the robot state go in
 under the dataset's feature names and one action comes out (the policy queues its own chunks). LeRobot makes every
 observation.* feature of a dataset an input, the privileged observation.environment_state included, so a policy
-must be trained with `--policy.input_features` naming the cameras and the state only (README); one that is not is
+must be trained with `--policy.input_features` naming the cameras and the state only (docs/data.md); one that is not is
 refused. The goal camera (demos since manifest format 2) is fed the task's goal image when the policy takes it.
 """
 

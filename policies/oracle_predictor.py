@@ -15,7 +15,7 @@ A coarser physics step for the rollouts (`timestep`, `gvf eval --oracle-timestep
 replan cheaper, at the price of predictions that are no longer the world's own. At 0.004 s (the world steps
 0.002 s) the rollouts take 0.58 of the time and rank most replans' samples nearly as the exact ones do (median
 Spearman 0.98), but not those of the hooks and some novel tools (0.3-0.6), and the planner solves fewer runs with
-them; from 0.008 s on the ranking is near chance (Spearman 0.2; README, "The video predictor").
+them; from 0.008 s on the ranking is near chance (Spearman 0.2; docs/experiments/oracle_cost.md).
 """
 
 from __future__ import annotations

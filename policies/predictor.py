@@ -53,7 +53,7 @@ from gvf.policies.transforms import CDNA, StepFeatures, build_transform, check_k
 from gvf.policies.warp import composite, expected_pixels
 
 
-DEFAULT_TRANSFORMS = ("hand",)  # with the contact prior: measured best here (README, "Predictions that move")
+DEFAULT_TRANSFORMS = ("hand",)  # with the contact prior: measured best here (docs/experiments/predictions_that_move.md)
 
 PRESETS = {
     # close to the reference (SAVP 'appflow' at 48x64): 5x5 conv-LSTMs, ngf 32, one frame per action

@@ -1,4 +1,4 @@
-"""The diagnostic helpers of benchmarks/ that README's figures rest on (the scripts themselves run for minutes)."""
+"""The diagnostic helpers of benchmarks/ behind docs/experiments/ (the scripts themselves run for minutes)."""
 
 import sys
 from pathlib import Path

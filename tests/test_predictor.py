@@ -116,7 +116,8 @@ def moving_square_batch(n=2, t=5, k=3):
 
 
 # The flow transformations, not cdna: with the warm-up cdna + hand gets near zero from 2 of 4 initialisations (seeds 1
-# and 3; 0 and 2 end at 0.0101, its softmaxes saturate, as README says: benchmarks/predictor_flows.py --square), and
+# and 3; 0 and 2 end at 0.0101, its softmaxes saturate, as docs/experiments/predictions_that_move.md says:
+# benchmarks/predictor_flows.py --square), and
 # which ones flips with the CPU's summation order (seed 1 ended at 0.0065 with one square untracked under torch's AVX2
 # kernels, near zero under its AVX-512 ones), so a test of it would test the machine.
 @pytest.mark.parametrize("transforms,seed", [(("flow",), 0), (("flow_coarse",), 0)])  # the contact prior off: its own test below
@@ -181,7 +182,7 @@ def push_batch(t=5, k=3, speed=0.02):
 
 def test_a_tiny_model_with_the_contact_prior_learns_that_the_held_bar_pushes_a_square():
     """From pixels alone: the square in the bar's path moves with it, the one beside it stays. Without the contact
-    prior the same model and recipe leave both in place (README, "Predictions that move")."""
+    prior the same model and recipe leave both in place (docs/experiments/predictions_that_move.md)."""
     batch, centres = push_batch()
     assert np.linalg.norm(centres[0, -1] - centres[0, 1]) > 10 and np.allclose(centres[1, -1], centres[1, 1])
     model = make(ngf=8, transforms=("hand",), push=True, seed=0)

@@ -354,12 +354,12 @@ def test_a_family_brings_its_own_drawer_and_words(monkeypatch):
 
 def test_the_measured_figures_cover_the_suite_as_it_is_and_say_it_needs_tools():
     """gvf_data/suite_figures.json (benchmarks/suite_figures.py, from real gvf eval runs) is what `gvf tasks` and
-    README quote: every task's figures must have been measured on the scene the suite draws today."""
+    docs/experiments/tasks.md quote: every task's figures must have been measured on the scene the suite draws today."""
     from gvf_data.tasks import suite_figures
 
     figures = suite_figures()
     stale = sorted({t.name for t in suite("all")} - set(figures))
-    assert not stale, f"re-measure (README, 'Tasks'): {stale}"
+    assert not stale, f"re-measure (docs/experiments/tasks.md): {stale}"
     for name, f in figures.items():
         assert f["scripted"]["success_rate"] == 1.0 and f["scripted"]["seeds"] >= 3, name
         assert f["hand_only"]["seeds"] >= 3, f"{name}: the hand-only figure is over {f['hand_only']['seeds']} runs, not 3"
