@@ -318,6 +318,7 @@ def eval_cmd(ctx: typer.Context,
              oracle_samples: Optional[int] = ORACLE_SAMPLES, oracle_iterations: Optional[int] = ORACLE_ITERATIONS,
              oracle_timestep: Optional[float] = ORACLE_TIMESTEP, oracle_recheck: int = ORACLE_RECHECK,
              out: Optional[Path] = typer.Option(None, help="Directory for report.json, table.md, chart.png and the per-task cache runs/."),
+             workers: int = typer.Option(1, help="Processes the task x seed runs are spread over (the same results)."),
              as_json: bool = typer.Option(False, "--json", help="Print the report as JSON.")):
     """Run methods on the task suite: per-task distance to goal (cm), mean and success rate, the paper's table."""
     if ctx.invoked_subcommand is not None:
@@ -347,7 +348,7 @@ def eval_cmd(ctx: typer.Context,
                           console=err, transient=as_json) as bar:
                 job = bar.add_task("eval", total=len(specs))
                 reports.append(evaluate_suite(specs, m, seeds, progress=lambda d, n: bar.update(job, completed=d),
-                                              overrides=override, setup=setup, cache=cache))
+                                              overrides=override, setup=setup, cache=cache, workers=workers))
             if cache is not None and override is None and not task:
                 write_atomic(complete_marker(out, m), json.dumps(reports[-1]["splits"]).encode())
     except _user_errors() as e:

@@ -265,55 +265,119 @@ def run_task(task: TaskInstance, method: Method, seed: int, env: TabletopEnv | N
 
 def evaluate_suite(specs: list[TaskSpec], method: str, seeds: int = 1, progress: Callable[[int, int], None] | None = None,
                    overrides: Callable[[TaskInstance, TabletopEnv], TaskInstance] | None = None, setup: EvalSetup | None = None,
-                   cache: Path | None = None) -> dict:
+                   cache: Path | None = None, workers: int = 1) -> dict:
     """Every task x seed; per task the mean distance (cm) and success rate, then overall numbers per split.
 
-    With `cache` (a .jsonl file) each finished task is appended there and skipped when found again.
+    With `cache` (a .jsonl file) each finished task is appended there and skipped when found again. With `workers` > 1
+    the task x seed runs are spread over that many processes (one torch thread each); a run depends only on its task
+    and seed, so the rows are those of one process.
     """
     if seeds <= 0:
         raise ValueError(f"--seeds must be a positive number of runs per task, got {seeds}")
+    if not 1 <= workers <= 64:
+        raise ValueError(f"--workers must be between 1 and 64 processes, got {workers}")
     m = get_method(method)
     setup = setup or EvalSetup()
     check_setup([method], setup)
-    models = Models(setup)
     key = setup_key(method, setup)
     done_rows = {}
     for row in read_cache(cache) if cache is not None else []:
         if row.get("setup") == key:  # results of other models or planner settings are not reused
             done_rows[(row["task"], row["seeds"], row.get("scene"))] = row
-    env = TabletopEnv(EnvConfig())
-    t0, rows = time.time(), []
-    try:
-        for i, spec in enumerate(specs):
-            task = spec.instance()
-            scene = scene_hash(task)  # a task drawn anew (other code) runs anew
-            row = done_rows.get((spec.name, seeds, scene)) if overrides is None else None
-            if row is None:
+    t0, rows = time.time(), {}
+    tasks = {spec.name: spec.instance() for spec in specs}
+    for spec in specs:  # a task drawn anew (other code) runs anew
+        if overrides is None and (row := done_rows.get((spec.name, seeds, scene_hash(tasks[spec.name])))) is not None:
+            rows[spec.name] = row
+    todo = [spec for spec in specs if spec.name not in rows]
+    runs: dict[str, list] = {spec.name: [None] * seeds for spec in todo}  # per task: (result, seconds) of each seed
+
+    def finished(spec: TaskSpec) -> None:
+        rows[spec.name] = row = task_row(spec, tasks[spec.name], runs.pop(spec.name), seeds, key)
+        if cache is not None and overrides is None:
+            append_row(cache, row)
+        if progress:
+            progress(len(rows), len(specs))
+
+    if progress and rows:
+        progress(len(rows), len(specs))
+    jobs = [(spec, s) for spec in todo for s in range(seeds)]
+    if workers > 1 and len(jobs) > 1 and overrides is None:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        with ProcessPoolExecutor(min(workers, len(jobs)), mp.get_context("spawn"), _eval_worker, (method, setup)) as pool:
+            futures = {pool.submit(_eval_run, spec, s): (spec, s) for spec, s in jobs}
+            for future in as_completed(futures):
+                spec, s = futures[future]
+                runs[spec.name][s] = future.result()
+                if all(r is not None for r in runs[spec.name]):
+                    finished(spec)
+    else:
+        models, env = Models(setup), TabletopEnv(EnvConfig())
+        try:
+            for spec, s in jobs:
+                task = tasks[spec.name]
                 if overrides is not None:
                     env.reset(task.layout, task.allowed_region)
                     task = overrides(task, env)
-                started = time.time()
-                runs = [run_task(task, m, run_seed(spec, s), env, models) for s in range(seeds)]
-                seconds = time.time() - started
-                row = {"task": spec.name, "split": spec.split, "family": task.family, "tool": spec.tool, "seeds": seeds,
-                       "mean_distance_cm": round(float(np.mean([r["mean_distance_cm"] for r in runs])), 2),
-                       "success_rate": round(float(np.mean([r["success"] for r in runs])), 3),
-                       "tool_grasped": round(float(np.mean([r["tool_grasped"] for r in runs])), 3), "runs": runs,
-                       "seconds": round(seconds, 1), "setup": key, "scene": scene}
-                replans = sum(r.get("replans", 0) for r in runs)
-                if replans:  # the task's wall time over its replans: planning is nearly all of a planner's time
-                    row["seconds_per_replan"] = round(seconds / replans, 2)
-                if cache is not None and overrides is None:
-                    cache.parent.mkdir(parents=True, exist_ok=True)
-                    cut = cache.exists() and cache.stat().st_size and not cache.read_bytes().endswith(b"\n")
-                    with open(cache, "a") as f:  # one line per task: a kill loses at most the task in progress
-                        f.write(("\n" if cut else "") + json.dumps(row) + "\n")  # end a line a kill cut short first
-            rows.append(row)
-            if progress:
-                progress(i + 1, len(specs))
-    finally:
-        env.close()
-    return summarize(method_label(method, setup), seeds, rows, time.time() - t0)
+                runs[spec.name][s] = timed_run(task, m, run_seed(spec, s), env, models)
+                if s == seeds - 1:
+                    finished(spec)
+        finally:
+            env.close()
+    return summarize(method_label(method, setup), seeds, [rows[spec.name] for spec in specs], time.time() - t0)
+
+
+def timed_run(task: TaskInstance, method: Method, seed: int, env: TabletopEnv, models: Models) -> tuple[dict, float]:
+    """One run's result and its wall time (s)."""
+    started = time.time()
+    result = run_task(task, method, seed, env, models)
+    return result, time.time() - started
+
+
+_WORKER: dict = {}  # an evaluation worker's method, models and world, made once per process (_eval_worker)
+
+
+def _eval_worker(method: str, setup: EvalSetup) -> None:
+    """Start an evaluation worker: it dies with its parent, uses one torch thread (side-by-side torch processes
+    oversubscribe the cores otherwise) and loads the models once."""
+    import ctypes
+    import signal
+    import sys
+
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    import torch
+
+    torch.set_num_threads(1)
+    _WORKER.update(method=get_method(method), models=Models(setup), env=TabletopEnv(EnvConfig()))
+
+
+def _eval_run(spec: TaskSpec, s: int) -> tuple[dict, float]:
+    return timed_run(spec.instance(), _WORKER["method"], run_seed(spec, s), _WORKER["env"], _WORKER["models"])
+
+
+def task_row(spec: TaskSpec, task: TaskInstance, runs: list[tuple[dict, float]], seeds: int, key: str) -> dict:
+    """A task's row of the report from its runs (result, seconds)."""
+    results, seconds = [r for r, _ in runs], sum(t for _, t in runs)
+    row = {"task": spec.name, "split": spec.split, "family": task.family, "tool": spec.tool, "seeds": seeds,
+           "mean_distance_cm": round(float(np.mean([r["mean_distance_cm"] for r in results])), 2),
+           "success_rate": round(float(np.mean([r["success"] for r in results])), 3),
+           "tool_grasped": round(float(np.mean([r["tool_grasped"] for r in results])), 3), "runs": results,
+           "seconds": round(seconds, 1), "setup": key, "scene": scene_hash(task)}
+    replans = sum(r.get("replans", 0) for r in results)
+    if replans:  # the task's run time over its replans: planning is nearly all of a planner's time
+        row["seconds_per_replan"] = round(seconds / replans, 2)
+    return row
+
+
+def append_row(cache: Path, row: dict) -> None:
+    """One line per task: a kill loses at most the tasks in progress."""
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    cut = cache.exists() and cache.stat().st_size and not cache.read_bytes().endswith(b"\n")
+    with open(cache, "a") as f:
+        f.write(("\n" if cut else "") + json.dumps(row) + "\n")  # end a line a kill cut short first
 
 
 def method_label(method: str, setup: EvalSetup) -> str:
