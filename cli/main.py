@@ -240,13 +240,23 @@ app.add_typer(eval_app, name="eval")
 
 
 def _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
-           proposal_share, oracle_samples, oracle_iterations, lerobot_policy=None, temperature=1.0, action_repeat=None,
-           near_grasp=1, to_budget=False, oracle_timestep=None, oracle_recheck=0, predictor_video=None):
+           proposal_share, oracle_samples, oracle_iterations, lerobot_policy=None, temperature=None, action_repeat=None,
+           near_grasp=None, to_budget=False, oracle_timestep=None, oracle_recheck=0, predictor_video=None, preset=None):
     from gvf_data.env import EnvConfig
     from gvf.pipelines.evaluate import EvalSetup, action_repeat_for
     from gvf.policies.oracle_predictor import rollout_config
     from gvf.policies.cem import CEMConfig
+    from gvf.policies import mpc
     from gvf.policies.mpc import MPCConfig
+
+    if preset not in (None, *PLANNER_PRESETS):
+        raise KeyError(f"unknown planner preset {preset!r}; valid presets: {', '.join(PLANNER_PRESETS)}")
+    # what was not given: the paper's value under --preset paper, else the config's default (the measured best)
+    base = {"temperature": MPCConfig.temperature, "near_grasp": MPCConfig.near_grasp, "proposal_share": CEMConfig.proposal_share,
+            **(mpc.PAPER if preset == "paper" else {})}
+    temperature = base["temperature"] if temperature is None else temperature
+    near_grasp = base["near_grasp"] if near_grasp is None else near_grasp
+    proposal_share = base["proposal_share"] if proposal_share is None else proposal_share
 
     for flag, value in (("--samples", samples), ("--oracle-samples", oracle_samples)):
         if value is not None and value < 2:
@@ -286,11 +296,15 @@ HORIZON = typer.Option(21, help="CEM: actions per sequence (H).")
 ELITES = typer.Option(10, help="CEM: sequences the Gaussian is refit to.")
 ACTION_REPEAT = typer.Option(None, help="CEM: control steps each Gaussian sample holds an action (default 3 where it divides --horizon, else 1).")
 REPLAN_EVERY = typer.Option(3, help="Control steps executed between replans.")
-PROPOSAL_SHARE = typer.Option(1.0, help="Share of iteration-0 samples from the proposal (0.5: the paper's mix).")
-TEMPERATURE = typer.Option(1.0, help="Sampling temperature of the proposal in iteration 0 (below 1: nearer its modes; "
-                           "at 0.5 a window-24 proposal grasped in 20 % of samples against 11 % at 1, docs/experiments/proposal.md).")
-NEAR_GRASP = typer.Option(1, help="Draw K times the proposal samples of iteration 0 and keep those whose first descent lies "
-                          "nearest the proposal's own grasp point (a proposal trained with --grasp-weight); 1 = plain sampling.")
+PLANNER_PRESETS = ("paper",)  # --preset of gvf eval and gvf plan (policies/mpc.PAPER)
+PLANNER_PRESET = typer.Option(None, "--preset", help="paper: the paper's planner where the defaults differ (temperature 1, "
+                              "near-grasp 1, proposal share 0.5); options given still win.")
+PROPOSAL_SHARE = typer.Option(None, help="Share of iteration-0 samples from the proposal (default 1; the paper's 0.5).")
+TEMPERATURE = typer.Option(None, help="Sampling temperature of the proposal in iteration 0 (default 0.5; the paper's 1; below 1: "
+                           "nearer its modes, docs/experiments/proposal.md).")
+NEAR_GRASP = typer.Option(None, help="Draw K times the proposal samples of iteration 0 and keep those whose first descent lies "
+                          "nearest the proposal's own grasp point (default 4; 1 = plain sampling, the paper's; "
+                          "docs/experiments/ceiling.md).")
 TO_BUDGET = typer.Option(False, "--to-budget", help="Score only the steps left in the task's budget: near the end the "
                          "horizon shrinks to min(H, steps left) (not in the paper; ~30 % less prediction on a 30-step task).")
 ORACLE_SAMPLES = typer.Option(None, help="oracle*: CEM samples (physics is slow; default --samples; elites follow, as for --samples).")
@@ -313,8 +327,8 @@ def eval_cmd(ctx: typer.Context,
              predictor_nodemo: Optional[Path] = PREDICTOR_NODEMO, predictor_video: Optional[Path] = PREDICTOR_VIDEO,
              lerobot_policy: Optional[Path] = LEROBOT_POLICY,
              samples: int = SAMPLES, iterations: int = ITERATIONS,
-             horizon: int = HORIZON, elites: int = ELITES, replan_every: int = REPLAN_EVERY, proposal_share: float = PROPOSAL_SHARE, temperature: float = TEMPERATURE,
-             action_repeat: Optional[int] = ACTION_REPEAT, near_grasp: int = NEAR_GRASP, to_budget: bool = TO_BUDGET,
+             horizon: int = HORIZON, elites: int = ELITES, replan_every: int = REPLAN_EVERY, proposal_share: Optional[float] = PROPOSAL_SHARE, temperature: Optional[float] = TEMPERATURE,
+             action_repeat: Optional[int] = ACTION_REPEAT, near_grasp: Optional[int] = NEAR_GRASP, to_budget: bool = TO_BUDGET, preset: Optional[str] = PLANNER_PRESET,
              oracle_samples: Optional[int] = ORACLE_SAMPLES, oracle_iterations: Optional[int] = ORACLE_ITERATIONS,
              oracle_timestep: Optional[float] = ORACLE_TIMESTEP, oracle_recheck: int = ORACLE_RECHECK,
              out: Optional[Path] = typer.Option(None, help="Directory for report.json, table.md, chart.png and the per-task cache runs/."),
@@ -339,7 +353,7 @@ def eval_cmd(ctx: typer.Context,
             raise ValueError(f"--seeds must be a positive number of runs per task, got {seeds}")
         setup = _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
                        proposal_share, oracle_samples, oracle_iterations, lerobot_policy, temperature, action_repeat, near_grasp,
-                       to_budget, oracle_timestep, oracle_recheck, predictor_video)
+                       to_budget, oracle_timestep, oracle_recheck, predictor_video, preset)
         check_setup(methods, setup)
         reports = []
         for m in methods:
@@ -380,8 +394,8 @@ def plan_cmd(task: str = typer.Option(..., help="Task name (gvf tasks lists them
              predictor_nodemo: Optional[Path] = PREDICTOR_NODEMO, predictor_video: Optional[Path] = PREDICTOR_VIDEO,
              lerobot_policy: Optional[Path] = LEROBOT_POLICY,
              samples: int = SAMPLES, iterations: int = ITERATIONS,
-             horizon: int = HORIZON, elites: int = ELITES, replan_every: int = REPLAN_EVERY, proposal_share: float = PROPOSAL_SHARE, temperature: float = TEMPERATURE,
-             action_repeat: Optional[int] = ACTION_REPEAT, near_grasp: int = NEAR_GRASP, to_budget: bool = TO_BUDGET,
+             horizon: int = HORIZON, elites: int = ELITES, replan_every: int = REPLAN_EVERY, proposal_share: Optional[float] = PROPOSAL_SHARE, temperature: Optional[float] = TEMPERATURE,
+             action_repeat: Optional[int] = ACTION_REPEAT, near_grasp: Optional[int] = NEAR_GRASP, to_budget: bool = TO_BUDGET, preset: Optional[str] = PLANNER_PRESET,
              oracle_samples: Optional[int] = ORACLE_SAMPLES, oracle_iterations: Optional[int] = ORACLE_ITERATIONS,
              oracle_timestep: Optional[float] = ORACLE_TIMESTEP, oracle_recheck: int = ORACLE_RECHECK,
              as_json: bool = typer.Option(False, "--json")):
@@ -392,7 +406,7 @@ def plan_cmd(task: str = typer.Option(..., help="Task name (gvf tasks lists them
     try:
         setup = _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
                        proposal_share, oracle_samples, oracle_iterations, lerobot_policy, temperature, action_repeat, near_grasp,
-                       to_budget, oracle_timestep, oracle_recheck, predictor_video)
+                       to_budget, oracle_timestep, oracle_recheck, predictor_video, preset)
         result = plan_task(task, method, setup, sink, seed)
     except _user_errors() as e:
         _fail(_message(e))
@@ -477,7 +491,7 @@ TRAINABLE = {"proposal": "the action proposal model g_theta (MDN over action seq
 # Options of one model only: refused with another (the dataclass of each trainer holds the defaults)
 PROPOSAL_ONLY = ("components", "window", "shift", "grasp_weight", "pile_weight", "pose_input", "points_input", "conv_kernel",
                  "point_temperature", "plan_modes", "pixels_input", "table_offsets", "every_start", "early_share", "init_from", "average_from")
-PREDICTOR_ONLY = ("preset", "loss", "change_weight", "transforms", "push", "warmup", "track_weight", "track_points",
+PREDICTOR_ONLY = ("loss", "change_weight", "transforms", "push", "warmup", "track_weight", "track_points",
                   "track_tools", "track_balance")
 DEFAULT = " (default: the trainer config's, recorded in train_info.json)"
 
@@ -491,36 +505,39 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
               seed: int = typer.Option(0),
               device: str = typer.Option("auto", help="auto (cuda if available), cpu or cuda."),
               components: Optional[int] = typer.Option(None, help="proposal/imitation: mixture components (1: the unimodal ablation)."),
-              window: Optional[int] = typer.Option(None, help="proposal/imitation: actions per training window (the paper's 10; 30 covers a whole demo)."),
+              window: Optional[int] = typer.Option(None, help="proposal/imitation: actions per training window (default 24; the paper's 10)."),
               shift: Optional[int] = typer.Option(None, help="proposal/imitation: random-shift augmentation (DrQ), pixels of padding; 0 = none."),
               grasp_weight: Optional[float] = typer.Option(None, help="proposal/imitation: weight of the auxiliary loss that reads the "
-                                                           "demo's grasp point from the first frame (0 = the paper's model)."),
+                                                           "demo's grasp point from the first frame (default 1; 0 = the paper's model)."),
               pile_weight: Optional[float] = typer.Option(None, help="proposal/imitation: weight of the auxiliary loss that reads from "
                                                           "the first frame where the pieces the demo moves lie (0 = the paper's model)."),
-              pose_input: Optional[bool] = typer.Option(None, "--pose-input", help="proposal/imitation: feed every later LSTM step "
+              pose_input: Optional[bool] = typer.Option(None, "--pose-input/--no-pose-input", help="proposal/imitation (default on; off in the paper): feed every later LSTM step "
                                                         "the commanded pose, s_1 plus the actions so far (not in the paper)."),
-              points_input: Optional[bool] = typer.Option(None, "--points-input", help="proposal/imitation: feed every later LSTM "
+              points_input: Optional[bool] = typer.Option(None, "--points-input/--no-points-input", help="proposal/imitation (default on; off in the paper): feed every later LSTM "
                                                           "step the first frame's feature points (not in the paper)."),
               conv_kernel: Optional[int] = typer.Option(None, help="proposal/imitation: kernel size of the image encoder's three convs "
-                                                        "(the paper's 3)."),
+                                                        "(default 5; the paper's 3)."),
               point_temperature: Optional[bool] = typer.Option(None, "--point-temperature", help="proposal/imitation: learn the "
                                                                "spatial soft-argmax's temperature (default: fixed at 1)."),
               plan_modes: Optional[int] = typer.Option(None, help="proposal/imitation: sequence-level modes, each drawn once per "
                                                        "sampled sequence (1 = the paper's per-step mixture only)."),
               pixels_input: Optional[str] = typer.Option(None, help="proposal/imitation: the task's pixels read beside the image: "
-                                                         "none (the paper's model), designated (the pieces' centroid) or task (and their goals')."),
-              table_offsets: Optional[bool] = typer.Option(None, "--table-offsets", help="proposal/imitation: feed every later LSTM "
+                                                         "none (the paper's model), designated (the pieces' centroid) or task (and their goals', the default)."),
+              table_offsets: Optional[bool] = typer.Option(None, "--table-offsets/--no-table-offsets", help="proposal/imitation (default on; off in the paper): feed every later LSTM "
                                                            "step the task's pixels on the table relative to the commanded pose (needs "
                                                            "--pixels-input and --pose-input; not in the paper)."),
-              every_start: Optional[bool] = typer.Option(None, "--every-start", help="proposal/imitation: training windows start "
+              every_start: Optional[bool] = typer.Option(None, "--every-start/--no-every-start", help="proposal/imitation (default on; off in the paper): training windows start "
                                                          "at every frame of a demo, the last ones padded (default: where a whole window follows)."),
               early_share: Optional[float] = typer.Option(None, help="proposal/imitation: with --every-start, the share of windows "
-                                                          "still drawn where a whole window follows (a demo's first frames); 0 = none."),
+                                                          "still drawn where a whole window follows (a demo's first frames; default 0.5); 0 = none."),
               average_from: Optional[int] = typer.Option(None, help="proposal/imitation: the final model is the mean of the weights "
-                                                         "checkpointed from this step on (a finished run: with --resume); default the last step's."),
+                                                         "checkpointed from this step on (a finished run: with --resume); default "
+                                                         "from two thirds of --steps; 0: the last step's."),
               kind: str = typer.Option("points", help="predictor: points (where the designated pixels go, policies/points.py; it "
                                        "ranks and plans better here, docs/experiments/points_predictor.md) or video (the paper's model)."),
-              preset: Optional[str] = typer.Option(None, help="predictor --kind video: size preset, paper, lean or tiny."),
+              preset: Optional[str] = typer.Option(None, help="proposal/imitation: recipe (the default, the best measured) or paper "
+                                                   "(the paper's model and 10-step windows); predictor --kind video: size "
+                                                   "preset, paper, lean or tiny."),
               loss: Optional[str] = typer.Option(None, help="predictor: image loss, l1 or l2."),
               change_weight: Optional[float] = typer.Option(None, help="predictor: extra image-loss weight on the pixels that change "
                                                             "between true frames (0 = every pixel alike)."),
@@ -569,7 +586,7 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
         if model == "predictor" and kind == "points":
             from gvf.pipelines.train_points import PointsTrainConfig, train
 
-            video_only = [f"--{k.replace('_', '-')}" for k in PREDICTOR_ONLY if options[k] is not None]
+            video_only = [f"--{k.replace('_', '-')}" for k in ("preset", *PREDICTOR_ONLY) if options[k] is not None]
             if video_only:
                 raise ValueError(f"{', '.join(video_only)}: option(s) of the video predictor, not of --kind points")
             cfg = PointsTrainConfig(datasets=pairs, out=out, **given, seed=seed, device=device, resume=resume)
@@ -577,7 +594,7 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
         elif model == "predictor":
             from gvf.pipelines.train_predictor import PredictorTrainConfig, train
 
-            mine = {k: options[k] for k in PREDICTOR_ONLY if options[k] is not None}
+            mine = {k: options[k] for k in ("preset", *PREDICTOR_ONLY) if options[k] is not None}
             if "transforms" in mine:
                 mine["transforms"] = tuple(t.strip() for t in transforms.split(","))
             cfg = PredictorTrainConfig(datasets=pairs, out=out, **given, **mine, seed=seed, device=device, resume=resume)
@@ -590,9 +607,11 @@ def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, im
             if init_from is not None and not init_from.exists():
                 raise ValueError(f"--init-from {init_from} does not exist")
             names = {"components": "num_components", "window": "horizon"}  # the CLI's words for the config's fields
+            if every_start is False and early_share is None:
+                options["early_share"] = 0.0  # --no-every-start: no windows to mix with the default's
             mine = {names.get(k, k): options[k] for k in PROPOSAL_ONLY if options[k] is not None}
-            cfg = TrainConfig(datasets=tuple(p for p, _ in pairs), out=out, kind=model, **given, **mine, seed=seed, device=device,
-                              resume=resume)
+            cfg = TrainConfig.preset(preset or "recipe", datasets=tuple(p for p, _ in pairs), out=out, kind=model, **given, **mine,
+                                     seed=seed, device=device, resume=resume)
             label = "loss" if cfg.grasp_weight or cfg.pile_weight else "nll"  # with the auxiliary loss the bar shows the sum
         kwargs = {}
         if model == "predictor" and kind == "video":

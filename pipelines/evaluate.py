@@ -208,7 +208,8 @@ def check_setup(methods: list[str], setup: EvalSetup) -> None:
                                    f"({'; '.join(diffs[:4])}: the model's vs here)")
             if need == "proposal" and setup.mpc.near_grasp > 1 and info.exists() and not record.get("grasp_weight"):
                 raise ValueError(f"--near-grasp {setup.mpc.near_grasp} keeps the samples nearest the proposal's grasp head, and "
-                                 f"--proposal {path} has none: train one with --grasp-weight > 0, or leave --near-grasp at 1")
+                                 f"--proposal {path} has none (trained with --grasp-weight 0): train one with the default recipe, or give "
+                                 f"--near-grasp 1 (or --preset paper, the paper's planner)")
 
 
 def run_seed(spec: TaskSpec, s: int) -> int:

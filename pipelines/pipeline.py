@@ -68,13 +68,13 @@ class PipelinePreset:
     methods: tuple[str, ...]
     """Methods evaluated (pipelines/evaluate.METHODS)."""
     planner: tuple[str, ...] = ()
-    """Extra planner options passed to gvf eval (e.g. the oracle's smaller sample count)."""
+    """Extra planner options passed to gvf eval (e.g. the oracle's smaller sample count, the paper's planner)."""
     steps_per_episode: int = 30
     """Frames per collected episode."""
     predictor_args: tuple[str, ...] = ()
     """Extra gvf train predictor options (the small preset's optional tracked-point supervision)."""
     proposal_args: tuple[str, ...] = ()
-    """Extra gvf train proposal / imitation options (the small preset's whole-demo window)."""
+    """Extra gvf train proposal / imitation options (the paper preset's `--preset paper`)."""
     quality: tuple[tuple[str, str], ...] = (("predictor", "random"), ("predictor", "demo"), ("predictor_nodemo", "random"),
                                             ("predictor_nodemo", "demo"), ("predictor_video", "demo"))
     """(predictor, dataset) pairs measured by a quality_<predictor>_<dataset> stage (gvf eval predictor)."""
@@ -97,18 +97,14 @@ PRESETS: dict[str, PipelinePreset] = {
     # about 2 hours on 2 CPU cores (measured: docs/experiments/small_preset_results.md)
     "small": PipelinePreset("small", random_episodes=300, household_episodes=100, demo_episodes=300, onpolicy_episodes=100,
                             proposal_steps=1500, predictor_preset="lean", predictor_steps=1500, points_steps=3000, eval_seeds=1, suite="all",
-                            methods=ALL_METHODS, planner=("--replan-every", "6", "--oracle-samples", "20", "--oracle-iterations", "2",
-                                                          "--temperature", "0.5"),
+                            methods=ALL_METHODS, planner=("--replan-every", "6", "--oracle-samples", "20", "--oracle-iterations", "2"),
                             # pixels alone stayed in the copy trap at this budget
                             # (docs/experiments/predictions_that_move.md)
-                            predictor_args=("--track-weight", "1.0"),
-                            # a window over the whole demo and sampling at 0.5 tripled the proposal's grasps
-                            # (docs/experiments/proposal.md)
-                            proposal_args=("--window", "24")),
+                            predictor_args=("--track-weight", "1.0")),
     # the paper's scale (days on a CPU; a GPU is detected and used)
     "paper": PipelinePreset("paper", random_episodes=5000, household_episodes=2000, demo_episodes=1000, onpolicy_episodes=1000,
                             proposal_steps=20000, predictor_preset="paper", predictor_steps=100000, points_steps=20000, eval_seeds=3, suite="all",
-                            methods=ALL_METHODS),
+                            methods=ALL_METHODS, planner=("--preset", "paper"), proposal_args=("--preset", "paper")),
     # tests: the whole chain in a few minutes
     "tiny": PipelinePreset("tiny", random_episodes=6, household_episodes=2, demo_episodes=4, onpolicy_episodes=2,
                            proposal_steps=30, predictor_preset="tiny", predictor_steps=20, points_steps=20, eval_seeds=1, suite="choice",

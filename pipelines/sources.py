@@ -186,13 +186,12 @@ def chunk_agent(model, rng: np.random.Generator, goal_image: np.ndarray | None =
 
 
 def planner_agent(models: tuple, rng: np.random.Generator, task, env):
-    """The guided planner with (proposal, predictor) at the settings of the best measured `gvf eval` row (temperature 0.5,
-    near-grasp 4, replanning every 3; docs/experiments/points_predictor.md). Imported here: torch only when a model acts."""
+    """The guided planner with (proposal, predictor) at `gvf eval`'s defaults (imported here: torch only when a model acts)."""
     from gvf.policies.factory import planning_predictor
     from gvf.policies.mpc import MPCConfig, VisualMPC
 
     proposal, predictor = models
-    return VisualMPC(task, env, rng, planning_predictor(predictor), MPCConfig(temperature=0.5, near_grasp=4), proposal)
+    return VisualMPC(task, env, rng, planning_predictor(predictor), MPCConfig(), proposal)
 
 
 def get_source(name: str) -> Source:

@@ -47,7 +47,7 @@ class TrainConfig:
     """Output directory."""
     kind: str = "proposal"
     """proposal (g_theta) or imitation (goal-conditioned baseline)."""
-    steps: int = 1500
+    steps: int = 3000
     """Optimiser steps."""
     batch_size: int = 32
     """Windows per step."""
@@ -57,8 +57,8 @@ class TrainConfig:
     """cpu, cuda, or auto (cuda if available)."""
     num_components: int = 10
     """Mixture components (1 = unimodal ablation)."""
-    horizon: int = 10
-    """Window length (actions)."""
+    horizon: int = 24
+    """Window length (actions): the paper's 10; 24 covers most of a demo and its grasp (docs/experiments/proposal.md)."""
     val_fraction: float = 0.1
     """Episodes held out for the validation NLL (at least one)."""
     save_every: int = 500
@@ -67,41 +67,42 @@ class TrainConfig:
     """Continue from the last checkpoint in `out`."""
     init_from: Path | None = None
     """A local VGG-16 state dict: its first conv layer initialises the encoder's first layer."""
-    grasp_weight: float = 0.0
+    grasp_weight: float = 1.0
     """Weight of the auxiliary grasp-point loss (policies/proposal.py): the first frame's feature points predict where
-    the demo's fingertips first close; 0 = the paper's model."""
+    the demo's fingertips first close (the planner's --near-grasp reads this head); 0 = the paper's model."""
     pile_weight: float = 0.0
     """Weight of the auxiliary pile-position loss (policies/proposal.py): the first frame's feature points predict where the
     pieces the demo moves lie (a training label from the privileged object poses, never an input); 0 = the paper's model."""
-    conv_kernel: int = 3
+    conv_kernel: int = 5
     """Kernel size of the image encoder's three convs (the paper's 3)."""
-    pose_input: bool = False
+    pose_input: bool = True
     """Feed every later LSTM step the commanded pose, s_1 plus the actions so far (policies/proposal.py); False = the
     paper's model."""
-    points_input: bool = False
+    points_input: bool = True
     """Feed every later LSTM step the first frame's feature points (policies/proposal.py); False = the paper's model."""
     point_temperature: bool = False
     """Learn the spatial soft-argmax's temperature (policies/proposal.py); False = a fixed 1."""
     plan_modes: int = 1
     """Sequence-level modes drawn once per sequence, trained by the exact marginal likelihood (policies/proposal.py);
     1 = the paper's model."""
-    pixels_input: str = "none"
+    pixels_input: str = "task"
     """The task's pixels the model reads beside the image (policies/proposal.py): none (the paper's model), designated
     (where the pieces to move are) or task (and their goals)."""
-    table_offsets: bool = False
+    table_offsets: bool = True
     """Feed every later LSTM step the task's pixels on the table relative to the commanded pose (policies/proposal.py); needs
     --pixels-input and --pose-input; False = none."""
-    every_start: bool = False
+    every_start: bool = True
     """Windows start at every frame of a demo (those near its end padded), not only where `horizon` actions follow: so the
     model learns to go on from any frame, as the planner's replans and on-policy collection condition it; with a window
     as long as a demo, the default starts only in its first few frames."""
-    early_share: float = 0.0
+    early_share: float = 0.5
     """With `every_start`, the share of windows still drawn where a whole window follows (the default's starts, a demo's
     first frames, which the open-loop samples from a first frame need); 0 = all from any frame."""
     average_from: int | None = None
     """The final model is the mean of the weights checkpointed from this step on (every `save_every` steps and the last;
-    training.average_checkpoints), not the last step's; None = the last step's. A finished run can be averaged after
-    the fact: `--resume` with no step left to run and this set (a re-finalisation: the checkpoints stay as they are)."""
+    training.average_checkpoints), not the last step's. None = from two thirds of the steps on (the recipe's 4000 of
+    6000), where that leaves two checkpoints, else the last step's; 0 = the last step's (the paper). A finished run can
+    be averaged after the fact: `--resume` with no step left to run and this set (the checkpoints stay as they are)."""
     shift: int = 0
     """Random-shift augmentation (DrQ): each training image padded by this many pixels (edge copied) and cropped
     back at a random offset; 0 = none. The actions are not shifted: they move the hand relative to what it sees."""
@@ -140,11 +141,34 @@ class TrainConfig:
             raise ValueError(f"--early-share must be in [0, 1) (the share of windows drawn as without --every-start), got {self.early_share}")
         if self.early_share and not self.every_start:
             raise ValueError(f"--early-share {self.early_share} mixes --every-start's windows with the default's: add --every-start")
-        if self.average_from is not None and not 0 < self.average_from <= self.steps - self.save_every:
+        if self.average_from and not 0 < self.average_from <= self.steps - self.save_every:
             raise ValueError(f"--average-from must leave at least two checkpoints to average: a step in [1, --steps - --save-every = "
                              f"{self.steps - self.save_every}], got {self.average_from}")
         if self.init_from is not None and self.conv_kernel != 3:
             raise ValueError(f"--init-from loads VGG-16's 3x3 filters: it needs --conv-kernel 3, got {self.conv_kernel}")
+
+    @property
+    def averaged_from(self) -> int | None:
+        """The first checkpointed step the final model averages (None: the last step's weights alone)."""
+        if self.average_from is not None:
+            return self.average_from or None
+        first = (2 * self.steps // 3) // self.save_every * self.save_every  # a checkpointed step, 2/3 of the way
+        return first if 0 < first <= self.steps - self.save_every else None
+
+    @classmethod
+    def preset(cls, name: str, **given) -> TrainConfig:
+        """The config of a named preset (PRESETS), with the values `given` winning."""
+        if name not in PRESETS:
+            raise KeyError(f"unknown proposal preset {name!r}; valid presets: {', '.join(PRESETS)}")
+        return cls(**{**PRESETS[name], **given})
+
+
+PRESETS: dict[str, dict] = {
+    "recipe": {},  # the defaults: the best measured recipe (docs/experiments/proposal.md)
+    "paper": {"horizon": 10, "grasp_weight": 0.0, "conv_kernel": 3, "pose_input": False, "points_input": False,
+              "pixels_input": "none", "table_offsets": False, "every_start": False, "early_share": 0.0, "average_from": 0},
+}
+"""Named sets of TrainConfig values; `paper` is the paper's model and windows (Appendix), where the defaults differ."""
 
 
 def grasp_labels(ep: Episodes, drop: float = 0.01) -> np.ndarray:
@@ -381,7 +405,7 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
             "shift": cfg.shift, "grasp_weight": cfg.grasp_weight, "pile_weight": cfg.pile_weight, "pose_input": cfg.pose_input,
             "points_input": cfg.points_input, "conv_kernel": cfg.conv_kernel, "point_temperature": cfg.point_temperature,
             "plan_modes": cfg.plan_modes, "every_start": cfg.every_start, "early_share": cfg.early_share,
-            "pixels_input": cfg.pixels_input, "table_offsets": cfg.table_offsets, "average_from": cfg.average_from}
+            "pixels_input": cfg.pixels_input, "table_offsets": cfg.table_offsets, "average_from": cfg.averaged_from}
 
     def loss_fn(step: int):
         batch = sample_windows(train_set, rng, cfg.batch_size, cfg.horizon, pconf.goal_conditioned, device, cfg.every_start, rows,
@@ -395,8 +419,8 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, float], None] | None =
     last = fit(policy, Path(cfg.out), cfg.steps, cfg.save_every, rng, info, loss_fn, cfg.resume, progress)
     if not is_main_process(device):  # the first process scores and writes the final model
         return info
-    if cfg.average_from is not None:  # scored and saved below as the average, as it will be used
-        info["averaged_steps"] = average_checkpoints(policy, Path(cfg.out), cfg.average_from)
+    if cfg.averaged_from is not None:  # scored and saved below as the average, as it will be used
+        info["averaged_steps"] = average_checkpoints(policy, Path(cfg.out), cfg.averaged_from)
     # The last step's NLL without the auxiliary losses; None from a checkpoint older than the kept terms.
     info["train_nll"] = round(last["nll"], 4) if "nll" in last else None
     info["val_nll"] = round(validation_nll(policy, val, cfg.horizon, pconf.goal_conditioned, device, every_start=cfg.every_start,

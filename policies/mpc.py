@@ -41,11 +41,13 @@ class MPCConfig:
     """Control steps executed from each plan before replanning."""
     warm_start: bool = True
     """Start the Gaussian from the previous best sequence shifted by the executed steps."""
-    temperature: float = 1.0
-    """Sampling temperature of the proposal model in iteration 0."""
-    near_grasp: int = 1
+    temperature: float = 0.5
+    """Sampling temperature of the proposal model in iteration 0 (the paper's 1; at 0.5 a proposal's samples grasp the
+    tool about twice as often, docs/experiments/proposal.md)."""
+    near_grasp: int = 4
     """Iteration 0 draws near_grasp times the proposal samples it needs and keeps those whose first descent lies
-    nearest the proposal's own grasp point (ProposalPolicy.sample_near_grasp; needs its grasp head); 1 = plain."""
+    nearest the proposal's own grasp point (ProposalPolicy.sample_near_grasp; needs its grasp head); 1 = plain, the
+    paper's (the oracle with 4: docs/experiments/ceiling.md)."""
     to_budget: bool = False
     """Score only the steps left in the task's budget: near the end the predicted horizon shrinks to min(H, steps
     left), rounded up to the predictor's action repeat (not in the paper, whose H is fixed). The sequences keep H
@@ -61,6 +63,11 @@ class MPCConfig:
             raise ValueError(f"near_grasp must be >= 1 (1 = plain proposal sampling), got {self.near_grasp}")
         if self.recheck < 0:
             raise ValueError(f"recheck must be >= 0 sequences (0: none), got {self.recheck}")
+
+
+PAPER = {"temperature": 1.0, "near_grasp": 1, "proposal_share": 0.5}
+"""The paper's planner settings where the defaults differ (`--preset paper`): plain proposal sampling at temperature 1,
+half of iteration 0 from the proposal and half from the Gaussian (proposal_share is CEMConfig's)."""
 
 
 class LearnedPredictor:

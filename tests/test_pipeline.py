@@ -191,8 +191,7 @@ def test_oracle_controls_run_with_a_small_sample_count(tiny_run, tmp_path):
     assert bad.returncode == 2 and "--temperature must be positive" in bad.stderr
     bad = refuse_here(*args[:-1], "--method", "oracle", "--near-grasp", 0)
     assert bad.returncode == 2 and "--near-grasp must be at least 1" in bad.stderr
-    bad = refuse_here(*args[:-1], "--method", "oracle", "--proposal", run / "models" / "proposal", "--near-grasp", 3)
-    assert bad.returncode == 2 and "has none: train one with --grasp-weight > 0" in bad.stderr, bad.stderr[-500:]
+    # a proposal without a grasp head and --near-grasp > 1: tests/test_defaults.py (the pipeline's has one by default)
 
 
 def test_gvf_view_predictor_shows_each_transformation(tiny_run, tmp_path):

@@ -356,7 +356,7 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     assert again.returncode == 2 and "--resume" in again.stderr
     changed = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", out, "--steps", 9, "--save-every", 3,
                           "--batch-size", 4, "--window", 12, "--resume")
-    assert changed.returncode == 2 and "other settings (horizon: 10 -> 12)" in changed.stderr, changed.stderr
+    assert changed.returncode == 2 and "other settings (horizon: 24 -> 12)" in changed.stderr, changed.stderr
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["000003", "000006"], "nothing written by the refusal"
     info = json.loads(run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", out, "--steps", 9,
                               "--save-every", 3, "--batch-size", 4, "--resume", "--json").stdout)
@@ -390,19 +390,21 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     assert bad.returncode == 2 and "--grasp-weight must be >= 0" in bad.stderr and not (tmp_path / "x").exists()
     bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pile-weight", -1)
     assert bad.returncode == 2 and "--pile-weight must be >= 0" in bad.stderr and not (tmp_path / "x").exists()
-    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--preset", "tiny", "--track-tools")
-    assert bad.returncode == 2 and "--preset, --track-tools are not an option of gvf train proposal" in bad.stderr and not (tmp_path / "x").exists()
+    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--loss", "l1", "--track-tools")
+    assert bad.returncode == 2 and "--loss, --track-tools are not an option of gvf train proposal" in bad.stderr and not (tmp_path / "x").exists()
+    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--preset", "tiny")
+    assert bad.returncode == 2 and "unknown proposal preset 'tiny'; valid presets: recipe, paper" in bad.stderr and not (tmp_path / "x").exists()
     bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--conv-kernel", 4)
     assert bad.returncode == 2 and "--conv-kernel must be an odd number of pixels" in bad.stderr and not (tmp_path / "x").exists()
     bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--plan-modes", 0)
     assert bad.returncode == 2 and "--plan-modes must be 1 (none) to 64" in bad.stderr and not (tmp_path / "x").exists()
     bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pixels-input", "goal")
     assert bad.returncode == 2 and "--pixels-input must be one of none, designated, task" in bad.stderr and not (tmp_path / "x").exists()
-    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--early-share", 0.5)
+    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--no-every-start", "--early-share", 0.5)
     assert bad.returncode == 2 and "add --every-start" in bad.stderr and not (tmp_path / "x").exists()
     bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--every-start", "--early-share", 1)
     assert bad.returncode == 2 and "--early-share must be in [0, 1)" in bad.stderr and not (tmp_path / "x").exists()
-    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pose-input", "--table-offsets")
+    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pixels-input", "none", "--table-offsets")
     assert bad.returncode == 2 and "add --pixels-input designated|task and --pose-input" in bad.stderr and not (tmp_path / "x").exists()
     bad = refuse_here("train", "predictor", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pose-input")
     assert bad.returncode == 2 and "--pose-input is not an option of gvf train predictor" in bad.stderr
