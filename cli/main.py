@@ -37,6 +37,25 @@ def _message(e: Exception) -> str:
     return e.args[0] if isinstance(e, KeyError) and e.args else str(e)
 
 
+FAMILY = typer.Option(None, help="A task family (sweep, scrape, wipe, hook) drawn around --tool-spec: your own tool as the task's.")
+TOOL_SPEC_TASK = typer.Option(None, "--tool-spec", help="With --family: your own tool (JSON/YAML, docs/world.md).")
+SCENE_SEED = typer.Option(0, help="With --family: which scene of the family is drawn around the tool.")
+
+
+def _custom_task(family, tool_spec, scene_seed, task=None):
+    """The task of --family FAMILY --tool-spec FILE (None when neither is given); refused with a task name."""
+    from gvf_data.tasks import custom_task
+    from gvf_data.tools import load_tool_spec
+
+    if family is None and tool_spec is None:
+        return None
+    if family is None or tool_spec is None:
+        raise ValueError("--family and --tool-spec go together: a family's scene drawn around your tool")
+    if task:
+        raise ValueError(f"--task {task} is a suite task with its own tool; --family/--tool-spec make a task of your tool instead")
+    return custom_task(family, load_tool_spec(tool_spec), scene_seed)
+
+
 # Where `gvf view` and `gvf plan` send their recording (pipelines/recording.Sink)
 WEB = typer.Option(False, help="Serve Rerun's web viewer locally (runs until Ctrl-C).")
 WEB_PORT = typer.Option(9090, help="Port of the web viewer's page.")
@@ -208,7 +227,8 @@ def tasks_list(ctx: typer.Context, suite: str = typer.Option("all", help="seen, 
 
 
 @tasks_app.command("show")
-def tasks_show(name: str = typer.Argument(..., help="Task name (gvf tasks lists them)."),
+def tasks_show(name: Optional[str] = typer.Argument(None, help="Task name (gvf tasks lists them); or --family with --tool-spec."),
+               family: Optional[str] = FAMILY, tool_spec: Optional[Path] = TOOL_SPEC_TASK, scene_seed: int = SCENE_SEED,
                save: Path = typer.Option(..., help="PNG file to write."),
                scale: int = typer.Option(8, help="Upscaling of the 48x64 camera image."),
                designated: list[str] = typer.Option([], help=DESIGNATED_HELP),
@@ -219,7 +239,11 @@ def tasks_show(name: str = typer.Argument(..., help="Task name (gvf tasks lists 
     from gvf.pipelines.task_view import save_task_image
 
     try:
-        task = get_task(name).instance()
+        custom = _custom_task(family, tool_spec, scene_seed, name)
+        if custom is None and name is None:
+            raise ValueError("give a task NAME (gvf tasks lists them), or --family FAMILY --tool-spec FILE")
+        name = name or custom.name
+        task = (custom or get_task(name)).instance()
         override = _goal_overrides(designated, goal)
         if override is not None:
             env = TabletopEnv()
@@ -331,8 +355,9 @@ def eval_cmd(ctx: typer.Context,
              action_repeat: Optional[int] = ACTION_REPEAT, near_grasp: Optional[int] = NEAR_GRASP, to_budget: bool = TO_BUDGET, preset: Optional[str] = PLANNER_PRESET,
              oracle_samples: Optional[int] = ORACLE_SAMPLES, oracle_iterations: Optional[int] = ORACLE_ITERATIONS,
              oracle_timestep: Optional[float] = ORACLE_TIMESTEP, oracle_recheck: int = ORACLE_RECHECK,
+             family: Optional[str] = FAMILY, tool_spec: Optional[Path] = TOOL_SPEC_TASK, scene_seed: int = SCENE_SEED,
              out: Optional[Path] = typer.Option(None, help="Directory for report.json, table.md, chart.png and the per-task cache runs/."),
-             workers: int = typer.Option(1, help="Processes the task x seed runs are spread over (the same results)."),
+             workers = typer.Option(1, help="Processes the task x seed runs are spread over (the same results)."),
              as_json: bool = typer.Option(False, "--json", help="Print the report as JSON.")):
     """Run methods on the task suite: per-task distance to goal (cm), mean and success rate, the paper's table."""
     if ctx.invoked_subcommand is not None:
@@ -345,7 +370,8 @@ def eval_cmd(ctx: typer.Context,
     try:
         for m in methods:
             get_method(m)
-        specs = [get_task(t) for t in task] if task else get_suite(suite)
+        custom = _custom_task(family, tool_spec, scene_seed, ", ".join(task))
+        specs = [custom] if custom else [get_task(t) for t in task] if task else get_suite(suite)
         override = _goal_overrides(designated, goal)
         if override is not None and len(specs) != 1:
             raise ValueError("--designated/--goal apply to one task: add --task NAME")
@@ -363,7 +389,7 @@ def eval_cmd(ctx: typer.Context,
                 job = bar.add_task("eval", total=len(specs))
                 reports.append(evaluate_suite(specs, m, seeds, progress=lambda d, n: bar.update(job, completed=d),
                                               overrides=override, setup=setup, cache=cache, workers=workers))
-            if cache is not None and override is None and not task:
+            if cache is not None and override is None and not task and custom is None:  # a whole suite ran
                 write_atomic(complete_marker(out, m), json.dumps(reports[-1]["splits"]).encode())
     except _user_errors() as e:
         _fail(_message(e))
@@ -385,7 +411,8 @@ def eval_cmd(ctx: typer.Context,
 
 
 @app.command("plan")
-def plan_cmd(task: str = typer.Option(..., help="Task name (gvf tasks lists them)."),
+def plan_cmd(task: Optional[str] = typer.Option(None, help="Task name (gvf tasks lists them); or --family with --tool-spec."),
+             family: Optional[str] = FAMILY, tool_spec: Optional[Path] = TOOL_SPEC_TASK, scene_seed: int = SCENE_SEED,
              method: str = typer.Option("gvf", help="gvf, vmpc, imitation, gvf-nodemo, gvf-video, oracle, oracle-vmpc, oracle-hand or scripted."),
              seed: int = typer.Option(0, help="Run index (as gvf eval's seeds)."),
              save: Optional[Path] = typer.Option(None, help="Write the Rerun recording (.rrd) here."),
@@ -407,7 +434,11 @@ def plan_cmd(task: str = typer.Option(..., help="Task name (gvf tasks lists them
         setup = _setup(proposal, imitation, predictor, predictor_nodemo, samples, iterations, horizon, elites, replan_every,
                        proposal_share, oracle_samples, oracle_iterations, lerobot_policy, temperature, action_repeat, near_grasp,
                        to_budget, oracle_timestep, oracle_recheck, predictor_video, preset)
-        result = plan_task(task, method, setup, sink, seed)
+        custom = _custom_task(family, tool_spec, scene_seed, task)
+        if custom is None and task is None:
+            raise ValueError("give --task NAME (gvf tasks lists them), or --family FAMILY --tool-spec FILE")
+        result = plan_task(custom or task, method, setup, sink, seed)
+        task = task or custom.name
     except _user_errors() as e:
         _fail(_message(e))
     if as_json:

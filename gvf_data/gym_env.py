@@ -31,33 +31,21 @@ from gymnasium import spaces
 from gvf_data.constants import GOAL_KEY, IMAGE_KEY, STATE_KEY
 from gvf_data.env import EnvConfig, TabletopEnv
 from gvf_data.scene import MAX_HALF_OPENING, SceneConfig
-from gvf_data.tasks import FAMILIES, TaskInstance, draw_task, evaluate, get_family, get_task, goal_image
+from gvf_data.tasks import FAMILIES, TaskInstance, draw_task, evaluate, family_tool_error, get_family, get_task, goal_image
 from gvf_data.tools import ObjectSpec, get_object, load_tool_spec
 
 ENV_ID = "gvf/ToolUse-v0"
 
 
 def family_tool(family: str, tool: str | None, tool_spec: str | Path | None) -> ObjectSpec:
-    """The tool a family's scenes are drawn around, checked: the family must be able to use it and its scene must fit
-    it (a draw is tried), else the error names why."""
-    fam = get_family(family)
+    """The tool a family's scenes are drawn around, checked (gvf_data.tasks.family_tool_error names why one is refused)."""
+    get_family(family)
     if (tool is None) == (tool_spec is None):
         raise ValueError(f"family {family!r} needs one tool: give tool=NAME (gvf objects lists them) or tool_spec=FILE "
                          f"(a tool of your own), not {'both' if tool else 'neither'}")
     spec = get_object(tool) if tool is not None else load_tool_spec(Path(tool_spec))
-    if spec.kind != "tool":
-        raise ValueError(f"{spec.name!r} is a {spec.kind}, not a tool: a {family} scene needs a tool")
-    if fam.by_hand:
-        raise ValueError(f"family {family!r} is done by hand and has no tool; give one of: "
-                         f"{', '.join(f for f, v in FAMILIES.items() if not v.by_hand)}")
-    if not fam.usable(spec):
-        raise ValueError(f"tool {spec.name!r} cannot do the {family} task: a hook needs a hooked end reaching past the "
-                         f"piece (gvf_data.tasks.can_hook); give it to sweep, scrape or wipe")
-    try:
-        draw_task(family, spec, np.random.default_rng(0))
-    except RuntimeError as e:
-        raise ValueError(f"tool {spec.name!r} cannot be placed in a {family} scene ({e}): it must leave the pile, its "
-                         f"goals and the hand's region room on the table") from None
+    if (why := family_tool_error(family, spec)) is not None:
+        raise ValueError(why)
     return spec
 
 

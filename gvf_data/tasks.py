@@ -333,10 +333,13 @@ class TaskSpec:
     """Remove the last piece (the tool-or-no-tool pair: same scene, one object fewer)."""
     steps: int = 30
     """Step budget."""
+    tool_spec: ObjectSpec | None = None
+    """A tool of the user's own (`--tool-spec FILE`), used instead of a registered `tool` (custom_task)."""
 
     def instance(self) -> TaskInstance:
         rng = stream(self.seed, "task")
-        inst = draw_task(self.family, get_object(self.tool) if self.tool else None, rng, self.n_objects, hand_pieces=self.hand_pieces)
+        tool = self.tool_spec or (get_object(self.tool) if self.tool else None)
+        inst = draw_task(self.family, tool, rng, self.n_objects, hand_pieces=self.hand_pieces)
         if self.drop_last:  # same scene with one object fewer: a short push by hand is enough
             inst = replace(inst, family="push", layout=replace(inst.layout, objects=inst.layout.objects[:-1]),
                            designated=inst.designated[:-1], goals=inst.goals[:-1], use_tool=False)
@@ -401,6 +404,35 @@ def suite_figures() -> dict[str, dict]:
         return {}
     data = json.loads(FIGURES_FILE.read_text())
     return {name: f for name, f in data["tasks"].items() if name in SUITE and f.get("scene") == scene_hash(SUITE[name].instance())}
+
+
+def family_tool_error(family: str, tool: ObjectSpec) -> str | None:
+    """Why `family`'s scenes cannot be drawn around `tool` (None: they can): a tool the family cannot use, or one whose
+    scene does not fit (a draw is tried)."""
+    fam = get_family(family)
+    if tool.kind != "tool":
+        return f"{tool.name!r} is a {tool.kind}, not a tool: a {family} scene needs a tool"
+    if fam.by_hand:
+        return (f"family {family!r} is done by hand and has no tool; give one of: "
+                f"{', '.join(f for f, v in FAMILIES.items() if not v.by_hand)}")
+    if not fam.usable(tool):
+        return (f"tool {tool.name!r} cannot do the {family} task: a hook needs a hooked end reaching past the piece "
+                f"(can_hook); give it to sweep, scrape or wipe")
+    try:
+        draw_task(family, tool, np.random.default_rng(0))
+    except RuntimeError as e:
+        return f"tool {tool.name!r} cannot be placed in a {family} scene ({e}): it must leave the pile, its goals and the hand's region room"
+    return None
+
+
+def custom_task(family: str, tool: ObjectSpec, seed: int = 0) -> TaskSpec:
+    """A task of `family` drawn around a tool of the user's own (scene `seed`), named and reported like a suite task
+    (split `custom`); a tool the family cannot use or place is refused naming why."""
+    if (why := family_tool_error(family, tool)) is not None:
+        raise ValueError(why)
+    if seed < 0:
+        raise ValueError(f"--scene-seed must be a non-negative integer, got {seed}")
+    return TaskSpec(f"custom_{family}_{tool.name}" + (f"_{seed}" if seed else ""), "custom", family, tool.name, seed, tool_spec=tool)
 
 
 def get_task(name: str) -> TaskSpec:

@@ -366,7 +366,7 @@ def task_row(spec: TaskSpec, task: TaskInstance, runs: list[tuple[dict, float]],
            "mean_distance_cm": round(float(np.mean([r["mean_distance_cm"] for r in results])), 2),
            "success_rate": round(float(np.mean([r["success"] for r in results])), 3),
            "tool_grasped": round(float(np.mean([r["tool_grasped"] for r in results])), 3), "runs": results,
-           "seconds": round(seconds, 1), "setup": key, "scene": scene_hash(task)}
+           "seconds": round(seconds, 1), "setup": key, "scene": scene_hash(task), "start_distance_cm": start_distance(task)}
     replans = sum(r.get("replans", 0) for r in results)
     if replans:  # the task's run time over its replans: planning is nearly all of a planner's time
         row["seconds_per_replan"] = round(seconds / replans, 2)
@@ -450,11 +450,12 @@ def summarize(method: str, seeds: int, rows: list[dict], seconds: float) -> dict
 
 # ---- the paper's table -----------------------------------------------------------------------------
 
-def start_distance(task_name: str) -> float:
-    """Mean distance (cm) of the designated objects to their goals before anything moves (doing nothing scores this)."""
+def start_distance(task: str | TaskInstance) -> float:
+    """Mean distance (cm) of the designated objects to their goals before anything moves (doing nothing scores this);
+    `task` a suite task's name or an instance."""
     from gvf_data.tasks import get_task
 
-    task = get_task(task_name).instance()
+    task = get_task(task).instance() if isinstance(task, str) else task
     positions = np.array([[*o.xy, 0.0] for o in task.layout.objects])
     return evaluate(positions, task)["mean_distance_cm"]
 
@@ -467,13 +468,14 @@ def table_markdown(reports: list[dict]) -> str:
     by = {r["method"]: {row["task"]: row for row in r["tasks"]} for r in reports}
     tasks = [row for row in reports[0]["tasks"]]
     lines = []
-    for split in [s for s in ("seen", "novel", "choice") if any(t["split"] == s for t in tasks)]:
-        title = {"seen": "Seen tools", "novel": "Novel tools", "choice": "Tool or no tool (same scene, 2 pieces / 1 piece)"}[split]
+    for split in [s for s in ("seen", "novel", "choice", "custom") if any(t["split"] == s for t in tasks)]:
+        title = {"seen": "Seen tools", "novel": "Novel tools", "choice": "Tool or no tool (same scene, 2 pieces / 1 piece)",
+                 "custom": "Your own tools"}[split]
         lines += [f"### {title}: distance to goal (cm), lower is better", "",
                   "| task | start | " + " | ".join(methods) + " |", "|---|---|" + "---|" * len(methods)]
         starts = []
         for t in (t for t in tasks if t["split"] == split):
-            starts.append(start_distance(t["task"]))
+            starts.append(t["start_distance_cm"] if "start_distance_cm" in t else start_distance(t["task"]))  # older rows: none
             cells = [f"{by[m][t['task']]['mean_distance_cm']:.1f}" for m in methods]
             if split == "choice":
                 cells = [c + (" (tool)" if by[m][t["task"]]["tool_grasped"] >= 0.5 else " (hand)") for c, m in zip(cells, methods)]

@@ -20,7 +20,7 @@ import numpy as np
 
 from gvf_data.camera import Camera
 from gvf_data.env import EnvConfig, TabletopEnv, env_slots
-from gvf_data.tasks import get_task, goal_distances, task_pixels
+from gvf_data.tasks import TaskSpec, get_task, goal_distances, task_pixels
 from gvf.pipelines.evaluate import EvalSetup, Models, check_setup, get_method, play, run_seed
 from gvf.pipelines.recording import Sink, heatmap, serve_until_interrupted, start_recording
 
@@ -39,14 +39,15 @@ def blueprint(iterations: int):
     ))
 
 
-def plan_task(task_name: str, method: str, setup: EvalSetup, sink: Sink, seed: int = 0) -> dict:
-    """Run `method` on the task with recording on, log it, and return the run's result."""
+def plan_task(task: str | TaskSpec, method: str, setup: EvalSetup, sink: Sink, seed: int = 0) -> dict:
+    """Run `method` on the task (a suite task's name, or a spec such as custom_task's) with recording on, log it, and
+    return the run's result."""
     import rerun as rr
 
     m = get_method(method)
     check_setup([method], setup)
-    spec = get_task(task_name)
-    task = spec.instance()
+    spec = get_task(task) if isinstance(task, str) else task
+    task_name, task = spec.name, spec.instance()
     env = TabletopEnv(EnvConfig())
     try:
         played = play(task, m, run_seed(spec, seed), env, Models(setup), record=True)
