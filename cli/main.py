@@ -357,7 +357,9 @@ def eval_cmd(ctx: typer.Context,
              oracle_timestep: Optional[float] = ORACLE_TIMESTEP, oracle_recheck: int = ORACLE_RECHECK,
              family: Optional[str] = FAMILY, tool_spec: Optional[Path] = TOOL_SPEC_TASK, scene_seed: int = SCENE_SEED,
              out: Optional[Path] = typer.Option(None, help="Directory for report.json, table.md, chart.png and the per-task cache runs/."),
-             workers = typer.Option(1, help="Processes the task x seed runs are spread over (the same results)."),
+             workers: int = typer.Option(1, help="Processes (or Ray actors) the task x seed runs are spread over (the same results)."),
+             backend: str = typer.Option("local", help="Where the workers run: local (processes) or ray (Ray actors)."),
+             ray_address: Optional[str] = typer.Option(None, help="ray: a running cluster's address (default: a local Ray for this run)."),
              as_json: bool = typer.Option(False, "--json", help="Print the report as JSON.")):
     """Run methods on the task suite: per-task distance to goal (cm), mean and success rate, the paper's table."""
     if ctx.invoked_subcommand is not None:
@@ -365,6 +367,7 @@ def eval_cmd(ctx: typer.Context,
     from gvf_data.dataset import write_atomic
     from gvf_data.tasks import get_task, suite as get_suite
     from gvf.pipelines.evaluate import check_setup, complete_marker, evaluate_suite, get_method, write_reports
+    from gvf.pipelines.collect import WorkerError
 
     methods = method or ["scripted"]
     try:
@@ -388,10 +391,11 @@ def eval_cmd(ctx: typer.Context,
                           console=err, transient=as_json) as bar:
                 job = bar.add_task("eval", total=len(specs))
                 reports.append(evaluate_suite(specs, m, seeds, progress=lambda d, n: bar.update(job, completed=d),
-                                              overrides=override, setup=setup, cache=cache, workers=workers))
+                                              overrides=override, setup=setup, cache=cache, workers=workers,
+                                              backend=backend, ray_address=ray_address))
             if cache is not None and override is None and not task and custom is None:  # a whole suite ran
                 write_atomic(complete_marker(out, m), json.dumps(reports[-1]["splits"]).encode())
-    except _user_errors() as e:
+    except (*_user_errors(), WorkerError) as e:  # WorkerError: a --ray-address nothing answers at
         _fail(_message(e))
     if out is not None:
         write_reports(reports, out, setup, shlex.join(["gvf", *sys.argv[1:]]))

@@ -100,7 +100,7 @@ def connect(address: str | None, workers: int) -> bool:
         where = f"at {address}" if address else "locally"
         raise WorkerError(f"could not start or reach Ray {where} ({type(e).__name__}: {str(e).strip().splitlines()[0][:300]}); "
                           "give the address of a running cluster (`ray start --head` prints it) or leave --ray-address "
-                          "out for a local Ray. Nothing was collected.") from e
+                          "out for a local Ray. Nothing was run.") from e
     return True
 
 
@@ -117,4 +117,4 @@ def check_reachable(address: str, timeout_s: float = 5.0) -> None:
         socket.create_connection((host, int(port)), timeout=timeout_s).close()
     except OSError as e:
         raise WorkerError(f"no Ray cluster answers at {address} ({e}); give the address `ray start --head` printed, "
-                          "or leave --ray-address out for a local Ray. Nothing was collected.") from e
+                          "or leave --ray-address out for a local Ray. Nothing was run.") from e

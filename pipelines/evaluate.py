@@ -266,17 +266,22 @@ def run_task(task: TaskInstance, method: Method, seed: int, env: TabletopEnv | N
 
 def evaluate_suite(specs: list[TaskSpec], method: str, seeds: int = 1, progress: Callable[[int, int], None] | None = None,
                    overrides: Callable[[TaskInstance, TabletopEnv], TaskInstance] | None = None, setup: EvalSetup | None = None,
-                   cache: Path | None = None, workers: int = 1) -> dict:
+                   cache: Path | None = None, workers: int = 1, backend: str = "local", ray_address: str | None = None) -> dict:
     """Every task x seed; per task the mean distance (cm) and success rate, then overall numbers per split.
 
     With `cache` (a .jsonl file) each finished task is appended there and skipped when found again. With `workers` > 1
-    the task x seed runs are spread over that many processes (one torch thread each); a run depends only on its task
-    and seed, so the rows are those of one process.
+    the task x seed runs are spread over that many processes (one torch thread each), or with `backend` "ray" over that
+    many Ray actors (on a local Ray, or the cluster at `ray_address`); a run depends only on its task and seed, so the
+    rows are those of one process.
     """
     if seeds <= 0:
         raise ValueError(f"--seeds must be a positive number of runs per task, got {seeds}")
     if not 1 <= workers <= 64:
         raise ValueError(f"--workers must be between 1 and 64 processes, got {workers}")
+    if backend not in ("local", "ray"):
+        raise KeyError(f"unknown backend {backend!r}; valid backends: local, ray")
+    if ray_address is not None and backend != "ray":
+        raise ValueError(f"--ray-address is for --backend ray (got --backend {backend})")
     m = get_method(method)
     setup = setup or EvalSetup()
     check_setup([method], setup)
@@ -303,7 +308,12 @@ def evaluate_suite(specs: list[TaskSpec], method: str, seeds: int = 1, progress:
     if progress and rows:
         progress(len(rows), len(specs))
     jobs = [(spec, s) for spec in todo for s in range(seeds)]
-    if workers > 1 and len(jobs) > 1 and overrides is None:
+    if backend == "ray" and jobs and overrides is None:
+        for (spec, s), run in runs_on_ray(jobs, method, setup, workers, ray_address):
+            runs[spec.name][s] = run
+            if all(r is not None for r in runs[spec.name]):
+                finished(spec)
+    elif workers > 1 and len(jobs) > 1 and overrides is None:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
@@ -328,6 +338,53 @@ def evaluate_suite(specs: list[TaskSpec], method: str, seeds: int = 1, progress:
         finally:
             env.close()
     return summarize(method_label(method, setup), seeds, [rows[spec.name] for spec in specs], time.time() - t0)
+
+
+class RayEvalWorker:
+    """A Ray actor: one evaluation worker (its models and world made once), running task x seed runs by index."""
+
+    def __init__(self, method: str, setup: EvalSetup):
+        _eval_worker(method, setup)
+
+    def run(self, spec: TaskSpec, s: int) -> tuple[dict, float]:
+        return _eval_run(spec, s)
+
+
+def runs_on_ray(jobs: list[tuple[TaskSpec, int]], method: str, setup: EvalSetup, workers: int, address: str | None):
+    """Yield ((spec, seed), (result, seconds)) as Ray actors finish the runs: `workers` actors on a local Ray started
+    for this evaluation, or on the cluster at `address` (its nodes need the gvf package and the model folders at the
+    same paths). A run that fails ends the evaluation naming it; the tasks finished before it stay cached."""
+    import ray
+
+    from gvf.pipelines.collect_ray import check_reachable, connect
+
+    if address is not None:
+        check_reachable(address)
+    started_here = connect(address, workers)
+    actors = []
+    try:
+        actor = ray.remote(num_cpus=1, max_restarts=0)(RayEvalWorker)
+        actors = [actor.remote(method, setup) for _ in range(min(workers, len(jobs)))]
+        waiting, running = list(reversed(jobs)), {}  # popped from the end: suite order
+
+        def hand_out(a: int) -> None:
+            if waiting:
+                job = waiting.pop()
+                running[actors[a].run.remote(*job)] = (a, job)
+
+        for a in range(len(actors)):
+            hand_out(a)
+        while running:
+            (ref,), _ = ray.wait(list(running), num_returns=1)
+            a, job = running.pop(ref)
+            result = ray.get(ref)  # a failed run raises here, naming the task
+            hand_out(a)
+            yield job, result
+    finally:
+        for a in actors:
+            ray.kill(a)
+        if started_here:
+            ray.shutdown()
 
 
 def timed_run(task: TaskInstance, method: Method, seed: int, env: TabletopEnv, models: Models) -> tuple[dict, float]:
