@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -317,7 +318,8 @@ def evaluate_suite(specs: list[TaskSpec], method: str, seeds: int = 1, progress:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
-        with ProcessPoolExecutor(min(workers, len(jobs)), mp.get_context("spawn"), _eval_worker, (method, setup)) as pool:
+        n = min(workers, len(jobs))
+        with ProcessPoolExecutor(n, mp.get_context("spawn"), _eval_worker, (method, setup, n)) as pool:
             futures = {pool.submit(_eval_run, spec, s): (spec, s) for spec, s in jobs}
             for future in as_completed(futures):
                 spec, s = futures[future]
@@ -343,8 +345,8 @@ def evaluate_suite(specs: list[TaskSpec], method: str, seeds: int = 1, progress:
 class RayEvalWorker:
     """A Ray actor: one evaluation worker (its models and world made once), running task x seed runs by index."""
 
-    def __init__(self, method: str, setup: EvalSetup):
-        _eval_worker(method, setup)
+    def __init__(self, method: str, setup: EvalSetup, workers: int):
+        _eval_worker(method, setup, workers)
 
     def run(self, spec: TaskSpec, s: int) -> tuple[dict, float]:
         return _eval_run(spec, s)
@@ -364,7 +366,8 @@ def runs_on_ray(jobs: list[tuple[TaskSpec, int]], method: str, setup: EvalSetup,
     actors = []
     try:
         actor = ray.remote(num_cpus=1, max_restarts=0)(RayEvalWorker)
-        actors = [actor.remote(method, setup) for _ in range(min(workers, len(jobs)))]
+        n = min(workers, len(jobs))
+        actors = [actor.remote(method, setup, n) for _ in range(n)]  # (on a cluster each node's cores are shared alike)
         waiting, running = list(reversed(jobs)), {}  # popped from the end: suite order
 
         def hand_out(a: int) -> None:
@@ -397,9 +400,9 @@ def timed_run(task: TaskInstance, method: Method, seed: int, env: TabletopEnv, m
 _WORKER: dict = {}  # an evaluation worker's method, models and world, made once per process (_eval_worker)
 
 
-def _eval_worker(method: str, setup: EvalSetup) -> None:
-    """Start an evaluation worker: it dies with its parent, uses one torch thread (side-by-side torch processes
-    oversubscribe the cores otherwise) and loads the models once."""
+def _eval_worker(method: str, setup: EvalSetup, workers: int = 1) -> None:
+    """Start one of `workers` evaluation workers: it dies with its parent, uses one torch thread (side-by-side torch
+    processes oversubscribe the cores otherwise) and its share of the cores for the sim oracle, and loads the models once."""
     import ctypes
     import signal
     import sys
@@ -409,6 +412,9 @@ def _eval_worker(method: str, setup: EvalSetup) -> None:
     import torch
 
     torch.set_num_threads(1)
+    from gvf.policies import oracle_predictor
+
+    oracle_predictor.THREADS = max(1, (os.cpu_count() or 1) // workers)
     _WORKER.update(method=get_method(method), models=Models(setup), env=TabletopEnv(EnvConfig()))
 
 

@@ -33,8 +33,13 @@ from gvf_data.scene import TIMESTEP_RANGE
 from gvf.policies.prediction import PlanningContext, Prediction
 
 
+THREADS: int | None = None
+"""Rollout threads of every oracle this process makes (None: one per core, at most 8); an evaluation spread over N
+worker processes gives each cores // N, so the workers do not fight over the cores."""
+
+
 def default_workers() -> int:
-    return max(1, min(8, os.cpu_count() or 1))
+    return THREADS or max(1, min(8, os.cpu_count() or 1))
 
 
 def rollout_config(config: EnvConfig, timestep: float) -> EnvConfig:
