@@ -34,12 +34,14 @@ system-deps:
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; \
 	fi
 
-$(STAMP): requirements.lock pyproject.toml | system-deps
+$(STAMP): requirements.lock pyproject.toml plugins/lerobot_env_gvf/pyproject.toml | system-deps
 	@test -n "$(PYTHON312)" || { echo "no Python 3.12 found (lerobot 0.6 needs it); install one, e.g. with pyenv"; exit 1; }
 	test -x $(BIN)/python || $(PYTHON312) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --no-cache-dir --upgrade pip
 	$(BIN)/python -m pip install -q --no-cache-dir -r requirements.lock
 	$(BIN)/python -m pip install -q --no-deps -e .
+	# LeRobot's scripts import installed lerobot_env_* distributions: this one registers `lerobot-eval --env.type=gvf`
+	$(BIN)/python -m pip install -q --no-deps -e plugins/lerobot_env_gvf
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -33,13 +33,16 @@ def test_a_suite_task_passes_the_checker_and_is_the_world_gvf_eval_scores():
         assert np.array_equal(obs[GOAL_KEY], goal_image(task, world))
         assert info["distance_cm"] == evaluate(world.object_positions(), task)["mean_distance_cm"] > 5
         rng = np.random.default_rng(1)
-        for _ in range(4):  # the same actions move both alike: the same frames, the same metric
+        first_distance, total = info["distance_cm"], 0.0
+        for k in range(4):  # the same actions move both alike: the same frames, the same metric
+            total += reward if k else 0.0
             a = rng.uniform(-1, 1, 4).astype(np.float32) * env.action_space.high
             obs, reward, terminated, truncated, info = env.step(a)
             raw = world.step(a)
         assert np.array_equal(obs[IMAGE_KEY], raw.image)
         assert info["distance_cm"] == evaluate(world.object_positions(), task)["mean_distance_cm"]
-        assert reward == pytest.approx(-info["distance_cm"] / 100) and not terminated and not truncated
+        assert not terminated and not truncated
+        assert np.isclose(total + reward, first_distance - info["distance_cm"]), "the return: the start distance minus now"
         assert np.array_equal(env.render(), raw.image)
     finally:
         world.close()
@@ -59,6 +62,15 @@ def test_the_scripted_demonstrator_solves_a_task_through_it_and_the_episode_ends
     assert steps == info["budget"] == 30, "truncated at the task's step budget, as gvf eval runs it"
     assert info["is_success"] and info["tool_grasped"] and info["distance_cm"] < 5
     env.close()
+
+
+def test_lerobots_observation_names_carry_the_same_frames():
+    env = gymnasium.make("gvf/ToolUse-v0", task="seen_sweep_brush", obs_type="lerobot")
+    check_env(env.unwrapped)
+    obs, _ = env.reset(seed=0)
+    plain, _ = gymnasium.make("gvf/ToolUse-v0", task="seen_sweep_brush").reset(seed=0)
+    assert np.array_equal(obs["pixels"]["front"], plain[IMAGE_KEY]) and np.array_equal(obs["pixels"]["goal"], plain[GOAL_KEY])
+    assert np.array_equal(obs["agent_pos"], plain[STATE_KEY]) and env.unwrapped._max_episode_steps == 30
 
 
 def test_a_family_scene_is_drawn_around_your_own_tool_reproducibly(tmp_path):
@@ -82,6 +94,7 @@ def test_a_family_scene_is_drawn_around_your_own_tool_reproducibly(tmp_path):
     ({"family": "push", "tool": "brush_12_2row"}, "family 'push' is done by hand and has no tool; give one of: sweep"),
     ({"family": "sweep", "tool": "mug"}, "'mug' is a household, not a tool"),
     ({"task": "seen_sweep_brush", "tool": "stick_28_11"}, "has its own tool"),
+    ({"task": "seen_sweep_brush", "obs_type": "pixels"}, "obs_type 'pixels' is not one of features, lerobot"),
     ({"task": "seen_sweep_brush", "render_mode": "ansi"}, "render_mode 'ansi' is not supported; valid: rgb_array"),
 ])
 def test_bad_options_are_refused_naming_what_is_valid(options, said):

@@ -1,4 +1,5 @@
-"""LeRobot's own stack on gvf datasets: `lerobot-train` with a stock policy, and its default video decoder."""
+"""LeRobot's own stack on gvf datasets: `lerobot-train` with a stock policy, `lerobot-eval` on gvf's suite through the
+lerobot_env_gvf plugin, and its default video decoder."""
 
 import os
 import shutil
@@ -14,6 +15,7 @@ from conftest import collect_json, refuse_here, run_gvf
 from gvf.policies.lerobot_agent import INPUT_FEATURES
 
 LEROBOT_TRAIN = str(Path(sys.executable).parent / "lerobot-train")
+LEROBOT_EVAL = str(Path(sys.executable).parent / "lerobot-eval")
 
 
 def test_lerobot_train_runs_a_stock_policy_on_gvf_demos_with_their_goal_camera_and_gvf_eval_runs_it(tiny_demo_dataset, tmp_path):
@@ -57,6 +59,35 @@ def test_lerobot_train_runs_a_stock_policy_on_gvf_demos_with_their_goal_camera_a
     assert run["steps"] == 30 and np.isfinite(run["mean_distance_cm"]) and report["method"] == "act"  # its rows carry the policy's type
     again = last_line(run_gvf("eval", "--method", "lerobot", "--policy", out, "--task", "choice_one_object", "--json"))
     assert again["tasks"][0]["runs"] == report["tasks"][0]["runs"], "the same seed, the same run"
+
+    # lerobot-eval runs it on the same task through the plugin's env type (`gvf`): the same run, frame by frame
+    proc = subprocess.run([LEROBOT_EVAL, f"--policy.path={saved}", "--env.type=gvf", "--env.task=choice_one_object",
+                           "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={tmp_path / 'leval'}"],
+                          capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    episode = json.loads((tmp_path / "leval" / "eval_info.json").read_text())["per_task"][0]["metrics"]
+    row = report["tasks"][0]
+    assert episode["successes"] == [row["success_rate"] == 1.0]
+    assert abs(row["start_distance_cm"] - episode["sum_rewards"][0] - row["mean_distance_cm"]) < 0.02, "return = start - final"
+    import av
+    from gvf_data.env import TabletopEnv
+    from gvf_data.tasks import get_task
+    from gvf.pipelines.evaluate import EvalSetup, Models, get_method, play, run_seed
+
+    spec, world = get_task("choice_one_object"), TabletopEnv()
+    try:
+        observed = play(spec.instance(), get_method("lerobot"), run_seed(spec, 0), world, Models(EvalSetup(lerobot_policy=out))).observations
+        seen = [o.image.astype(float) for o in observed]
+    finally:
+        world.close()
+    video = next((tmp_path / "leval" / "videos").rglob("*.mp4"))
+    frames = [f.to_ndarray(format="rgb24").astype(float) for f in av.open(str(video)).decode(video=0)]
+    nearest = [int(np.argmin([np.abs(f - o).mean() for o in seen])) for f in frames]
+    # frame i of lerobot-eval's video is gvf's frame i, up to the video's compression (~3 of 255; where the hand pauses,
+    # a frame's neighbour may be as near)
+    assert len(frames) == 30 and all(abs(n - i) <= 1 for i, n in enumerate(nearest)), nearest
+    assert max(np.abs(f - o).mean() for f, o in zip(frames, seen)) < 5
+    assert np.linalg.norm(observed[-1].state[:3] - observed[0].state[:3]) > 0.02, "the hand moved: a trajectory to tell apart"
     bad = run_gvf("eval", "--method", "lerobot", "--task", "choice_one_object", check=False)
     assert bad.returncode == 2 and "needs --policy" in bad.stderr
     bad = refuse_here("eval", "--method", "lerobot", "--policy", tmp_path, "--task", "choice_one_object")
