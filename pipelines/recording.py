@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import ctypes
 import ipaddress
+import os
 import signal
 import socket
 import subprocess
@@ -82,7 +83,7 @@ def _serve(sink: Sink, timeout: float = 60.0) -> subprocess.Popen:
     and wait until both ports answer. It dies with this process (PR_SET_PDEATHSIG); one that cannot start (a port in
     use) is reported with what it said."""
     log = tempfile.TemporaryFile("w+")
-    args = [sys.executable, "-m", "rerun", "--serve-web", "--bind", sink.host, "--port", str(sink.grpc_port),
+    args = [rerun_binary(), "--serve-web", "--bind", sink.host, "--port", str(sink.grpc_port),
             "--web-viewer-port", str(sink.web_port), "--hide-welcome-screen"]
     die_with_parent = (lambda: ctypes.CDLL("libc.so.6").prctl(1, signal.SIGTERM)) if sys.platform.startswith("linux") else None
     proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, preexec_fn=die_with_parent)
@@ -100,6 +101,14 @@ def _serve(sink: Sink, timeout: float = 60.0) -> subprocess.Popen:
     raise ValueError(f"the Rerun viewer server on {sink.host} did not listen within {timeout:.0f} s")
 
 
+def rerun_binary() -> str:
+    """The rerun executable that rerun-sdk ships (as `python -m rerun_cli` finds it), run directly: the Python wrapper
+    would not pass a terminate on to it, and the servers would outlive the command."""
+    import rerun_cli
+
+    return os.environ.get("RERUN_CLI_PATH") or str(Path(rerun_cli.__file__).parent / "rerun")
+
+
 def _answers(host: str, port: int) -> bool:
     with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
         s.settimeout(0.5)
@@ -110,6 +119,12 @@ def serve_until_interrupted(viewer_url: str | None) -> None:
     """Keep the web viewer (and the recording's server) up until Ctrl-C; nothing to do for a saved file."""
     if viewer_url is None:
         return
+    import rerun as rr
+
+    rr.get_global_data_recording().flush(timeout_sec=60)  # the whole recording is on the server before the address is shown
+    # Ctrl-C stops the viewer even where the parent left SIGINT ignored (a shell's background job, a test runner's
+    # worker): an ignored SIGINT is inherited, and Python then installs no handler of its own
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     print(f"serving the Rerun web viewer on {viewer_url} (Ctrl-C to stop)", flush=True)
     try:
         while all(server.poll() is None for server in _SERVERS):
@@ -117,6 +132,8 @@ def serve_until_interrupted(viewer_url: str | None) -> None:
     except KeyboardInterrupt:
         pass
     finally:
+        # the SDK lets go of the server first: at exit it would flush to a server gone, retrying for minutes
+        rr.disconnect()
         for server in _SERVERS:
             server.terminate()
             server.wait(timeout=10)
