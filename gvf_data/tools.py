@@ -12,6 +12,7 @@ to fix. The registry's lookups (`get_object`, `resolve_tools`) list the valid na
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from dataclasses import dataclass
@@ -28,6 +29,27 @@ MAX_HANDLE_WIDTH = 0.07  # m: the gripper opens to 9 cm; leave room for the fing
 
 class SpecError(ValueError):
     """A malformed object specification; the message says which field and what is valid."""
+
+
+@functools.lru_cache(maxsize=4096)
+def _euler_rotation(euler: tuple[float, float, float]) -> np.ndarray:
+    """Part.rotation's matrix, made once per angle triple (scene drawing asks for it ~10^5 times)."""
+    r = np.eye(3)
+    for axis, deg in zip(range(3), euler):
+        c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+        m = np.eye(3)
+        i, j = (axis + 1) % 3, (axis + 2) % 3  # cyclic order keeps every elementary rotation right-handed
+        m[i, i], m[i, j], m[j, i], m[j, j] = c, -s, s, c
+        r = r @ m
+    return r
+
+
+@functools.lru_cache(maxsize=4096)
+def _bounds(parts: tuple[Part, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """ObjectSpec.bounds of these parts, made once per object (the scene drawer asks for it at every placement try)."""
+    lo = np.min([np.asarray(p.pos) - p.half_extent() for p in parts], axis=0)
+    hi = np.max([np.asarray(p.pos) + p.half_extent() for p in parts], axis=0)
+    return lo, hi
 
 
 @dataclass(frozen=True)
@@ -59,14 +81,7 @@ class Part:
 
     def rotation(self) -> np.ndarray:
         """3x3 rotation of the part in the object frame (intrinsic xyz Euler, degrees)."""
-        r = np.eye(3)
-        for axis, deg in zip(range(3), self.euler):
-            c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
-            m = np.eye(3)
-            i, j = (axis + 1) % 3, (axis + 2) % 3  # cyclic order keeps every elementary rotation right-handed
-            m[i, i], m[i, j], m[j, i], m[j, j] = c, -s, s, c
-            r = r @ m
-        return r
+        return _euler_rotation(tuple(self.euler)).copy()
 
     def half_extent(self) -> np.ndarray:
         """Half-size of the part's axis-aligned bounding box in the object frame, (3,)."""
@@ -137,9 +152,8 @@ class ObjectSpec:
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Axis-aligned bounding box (lo, hi) of the object in its own frame, each (3,)."""
-        lo = np.min([np.asarray(p.pos) - p.half_extent() for p in self.parts], axis=0)
-        hi = np.max([np.asarray(p.pos) + p.half_extent() for p in self.parts], axis=0)
-        return lo, hi
+        lo, hi = _bounds(self.parts)
+        return lo.copy(), hi.copy()
 
     def centre(self) -> np.ndarray:
         """Centre of the object's bounding box in its own frame, (3,)."""
