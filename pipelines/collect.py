@@ -328,10 +328,16 @@ def task_info(env: TabletopEnv, task) -> dict:
             **evaluate(env.object_positions(), task)}
 
 
+def die_with_parent(sig: int = signal.SIGKILL) -> None:
+    """Have the kernel send this process `sig` when its parent dies, even by SIGKILL (PR_SET_PDEATHSIG; Linux only): a
+    worker, or a server started for a command, never outlives the command. Also usable as a Popen preexec_fn."""
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, sig)  # 1 = PR_SET_PDEATHSIG
+
+
 def _worker(cfg: CollectConfig, indices: list[int]) -> None:
     """A collection worker: simulate and commit `indices`."""
-    if sys.platform.startswith("linux"):  # die with the parent, even when it is SIGKILLed
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    die_with_parent()
     become_worker(cfg)
     collection = Collection(cfg)
     collection.simulate(indices, lambda k: None)

@@ -299,7 +299,11 @@ def evaluate_suite(specs: list[TaskSpec], method: str, seeds: int = 1, progress:
     todo = [spec for spec in specs if spec.name not in rows]
     runs: dict[str, list] = {spec.name: [None] * seeds for spec in todo}  # per task: (result, seconds) of each seed
 
-    def finished(spec: TaskSpec) -> None:
+    def ran(spec: TaskSpec, s: int, run: tuple[dict, float]) -> None:
+        """Keep seed s's run; once a task has all its seeds, make (and cache) its row."""
+        runs[spec.name][s] = run
+        if any(r is None for r in runs[spec.name]):
+            return
         rows[spec.name] = row = task_row(spec, tasks[spec.name], runs.pop(spec.name), seeds, key)
         if cache is not None and overrides is None:
             append_row(cache, row)
@@ -311,9 +315,7 @@ def evaluate_suite(specs: list[TaskSpec], method: str, seeds: int = 1, progress:
     jobs = [(spec, s) for spec in todo for s in range(seeds)]
     if backend == "ray" and jobs and overrides is None:
         for (spec, s), run in runs_on_ray(jobs, method, setup, workers, ray_address):
-            runs[spec.name][s] = run
-            if all(r is not None for r in runs[spec.name]):
-                finished(spec)
+            ran(spec, s, run)
     elif workers > 1 and len(jobs) > 1 and overrides is None:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -322,10 +324,7 @@ def evaluate_suite(specs: list[TaskSpec], method: str, seeds: int = 1, progress:
         with ProcessPoolExecutor(n, mp.get_context("spawn"), _eval_worker, (method, setup, n)) as pool:
             futures = {pool.submit(_eval_run, spec, s): (spec, s) for spec, s in jobs}
             for future in as_completed(futures):
-                spec, s = futures[future]
-                runs[spec.name][s] = future.result()
-                if all(r is not None for r in runs[spec.name]):
-                    finished(spec)
+                ran(*futures[future], future.result())
     else:
         models, env = Models(setup), TabletopEnv(EnvConfig())
         try:
@@ -334,9 +333,7 @@ def evaluate_suite(specs: list[TaskSpec], method: str, seeds: int = 1, progress:
                 if overrides is not None:
                     env.reset(task.layout, task.allowed_region)
                     task = overrides(task, env)
-                runs[spec.name][s] = timed_run(task, m, run_seed(spec, s), env, models)
-                if s == seeds - 1:
-                    finished(spec)
+                ran(spec, s, timed_run(task, m, run_seed(spec, s), env, models))
         finally:
             env.close()
     return summarize(method_label(method, setup), seeds, [rows[spec.name] for spec in specs], time.time() - t0)
@@ -403,17 +400,14 @@ _WORKER: dict = {}  # an evaluation worker's method, models and world, made once
 def _eval_worker(method: str, setup: EvalSetup, workers: int = 1) -> None:
     """Start one of `workers` evaluation workers: it dies with its parent, uses one torch thread (side-by-side torch
     processes oversubscribe the cores otherwise) and its share of the cores for the sim oracle, and loads the models once."""
-    import ctypes
-    import signal
-    import sys
-
-    if sys.platform.startswith("linux"):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     import torch
 
-    torch.set_num_threads(1)
+    from gvf.pipelines.collect import die_with_parent
     from gvf.policies import oracle_predictor
 
+    die_with_parent()
+
+    torch.set_num_threads(1)
     oracle_predictor.THREADS = max(1, (os.cpu_count() or 1) // workers)
     _WORKER.update(method=get_method(method), models=Models(setup), env=TabletopEnv(EnvConfig()))
 

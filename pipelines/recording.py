@@ -5,13 +5,11 @@
 
 from __future__ import annotations
 
-import ctypes
 import ipaddress
 import os
 import signal
 import socket
 import subprocess
-import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -53,6 +51,11 @@ class Sink:
         if self.host != Sink.host and not self.web:
             raise ValueError("--host is where --web serves the viewer; it does nothing for --save")
 
+    @property
+    def reach(self) -> str:
+        """The address this machine reaches the servers at: the host, or loopback when they listen on every interface."""
+        return "127.0.0.1" if ipaddress.ip_address(self.host).is_unspecified else self.host
+
 
 def start_recording(name: str, blueprint, sink: Sink) -> str | None:
     """A Rerun recording that goes to the sink; returns the viewer's address when serving. The address names the
@@ -66,13 +69,12 @@ def start_recording(name: str, blueprint, sink: Sink) -> str | None:
         return None
     # rerun-sdk's own serve calls listen on every interface and take no address; the rerun binary's --bind does
     server = _serve(sink)
-    reach = "127.0.0.1" if ipaddress.ip_address(sink.host).is_unspecified else sink.host  # where this process logs to
-    uri = f"rerun+http://{reach}:{sink.grpc_port}/proxy"
+    uri = f"rerun+http://{sink.reach}:{sink.grpc_port}/proxy"
     rr.init(name, spawn=False)
     rr.connect_grpc(uri)
     rr.send_blueprint(blueprint)  # a served recording ignores rr.init's blueprint: it goes down the stream
     _SERVERS.append(server)
-    return f"http://{reach}:{sink.web_port}/?url={quote(uri, safe='')}"
+    return f"http://{sink.reach}:{sink.web_port}/?url={quote(uri, safe='')}"
 
 
 _SERVERS: list[subprocess.Popen] = []  # the viewer servers this process started (stopped by serve_until_interrupted)
@@ -85,16 +87,16 @@ def _serve(sink: Sink, timeout: float = 60.0) -> subprocess.Popen:
     log = tempfile.TemporaryFile("w+")
     args = [rerun_binary(), "--serve-web", "--bind", sink.host, "--port", str(sink.grpc_port),
             "--web-viewer-port", str(sink.web_port), "--hide-welcome-screen"]
-    die_with_parent = (lambda: ctypes.CDLL("libc.so.6").prctl(1, signal.SIGTERM)) if sys.platform.startswith("linux") else None
-    proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, preexec_fn=die_with_parent)
-    reach = "127.0.0.1" if ipaddress.ip_address(sink.host).is_unspecified else sink.host
+    from gvf.pipelines.collect import die_with_parent
+
+    proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, preexec_fn=lambda: die_with_parent(signal.SIGTERM))
     deadline = time.time() + timeout
     while time.time() < deadline:
         if proc.poll() is not None:
             log.seek(0)
             raise ValueError(f"the Rerun viewer server on {sink.host} (ports {sink.web_port}, {sink.grpc_port}) did not "
                                f"start: {log.read()[-800:].strip()}")
-        if all(_answers(reach, port) for port in (sink.grpc_port, sink.web_port)):
+        if all(_answers(sink.reach, port) for port in (sink.grpc_port, sink.web_port)):
             return proc
         time.sleep(0.1)
     proc.kill()
