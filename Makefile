@@ -34,7 +34,7 @@ system-deps:
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; \
 	fi
 
-$(STAMP): requirements.lock pyproject.toml plugins/lerobot_env_gvf/pyproject.toml | system-deps
+$(STAMP): requirements.lock pyproject.toml plugins/lerobot_env_gvf/pyproject.toml plugins/lerobot_policy_gvf/pyproject.toml | system-deps
 	@test -n "$(PYTHON312)" || { echo "no Python 3.12 found (lerobot 0.6 needs it); install one, e.g. with pyenv"; exit 1; }
 	test -x $(BIN)/python || $(PYTHON312) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --no-cache-dir --upgrade pip
@@ -42,6 +42,8 @@ $(STAMP): requirements.lock pyproject.toml plugins/lerobot_env_gvf/pyproject.tom
 	$(BIN)/python -m pip install -q --no-deps -e .
 	# LeRobot's scripts import installed lerobot_env_* distributions: this one registers `lerobot-eval --env.type=gvf`
 	$(BIN)/python -m pip install -q --no-deps -e plugins/lerobot_env_gvf
+	# ... and lerobot_policy_* ones: this one registers `lerobot-train --policy.type=gvf_imitation` (and gvf_proposal)
+	$(BIN)/python -m pip install -q --no-deps -e plugins/lerobot_policy_gvf
 	touch $(STAMP)
 
 demo: $(STAMP)

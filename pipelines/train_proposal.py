@@ -1,10 +1,11 @@
-"""`gvf train proposal` / `gvf train imitation`: maximum likelihood on 10-step demonstration windows.
+"""`gvf train proposal` / `gvf train imitation`: maximum likelihood on demonstration windows.
 
-Why not lerobot-train: its factory builds only LeRobot's own policy types, and its sampler draws single
-frames with fixed delta_timestamps. Here a sample is a random window of `horizon` actions conditioned on
-the window's first frame (and, for imitation, the episode's last frame as the goal image); demo datasets
-are small, so every episode is decoded into memory once and windows are cut from there. The loop is
-short: Adam, gradient clipping, atomic checkpoints, resume.
+lerobot-train trains the paper's model too (the lerobot_policy_gvf plugin, policies/lerobot_processor.py), but the
+recipe reads what LeRobot's sampler cannot give: the task's pixels followed through the privileged poses, look-ahead
+grasp labels, a share of windows from whole-window starts, DART's intended actions. Here a sample is a random window
+of `horizon` actions conditioned on the window's first frame (and, for imitation, the episode's last frame as the goal
+image); demo datasets are small, so every episode is decoded into memory once and windows are cut from there. The loop
+is short: Adam, gradient clipping, atomic checkpoints, resume.
 
 Output directory:
     checkpoints/NNNNNN/{pretrained_model/, training_state.pt}   every --save-every steps (temp dir + rename)

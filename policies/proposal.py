@@ -191,6 +191,17 @@ class ProposalConfig(PreTrainedConfig):
         if IMAGE_KEY not in self.input_features or "observation.state" not in self.input_features:
             raise ValueError(f"the proposal model needs {IMAGE_KEY} and observation.state inputs")
 
+    def set_dataset_feature_metadata(self, features: dict) -> None:
+        """The camera's, state's and action's sizes from a dataset's features (LeRobot's make_policy calls this under
+        lerobot-train; `gvf train` gives them to the constructor)."""
+        missing = [key for key in (IMAGE_KEY, STATE_KEY, ACTION_KEY) if key not in features]
+        if missing:
+            raise ValueError(f"the dataset has no {', '.join(missing)}: a gvf demonstration dataset (gvf collect --source demo) has them")
+        h, w, _ = features[IMAGE_KEY]["shape"]
+        self.image_shape, self.state_dim, self.action_dim = (3, h, w), features[STATE_KEY]["shape"][0], features[ACTION_KEY]["shape"][0]
+        self.input_features, self.output_features = {}, {}
+        self.__post_init__()  # the sizes checked and the features rebuilt from them
+
 
 @PreTrainedConfig.register_subclass("gvf_imitation")
 @dataclass
@@ -335,7 +346,7 @@ class ProposalPolicy(PreTrainedPolicy):
     config_class = ProposalConfig
     name = "gvf_proposal"
 
-    def __init__(self, config: ProposalConfig, **kwargs):
+    def __init__(self, config: ProposalConfig, dataset_stats: dict | None = None, **kwargs):
         super().__init__(config)
         cfg = config
         self.encoder = ImageEncoder(cfg.conv_channels, cfg.conv_kernel, cfg.point_temperature)
@@ -359,6 +370,8 @@ class ProposalPolicy(PreTrainedPolicy):
         self.norm = Standardizer(cfg.state_dim, cfg.action_dim)  # set from the dataset by the trainer
         if cfg.table_offsets:  # the scene's camera, saved with the weights: a checkpoint unprojects as it was trained
             self.table_ray = TableRay(cfg.image_shape[1:])
+        if dataset_stats is not None:  # LeRobot's make_policy hands the dataset's stats to a new policy
+            self.set_normalization(dataset_stats)
         self.reset()
 
     # ---- LeRobot's policy interface ----------------------------------------------------------------
@@ -650,3 +663,13 @@ class ImitationPolicy(ProposalPolicy):
 
     config_class = ImitationConfig
     name = "gvf_imitation"
+
+
+def make_gvf_proposal_pre_post_processors(config: ProposalConfig, dataset_stats: dict | None = None):
+    """LeRobot's processors for this model (found here by LeRobot's naming convention; policies/lerobot_processor.py)."""
+    from gvf.policies.lerobot_processor import make_processors
+
+    return make_processors(config, dataset_stats)
+
+
+make_gvf_imitation_pre_post_processors = make_gvf_proposal_pre_post_processors  # the same steps serve both

@@ -1,6 +1,7 @@
 """LeRobot's own stack on gvf datasets: `lerobot-train` with a stock policy, `lerobot-eval` on gvf's suite through the
 lerobot_env_gvf plugin, and its default video decoder."""
 
+import json
 import os
 import shutil
 import subprocess
@@ -124,3 +125,68 @@ def test_video_datasets_decode_with_lerobots_default_backend(tmp_path):
     assert float((a - b).abs().mean()) < 0.02, "both decoders give the same picture"
     assert float(a.std()) > 0.02, "a real picture, not a blank frame"
     assert np.isclose(float(default[3]["timestamp"]), 3 / default.fps)
+
+
+def _lerobot_train(dataset: Path, out: Path, *options: str) -> subprocess.CompletedProcess:
+    """lerobot-train on a gvf dataset, a few CPU steps, with the given --policy.* options."""
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+    return subprocess.run([LEROBOT_TRAIN, *options, "--policy.push_to_hub=false", "--policy.device=cpu", "--dataset.repo_id=gvf/demo",
+                           f"--dataset.root={dataset}", "--wandb.enable=false", "--steps=3", "--batch_size=4", "--save_freq=3",
+                           "--num_workers=0", f"--output_dir={out}"], capture_output=True, text=True, timeout=600, env=env)
+
+
+def test_lerobot_train_trains_gvfs_own_models_through_the_policy_plugin_and_gvf_eval_runs_them(tiny_demo_dataset, tmp_path):
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+    from gvf.pipelines.train_proposal import window_batch
+    from gvf.pipelines.training import load_episodes
+    from gvf.policies.factory import load_model
+    from lerobot.utils.import_utils import register_third_party_plugins
+    from gvf.policies.proposal import ImitationPolicy, ProposalPolicy
+
+    register_third_party_plugins()  # as LeRobot's scripts start: the installed lerobot_policy_gvf registers gvf's types
+    assert "lerobot_policy_gvf" in sys.modules, "make installs the plugin"
+    # LeRobot's factory finds gvf's classes by the registered type
+    assert get_policy_class("gvf_imitation") is ImitationPolicy and get_policy_class("gvf_proposal") is ProposalPolicy
+
+    out = tmp_path / "imitation"
+    proc = _lerobot_train(tiny_demo_dataset, out, "--policy.type=gvf_imitation")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    model = load_model(out, expect="gvf_imitation")  # lerobot-train's --output_dir loads as gvf's own model
+    stats = LeRobotDataset("gvf/demo", root=tiny_demo_dataset).meta.stats
+    # the model standardises with the dataset's stats (LeRobot's make_policy handed them over), kept in its weights
+    assert torch.allclose(model.norm.state_mean, torch.as_tensor(stats["observation.state"]["mean"], dtype=torch.float32))
+    assert torch.allclose(model.norm.action_std, torch.as_tensor(stats["action"]["std"], dtype=torch.float32).clamp_min(1e-4))
+    report = json.loads(run_gvf("eval", "--method", "imitation", "--imitation", out, "--task", "choice_one_object",
+                                "--json").stdout.strip().splitlines()[-1])
+    run = report["tasks"][0]["runs"][0]
+    assert report["method"] == "imitation" and run["steps"] == 30 and np.isfinite(run["mean_distance_cm"])
+
+    # LeRobot's sampler and the plugin's processors give the proposal what gvf train gives it: the window from a frame,
+    # padded past the episode's end the same way, so the loss of every window is gvf's to float precision
+    out = tmp_path / "proposal"
+    proc = _lerobot_train(tiny_demo_dataset, out, "--policy.type=gvf_proposal", "--policy.horizon=12")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    saved = out / "checkpoints" / "last" / "pretrained_model"
+    policy = load_model(out, expect="gvf_proposal", device="cpu")
+    pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(saved))
+    meta = LeRobotDataset("gvf/demo", root=tiny_demo_dataset).meta
+    dataset = LeRobotDataset("gvf/demo", root=tiny_demo_dataset, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
+    episodes = load_episodes((tiny_demo_dataset,), 1)
+    last = episodes.ends - 1
+    frames = [0, int(last[0]) - 3, int(episodes.starts[1]) + 5, int(last[-1])]  # whole windows, and padded ones
+    assert any(t + 12 > last[np.searchsorted(episodes.ends, t, side="right")] for t in frames), "a window runs past its end"
+    with torch.no_grad():
+        for t in frames:
+            item = dataset[t]
+            lerobot_batch = pre({k: v.unsqueeze(0) if isinstance(v, torch.Tensor) else [v] for k, v in item.items()})
+            e = int(np.searchsorted(episodes.ends, t, side="right"))
+            gvf_batch = window_batch(episodes, np.array([t]), last[[e]], 12, False, "cpu")
+            assert torch.equal(lerobot_batch["action_is_pad"], gvf_batch["action_is_pad"]), t
+            assert torch.allclose(policy(lerobot_batch)[0], policy(gvf_batch)[0], atol=1e-5), t
+
+    # a setting LeRobot's sampler cannot feed is refused, naming it, and nothing is trained
+    proc = _lerobot_train(tiny_demo_dataset, tmp_path / "pixels", "--policy.type=gvf_proposal", "--policy.pixels_input=task")
+    assert proc.returncode != 0 and "cannot give gvf_proposal with pixels_input='task'" in proc.stderr
+    assert not (tmp_path / "pixels" / "checkpoints").exists()
