@@ -5,7 +5,7 @@
         head's weight-gradient norms on that batch, and the share of pixels that change per model step
     .venv/bin/python benchmarks/predictor_flows.py --checkpoint CKPT --proposal PROP --task NAME
         the spread of predicted costs over the first replan's proposal samples in that task
-    .venv/bin/python benchmarks/predictor_flows.py --train STEPS --dataset DIR [--dataset DIR] [--action-repeat K] [--transforms flow]
+    .venv/bin/python benchmarks/predictor_flows.py --train STEPS --dataset DIR [--dataset DIR] [--action-repeat K] [--transforms flow]  (its own option; gvf train predictor takes --transform)
         a lean model trained from scratch (batch 16, scheduled sampling, seed 0), motion magnitude every 150 steps
     .venv/bin/python benchmarks/predictor_flows.py --hand-candidates --dataset DIR
         how good the robot-aware hand candidates are on real frame pairs one lean step apart: their L1 next to

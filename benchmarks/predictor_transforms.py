@@ -42,7 +42,7 @@ def train(variant: str, datasets: list[str], out: Path, steps: int) -> Path:
         return run
     transforms, push, track = parse_variant(variant)
     cmd = [GVF, "train", "predictor", *[a for d in datasets for a in ("--dataset", d)], "--out", str(run), "--steps", str(steps),
-           "--save-every", str(max(steps // 4, 1)), "--transforms", ",".join(transforms),
+           "--save-every", str(max(steps // 4, 1)), "--transform", ",".join(transforms),
            "--push" if push else "--no-push", "--track-weight", "1.0" if track else "0", "--json"]
     if (run / "checkpoints").exists():
         cmd.append("--resume")

@@ -353,7 +353,7 @@ def main() -> None:
         if info_path and os.path.exists(info_path):  # a checkpoint's pretrained_model/ has none: no held-out NLL yet
             info = json.loads(open(info_path).read())
             report[f"{key}_val_nll"] = info.get("val_nll")  # none in a record written before the run ended
-            report[f"{key}_components"] = info["num_components"]
+            report[f"{key}_components"] = info.get("components", info.get("num_components"))  # the name before the CLI was derived
     policy = load_model(args.policy, PROPOSERS) if args.policy else None
     pool = tuple(load_model(path, PROPOSERS) for path in args.pool)
     env = TabletopEnv()

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import inspect
 import json
 import os
 import shlex
 import sys
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Optional
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -16,6 +17,8 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
+
+from gvf.cli.options import LazyGroup, Options, command
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Guided Visual Foresight: tool use from pixels.")
 err = Console(stderr=True, soft_wrap=True)  # errors and paths are not re-wrapped: they stay copyable
@@ -518,165 +521,115 @@ def eval_predictor(checkpoint: Path = typer.Option(..., help="The --out of gvf t
                   highlight=False)
 
 
-TRAINABLE = {"proposal": "the action proposal model g_theta (MDN over action sequences)",
-             "imitation": "the imitation baseline: g_theta also conditioned on the goal image",
-             "predictor": "an action-conditioned predictor of the designated pixels: --kind points (points.py) or video (flows, masks, maps)"}
+class _TrainCommands(LazyGroup):
+    """gvf train's commands, built when one is run (their options are the trainers' config fields)."""
+
+    makers = {
+        "proposal": ("The action proposal model g_theta (MDN over action sequences), on demonstrations.",
+                     lambda: _train_proposal("proposal")),
+        "imitation": ("The imitation baseline: g_theta also conditioned on the goal image.", lambda: _train_proposal("imitation")),
+        "predictor": ("An action-conditioned predictor of the designated pixels: --kind points (policies/points.py) or video "
+                      "(flows, masks, maps).", lambda: _train_predictor()),
+    }
 
 
-# Options of one model only: refused with another (the dataclass of each trainer holds the defaults)
-PROPOSAL_ONLY = ("components", "window", "shift", "grasp_weight", "pile_weight", "pose_input", "points_input", "conv_kernel",
-                 "point_temperature", "plan_modes", "pixels_input", "table_offsets", "every_start", "early_share", "init_from", "average_from")
-PREDICTOR_ONLY = ("loss", "change_weight", "transforms", "push", "warmup", "track_weight", "track_points",
-                  "track_tools", "track_balance")
-DEFAULT = " (default: the trainer config's, recorded in train_info.json)"
+train_app = typer.Typer(cls=_TrainCommands, no_args_is_help=True,
+                        help="Train a model: the action proposal or the imitation baseline (on demonstrations), or a predictor "
+                             "(on any mix of data). Every option is a field of the trainer's config.")
+app.add_typer(train_app, name="train")
+AS_JSON = inspect.Parameter("as_json", inspect.Parameter.KEYWORD_ONLY, annotation=bool,
+                            default=typer.Option(False, "--json", help="Print train_info as one JSON line."))
 
 
-@app.command("train")
-def train_cmd(model: str = typer.Argument(..., help="What to train: proposal, imitation or predictor."),
-              dataset: list[str] = typer.Option(..., help="Dataset DIR, or DIR:WEIGHT for the predictor's mix; repeatable."),
-              out: Path = typer.Option(..., help="Output directory."),
-              steps: Optional[int] = typer.Option(None, help="Optimiser steps" + DEFAULT),
-              batch_size: Optional[int] = typer.Option(None, help="Batch size" + DEFAULT),
-              seed: int = typer.Option(0),
-              device: str = typer.Option("auto", help="auto (cuda if available), cpu or cuda."),
-              components: Optional[int] = typer.Option(None, help="proposal/imitation: mixture components (1: the unimodal ablation)."),
-              window: Optional[int] = typer.Option(None, help="proposal/imitation: actions per training window (default 24; the paper's 10)."),
-              shift: Optional[int] = typer.Option(None, help="proposal/imitation: random-shift augmentation (DrQ), pixels of padding; 0 = none."),
-              grasp_weight: Optional[float] = typer.Option(None, help="proposal/imitation: weight of the auxiliary loss that reads the "
-                                                           "demo's grasp point from the first frame (default 1; 0 = the paper's model)."),
-              pile_weight: Optional[float] = typer.Option(None, help="proposal/imitation: weight of the auxiliary loss that reads from "
-                                                          "the first frame where the pieces the demo moves lie (0 = the paper's model)."),
-              pose_input: Optional[bool] = typer.Option(None, "--pose-input/--no-pose-input", help="proposal/imitation (default on; off in the paper): feed every later LSTM step "
-                                                        "the commanded pose, s_1 plus the actions so far (not in the paper)."),
-              points_input: Optional[bool] = typer.Option(None, "--points-input/--no-points-input", help="proposal/imitation (default on; off in the paper): feed every later LSTM "
-                                                          "step the first frame's feature points (not in the paper)."),
-              conv_kernel: Optional[int] = typer.Option(None, help="proposal/imitation: kernel size of the image encoder's three convs "
-                                                        "(default 5; the paper's 3)."),
-              point_temperature: Optional[bool] = typer.Option(None, "--point-temperature", help="proposal/imitation: learn the "
-                                                               "spatial soft-argmax's temperature (default: fixed at 1)."),
-              plan_modes: Optional[int] = typer.Option(None, help="proposal/imitation: sequence-level modes, each drawn once per "
-                                                       "sampled sequence (1 = the paper's per-step mixture only)."),
-              pixels_input: Optional[str] = typer.Option(None, help="proposal/imitation: the task's pixels read beside the image: "
-                                                         "none (the paper's model), designated (the pieces' centroid) or task (and their goals', the default)."),
-              table_offsets: Optional[bool] = typer.Option(None, "--table-offsets/--no-table-offsets", help="proposal/imitation (default on; off in the paper): feed every later LSTM "
-                                                           "step the task's pixels on the table relative to the commanded pose (needs "
-                                                           "--pixels-input and --pose-input; not in the paper)."),
-              every_start: Optional[bool] = typer.Option(None, "--every-start/--no-every-start", help="proposal/imitation (default on; off in the paper): training windows start "
-                                                         "at every frame of a demo, the last ones padded (default: where a whole window follows)."),
-              early_share: Optional[float] = typer.Option(None, help="proposal/imitation: with --every-start, the share of windows "
-                                                          "still drawn where a whole window follows (a demo's first frames; default 0.5); 0 = none."),
-              average_from: Optional[int] = typer.Option(None, help="proposal/imitation: the final model is the mean of the weights "
-                                                         "checkpointed from this step on (a finished run: with --resume); default "
-                                                         "from two thirds of --steps; 0: the last step's."),
-              kind: str = typer.Option("points", help="predictor: points (where the designated pixels go, policies/points.py; it "
-                                       "ranks and plans better here, docs/experiments/points_predictor.md) or video (the paper's model)."),
-              preset: Optional[str] = typer.Option(None, help="proposal/imitation: recipe (the default, the best measured) or paper "
-                                                   "(the paper's model and 10-step windows); predictor --kind video: size "
-                                                   "preset, paper, lean or tiny."),
-              loss: Optional[str] = typer.Option(None, help="predictor: image loss, l1 or l2."),
-              change_weight: Optional[float] = typer.Option(None, help="predictor: extra image-loss weight on the pixels that change "
-                                                            "between true frames (0 = every pixel alike)."),
-              transforms: Optional[str] = typer.Option(None, help="predictor: transformations, comma-separated (flow, flow_coarse, "
-                                                       "cdna, hand; default hand, with the contact prior)."),
-              push: Optional[bool] = typer.Option(None, "--push/--no-push", help="predictor: contact prior, the table-plane "
-                                                  "candidate where the held footprint swept (needs hand; default: the model's)."),
-              warmup: Optional[int] = typer.Option(None, help="predictor: steps with the copy candidates withheld (default a quarter; 0 with --push)."),
-              track_weight: Optional[float] = typer.Option(None, help="predictor: weight of the optional tracked-point supervision "
-                                                           "(privileged; 0 = pixels only)."),
-              track_points: Optional[int] = typer.Option(None, help="predictor: points supervised per sequence (the most-moving one, "
-                                                         "then others at random, weighted as much as it together)."),
-              track_tools: Optional[bool] = typer.Option(None, "--track-tools", help="predictor: supervise tool points too (default: items only, "
-                                                         "the points a task designates)."),
-              track_balance: Optional[bool] = typer.Option(None, "--track-balance", help="predictor: equal total weight for supervised points that "
-                                                           "move and that stay put."),
-              resume: bool = typer.Option(False, help="Continue from the last checkpoint in --out."),
-              init_from: Optional[Path] = typer.Option(None, help="proposal/imitation: local VGG-16 state dict for the first conv layer."),
-              save_every: Optional[int] = typer.Option(None, help="Checkpoint period (steps)" + DEFAULT),
-              as_json: bool = typer.Option(False, "--json")):
-    """Train a model: proposal or imitation (on demonstrations), or the video predictor (on any mix of data)."""
-    from gvf.pipelines.training import parse_dataset_arg
+def _train(train: Callable, cfg, label: str, as_json: bool, done: Callable[[dict], str], **kwargs) -> None:
+    """Run `train(cfg)` with a progress bar, then report: its train_info as JSON, or the line `done` makes of it."""
+    from gvf.pipelines.training import is_main_process
 
-    options = dict(components=components, window=window, shift=shift, grasp_weight=grasp_weight, pile_weight=pile_weight,
-                   pose_input=pose_input, points_input=points_input, conv_kernel=conv_kernel, point_temperature=point_temperature,
-                   plan_modes=plan_modes, pixels_input=pixels_input, table_offsets=table_offsets,
-                   every_start=every_start, early_share=early_share, init_from=init_from, average_from=average_from, preset=preset,
-                   loss=loss, change_weight=change_weight,
-                   transforms=transforms, push=push, warmup=warmup, track_weight=track_weight, track_points=track_points,
-                   track_tools=track_tools, track_balance=track_balance)
     try:
-        if model not in TRAINABLE:
-            raise KeyError(f"unknown model {model!r}; valid: {', '.join(TRAINABLE)}")
-        other = PROPOSAL_ONLY if model == "predictor" else PREDICTOR_ONLY
-        wrong = [f"--{k.replace('_', '-')}" for k in other if options[k] is not None]
-        if wrong:
-            raise ValueError(f"{', '.join(wrong)} {'is' if len(wrong) == 1 else 'are'} not an option of gvf train {model}")
-        pairs = tuple(parse_dataset_arg(d) for d in dataset)
-        # only what was given: every other value is the trainer config's default (one source of truth)
-        given = {k: v for k, v in (("steps", steps), ("batch_size", batch_size), ("save_every", save_every)) if v is not None}
-        from gvf.policies.factory import predictor_kind
-
-        predictor_kind(kind)
-        if kind != "points" and model != "predictor":
-            raise ValueError(f"--kind is an option of gvf train predictor, not of gvf train {model}")
-        if model == "predictor" and kind == "points":
-            from gvf.pipelines.train_points import PointsTrainConfig, train
-
-            video_only = [f"--{k.replace('_', '-')}" for k in ("preset", *PREDICTOR_ONLY) if options[k] is not None]
-            if video_only:
-                raise ValueError(f"{', '.join(video_only)}: option(s) of the video predictor, not of --kind points")
-            cfg = PointsTrainConfig(datasets=pairs, out=out, **given, seed=seed, device=device, resume=resume)
-            label = "loss"
-        elif model == "predictor":
-            from gvf.pipelines.train_predictor import PredictorTrainConfig, train
-
-            mine = {k: options[k] for k in ("preset", *PREDICTOR_ONLY) if options[k] is not None}
-            if "transforms" in mine:
-                mine["transforms"] = tuple(t.strip() for t in transforms.split(","))
-            cfg = PredictorTrainConfig(datasets=pairs, out=out, **given, **mine, seed=seed, device=device, resume=resume)
-            label = "loss"
-        else:
-            from gvf.pipelines.train_proposal import TrainConfig, train
-
-            if any(w != 1.0 for _, w in pairs):
-                raise ValueError("dataset weights (DIR:WEIGHT) are for the predictor; proposal and imitation sample episodes uniformly")
-            if init_from is not None and not init_from.exists():
-                raise ValueError(f"--init-from {init_from} does not exist")
-            names = {"components": "num_components", "window": "horizon"}  # the CLI's words for the config's fields
-            if every_start is False and early_share is None:
-                options["early_share"] = 0.0  # --no-every-start: no windows to mix with the default's
-            mine = {names.get(k, k): options[k] for k in PROPOSAL_ONLY if options[k] is not None}
-            cfg = TrainConfig.preset(preset or "recipe", datasets=tuple(p for p, _ in pairs), out=out, kind=model, **given, **mine,
-                                     seed=seed, device=device, resume=resume)
-            label = "loss" if cfg.grasp_weight or cfg.pile_weight else "nll"  # with the auxiliary loss the bar shows the sum
-        kwargs = {}
-        if model == "predictor" and kind == "video":
-            kwargs["announce"] = lambda sp: err.print(
-                f"preset {cfg.preset}: {sp['mflop_per_frame']} MFLOP per predicted frame, {sp['ms_per_frame']} ms per frame at "
-                f"batch {sp['samples']} ({sp['seconds_per_cem_iteration']} s per CEM iteration of {sp['samples']} x "
-                f"{sp['horizon']} steps, {sp['gflops_per_s']} GFLOP/s)", highlight=False)
-        with Progress(TextColumn(f"train [bold]{model}"), BarColumn(), MofNCompleteColumn(), TextColumn(label + " {task.fields[loss]:.4f}"),
-                      TimeElapsedColumn(), TimeRemainingColumn(), console=err, transient=as_json) as bar:
+        with Progress(TextColumn(f"train [bold]{cfg.out.name}"), BarColumn(), MofNCompleteColumn(),
+                      TextColumn(label + " {task.fields[loss]:.4f}"), TimeElapsedColumn(), TimeRemainingColumn(), console=err,
+                      transient=as_json) as bar:
             job = bar.add_task("train", total=cfg.steps, loss=float("nan"))
             info = train(cfg, progress=lambda s, n, v: bar.update(job, completed=s, loss=v), **kwargs)
     except (*_user_errors(), FloatingPointError) as e:
         _fail(_message(e))
-    from gvf.pipelines.training import is_main_process
-
-    if not is_main_process(device):  # under accelerate launch the first process reports
+    if not is_main_process(cfg.device):  # under accelerate launch the first process reports
         return
     if as_json:
         print(json.dumps(info))
-    elif model == "predictor" and kind == "points":
-        v = info["validation"]
-        err.print(f"held-out points after {info['horizon']} steps: {v['moving_px']:.2f} px off where they moved (leaving them in "
-                  f"place: {v['moving_px_in_place']:.2f} px), {v['still_px']:.2f} px where they stayed -> {out}/pretrained_model",
-                  highlight=False)
-    elif model == "predictor":
-        err.print(f"held-out loss {info['val_loss']:.4f} (train {info['train_loss']:.4f}) on {info['val_episodes']} validation "
-                  f"episodes -> {out}/pretrained_model", highlight=False)
     else:
-        err.print(f"held-out NLL {info['val_nll']:.3f} nats per action (train {info['train_nll']:.3f}) on "
-                  f"{info['val_episodes']} validation episodes -> {out}/pretrained_model", highlight=False)
+        err.print(done(info) + f" -> {cfg.out}/pretrained_model", highlight=False)
+
+
+def _train_proposal(kind: str):
+    """The command of `gvf train proposal` or `gvf train imitation`: TrainConfig's fields, a preset, --json."""
+    from gvf.pipelines import train_proposal
+
+    # not options: the command's own kind and record; the mixture's size and the held-out share, fixed for users (the
+    # unimodal ablation and other splits are experiments: TrainConfig(components=1) in Python)
+    opts = Options(train_proposal.TrainConfig, skip=("kind", "command", "components", "val_fraction"),
+                   parse={"datasets": lambda v: tuple(map(Path, v))},
+                   defaults={"average_from": "two thirds of --steps"})
+    preset = inspect.Parameter("preset", inspect.Parameter.KEYWORD_ONLY, annotation=str, default=typer.Option(
+        "recipe", help=f"Values for the fields not given: {' or '.join(train_proposal.PRESETS)} (the paper's model and windows)."))
+
+    def body(preset: str, as_json: bool, **values):
+        try:
+            cfg = train_proposal.TrainConfig.preset(preset, kind=kind, **opts.given(values))
+        except _user_errors() as e:
+            _fail(_message(e))
+        label = "loss" if cfg.grasp_weight else "nll"  # with the auxiliary loss the bar shows the sum
+        _train(train_proposal.train, cfg, label, as_json, lambda i: f"held-out NLL {i['val_nll']:.3f} nats per action (train "
+               f"{i['train_nll']:.3f}) on {i['val_episodes']} validation episodes")
+
+    return command(body, opts, extra=[preset, AS_JSON])
+
+
+def _train_predictor():
+    """The command of `gvf train predictor`: the points trainer's fields and the video trainer's, picked by --kind."""
+    from gvf.pipelines import train_points, train_predictor
+    from gvf.pipelines.training import parse_dataset_arg
+    from gvf.policies.factory import PREDICTOR_KINDS, predictor_kind
+
+    pairs = {"datasets": lambda v: tuple(map(parse_dataset_arg, v))}
+    configs = {"points": Options(train_points.PointsTrainConfig, skip=("command",), parse=pairs, label="--kind points"),
+               "video": Options(train_predictor.PredictorTrainConfig, skip=("command",), label="--kind video",
+                                parse={**pairs, "transforms": lambda v: tuple(t.strip() for x in v for t in x.split(","))})}
+    trainers = {"points": train_points.train, "video": train_predictor.train}
+    kind = inspect.Parameter("kind", inspect.Parameter.KEYWORD_ONLY, annotation=str, default=typer.Option(
+        "points", help=f"{' or '.join(PREDICTOR_KINDS)}: where the designated pixels go (policies/points.py; it ranks and plans "
+                       "better here) or the paper's video model. The other kind's own options are refused."))
+
+    def body(kind: str, as_json: bool, **values):
+        try:
+            predictor_kind(kind)
+            mine = configs[kind]
+            for other in (opts for opts in configs.values() if opts is not mine):  # its own options, given with this kind
+                wrong = [other.option(f.name) for f in other.fields() if values.get(f.name) not in (None, [])
+                         and f.name not in {g.name for g in mine.fields()}]
+                if wrong:
+                    raise ValueError(f"{', '.join(wrong)}: option(s) of {other.label}, not of --kind {kind}")
+            cfg = mine.config(**mine.given(values))
+        except _user_errors() as e:
+            _fail(_message(e))
+        kwargs = {}
+        if kind == "video":
+            kwargs["announce"] = lambda sp: err.print(
+                f"preset {cfg.preset}: {sp['mflop_per_frame']} MFLOP per predicted frame, {sp['ms_per_frame']} ms per frame at "
+                f"batch {sp['samples']} ({sp['seconds_per_cem_iteration']} s per CEM iteration of {sp['samples']} x "
+                f"{sp['horizon']} steps, {sp['gflops_per_s']} GFLOP/s)", highlight=False)
+
+        def done(info):
+            if kind == "video":
+                return (f"held-out loss {info['val_loss']:.4f} (train {info['train_loss']:.4f}) on {info['val_episodes']} "
+                        "validation episodes")
+            v = info["validation"]
+            return (f"held-out points after {info['horizon']} steps: {v['moving_px']:.2f} px off where they moved (leaving them "
+                    f"in place: {v['moving_px_in_place']:.2f} px), {v['still_px']:.2f} px where they stayed")
+
+        _train(trainers[kind], cfg, "loss", as_json, done, **kwargs)
+
+    return command(body, *configs.values(), extra=[kind, AS_JSON])
 
 
 pipeline_app = typer.Typer(help="The whole chain, from data collection to the results table.", no_args_is_help=True)

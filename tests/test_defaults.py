@@ -12,19 +12,20 @@ from gvf.policies import mpc
 from gvf.policies.cem import CEMConfig
 from gvf.policies.mpc import MPCConfig
 
-PAPER_MODEL = {"horizon": 10, "grasp_weight": 0.0, "conv_kernel": 3, "pose_input": False, "points_input": False,
-               "pixels_input": "none", "table_offsets": False, "every_start": False, "early_share": 0.0}
+PAPER_MODEL = {"window": 10, "grasp_weight": 0.0, "conv_kernel": 3, "pose_input": False, "points_input": False,
+               "pixels_input": "none", "table_offsets": False, "early_share": 1.0}
 
 
 def test_the_recipe_is_the_default_and_the_paper_a_preset(tmp_path):
     recipe = TrainConfig(datasets=(tmp_path,), out=tmp_path / "o")
-    assert (recipe.horizon, recipe.grasp_weight, recipe.conv_kernel, recipe.pixels_input) == (24, 1.0, 5, "task")
+    assert (recipe.window, recipe.grasp_weight, recipe.conv_kernel, recipe.pixels_input) == (24, 1.0, 5, "task")
     assert recipe.pose_input and recipe.points_input and recipe.table_offsets and recipe.every_start and recipe.early_share == 0.5
     assert recipe.averaged_from == 2000, "3000 steps, checkpoints every 500: the last third averaged"
     assert TrainConfig(datasets=(tmp_path,), out=tmp_path, steps=30).averaged_from is None, "one checkpoint: nothing to average"
     paper = TrainConfig.preset("paper", datasets=(tmp_path,), out=tmp_path)
     assert {k: getattr(paper, k) for k in PAPER_MODEL} == PAPER_MODEL and paper.averaged_from is None
-    assert TrainConfig.preset("paper", datasets=(tmp_path,), out=tmp_path, horizon=30).horizon == 30, "a given value wins"
+    assert TrainConfig.preset("paper", datasets=(tmp_path,), out=tmp_path, window=30).window == 30, "a given value wins"
+    assert not paper.every_start, "the paper's windows: only where a whole window follows"
     with pytest.raises(KeyError, match="unknown proposal preset 'fast'; valid presets: recipe, paper"):
         TrainConfig.preset("fast", datasets=(tmp_path,), out=tmp_path)
     assert set(PRESETS) == {"recipe", "paper"}
@@ -34,9 +35,9 @@ def test_the_cli_trains_the_preset_it_is_given(tiny_demo_dataset, tmp_path):
     info = json.loads(run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "paper", "--preset", "paper",
                               "--steps", 2, "--batch-size", 4, "--json").stdout)
     assert {k: info[k] for k in PAPER_MODEL} == PAPER_MODEL
-    info = json.loads(run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "recipe", "--no-every-start",
+    info = json.loads(run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "recipe", "--early-share", 1,
                               "--steps", 2, "--batch-size", 4, "--json").stdout)
-    assert info["horizon"] == 24 and info["grasp_weight"] == 1.0 and info["every_start"] is False and info["early_share"] == 0.0
+    assert info["window"] == 24 and info["grasp_weight"] == 1.0 and info["early_share"] == 1.0, "the recipe, but the given option"
     # the paper's proposal has no grasp head: the default planner (near-grasp 4) says how to plan with it
     bad = refuse_here("eval", "--method", "gvf", "--task", "choice_one_object", "--proposal", tmp_path / "paper",
                       "--predictor", tmp_path / "paper")

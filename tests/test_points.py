@@ -155,9 +155,9 @@ def test_cli_trains_evaluates_and_refuses_bad_kinds(tiny_demo_dataset, tmp_path)
     bad = run_gvf("train", "predictor", "--kind", "pixels", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", check=False)
     assert bad.returncode == 2 and "valid kinds: video, points" in bad.stderr
     bad = refuse_here("train", "predictor", "--dataset", tiny_demo_dataset, "--out", tmp_path / "y", "--preset", "tiny")
-    assert bad.returncode == 2 and "--preset: option(s) of the video predictor, not of --kind points" in bad.stderr
+    assert bad.returncode == 2 and "--preset: option(s) of --kind video, not of --kind points" in bad.stderr
     bad = refuse_here("train", "proposal", "--kind", "video", "--dataset", tiny_demo_dataset, "--out", tmp_path / "z")
-    assert bad.returncode == 2 and "--kind is an option of gvf train predictor" in bad.stderr
+    assert bad.returncode == 2 and "No such option: --kind" in bad.stderr
     assert tree(tmp_path) == before, "a refused command writes nothing"
 
 

@@ -304,8 +304,8 @@ def test_every_start_draws_windows_from_every_frame_and_pads_the_late_ones(tiny_
     rng = np.random.default_rng(0)
     frame_of = lambda b: [int(np.flatnonzero((images_tensor(ep.images, "cpu") == img).flatten(1).all(1))[0]) for img in b[IMAGE_KEY]]
     default = frame_of(sample_windows(ep, rng, 64, horizon, False, "cpu"))
-    every = frame_of(sample_windows(ep, rng, 64, horizon, False, "cpu", every_start=True))
-    mixed = frame_of(sample_windows(ep, rng, 400, horizon, False, "cpu", every_start=True, early_share=0.5))
+    every = frame_of(sample_windows(ep, rng, 64, horizon, False, "cpu", early_share=0.0))
+    mixed = frame_of(sample_windows(ep, rng, 400, horizon, False, "cpu", early_share=0.5))
     offset = lambda frames: np.array([f - int(ep.starts[np.searchsorted(ep.ends, f, side="right")]) for f in frames])
     assert max(offset(default)) <= int(lengths.max() - horizon) and max(offset(every)) > int(lengths.max() - horizon)
     # --early-share 0.5: half drawn as by default, the rest uniform over every frame (a few of those early too)
@@ -356,7 +356,7 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     assert again.returncode == 2 and "--resume" in again.stderr
     changed = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", out, "--steps", 9, "--save-every", 3,
                           "--batch-size", 4, "--window", 12, "--resume")
-    assert changed.returncode == 2 and "other settings (horizon: 24 -> 12)" in changed.stderr, changed.stderr
+    assert changed.returncode == 2 and "other settings (window: 24 -> 12)" in changed.stderr, changed.stderr
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["000003", "000006"], "nothing written by the refusal"
     info = json.loads(run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", out, "--steps", 9,
                               "--save-every", 3, "--batch-size", 4, "--resume", "--json").stdout)
@@ -381,68 +381,40 @@ def test_cli_trains_resumes_and_refuses(tiny_demo_dataset, tmp_path):
     bad = run_gvf("train", "proposal", "--dataset", tmp_path / "nope", "--out", tmp_path / "x", check=False)
     assert bad.returncode == 2 and "holds no LeRobot dataset" in bad.stderr and not (tmp_path / "x").exists()
     bad = refuse_here("train", "world_model", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x")
-    assert bad.returncode == 2 and "valid: proposal, imitation, predictor" in bad.stderr and not (tmp_path / "x").exists()
-    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--window", 0)
-    assert bad.returncode == 2 and "--window must be a positive number of actions" in bad.stderr and not (tmp_path / "x").exists()
-    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--shift", 40)
-    assert bad.returncode == 2 and "--shift must be 0 (none) to 16 pixels" in bad.stderr and not (tmp_path / "x").exists()
-    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--grasp-weight", -1)
-    assert bad.returncode == 2 and "--grasp-weight must be >= 0" in bad.stderr and not (tmp_path / "x").exists()
-    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pile-weight", -1)
-    assert bad.returncode == 2 and "--pile-weight must be >= 0" in bad.stderr and not (tmp_path / "x").exists()
-    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--loss", "l1", "--track-tools")
-    assert bad.returncode == 2 and "--loss, --track-tools are not an option of gvf train proposal" in bad.stderr and not (tmp_path / "x").exists()
-    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--preset", "tiny")
-    assert bad.returncode == 2 and "unknown proposal preset 'tiny'; valid presets: recipe, paper" in bad.stderr and not (tmp_path / "x").exists()
-    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--conv-kernel", 4)
-    assert bad.returncode == 2 and "--conv-kernel must be an odd number of pixels" in bad.stderr and not (tmp_path / "x").exists()
-    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--plan-modes", 0)
-    assert bad.returncode == 2 and "--plan-modes must be 1 (none) to 64" in bad.stderr and not (tmp_path / "x").exists()
-    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pixels-input", "goal")
-    assert bad.returncode == 2 and "--pixels-input must be one of none, designated, task" in bad.stderr and not (tmp_path / "x").exists()
-    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--no-every-start", "--early-share", 0.5)
-    assert bad.returncode == 2 and "add --every-start" in bad.stderr and not (tmp_path / "x").exists()
-    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--every-start", "--early-share", 1)
-    assert bad.returncode == 2 and "--early-share must be in [0, 1)" in bad.stderr and not (tmp_path / "x").exists()
-    bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pixels-input", "none", "--table-offsets")
-    assert bad.returncode == 2 and "add --pixels-input designated|task and --pose-input" in bad.stderr and not (tmp_path / "x").exists()
+    assert bad.returncode == 2 and "No such command 'world_model'" in bad.stderr and not (tmp_path / "x").exists()
+    refused = {  # option values -> what the error says (TrainConfig.__post_init__'s checks, reached through the derived options)
+        ("--window", 0): "--window must be a positive number of actions",
+        ("--grasp-weight", -1): "--grasp-weight must be >= 0",
+        ("--preset", "tiny"): "unknown proposal preset 'tiny'; valid presets: recipe, paper",
+        ("--conv-kernel", 4): "--conv-kernel must be an odd number of pixels",
+        ("--pixels-input", "goal"): "--pixels-input must be one of none, designated, task",
+        ("--early-share", 1.5): "--early-share must be in [0, 1] (1 = only whole windows, the paper's)",
+        ("--pixels-input", "none", "--table-offsets"): "add --pixels-input designated|task and --pose-input",
+        ("--shift", 4): "No such option: --shift",  # a lever that did not help: gone from the product
+        ("--loss", "l1"): "No such option: --loss",  # the predictor's
+    }
+    for given, says in refused.items():
+        bad = refuse_here("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", *given)
+        assert bad.returncode == 2 and says in " ".join(bad.stderr.split()), (given, bad.stderr)
+        assert not (tmp_path / "x").exists()
     bad = refuse_here("train", "predictor", "--dataset", tiny_demo_dataset, "--out", tmp_path / "x", "--pose-input")
-    assert bad.returncode == 2 and "--pose-input is not an option of gvf train predictor" in bad.stderr
-    info = json.loads(run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "shifted", "--steps", 3,
-                              "--batch-size", 4, "--shift", 4, "--grasp-weight", 1, "--pile-weight", 1, "--pose-input", "--points-input",
-                              "--conv-kernel", 5, "--point-temperature", "--plan-modes", 3, "--pixels-input", "designated",
-                              "--table-offsets", "--json").stdout)
-    assert info["shift"] == 4 and info["plan_modes"] == 3 and info["grasp_weight"] == 1 and np.isfinite(info["val_nll"])
-    assert info["pose_input"] is True and info["points_input"] is True and info["conv_kernel"] == 5 and info["point_temperature"] is True
-    reloaded = load_model(tmp_path / "shifted", PROPOSERS)
-    assert reloaded.config.pose_input and reloaded.config.points_input and reloaded.encoder.convs[0].kernel_size == (5, 5)
-    assert reloaded.config.point_temperature and reloaded.encoder.points.log_temperature.item() != 0  # trained, then reloaded
-    assert reloaded.config.plan_modes == 3 and reloaded.mode_embed.weight.shape == (3, 50)
-    assert 1 <= info["point_spread_positions"] <= info["point_spread_of"] == 48 * 64 and info["point_temperature_value"] > 0
+    assert bad.returncode == 2 and "No such option: --pose-input" in bad.stderr
+    info = json.loads(run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "given", "--steps", 3,
+                              "--batch-size", 4, "--grasp-weight", 1, "--no-pose-input", "--points-input", "--conv-kernel", 3,
+                              "--pixels-input", "designated", "--no-table-offsets", "--early-share", 0.25, "--json").stdout)
+    assert info["grasp_weight"] == 1 and info["early_share"] == 0.25 and np.isfinite(info["val_nll"])
+    assert info["pose_input"] is False and info["points_input"] is True and info["conv_kernel"] == 3
+    reloaded = load_model(tmp_path / "given", PROPOSERS)
+    assert not reloaded.config.pose_input and reloaded.config.points_input and reloaded.encoder.convs[0].kernel_size == (3, 3)
+    assert 1 <= info["point_spread_positions"] <= info["point_spread_of"] == 48 * 64
     assert info["grasp_point_cm"] > 0 and info["grasp_point_cm_constant"] > 0, "the held-out demo's grasp point, read and guessed"
-    assert info["pile_weight"] == 1 and info["pile_point_cm"] > 0 and info["pile_point_cm_constant"] > 0, "and its pile's"
-    assert reloaded.config.pile_weight == 1 and reloaded.pile_head.out_features == 2
     assert info["pixels_input"] == reloaded.config.pixels_input == "designated"
+    assert info["table_offsets"] is reloaded.config.table_offsets is False
+    info = json.loads(run_gvf("train", "proposal", "--dataset", tiny_demo_dataset, "--out", tmp_path / "offsets", "--steps", 2,
+                              "--batch-size", 4, "--json").stdout)
+    reloaded = load_model(tmp_path / "offsets", PROPOSERS)
     assert info["table_offsets"] is reloaded.config.table_offsets is True
     assert torch.allclose(reloaded.table_ray.pos, torch.tensor([0.0, -0.48, 0.56])), "the scene's camera, saved with the weights"
-
-
-def test_random_shift_translates_each_image_by_its_own_offset_and_copies_the_edges():
-    from gvf.pipelines.train_proposal import random_shift
-
-    images = torch.zeros(8, 3, 48, 64)
-    images[:, :, 20, 30] = 1.0  # one lit pixel, well inside
-    shifted = random_shift(images, 4, np.random.default_rng(0))
-    assert shifted.shape == images.shape
-    moves = []
-    for img in shifted:
-        (c, y, x), = torch.nonzero(img[:1]).tolist() if img[0].sum() == 1 else [(None, None, None)]
-        assert c == 0 and abs(y - 20) <= 4 and abs(x - 30) <= 4 and img[1:, y, x].eq(1).all(), "the pixel moved by at most pad, all channels alike"
-        moves.append((y - 20, x - 30))
-    assert len(set(moves)) > 4, "each image draws its own offset"
-    edge = torch.arange(64.0).expand(1, 3, 48, 64)  # a horizontal ramp: shifting in x copies the border column
-    out = random_shift(edge, 4, np.random.default_rng(1))[0, 0]
-    assert out[:, 0].eq(out[0, 0]).all() and 0 <= out[0, 0] <= 4 and (out[0, 1:] - out[0, :-1]).ge(0).all()
 
 
 def test_a_resume_with_no_step_left_reports_the_nll_of_the_last_step_not_its_total_loss(tiny_demo_dataset, tmp_path):
@@ -498,21 +470,6 @@ def test_imitation_and_on_policy_collection(tiny_demo_dataset, tmp_path):
     assert missing.returncode == 2 and "--policy CKPT is required" in missing.stderr and not (tmp_path / "z").exists()
 
 
-def test_init_from_a_vgg16_state_dict_loads_the_first_conv(tmp_path):
-    from gvf.pipelines.train_proposal import _init_first_conv
-
-    vgg = {"features.0.weight": torch.randn(64, 3, 3, 3), "features.0.bias": torch.randn(64),
-           "features.2.weight": torch.randn(64, 64, 3, 3)}
-    torch.save(vgg, tmp_path / "vgg16.pth")
-    policy = make_policy()
-    _init_first_conv(policy, tmp_path / "vgg16.pth")
-    conv = policy.encoder.convs[0]
-    assert torch.equal(conv.weight, vgg["features.0.weight"][:32]) and torch.equal(conv.bias, vgg["features.0.bias"][:32])
-    torch.save({"other": torch.zeros(1)}, tmp_path / "bad.pth")
-    with pytest.raises(ValueError, match="features.0.weight"):
-        _init_first_conv(policy, tmp_path / "bad.pth")
-
-
 def test_chunk_agent_plays_a_sampled_chunk_then_samples_again_from_the_new_frame():
     from types import SimpleNamespace
 
@@ -565,26 +522,6 @@ def test_grasp_labels_are_the_state_at_the_first_close_up_to_it_and_none_after()
     labels = grasp_labels(ep)
     np.testing.assert_array_equal(labels[:4], np.tile([3, 0, -3], (4, 1)))
     assert np.isnan(labels[4:]).all(), "after the grasp the tool has moved, and an episode that never closes has no label"
-
-
-def test_pile_labels_are_where_the_moved_pieces_lie_and_none_where_none_moved():
-    from gvf_data.env import N_FLAGS, SLOT_FIELDS
-    from gvf.pipelines.train_proposal import pile_labels
-    from gvf.pipelines.training import Episodes
-
-    n, slots = 7, 2 + 3  # two tool slots, three item slots
-    env = np.zeros((n, slots, len(SLOT_FIELDS)), np.float32)
-    env[:, [0, 2, 3, 4], 0] = 1.0  # present: tool 0, items 0-2
-    env[:, 2, 1:3] = [0.1, 0.0]  # item 0 stays put
-    env[:, 3, 1:3] = [[0.0, 0.0], [0.01, 0.0], [0.02, 0.0], [0.05, 0.0], [0.2, 0.2], [0.2, 0.2], [0.2, 0.2]]  # moved in ep 0
-    env[:, 4, 1:3] = [[0.0, 0.1], [0.0, 0.1], [0.0, 0.13], [0.0, 0.15], [0.2, 0.2], [0.2, 0.2], [0.2, 0.2]]  # moved in ep 0
-    env[:, 0, 1] = np.arange(n)  # the tool moves in both: a tool is never a piece
-    ep = Episodes(np.zeros((n, 2, 2, 3), np.uint8), np.zeros((n, 5), np.float32), np.zeros((n, 4), np.float32),
-                  np.concatenate([np.zeros((n, N_FLAGS), np.float32), env.reshape(n, -1)], 1), np.array([0, 4]), np.array([4, 7]),
-                  np.zeros(2, int), np.arange(2), {}, [], world={"max_tools": 2})
-    labels = pile_labels(ep)
-    np.testing.assert_allclose(labels[:4], [[0.0, 0.05], [0.005, 0.05], [0.01, 0.065], [0.025, 0.075]], atol=1e-6)
-    assert np.isnan(labels[4:]).all(), "episode 1 moves no piece (the tool does not count)"
 
 
 @pytest.mark.parametrize("head", ["grasp", "pile"])
