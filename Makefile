@@ -59,8 +59,9 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile --durations=15
 
+# Every benchmark that needs no trained model, one after another, and one report (benchmarks/results/bench/report.md)
 bench: $(STAMP)
-	$(BIN)/python benchmarks/collect.py
+	$(BIN)/python benchmarks/run_all.py
 
 clean:
 	rm -rf $(VENV) data .pytest_cache

@@ -399,7 +399,7 @@ FIGURES_FILE = Path(__file__).with_name("suite_figures.json")
 
 def suite_figures() -> dict[str, dict]:
     """Measured per-task figures (the scripted demonstrator's and the hand-only oracle's success), keyed by task
-    name, for the tasks whose scene is still the one measured (benchmarks/suite_figures.py writes the file)."""
+    name, for the tasks whose scene is still the one measured (experiments/suite_figures.py writes the file)."""
     if not FIGURES_FILE.exists():
         return {}
     data = json.loads(FIGURES_FILE.read_text())

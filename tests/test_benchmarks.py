@@ -1,19 +1,14 @@
-"""The diagnostic helpers of benchmarks/ behind docs/experiments/ (the scripts themselves run for minutes)."""
-
-import sys
-from pathlib import Path
+"""The diagnostic helpers of gvf.experiments behind docs/experiments/ (the scripts themselves run for minutes)."""
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-
-from proposal_pool import expected_solved  # noqa: E402
-from proposal_quality import (closed_loop, demo_prefix_continuations, first_frame_samples, goal_blind,  # noqa: E402
-                              imitator_best_of_m, play, pooled_samples, sweep_summary)
-from ranking_diagnosis import auc, diagnose  # noqa: E402
-from gvf_data.env import TabletopEnv  # noqa: E402
-from gvf_data.tasks import get_family, get_task  # noqa: E402
+from gvf.experiments.proposal_pool import expected_solved
+from gvf.experiments.proposal_quality import (closed_loop, demo_prefix_continuations, first_frame_samples, goal_blind,
+                                              imitator_best_of_m, play, pooled_samples, sweep_summary)
+from gvf.experiments.ranking_diagnosis import auc, diagnose
+from gvf_data.env import TabletopEnv
+from gvf_data.tasks import get_family, get_task
 
 
 def test_goal_blind_goals_are_drawn_as_the_demos_draw_them():
@@ -170,7 +165,7 @@ def test_auc_is_one_for_a_perfect_score_half_for_ties_and_none_for_one_class():
 def test_the_noisy_perception_oracle_is_the_truth_at_zero_noise_and_leaves_the_env_as_it_was():
     """At sigma 0 the jittered simulator's cost is the oracle's own, sample for sample; with noise the pieces start
     elsewhere (so the cost can differ) and the env is restored afterwards."""
-    from ranking_ceiling import jitter_pieces, noisy_costs
+    from gvf.experiments.ranking_ceiling import jitter_pieces, noisy_costs
     from gvf_data.camera import Camera
     from gvf_data.env import TabletopEnv
     from gvf_data.tasks import task_pixels
@@ -201,7 +196,7 @@ def test_the_noisy_perception_oracle_is_the_truth_at_zero_noise_and_leaves_the_e
     finally:
         env.close()
     # a case whose recorded situation the replay does not reach is refused, not scored
-    from ranking_ceiling import ceiling
+    from gvf.experiments.ranking_ceiling import ceiling
 
     wrong = {"task": "seen_sweep_t_rake", "history": ([], [], [], [camera.project(before[pieces]) + 5.0]), "samples": samples,
              "goals": goals, "oracle_cost": truth}
@@ -249,18 +244,18 @@ def test_the_imitator_plays_a_registered_demonstrator_and_names_the_valid_ones()
     """`--demo-source` takes the demonstrator of a registered demo source; a source that is no demonstrator, or no
     source at all, is refused naming the valid ones, before anything runs."""
     import subprocess
+    import sys
 
-    script = Path(__file__).resolve().parents[1] / "benchmarks" / "proposal_quality.py"
     for bad, said in (("random", "is not a scripted demonstrator; give one of: demo, demo_steady, demo_dart"),
                       ("nope", "unknown source 'nope'; valid sources: random, demo, demo_steady, demo_dart, proposal, planner")):
-        out = subprocess.run([sys.executable, str(script), "--imitator", "--demo-source", bad], capture_output=True, text=True)
+        out = subprocess.run([sys.executable, "-m", "gvf.experiments.proposal_quality", "--imitator", "--demo-source", bad], capture_output=True, text=True)
         assert out.returncode == 2 and said in out.stderr, out.stderr
 
 
 def test_first_replan_tells_sequences_that_lift_the_tool_from_those_that_do_not():
     """The scripted demonstrator's actions on the two-piece choice task, replayed from the first frame's snapshot in
     a second simulator up to its lift, lift the tool; keeping still and the demo's first 5 steps (before any descent) do not."""
-    from first_replan import lifts_tool
+    from gvf.experiments.first_replan import lifts_tool
     from gvf.pipelines.demonstrator import ScriptedDemonstrator
 
     task = get_task("choice_two_objects").instance()
@@ -286,7 +281,7 @@ def test_first_replan_tells_sequences_that_lift_the_tool_from_those_that_do_not(
 def test_validation_scenes_are_other_solvable_scenes_of_the_suites_tasks():
     """select_proposal's held-out scenes: the suite task's family and tool at other scene seeds (none the suite's,
     drawn again alike), other layouts, each one the scripted demonstrator solves."""
-    from select_proposal import VALIDATION_SEED, validation_scenes
+    from gvf.experiments.select_proposal import VALIDATION_SEED, validation_scenes
     from gvf.pipelines.demonstrator import ScriptedDemonstrator
 
     spec = get_task("seen_scrape_scraper")
@@ -308,7 +303,7 @@ def test_validation_scenes_are_other_solvable_scenes_of_the_suites_tasks():
 def test_the_candidates_are_the_checkpoints_then_the_final_model(tmp_path):
     """select_proposal scores the checkpoints asked for, then the run's final model, labelled by how it was made."""
     import json
-    from select_proposal import candidates
+    from gvf.experiments.select_proposal import candidates
 
     (tmp_path / "train_info.json").write_text(json.dumps({"steps": 6000, "average_from": 4000}))
     assert candidates(tmp_path, [3000, 5500]) == [
@@ -320,7 +315,7 @@ def test_the_candidates_are_the_checkpoints_then_the_final_model(tmp_path):
 
 
 def test_the_pick_is_the_most_held_out_scenes_solved_and_the_summary_ranks_it_against_the_suite():
-    from select_proposal import summary
+    from gvf.experiments.select_proposal import summary
 
     def row(run, label, solved, sample, suite):
         return {"run": run, "label": label, "validation": {"solved": solved, "sample_success": sample, "grasp_rate": solved},

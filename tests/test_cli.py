@@ -164,8 +164,9 @@ def test_objects_lists_the_registry():
 
 def test_the_package_installs_under_one_namespace_and_no_top_level_cli_policies_or_pipelines(tmp_path):
     """Another distribution's `cli`, `policies` or `pipelines` must not clash with ours: ours are gvf.cli, ..."""
-    probe = ("import importlib.util, gvf.cli.main, gvf.policies.proposal, gvf.pipelines.evaluate, gvf_data.env; "
-             "print([importlib.util.find_spec(n) is None for n in ('cli', 'policies', 'pipelines')], gvf.policies.proposal.__file__)")
+    probe = ("import importlib.util, gvf.cli.main, gvf.policies.proposal, gvf.pipelines.evaluate, gvf.experiments, gvf_data.env; "
+             "print([importlib.util.find_spec(n) is None for n in ('cli', 'policies', 'pipelines', 'experiments')], "
+             "gvf.policies.proposal.__file__)")
     out = subprocess.run([sys.executable, "-c", probe], cwd=tmp_path, capture_output=True, text=True, timeout=300, check=True).stdout
-    assert out.startswith("[True, True, True]"), out
+    assert out.startswith("[True, True, True, True]"), out
     assert Path(out.split()[-1]).parent == Path(__file__).resolve().parents[1] / "policies", "the folder keeps its name"

@@ -11,6 +11,7 @@ from conftest import collect_json, refuse_here, run_gvf
 from gvf_data.camera import Camera
 from gvf_data.constants import IMAGE_KEY
 from gvf_data.env import EnvConfig
+from gvf.experiments.predictor_flows import moving_square_batch  # the synthetic square: one definition
 from gvf.pipelines.eval_predictor import elite_gain, psnr, spearman, ssim
 from gvf.policies.factory import PREDICTOR, load_model
 from gvf.pipelines.training import load_episodes, parse_dataset_arg
@@ -101,23 +102,9 @@ def test_scheduled_sampling_follows_the_inverse_sigmoid_and_feeds_true_frames():
     assert torch.equal(forced[0][:, :3], forced[1][:, :3]) and not torch.allclose(forced[0][:, 3], forced[1][:, 3])
 
 
-def moving_square_batch(n=2, t=5, k=3):
-    """Sequences of a bright square moving by its action (pixels per model step), and the matching actions."""
-    images = torch.zeros(n, t, 3, 48, 64)
-    actions = torch.zeros(n, (t - 1) * k, 4)
-    for i, (vx, vy) in enumerate([(3, 0), (-2, 2)][:n]):
-        for s in range(t):
-            x, y = 20 + vx * s, 16 + vy * s
-            images[i, s, :, y:y + 8, x:x + 8] = torch.tensor([0.9, 0.6, 0.2])[:, None, None]
-        actions[i, :, 0], actions[i, :, 1] = vx / 30, vy / 30
-    state = torch.zeros(n, t, 5)
-    state[..., 0], state[..., 2] = 0.6, 0.15  # the hand far out of view: its transformation and prior stay off the square
-    return {IMAGE_KEY: images, "observation.state": state, "action": actions}
-
-
 # The flow transformations, not cdna: with the warm-up cdna + hand gets near zero from 2 of 4 initialisations (seeds 1
 # and 3; 0 and 2 end at 0.0101, its softmaxes saturate, as docs/experiments/predictions_that_move.md says:
-# benchmarks/predictor_flows.py --square), and
+# experiments/predictor_flows.py --square), and
 # which ones flips with the CPU's summation order (seed 1 ended at 0.0065 with one square untracked under torch's AVX2
 # kernels, near zero under its AVX-512 ones), so a test of it would test the machine.
 @pytest.mark.parametrize("transforms,seed", [(("flow",), 0), (("flow_coarse",), 0)])  # the contact prior off: its own test below
@@ -132,7 +119,7 @@ def test_a_tiny_model_learns_a_moving_square_and_tracks_it(transforms, seed):
     first = None
     for step in range(300):
         # the training recipe: the copy candidates withheld for the first third (without it no seed of 0-3 gets below
-        # 0.0075, and seed 2 ends at 0.0149, above copying's 0.0125: benchmarks/predictor_flows.py --square)
+        # 0.0075, and seed 2 ends at 0.0149, above copying's 0.0125: experiments/predictor_flows.py --square)
         loss, parts = model(batch, p_true=0.0, withhold_copies=step < 100)
         opt.zero_grad()
         loss.backward()

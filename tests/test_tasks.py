@@ -353,7 +353,7 @@ def test_a_family_brings_its_own_drawer_and_words(monkeypatch):
 
 
 def test_the_measured_figures_cover_the_suite_as_it_is_and_say_it_needs_tools():
-    """gvf_data/suite_figures.json (benchmarks/suite_figures.py, from real gvf eval runs) is what `gvf tasks` and
+    """gvf_data/suite_figures.json (experiments/suite_figures.py, from real gvf eval runs) is what `gvf tasks` and
     docs/experiments/tasks.md quote: every task's figures must have been measured on the scene the suite draws today."""
     from gvf_data.tasks import suite_figures
 

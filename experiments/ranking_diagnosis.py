@@ -1,6 +1,6 @@
 """Why a learned predictor ranks proposal samples the way it does: its predicted piece motion against the truth's.
 
-    .venv/bin/python benchmarks/ranking_diagnosis.py --checkpoint DIR [--checkpoint DIR2 ...] --proposal P
+    .venv/bin/python -m gvf.experiments.ranking_diagnosis --checkpoint DIR [--checkpoint DIR2 ...] --proposal P
         [--suite seen] [--samples 100] [--after 12] [--horizon 21] [--out FILE.json]
 
 The samples and their sim-oracle truth are those of `gvf eval predictor --proposal P` (pipelines/eval_predictor
@@ -104,7 +104,7 @@ def main() -> None:
     args = case_arguments(parser).parse_args()
     t0 = time.time()
     cases = ranking_samples(args.proposal, suite(args.suite), args.samples, args.horizon, after=args.after, seed=args.seed)
-    report = {"command": " ".join(["benchmarks/ranking_diagnosis.py", *sys.argv[1:]]), "samples": args.samples,
+    report = {"command": " ".join(["experiments/ranking_diagnosis.py", *sys.argv[1:]]), "samples": args.samples,
               "after": args.after, "seed": args.seed, "horizon": args.horizon, "moved_px": MOVED_PX, "models": {}}
     for path in args.checkpoint:
         pred = LearnedPredictor(load_model(path, VIDEO_PREDICTOR).cpu().eval())

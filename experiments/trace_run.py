@@ -1,7 +1,7 @@
 """One evaluation run traced step by step, for diagnosis (privileged): where each designated piece is, how fast it
 moves, what touches it, and what the hand holds.
 
-    .venv/bin/python benchmarks/trace_run.py --task seen_hook_l_hook --method oracle --seed 0 \
+    .venv/bin/python -m gvf.experiments.trace_run --task seen_hook_l_hook --method oracle --seed 0 \
         --proposal runs/new/models/proposal_w24 --temperature 0.5 --replan-every 6
 
 The run is the one `gvf eval --method METHOD --seeds N` plays as its run SEED (the same seed stream), so a

@@ -1,7 +1,7 @@
 """What the first replan of a run chooses between, for diagnosis (privileged): per iteration-0 sample whether it lifts
 the tool, its equation-9 cost (summed over the horizon, what the planner ranks by) and where its pieces end.
 
-    .venv/bin/python benchmarks/first_replan.py --task choice_two_objects --method oracle --seeds 3 \
+    .venv/bin/python -m gvf.experiments.first_replan --task choice_two_objects --method oracle --seeds 3 \
         --proposal runs/pixevery/task_e05_s2_avg --temperature 0.5 --proposal-share 0.5 [--out FILE.json]
 
 The replan is the one `gvf eval --method METHOD` makes at step 0 of its run SEED (the same seed stream and settings).
@@ -147,7 +147,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
     rows = [(every_replan if args.every_replan else first_replan)(args, s) for s in range(args.seeds)]
-    out = {"command": "benchmarks/first_replan.py " + " ".join(sys.argv[1:]), "task": args.task, "runs": rows}
+    out = {"command": "experiments/first_replan.py " + " ".join(sys.argv[1:]), "task": args.task, "runs": rows}
     text = json.dumps(out, indent=1)
     print(text)
     if args.out:

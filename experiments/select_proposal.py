@@ -1,6 +1,6 @@
 """Picking a proposal checkpoint by rollouts on held-out scenes, and whether that pick holds on the suite.
 
-    .venv/bin/python benchmarks/select_proposal.py --run runs/pixevery/task_e05_s1_avg [--run DIR2 ...]
+    .venv/bin/python -m gvf.experiments.select_proposal --run runs/pixevery/task_e05_s1_avg [--run DIR2 ...]
         [--steps 4000,4500,5000,5500,6000] [--scenes 4] [--near-grasp 4] [--temperature 0.5] [--draws 3]
         --out benchmarks/results/proposal_crumbs/select_....json
 
@@ -31,8 +31,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).parent))
-from proposal_quality import oracle_best_of_m, play  # noqa: E402
+from gvf.experiments.proposal_quality import oracle_best_of_m, play  # noqa: E402
 
 from gvf_data.dataset import write_atomic  # noqa: E402
 from gvf_data.env import TabletopEnv  # noqa: E402
@@ -140,7 +139,7 @@ def main() -> None:
     settings = {"scenes_per_task": args.scenes, "samples": args.samples, "near_grasp": args.near_grasp,
                 "temperature": args.temperature, "draws": args.draws}
     report = json.loads(out.read_text()) if out.exists() else {
-        "command": " ".join(["benchmarks/select_proposal.py", *sys.argv[1:]]), **settings, "candidates": []}
+        "command": " ".join(["experiments/select_proposal.py", *sys.argv[1:]]), **settings, "candidates": []}
     changed = [f"{key} {report[key]} -> {value}" for key, value in settings.items() if report[key] != value]
     if changed:  # a resumed report holds one setting's scores only
         parser.error(f"--out {out} holds scores made with other settings ({', '.join(changed)}); give another --out")

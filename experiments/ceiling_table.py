@@ -1,6 +1,6 @@
 """The planner's ceiling per split, over seeds: mean distance with its spread, success, tool use, worse than start.
 
-    .venv/bin/python benchmarks/ceiling_table.py --run oracle=DIR[,DIR...] --run oracle-vmpc=DIR [--run oracle-hand=DIR ...]
+    .venv/bin/python -m gvf.experiments.ceiling_table --run oracle=DIR[,DIR...] --run oracle-vmpc=DIR [--run oracle-hand=DIR ...]
         [--out benchmarks/results/ceiling_suite/ceiling.json]
 
 Each DIR is the --out of `gvf eval --method METHOD --seeds N` (its runs/METHOD.jsonl cache); several DIRs of one
@@ -58,7 +58,7 @@ def main() -> None:
                   f"({s['spread_cm'][0]}-{s['spread_cm'][1]}) | {s['success_rate']:.0%} | {s['tool_grasped']:.0%} | "
                   f"{s['worse_than_start']} of {s['runs']} |")
     if args.out:
-        write_atomic(args.out, json.dumps({"command": "benchmarks/ceiling_table.py " + " ".join(f"--run {r}" for r in args.run),
+        write_atomic(args.out, json.dumps({"command": "experiments/ceiling_table.py " + " ".join(f"--run {r}" for r in args.run),
                                            "summary": summary}, indent=1).encode())
 
 

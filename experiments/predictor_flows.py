@@ -1,16 +1,16 @@
 """Does a trained video predictor move pixels? The numbers behind docs/experiments/small_preset_results.md.
 
-    .venv/bin/python benchmarks/predictor_flows.py --checkpoint CKPT --dataset DIR
+    .venv/bin/python -m gvf.experiments.predictor_flows --checkpoint CKPT --dataset DIR
         flow magnitude and mask shares on the dataset's first 16 sequences, the flow head's and the mask
         head's weight-gradient norms on that batch, and the share of pixels that change per model step
-    .venv/bin/python benchmarks/predictor_flows.py --checkpoint CKPT --proposal PROP --task NAME
+    .venv/bin/python -m gvf.experiments.predictor_flows --checkpoint CKPT --proposal PROP --task NAME
         the spread of predicted costs over the first replan's proposal samples in that task
-    .venv/bin/python benchmarks/predictor_flows.py --train STEPS --dataset DIR [--dataset DIR] [--action-repeat K] [--transforms flow]  (its own option; gvf train predictor takes --transform)
+    .venv/bin/python -m gvf.experiments.predictor_flows --train STEPS --dataset DIR [--dataset DIR] [--action-repeat K] [--transforms flow]  (its own option; gvf train predictor takes --transform)
         a lean model trained from scratch (batch 16, scheduled sampling, seed 0), motion magnitude every 150 steps
-    .venv/bin/python benchmarks/predictor_flows.py --hand-candidates --dataset DIR
+    .venv/bin/python -m gvf.experiments.predictor_flows --hand-candidates --dataset DIR
         how good the robot-aware hand candidates are on real frame pairs one lean step apart: their L1 next to
         the identity's, on the pixels that change and near the hand
-    .venv/bin/python benchmarks/predictor_flows.py --square
+    .venv/bin/python -m gvf.experiments.predictor_flows --square
         the moving-square test's model (tiny, cdna,hand) trained 300 steps from seeds 0-3, without and with the
         copy candidates withheld for the first 100 steps: the final image loss next to copying's
 
@@ -126,10 +126,21 @@ def hand_candidates(datasets: list[Path]) -> None:
           f"{100 * float((changed * near).sum() / changed.sum()):.0f} % of those near the hand")
 
 
-def square(steps: int = 300, warmup: int = 100) -> None:
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-    from test_predictor import moving_square_batch  # the test's data: one definition
+def moving_square_batch(n=2, t=5, k=3):
+    """Sequences of a bright square moving by its action (pixels per model step), and the matching actions."""
+    images = torch.zeros(n, t, 3, 48, 64)
+    actions = torch.zeros(n, (t - 1) * k, 4)
+    for i, (vx, vy) in enumerate([(3, 0), (-2, 2)][:n]):
+        for s in range(t):
+            x, y = 20 + vx * s, 16 + vy * s
+            images[i, s, :, y:y + 8, x:x + 8] = torch.tensor([0.9, 0.6, 0.2])[:, None, None]
+        actions[i, :, 0], actions[i, :, 1] = vx / 30, vy / 30
+    state = torch.zeros(n, t, 5)
+    state[..., 0], state[..., 2] = 0.6, 0.15  # the hand far out of view: its transformation and prior stay off the square
+    return {IMAGE_KEY: images, "observation.state": state, "action": actions}
 
+
+def square(steps: int = 300, warmup: int = 100) -> None:
     batch = moving_square_batch()
     copy = (batch[IMAGE_KEY][:, 1:] - batch[IMAGE_KEY][:, 1:2]).abs().mean().item()
     for withheld in (0, warmup):

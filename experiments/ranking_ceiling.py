@@ -1,6 +1,6 @@
 """How well could any predictor rank the proposal samples if it knew the pieces only to within a few millimetres?
 
-    .venv/bin/python benchmarks/ranking_ceiling.py --proposal P [--sigma-cm 0.5,1] [--trials 2] [--suite seen]
+    .venv/bin/python -m gvf.experiments.ranking_ceiling --proposal P [--sigma-cm 0.5,1] [--trials 2] [--suite seen]
         [--samples 100] [--after 12] [--horizon 21] [--out FILE.json]
 
 The samples and their truth are those `gvf eval predictor --proposal P` ranks (pipelines/eval_predictor.ranking_samples).
@@ -30,7 +30,7 @@ from gvf_data.tasks import suite
 from gvf.pipelines.eval_predictor import ranking_samples, replay_case, spearman
 from gvf.policies.oracle_predictor import SimOraclePredictor
 from gvf.policies.prediction import PlanningContext
-from ranking_diagnosis import case_arguments
+from gvf.experiments.ranking_diagnosis import case_arguments
 
 
 def jitter_pieces(env: TabletopEnv, pieces: list[int], sigma: float, rng: np.random.Generator) -> None:
@@ -92,7 +92,7 @@ def main() -> None:
     cases = ranking_samples(args.proposal, list(specs.values()), args.samples, args.horizon, after=args.after, seed=args.seed)
     tasks = ceiling(cases, specs, sigmas, args.trials)
     mean = {f"{s:g}": round(float(np.mean([row[f"{s:g}"] for row in tasks.values()])), 4) for s in sigmas}
-    report = {"command": " ".join(["benchmarks/ranking_ceiling.py", *sys.argv[1:]]), "samples": args.samples,
+    report = {"command": " ".join(["experiments/ranking_ceiling.py", *sys.argv[1:]]), "samples": args.samples,
               "after": args.after, "seed": args.seed, "horizon": args.horizon, "trials": args.trials, "mean_spearman_by_sigma_cm": mean,
               "tasks": tasks, "seconds": round(time.time() - t0, 1)}
     print(json.dumps(report["mean_spearman_by_sigma_cm"]))

@@ -1,6 +1,6 @@
 """Per-task figures of the suite, written to gvf_data/suite_figures.json for `gvf tasks` and docs/experiments/tasks.md.
 
-    .venv/bin/python benchmarks/suite_figures.py --scripted DIR --hand DIR
+    .venv/bin/python -m gvf.experiments.suite_figures --scripted DIR --hand DIR
 
 DIR is the --out of `gvf eval` (its runs/<method>.jsonl cache; --hand may be repeated): the scripted demonstrator's and the hand-only
 oracle's (`gvf eval --method oracle-hand`: Gaussian CEM with perfect predictions and the tools taken out).

@@ -1,6 +1,6 @@
 """Would pooling the samples of several proposal models (an ensemble of training seeds) solve more tasks?
 
-    .venv/bin/python benchmarks/proposal_pool.py --model NAME=REPORT[,REPORT...] --model ... [--samples 16]
+    .venv/bin/python -m gvf.experiments.proposal_pool --model NAME=REPORT[,REPORT...] --model ... [--samples 16]
         [--out benchmarks/results/proposal_crumbs/pool.json]
 
 Each REPORT is a `proposal_quality.py --out` file (one draw); several per model are averaged. A task's per-sample
@@ -57,7 +57,7 @@ def main() -> None:
     tasks = next(iter(models.values()))[0]
     if any(m[0] != tasks for m in models.values()):
         raise SystemExit("the models' reports are not of the same tasks")
-    report = {"command": "benchmarks/proposal_pool.py " + " ".join(f"--model {m}" for m in args.model)
+    report = {"command": "experiments/proposal_pool.py " + " ".join(f"--model {m}" for m in args.model)
               + f" --samples {args.samples}", "samples": args.samples, "tasks": tasks, "models": {}, "pools": {}}
     for name, (_, rate, solved, grasp) in models.items():
         report["models"][name] = {"sample_success": [round(float(p), 3) for p in rate], "grasp_rate": round(grasp, 3),

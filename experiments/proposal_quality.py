@@ -1,6 +1,6 @@
 """Quality of a trained proposal model, for diagnosis (privileged: nothing here is a method).
 
-    .venv/bin/python benchmarks/proposal_quality.py --policy OUT [--compare OUT1] [--samples 16] [--suite seen]
+    .venv/bin/python -m gvf.experiments.proposal_quality --policy OUT [--compare OUT1] [--samples 16] [--suite seen]
         [--temperature 1.0] [--mode-temperature T] [--replan-every K | --after-grasp E [--prefixes 2]] [--pool OUT2 ...]
         [--out FILE.json]
 
@@ -332,7 +332,7 @@ def main() -> None:
     if demo_config is None:
         parser.error(f"--demo-source {args.demo_source} is not a scripted demonstrator; give one of: "
                      f"{', '.join(name for name, source in SOURCES.items() if source.demo is not None)}")
-    report = {"command": " ".join(["benchmarks/proposal_quality.py", *sys.argv[1:]]),
+    report = {"command": " ".join(["experiments/proposal_quality.py", *sys.argv[1:]]),
               "policy": args.policy or "goal-blind demonstrator", "samples": args.samples, "suite": args.suite}
     if args.demo_source != "demo":
         report["demo_source"] = args.demo_source

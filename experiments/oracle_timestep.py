@@ -1,6 +1,6 @@
 """What a cheaper simulation buys the sim oracle: a replan's rollouts timed and ranked against the world's own physics.
 
-    .venv/bin/python benchmarks/oracle_timestep.py --proposal P [--suite all] [--after 12] [--out FILE.json]
+    .venv/bin/python -m gvf.experiments.oracle_timestep --proposal P [--suite all] [--after 12] [--out FILE.json]
 
 The cases are those `gvf eval predictor --proposal P` ranks (pipelines/eval_predictor.ranking_samples): per task, the
 situation after `--after` steps of the scripted demonstrator (12: the tool in hand near the pieces), M = 100 proposal
@@ -29,7 +29,7 @@ from gvf_data.tasks import suite
 from gvf.pipelines.eval_predictor import ranking_samples, replay_case, spearman
 from gvf.policies.oracle_predictor import SimOraclePredictor
 from gvf.policies.prediction import PlanningContext
-from ranking_diagnosis import case_arguments
+from gvf.experiments.ranking_diagnosis import case_arguments
 
 VARIANTS = {"exact": {}, "timestep 0.004": {"timestep": 0.004}, "timestep 0.005": {"timestep": 0.005},
             "timestep 0.008": {"timestep": 0.008}, "timestep 0.01": {"timestep": 0.01},
@@ -84,7 +84,7 @@ def main() -> None:
                          for k in ("spearman", "elites_shared", "regret_px")},
                       "median_spearman": round(float(np.median([row[name]["spearman"] for row in tasks.values()])), 3)}
                for name in VARIANTS}
-    report = {"command": shlex.join(["benchmarks/oracle_timestep.py", *sys.argv[1:]]), "samples": args.samples,
+    report = {"command": shlex.join(["experiments/oracle_timestep.py", *sys.argv[1:]]), "samples": args.samples,
               "horizon": args.horizon, "after": args.after, "seed": args.seed, "elites": ELITES, "variants": VARIANTS,
               "summary": summary, "tasks": tasks, "seconds": round(time.time() - t0, 1)}
     print(json.dumps(summary, indent=1))

@@ -1,6 +1,6 @@
 """Which transformation learns motion here? Each variant trained the same short way, scored in the planner's currency.
 
-    .venv/bin/python benchmarks/predictor_transforms.py --dataset DIR [--dataset DIR:W ...] --eval DIR --out DIR
+    .venv/bin/python -m gvf.experiments.predictor_transforms --dataset DIR [--dataset DIR:W ...] --eval DIR --out DIR
         [--steps 300] [--variants flow,cdna,hand+push,cdna+hand+track] [--proposal DIR] [--workers 2]
 
 A variant names transformations joined by `+`, then optionally `push` (the contact prior of the hand's table
