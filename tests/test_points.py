@@ -183,3 +183,24 @@ def test_the_planner_collects_on_policy_data_with_it(tiny_demo_dataset, tmp_path
         bad = refuse_here("collect", *args, "--episodes", 1, "--root", tmp_path / "z")
         assert bad.returncode == 2 and said in bad.stderr, bad.stderr
     assert tree(tmp_path) == before, "a refused collection writes nothing"
+
+
+def test_the_false_movers_diagnostic_switches_one_path_off_and_restores_the_model(pusher):
+    """experiments/false_movers.py: the synthetic push is the bare fingers' (no tool on the table), so with the fingers
+    switched off the pushed point barely moves (what is left is the tiny model's small grasp chance on the blank table),
+    with the tool path off it is pushed as far (the fingers then count fully), and switching back restores the learned
+    values exactly."""
+    from gvf.experiments.false_movers import switched
+
+    b = push_batch(pusher, 32, np.random.default_rng(2))
+    keep = {"contact_height": pusher.contact_height.detach().clone(), "grab_bias": pusher.grab[2].bias.detach().clone()}
+    travel = {}
+    with torch.no_grad():
+        for path in ("whole", "no_fingers", "no_tool"):
+            switched(pusher, path, keep)
+            out = pusher.rollout(b[IMAGE_KEY], b[STATE_KEY], b[ACTION_KEY], b["pixels"])
+            travel[path] = (out.points[:, -1, 0] - b["pixels"][:, 0]).norm(dim=-1).mean().item()
+    switched(pusher, "whole", keep)
+    assert travel["whole"] > 4.0 and travel["no_tool"] > 0.9 * travel["whole"], travel
+    assert travel["no_fingers"] < 0.1 * travel["whole"], f"no fingers, (almost) no push ({travel})"
+    assert torch.equal(pusher.contact_height, keep["contact_height"]) and torch.equal(pusher.grab[2].bias, keep["grab_bias"])
