@@ -54,8 +54,8 @@ demo: $(STAMP)
 	@echo "   or in a browser: $(BIN)/gvf view --root $(DEMO_ROOT) --episode 0 --web"
 
 # Two test processes, one per core (tests/conftest.py gives each one OpenMP thread); a file's tests stay together,
-# so a module's fixture (the tiny pipeline run) is built once. 10.7 min for the 296 tests on a 2-core machine, alone
-# (December 2026; the tiny pipeline fixture 3.1 min of it); the 15 slowest are listed at the end.
+# so a module's fixture (the tiny pipeline run) is built once. 7.8 min for the 298 tests on a 2-core machine, alone
+# (December 2026, from a fresh clone; the tiny pipeline fixture 1.9 min of it); the 15 slowest are listed at the end.
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile --durations=15
 
