@@ -70,7 +70,7 @@ def points_replan_seconds(cem: CEMConfig) -> dict:
 def replan_seconds(spec: str, cem: CEMConfig) -> dict:
     """spec: a preset name, optionally with transformations as the predictor benchmark names them (lean:cdna+hand,
     lean:hand+push): without `push` the contact prior is off; `points`: the points predictor."""
-    from predictor_transforms import parse_variant  # the benchmark beside this one: one grammar for both
+    from gvf.experiments.predictor_transforms import parse_variant  # the variants' grammar: one for both scripts
 
     if spec == "points":
         return points_replan_seconds(cem)

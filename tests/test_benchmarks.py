@@ -331,3 +331,24 @@ def test_the_pick_is_the_most_held_out_scenes_solved_and_the_summary_ranks_it_ag
     assert 0.5 < out["spearman_solved"] < 1.0  # the two ties at 0.4 split 0.5 and 0.3 on the suite
     assert summary([{**r, "test": []} for r in rows])["runs"]["a"] == {"validation_pick": {"label": "average"},
                                                                        "final": {"label": "average"}}
+
+
+def test_make_bench_runs_each_benchmark_script_that_exists_and_refuses_an_unknown_name(tmp_path):
+    """benchmarks/run_all.py (`make bench`): each registered benchmark is a script here, with a headline for its
+    result; an unknown --only name is refused naming the valid ones, before anything runs."""
+    import importlib.util
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("run_all", root / "benchmarks" / "run_all.py")
+    run_all = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(run_all)
+    table = run_all.benchmarks(tmp_path)
+    assert set(table) == set(run_all.HEADLINES) == {"collect", "render_threads", "loader", "plan", "physics_cost", "eval_workers"}
+    assert all(Path(cmd[1]).exists() and cmd[cmd.index("--out") + 1] == str(tmp_path / f"{name}.json") for name, cmd in table.items())
+    out = subprocess.run([sys.executable, str(root / "benchmarks" / "run_all.py"), "--out", str(tmp_path / "b"), "--only", "loader,nope"],
+                         capture_output=True, text=True)
+    assert out.returncode != 0 and "unknown benchmark(s) nope; valid: collect, render_threads" in out.stderr
+    assert not (tmp_path / "b").exists(), "nothing written"
