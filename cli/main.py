@@ -604,9 +604,9 @@ def _train_predictor():
         try:
             predictor_kind(kind)
             mine = configs[kind]
+            own = {f.name for f in mine.fields()}
             for other in (opts for opts in configs.values() if opts is not mine):  # its own options, given with this kind
-                wrong = [other.option(f.name) for f in other.fields() if values.get(f.name) not in (None, [])
-                         and f.name not in {g.name for g in mine.fields()}]
+                wrong = [other.option(f.name) for f in other.fields() if f.name not in own and values.get(f.name) not in (None, [])]
                 if wrong:
                     raise ValueError(f"{', '.join(wrong)}: option(s) of {other.label}, not of --kind {kind}")
             cfg = mine.config(**mine.given(values))

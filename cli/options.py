@@ -51,12 +51,6 @@ def _cli_type(hint) -> type:
     return hint
 
 
-def _default(field: dataclasses.Field) -> Any:
-    if field.default is not dataclasses.MISSING:
-        return field.default
-    return dataclasses.MISSING  # required, or made by a factory (never an option's shown default)
-
-
 def shown(value: Any) -> str:
     """A default as the help shows it."""
     if isinstance(value, tuple):
@@ -87,15 +81,14 @@ class Options:
         """One keyword parameter per field, with its typer.Option."""
         hints, docs, params = typing.get_type_hints(self.config), field_docs(self.config), []
         for f in self.fields():
-            doc, default = docs.get(f.name, ""), _default(f)
+            doc, default = docs.get(f.name, ""), f.default  # MISSING where required or made by a factory: none shown
             required = default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
             cli = _cli_type(hints[f.name])
             if f.name in self.defaults:
                 doc += f" (default: {self.defaults[f.name]})"
-            elif not required and default is not dataclasses.MISSING:
+            elif default is not dataclasses.MISSING:
                 doc += f" (default: {('on' if default else 'off') if isinstance(default, bool) else shown(default)})"
-            names = ([f"{option_name(f.name)}/--no-{f.name.replace('_', '-')}"] if cli is bool
-                     else [option_name(f.name, repeatable=typing.get_origin(cli) is list)])
+            names = [f"{option_name(f.name)}/--no-{f.name.replace('_', '-')}"] if cli is bool else [self.option(f.name)]
             option = typer.Option(... if required else None, *names, help=doc)
             params.append(inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=option,
                                             annotation=cli if required else Optional[cli]))
@@ -147,7 +140,7 @@ def command(body: Callable[..., None], *options: Options, extra: list[inspect.Pa
 
 def _default_of(opts: Options, name: str) -> Any:
     field = next((f for f in opts.fields() if f.name == name), None)
-    return dataclasses.MISSING if field is None else _default(field)
+    return dataclasses.MISSING if field is None else field.default
 
 
 class LazyGroup(TyperGroup):

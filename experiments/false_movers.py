@@ -26,11 +26,11 @@ import numpy as np
 import torch
 
 from gvf_data.tasks import suite
+from gvf.experiments.ranking_diagnosis import MOVED_PX
 from gvf.pipelines.eval_predictor import predict_case, ranking_samples
 from gvf.policies.factory import POINTS_PREDICTOR, load_model
 from gvf.policies.points import PointsPredictor
 
-MOVED_PX = 1.0
 PATHS = ("whole", "no_fingers", "no_tool")
 
 

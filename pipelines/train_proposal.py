@@ -94,7 +94,7 @@ class TrainConfig:
         if self.kind not in ("proposal", "imitation"):
             raise KeyError(f"unknown model {self.kind!r}; valid: proposal, imitation")
         if not self.datasets:
-            raise ValueError("give at least one --datasets DIR")
+            raise ValueError("give at least one --dataset DIR")
         if self.steps <= 0 or self.batch_size <= 0 or self.save_every <= 0:
             raise ValueError("--steps, --batch-size and --save-every must be positive")
         if not 0 < self.val_fraction < 1:
